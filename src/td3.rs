@@ -1,0 +1,1864 @@
+//! PER-TD3 (paper 2.2, Algorithm 1, Tables 1-5): networks, the update step, checkpoints.
+//!
+//! Reads top to bottom like CleanRL's `td3_continuous_action.py`: hyperparameters
+//! ([`Td3Config`]), network shapes ([`NetShape`]), the networks (an actor in the normalised
+//! [-1, 1] action space and a pair of critics), then [`Td3::update`]: clipped double Q with
+//! target policy smoothing (Eq. 14, 16-17), an IS-weighted MSE (Eq. 34-35), soft target
+//! updates after every critic update (Eq. 15) and a delayed actor update every
+//! `policy_delay`-th critic update. The environment loop, the replay buffer
+//! ([`crate::per`]) and exploration scheduling belong to the trainer.
+//!
+//! # Public API
+//! ```text
+//! Td3Config::paper() / paper_aiming() / default()     Table 1 + Tables 2-3 / 4-5
+//! NetShape::new(&cfg, obs_dim, action_dim) -> NetShape; shape.actor_layers() -> Vec<usize>
+//! Td3::new(cfg, shape, seed) -> Result<Td3>
+//! td3.act(&[f32]) -> Result<Vec<f32>>                 deterministic, batch 1 (f32 path)
+//! td3.act_batch(&[f32], n) -> Result<Vec<f32>>        deterministic, candle
+//! td3.explore(&[f32], &mut rng) -> Result<Vec<f32>>   act + N(0, sigma), clamped (Eq. 36)
+//! td3.td_targets(&batch, &mut rng) -> Result<Vec<f32>>
+//! td3.update(&batch, &mut rng) -> Result<UpdateStats>
+//! td3.save_actor(path) / Actor::load(path, shape) -> Result<Actor>; actor.forward(&[f32])
+//! td3.save_checkpoint(dir) / Td3::load_checkpoint(dir, cfg, shape) -> Result<Td3>
+//! td3.load_networks(dir)  (transfer: networks only, fresh optimisers)
+//! ```
+//!
+//! # Implementation notes (why it looks the way it does)
+//! - The two critics (and the two target critics) are one stacked network: every weight is
+//!   `[2, out, in]`, so one batched matmul evaluates both critics. Actor weights are
+//!   `[1, out, in]` internally and saved as `[out, in]` (PyTorch's `nn.Linear` layout).
+//! - The backward pass is written by hand (tested against candle autograd): candle's
+//!   autograd computes every input gradient and accumulates each into a fresh zero tensor,
+//!   about twice the work. Bias + activation and the activation derivatives are fused
+//!   in-place ops, tanh is a vectorisable rational approximation, and Adam and the soft
+//!   updates run in place: the only allocations left are matmul outputs.
+//! - Parameters are plain tensors (not `Var`s), so no autograd graph is recorded. They are
+//!   updated in place, so a parameter tensor must never share storage with another tensor
+//!   (targets are made with `Tensor::copy`, never `clone`).
+//! - Linear layers are initialised like PyTorch's default (weights and biases uniform in
+//!   `+-1/sqrt(fan_in)`) from a seeded ChaCha8 stream: the same seed gives the same networks,
+//!   and a deep tanh actor does not start saturated (candle_nn's Kaiming init is 2.4x wider).
+//! - Batch-1 inference ([`Td3::act`], [`Actor::forward`]) uses [`ActorF32`], a plain f32 MLP
+//!   with AVX2/FMA dispatch at run time, checked against the candle path to 1e-5.
+
+use crate::adam::{f32_slice, f32_slice_mut, Adam, AdamConfig, AdamError};
+use crate::per::Batch;
+use candle_core::{CpuStorage, DType, Device, InplaceOp2, Layout, Storage, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// Errors of the TD3 networks and their files.
+#[derive(Debug, thiserror::Error)]
+pub enum Td3Error {
+    /// A tensor operation failed.
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+    /// The optimiser refused a step or a saved state.
+    #[error("optimiser: {0}")]
+    Adam(#[from] AdamError),
+    /// Reading or writing a file failed.
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// A file is not valid safetensors.
+    #[error("{}: not a valid safetensors file: {source}", path.display())]
+    Format {
+        path: PathBuf,
+        source: candle_core::Error,
+    },
+    /// A tensor the network shape needs is absent from the file.
+    #[error("{}: missing tensor `{name}` (file made for another network shape?)", path.display())]
+    Missing { path: PathBuf, name: String },
+    /// A tensor has another shape than the model card's network needs.
+    #[error("{}: tensor `{name}` has shape {got:?}, the network shape needs {expected:?}", path.display())]
+    Shape {
+        path: PathBuf,
+        name: String,
+        expected: Vec<usize>,
+        got: Vec<usize>,
+    },
+    /// A tensor is not f32.
+    #[error("{}: tensor `{name}` has dtype {got:?}, expected f32", path.display())]
+    DType {
+        path: PathBuf,
+        name: String,
+        got: DType,
+    },
+    /// The file has tensors this network shape does not have (e.g. more layers).
+    #[error("{}: unexpected tensors {names:?} (file made for another network shape?)", path.display())]
+    Unexpected { path: PathBuf, names: Vec<String> },
+    /// An input slice has the wrong length.
+    #[error("{what} has length {got}, expected {expected}")]
+    Dim {
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    /// A network shape or hyperparameter is out of range.
+    #[error("invalid configuration: {0}")]
+    Config(String),
+}
+
+/// Result alias of this module.
+pub type Result<T> = std::result::Result<T, Td3Error>;
+
+// ---------------------------------------------------------------------------------------
+// Hyperparameters
+// ---------------------------------------------------------------------------------------
+
+/// TD3 hyperparameters. `Default` is [`Td3Config::paper`] (Table 1, guidance networks).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Td3Config {
+    /// Discount factor gamma; the paper gives none, 0.99 as CleanRL.
+    pub gamma: f64,
+    /// Soft update coefficient tau of every target network (Eq. 15, Table 1).
+    pub tau: f64,
+    /// Adam learning rate eta of actor and critics (Table 1).
+    pub learning_rate: f64,
+    /// Adam first-moment decay (PyTorch default).
+    pub adam_beta1: f64,
+    /// Adam second-moment decay (PyTorch default).
+    pub adam_beta2: f64,
+    /// Adam epsilon (PyTorch default).
+    pub adam_eps: f64,
+    /// Minibatch size k of a critic update (Table 1).
+    pub batch_size: usize,
+    /// Replay capacity N in transitions (Table 1).
+    pub buffer_size: usize,
+    /// Env steps between critic updates, K (Table 1).
+    pub train_every: usize,
+    /// Env steps collected before the first update (a minibatch must be drawable).
+    pub learning_starts: usize,
+    /// Critic updates per actor + actor-target update, N_delayed (Table 1).
+    pub policy_delay: u64,
+    /// Std of the target policy smoothing noise sigma~ (Eq. 17), in [-1, 1] action units.
+    pub policy_noise: f64,
+    /// Clip c of the target policy smoothing noise (Eq. 17).
+    pub noise_clip: f64,
+    /// Std of the Gaussian exploration noise sigma (Eq. 36), in [-1, 1] action units.
+    pub exploration_noise: f64,
+    /// PER priority exponent alpha (Eq. 30, Table 1).
+    pub per_alpha: f64,
+    /// Initial PER IS exponent beta0, annealed to 1 over the run (Table 1).
+    pub per_beta0: f64,
+    /// Width of the actor's input layer (Tables 3/5: 64, tanh).
+    pub actor_input: usize,
+    /// Width of each actor hidden layer (Tables 3/5: 256, tanh).
+    pub actor_hidden_width: usize,
+    /// Number of actor hidden layers (8 guidance, 4 aiming).
+    pub actor_hidden_layers: usize,
+    /// Width of each of the critic's state and action input layers (Tables 2/4: 128, ReLU).
+    pub critic_input: usize,
+    /// Width of each critic hidden layer (Tables 2/4: 256, ReLU).
+    pub critic_hidden_width: usize,
+    /// Number of critic hidden layers (8 guidance, 4 aiming).
+    pub critic_hidden_layers: usize,
+}
+
+impl Td3Config {
+    /// Table 1 with the guidance networks of Tables 2-3 (8 hidden layers).
+    pub fn paper() -> Self {
+        Td3Config {
+            gamma: 0.99,
+            tau: 0.01,
+            learning_rate: 1e-3,
+            adam_beta1: 0.9,
+            adam_beta2: 0.999,
+            adam_eps: 1e-8,
+            batch_size: 128,
+            buffer_size: 100_000,
+            train_every: 100,
+            learning_starts: 128,
+            policy_delay: 10,
+            policy_noise: 0.2,
+            noise_clip: 0.5,
+            exploration_noise: 0.1,
+            per_alpha: 0.5,
+            per_beta0: 0.4,
+            actor_input: 64,
+            actor_hidden_width: 256,
+            actor_hidden_layers: 8,
+            critic_input: 128,
+            critic_hidden_width: 256,
+            critic_hidden_layers: 8,
+        }
+    }
+
+    /// Table 1 with the aiming networks of Tables 4-5 (4 hidden layers).
+    pub fn paper_aiming() -> Self {
+        Td3Config {
+            actor_hidden_layers: 4,
+            critic_hidden_layers: 4,
+            ..Self::paper()
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Td3Error::Config(m));
+        if !(self.tau > 0.0 && self.tau <= 1.0) {
+            return bad(format!("tau {} must be in (0, 1]", self.tau));
+        }
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return bad(format!("gamma {} must be in [0, 1]", self.gamma));
+        }
+        if !(self.learning_rate > 0.0 && self.learning_rate.is_finite()) {
+            return bad(format!("learning_rate {}", self.learning_rate));
+        }
+        if self.policy_delay == 0 || self.batch_size == 0 {
+            return bad("policy_delay and batch_size must be positive".into());
+        }
+        if !(self.policy_noise >= 0.0 && self.noise_clip >= 0.0 && self.exploration_noise >= 0.0) {
+            return bad("noise scales must be >= 0".into());
+        }
+        Ok(())
+    }
+}
+
+impl Default for Td3Config {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+/// The layer sizes of the actor and critics, as saved in a model card.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetShape {
+    /// Observation length (11 guidance, 7 or 9 aiming).
+    pub obs_dim: usize,
+    /// Action length (1: the commanded N_z).
+    pub action_dim: usize,
+    /// Actor input layer width (tanh).
+    pub actor_input: usize,
+    /// Actor hidden layer widths (tanh), after the input layer.
+    pub actor_hidden: Vec<usize>,
+    /// Width of each critic input layer (state and action, ReLU, concatenated).
+    pub critic_input: usize,
+    /// Critic hidden layer widths (ReLU), after the concatenation.
+    pub critic_hidden: Vec<usize>,
+}
+
+impl NetShape {
+    /// The shape the hyperparameters describe for a task's observation and action sizes.
+    pub fn new(cfg: &Td3Config, obs_dim: usize, action_dim: usize) -> Self {
+        NetShape {
+            obs_dim,
+            action_dim,
+            actor_input: cfg.actor_input,
+            actor_hidden: vec![cfg.actor_hidden_width; cfg.actor_hidden_layers],
+            critic_input: cfg.critic_input,
+            critic_hidden: vec![cfg.critic_hidden_width; cfg.critic_hidden_layers],
+        }
+    }
+
+    /// Actor layer widths from input to output, e.g. `[11, 64, 256 x 8, 1]` (model card).
+    pub fn actor_layers(&self) -> Vec<usize> {
+        let mut v = vec![self.obs_dim, self.actor_input];
+        v.extend(&self.actor_hidden);
+        v.push(self.action_dim);
+        v
+    }
+
+    fn validate(&self) -> Result<()> {
+        if self.obs_dim == 0
+            || self.action_dim == 0
+            || self.actor_input == 0
+            || self.critic_input == 0
+            || self.actor_hidden.contains(&0)
+            || self.critic_hidden.contains(&0)
+        {
+            return Err(Td3Error::Config(format!(
+                "every layer width must be positive: {self:?}"
+            )));
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Networks
+// ---------------------------------------------------------------------------------------
+
+/// Activation after a linear layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Act {
+    Linear,
+    Relu,
+    Tanh,
+}
+
+/// `c` stacked linear layers of the same shape (c = 1 actor, 2 critic pair).
+#[derive(Debug)]
+struct Layer {
+    /// Parameter name prefix, e.g. `actor.l0`, `qf.h3`.
+    name: String,
+    /// `[c, out, in]` weights (PyTorch layout per copy).
+    w: Tensor,
+    /// `[c, out]` biases.
+    b: Tensor,
+    /// Activation applied after `x W^T + b`.
+    act: Act,
+}
+
+impl Layer {
+    fn new(
+        name: String,
+        copies: usize,
+        fan_in: usize,
+        out: usize,
+        act: Act,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Self> {
+        // PyTorch nn.Linear default: kaiming_uniform(a = sqrt 5) = U(+-1/sqrt(fan_in)) for the
+        // weights, the same bound for the biases.
+        let bound = 1.0 / (fan_in as f64).sqrt();
+        let mut w = Vec::with_capacity(copies * out * fan_in);
+        let mut b = Vec::with_capacity(copies * out);
+        for _ in 0..copies {
+            for _ in 0..out * fan_in {
+                w.push((rng.random_range(-bound..bound)) as f32);
+            }
+            for _ in 0..out {
+                b.push((rng.random_range(-bound..bound)) as f32);
+            }
+        }
+        Ok(Layer {
+            name,
+            w: Tensor::from_vec(w, (copies, out, fan_in), &Device::Cpu)?,
+            b: Tensor::from_vec(b, (copies, out), &Device::Cpu)?,
+            act,
+        })
+    }
+
+    fn out_dim(&self) -> usize {
+        self.b.dims()[1]
+    }
+
+    /// The first `n` copies of the weights and biases (views, no copy).
+    fn narrowed(&self, n: usize) -> Result<(Tensor, Tensor)> {
+        if n == self.w.dims()[0] {
+            Ok((self.w.clone(), self.b.clone()))
+        } else {
+            Ok((self.w.narrow(0, 0, n)?, self.b.narrow(0, 0, n)?))
+        }
+    }
+
+    /// `act(x W^T + b)` for `x: [n, B, in]` -> `[n, B, out]`.
+    fn forward(&self, x: &Tensor, n: usize) -> Result<Tensor> {
+        let (w, b) = self.narrowed(n)?;
+        let z = x.matmul(&w.t()?)?;
+        z.inplace_op2(&b, &BiasAct(self.act))?;
+        Ok(z)
+    }
+
+    fn deep_copy(&self) -> Result<Self> {
+        Ok(Layer {
+            name: self.name.clone(),
+            w: self.w.copy()?,
+            b: self.b.copy()?,
+            act: self.act,
+        })
+    }
+}
+
+/// What the critic backward pass needs from its forward pass.
+struct CriticCache {
+    /// State input `[n, B, obs]`.
+    s: Tensor,
+    /// Action input `[n, B, A]`.
+    a: Tensor,
+    /// Inputs of layers 2.. (`hs[0]` = concatenated input-layer outputs).
+    hs: Vec<Tensor>,
+}
+
+/// An ordered list of layers; parameter order is `(l0.weight, l0.bias, l1.weight, ...)`.
+#[derive(Debug)]
+struct Net {
+    layers: Vec<Layer>,
+}
+
+impl Net {
+    /// The actor: obs -> input (tanh) -> hidden (tanh) -> action (tanh).
+    fn actor(shape: &NetShape, rng: &mut ChaCha8Rng) -> Result<Self> {
+        let dims = shape.actor_layers();
+        let layers = dims
+            .windows(2)
+            .enumerate()
+            .map(|(i, d)| Layer::new(format!("actor.l{i}"), 1, d[0], d[1], Act::Tanh, rng))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Net { layers })
+    }
+
+    /// The critic pair: `qf.s` (state input), `qf.a` (action input), `qf.h<i>`, `qf.out`.
+    fn critic_pair(shape: &NetShape, rng: &mut ChaCha8Rng) -> Result<Self> {
+        let ci = shape.critic_input;
+        let mut layers = vec![
+            Layer::new("qf.s".into(), 2, shape.obs_dim, ci, Act::Relu, rng)?,
+            Layer::new("qf.a".into(), 2, shape.action_dim, ci, Act::Relu, rng)?,
+        ];
+        let mut fan_in = 2 * ci;
+        for (i, &h) in shape.critic_hidden.iter().enumerate() {
+            layers.push(Layer::new(
+                format!("qf.h{i}"),
+                2,
+                fan_in,
+                h,
+                Act::Relu,
+                rng,
+            )?);
+            fan_in = h;
+        }
+        layers.push(Layer::new("qf.out".into(), 2, fan_in, 1, Act::Linear, rng)?);
+        Ok(Net { layers })
+    }
+
+    fn deep_copy(&self) -> Result<Self> {
+        Ok(Net {
+            layers: self
+                .layers
+                .iter()
+                .map(Layer::deep_copy)
+                .collect::<Result<_>>()?,
+        })
+    }
+
+    fn params(&self) -> Vec<&Tensor> {
+        self.layers.iter().flat_map(|l| [&l.w, &l.b]).collect()
+    }
+
+    fn param_names(&self) -> Vec<String> {
+        self.layers
+            .iter()
+            .flat_map(|l| [format!("{}.weight", l.name), format!("{}.bias", l.name)])
+            .collect()
+    }
+
+    fn adam(&self, cfg: &Td3Config) -> Adam {
+        let sizes: Vec<(String, usize)> = self
+            .param_names()
+            .into_iter()
+            .zip(self.params())
+            .map(|(n, t)| (n, t.elem_count()))
+            .collect();
+        Adam::new(
+            AdamConfig {
+                lr: cfg.learning_rate,
+                beta1: cfg.adam_beta1,
+                beta2: cfg.adam_beta2,
+                eps: cfg.adam_eps,
+            },
+            &sizes,
+        )
+    }
+
+    /// `target = tau * online + (1 - tau) * target` (Eq. 15), pairing parameters by name.
+    fn soft_update_from(&self, online: &Net, tau: f64) -> Result<()> {
+        if self.layers.len() != online.layers.len() {
+            return Err(Td3Error::Config("target/online layer count differs".into()));
+        }
+        for (t, o) in self.layers.iter().zip(&online.layers) {
+            if t.name != o.name {
+                return Err(Td3Error::Config(format!(
+                    "target layer `{}` paired with online `{}`",
+                    t.name, o.name
+                )));
+            }
+            let op = SoftUpdate(tau as f32);
+            t.w.inplace_op2(&o.w, &op)?;
+            t.b.inplace_op2(&o.b, &op)?;
+        }
+        Ok(())
+    }
+
+    /// Forward through all layers with `n` copies; with `keep`, every activation (input first).
+    fn forward_seq(&self, x: &Tensor, n: usize, keep: bool) -> Result<(Tensor, Vec<Tensor>)> {
+        let mut acts = Vec::new();
+        let mut h = x.clone();
+        for layer in &self.layers {
+            let next = layer.forward(&h, n)?;
+            if keep {
+                acts.push(h);
+            }
+            h = next;
+        }
+        if keep {
+            acts.push(h.clone());
+        }
+        Ok((h, acts))
+    }
+
+    /// Actor backward from `dL/d(action)` (`[1, B, A]`, consumed): weight and bias gradients
+    /// in parameter order. `acts` from `forward_seq(.., keep = true)`.
+    fn actor_backward(&self, acts: &[Tensor], g_out: Tensor) -> Result<Vec<Tensor>> {
+        let mut grads = vec![None; 2 * self.layers.len()];
+        let mut g = g_out;
+        for (k, layer) in self.layers.iter().enumerate().rev() {
+            g.inplace_op2(&acts[k + 1], &ActGrad(layer.act))?;
+            grads[2 * k] = Some(g.t()?.matmul(&acts[k])?);
+            grads[2 * k + 1] = Some(g.sum(1)?);
+            if k > 0 {
+                g = g.matmul(&layer.w)?;
+            }
+        }
+        Ok(grads.into_iter().flatten().collect())
+    }
+
+    /// Critic forward for the first `n` critics: `s: [n, B, obs]`, `a: [n, B, A]` ->
+    /// `q: [n, B, 1]` and, with `keep`, the inputs of layers 2.. (`h0` = concatenation).
+    fn critic_forward(
+        &self,
+        n: usize,
+        s: &Tensor,
+        a: &Tensor,
+        keep: bool,
+    ) -> Result<(Tensor, CriticCache)> {
+        let l = &self.layers;
+        let zs = l[0].forward(s, n)?;
+        let za = l[1].forward(a, n)?;
+        let mut h = Tensor::cat(&[&zs, &za], 2)?;
+        let mut hs = Vec::new();
+        for layer in &l[2..] {
+            let next = layer.forward(&h, n)?;
+            if keep {
+                hs.push(h);
+            }
+            h = next;
+        }
+        let cache = CriticCache {
+            s: s.clone(),
+            a: a.clone(),
+            hs,
+        };
+        Ok((h, cache))
+    }
+
+    /// Critic backward from `dL/dq` (`[n, B, 1]`). With `weights`, the parameter gradients
+    /// (parameter order); with `input`, `dL/da` (`[n, B, A]`).
+    fn critic_backward(
+        &self,
+        n: usize,
+        cache: &CriticCache,
+        gq: Tensor,
+        weights: bool,
+        input: bool,
+    ) -> Result<(Vec<Tensor>, Option<Tensor>)> {
+        let (s, a, hs) = (&cache.s, &cache.a, &cache.hs);
+        let l = &self.layers;
+        let nl = l.len();
+        let mut grads: Vec<Option<Tensor>> = vec![None; 2 * nl];
+        let mut g = gq;
+        for li in (2..nl).rev() {
+            let layer = &l[li];
+            if li != nl - 1 {
+                // The output of hidden layer li is the input of layer li + 1 (hs[li - 1]);
+                // the output layer is linear.
+                g.inplace_op2(&hs[li - 1], &ActGrad(layer.act))?;
+            }
+            let (w, _) = layer.narrowed(n)?;
+            if weights {
+                grads[2 * li] = Some(g.t()?.matmul(&hs[li - 2])?);
+                grads[2 * li + 1] = Some(g.sum(1)?);
+            }
+            g = g.matmul(&w)?;
+        }
+        // g = dL/dh0 with h0 = [relu(s Ws + bs), relu(a Wa + ba)]: one mask for both halves.
+        g.inplace_op2(&hs[0], &ActGrad(l[0].act))?;
+        let ci = l[0].out_dim();
+        let gs = g.narrow(2, 0, ci)?;
+        let ga = g.narrow(2, ci, l[1].out_dim())?;
+        if weights {
+            grads[0] = Some(gs.t()?.matmul(s)?);
+            grads[1] = Some(gs.sum(1)?);
+            grads[2] = Some(ga.t()?.matmul(a)?);
+            grads[3] = Some(ga.sum(1)?);
+        }
+        let input_grad = if input {
+            let (wa, _) = l[1].narrowed(n)?;
+            Some(ga.matmul(&wa)?)
+        } else {
+            None
+        };
+        Ok((grads.into_iter().flatten().collect(), input_grad))
+    }
+
+    /// Named tensors for a file; `squeeze` drops the copy dimension (the actor's file layout).
+    fn tensors(&self, squeeze: bool) -> Result<HashMap<String, Tensor>> {
+        let mut out = HashMap::new();
+        for (name, t) in self.param_names().into_iter().zip(self.params()) {
+            let t = if squeeze { t.squeeze(0)? } else { t.clone() };
+            out.insert(name, t);
+        }
+        Ok(out)
+    }
+
+    /// Replaces every parameter from `tensors` (each checked against this net's shape).
+    fn load_tensors(
+        &mut self,
+        path: &Path,
+        mut tensors: HashMap<String, Tensor>,
+        squeeze: bool,
+    ) -> Result<()> {
+        let mut new = Vec::with_capacity(2 * self.layers.len());
+        for (name, t) in self.param_names().into_iter().zip(self.params()) {
+            let expected: Vec<usize> = if squeeze {
+                t.dims()[1..].to_vec()
+            } else {
+                t.dims().to_vec()
+            };
+            let Some(got) = tensors.remove(&name) else {
+                return Err(Td3Error::Missing {
+                    path: path.into(),
+                    name,
+                });
+            };
+            if got.dtype() != DType::F32 {
+                return Err(Td3Error::DType {
+                    path: path.into(),
+                    name,
+                    got: got.dtype(),
+                });
+            }
+            if got.dims() != expected.as_slice() {
+                return Err(Td3Error::Shape {
+                    path: path.into(),
+                    name,
+                    expected,
+                    got: got.dims().to_vec(),
+                });
+            }
+            // A private contiguous copy: parameters are updated in place.
+            new.push(got.reshape(t.shape())?.copy()?);
+        }
+        if !tensors.is_empty() {
+            let mut names: Vec<String> = tensors.into_keys().collect();
+            names.sort();
+            return Err(Td3Error::Unexpected {
+                path: path.into(),
+                names,
+            });
+        }
+        let mut it = new.into_iter();
+        for layer in &mut self.layers {
+            if let (Some(w), Some(b)) = (it.next(), it.next()) {
+                layer.w = w;
+                layer.b = b;
+            }
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Fused in-place kernels
+// ---------------------------------------------------------------------------------------
+
+/// Clamp of the rational tanh: beyond it tanh(x) rounds to +-1 in f32.
+const TANH_CLAMP: f32 = 7.905_311;
+
+/// tanh(x) as Eigen's rational 13/6 approximation (max error a few ulp in f32); unlike
+/// libm's `tanhf` it vectorises, which matters at 2113 tanh per actor row.
+#[inline(always)]
+pub fn fast_tanh(x: f32) -> f32 {
+    let x = x.clamp(-TANH_CLAMP, TANH_CLAMP);
+    let x2 = x * x;
+    let mut p = x2 * -2.760_768_5e-16 + 2.000_187_9e-13;
+    p = x2 * p + -8.604_671_5e-11;
+    p = x2 * p + 5.122_297e-8;
+    p = x2 * p + 1.485_722_4e-5;
+    p = x2 * p + 6.372_619_3e-4;
+    p = x2 * p + 4.893_524_6e-3;
+    p *= x;
+    let mut q = x2 * 1.198_258_4e-6 + 1.185_347_1e-4;
+    q = x2 * q + 2.268_434_7e-3;
+    q = x2 * q + 4.893_525e-3;
+    p / q
+}
+
+#[inline(always)]
+fn apply_act(act: Act, v: &mut [f32]) {
+    match act {
+        Act::Linear => {}
+        Act::Relu => v.iter_mut().for_each(|x| *x = x.max(0.0)),
+        Act::Tanh => v.iter_mut().for_each(|x| *x = fast_tanh(*x)),
+    }
+}
+
+/// `z = act(z + b)` in place, `z: [c, rows, out]`, `b: [c, out]`.
+struct BiasAct(Act);
+
+impl InplaceOp2 for BiasAct {
+    fn name(&self) -> &'static str {
+        "bias-act"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<()> {
+        let z = f32_slice_mut(s1, l1)?;
+        let b = f32_slice(s2, l2)?;
+        let out = *l1.dims().last().unwrap_or(&1);
+        let c = l1.dims().first().copied().unwrap_or(1);
+        if out == 0 || b.len() != c * out || z.len() % (c * out) != 0 {
+            return Err(candle_core::Error::Msg("bias-act: shape mismatch".into()));
+        }
+        let per_copy = z.len() / c;
+        for (zc, bc) in z.chunks_exact_mut(per_copy).zip(b.chunks_exact(out)) {
+            for row in zc.chunks_exact_mut(out) {
+                row.iter_mut().zip(bc).for_each(|(x, &bb)| *x += bb);
+                apply_act(self.0, row);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `g *= act'(y)` in place, with `y = act(z)` the layer output (same shape as `g`).
+struct ActGrad(Act);
+
+impl InplaceOp2 for ActGrad {
+    fn name(&self) -> &'static str {
+        "act-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<()> {
+        let g = f32_slice_mut(s1, l1)?;
+        let y = f32_slice(s2, l2)?;
+        if g.len() != y.len() {
+            return Err(candle_core::Error::Msg("act-grad: shape mismatch".into()));
+        }
+        match self.0 {
+            Act::Linear => {}
+            Act::Relu => g
+                .iter_mut()
+                .zip(y)
+                .for_each(|(g, &y)| *g = if y > 0.0 { *g } else { 0.0 }),
+            Act::Tanh => g.iter_mut().zip(y).for_each(|(g, &y)| *g *= 1.0 - y * y),
+        }
+        Ok(())
+    }
+}
+
+/// `target = tau * online + (1 - tau) * target` in place (CleanRL's formula).
+struct SoftUpdate(f32);
+
+impl InplaceOp2 for SoftUpdate {
+    fn name(&self) -> &'static str {
+        "soft-update"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<()> {
+        let t = f32_slice_mut(s1, l1)?;
+        let o = f32_slice(s2, l2)?;
+        if t.len() != o.len() {
+            return Err(candle_core::Error::Msg(
+                "soft-update: shape mismatch".into(),
+            ));
+        }
+        let tau = self.0;
+        t.iter_mut()
+            .zip(o)
+            .for_each(|(t, &o)| *t = tau * o + (1.0 - tau) * *t);
+        Ok(())
+    }
+}
+
+/// Copies a contiguous f32 tensor's elements into `out`.
+fn read_f32(t: &Tensor, out: &mut Vec<f32>) -> Result<()> {
+    let (s, l) = t.storage_and_layout();
+    match &*s {
+        Storage::Cpu(cpu) => {
+            out.clear();
+            out.extend_from_slice(f32_slice(cpu, l)?);
+            Ok(())
+        }
+        _ => Err(Td3Error::Config("tensor not on the CPU".into())),
+    }
+}
+
+fn host(t: &Tensor) -> Result<Vec<f32>> {
+    let mut v = Vec::new();
+    if t.is_contiguous() {
+        read_f32(t, &mut v)?;
+    } else {
+        read_f32(&t.contiguous()?, &mut v)?;
+    }
+    Ok(v)
+}
+
+/// One standard normal draw (Box-Muller; the trainer's RNG is passed in for determinism).
+pub fn gaussian(rng: &mut impl Rng) -> f64 {
+    let u1: f64 = 1.0 - rng.random::<f64>(); // (0, 1]
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+// ---------------------------------------------------------------------------------------
+// Batch-1 inference: a plain f32 MLP
+// ---------------------------------------------------------------------------------------
+
+/// The actor as plain f32 arrays for batch-1 decisions (no tensor allocation, AVX2/FMA when
+/// the CPU has them). Same layers and activation (tanh) as the candle actor.
+#[derive(Debug, Clone, Default)]
+pub struct ActorF32 {
+    /// Per layer: `(out, in, weights [out][in] row-major, bias [out])`.
+    layers: Vec<(usize, usize, Vec<f32>, Vec<f32>)>,
+    /// Widest layer, for the scratch buffers.
+    max_width: usize,
+}
+
+impl ActorF32 {
+    fn from_net(net: &Net) -> Result<Self> {
+        let mut a = ActorF32::default();
+        a.refresh(net)?;
+        Ok(a)
+    }
+
+    fn refresh(&mut self, net: &Net) -> Result<()> {
+        self.layers.resize_with(net.layers.len(), Default::default);
+        self.max_width = 0;
+        for (dst, l) in self.layers.iter_mut().zip(&net.layers) {
+            let d = l.w.dims();
+            dst.0 = d[1];
+            dst.1 = d[2];
+            read_f32(&l.w, &mut dst.2)?;
+            read_f32(&l.b, &mut dst.3)?;
+            self.max_width = self.max_width.max(d[1]).max(d[2]);
+        }
+        Ok(())
+    }
+
+    /// Input length.
+    pub fn obs_dim(&self) -> usize {
+        self.layers.first().map_or(0, |l| l.1)
+    }
+
+    /// Output length.
+    pub fn action_dim(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.0)
+    }
+
+    /// `pi(obs)` in [-1, 1].
+    pub fn forward(&self, obs: &[f32]) -> Result<Vec<f32>> {
+        if obs.len() != self.obs_dim() {
+            return Err(Td3Error::Dim {
+                what: "observation",
+                expected: self.obs_dim(),
+                got: obs.len(),
+            });
+        }
+        let mut a = vec![0.0f32; self.max_width];
+        let mut b = vec![0.0f32; self.max_width];
+        a[..obs.len()].copy_from_slice(obs);
+        let mut n = obs.len();
+        for (out, inp, w, bias) in &self.layers {
+            debug_assert_eq!(*inp, n);
+            dense_f32(w, bias, &a[..n], &mut b[..*out]);
+            std::mem::swap(&mut a, &mut b);
+            n = *out;
+        }
+        a.truncate(n);
+        Ok(a)
+    }
+}
+
+/// `y = tanh(W x + b)`, `W: [y.len()][x.len()]`.
+fn dense_f32(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            unsafe { dense_f32_avx2(w, b, x, y) };
+            return;
+        }
+    }
+    dense_f32_impl::<false>(w, b, x, y);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dense_f32_avx2(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
+    dense_f32_impl::<true>(w, b, x, y);
+}
+
+#[inline(always)]
+fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
+    if FMA {
+        a.mul_add(b, c)
+    } else {
+        a * b + c
+    }
+}
+
+/// Four rows at a time with 16 lanes each (8 AVX accumulators), so the loads of `x` are
+/// shared and the FMA latency is hidden.
+#[inline(always)]
+fn dense_f32_impl<const FMA: bool>(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
+    const L: usize = 16;
+    let n_in = x.len();
+    let full = n_in / L * L;
+    let row_dot = |r: &[f32]| -> f32 {
+        let mut acc = [0.0f32; L];
+        for (rc, xc) in r[..full].chunks_exact(L).zip(x[..full].chunks_exact(L)) {
+            for ((a, &wv), &xv) in acc.iter_mut().zip(rc).zip(xc) {
+                *a = madd::<FMA>(wv, xv, *a);
+            }
+        }
+        let mut s = acc.iter().sum::<f32>();
+        for k in full..n_in {
+            s = madd::<FMA>(r[k], x[k], s);
+        }
+        s
+    };
+    let mut rows = w.chunks_exact(n_in);
+    let mut j = 0;
+    while j + 4 <= y.len() {
+        let (Some(r0), Some(r1), Some(r2), Some(r3)) =
+            (rows.next(), rows.next(), rows.next(), rows.next())
+        else {
+            break;
+        };
+        let mut acc = [[0.0f32; L]; 4];
+        for (k, xc) in x[..full].chunks_exact(L).enumerate() {
+            let o = k * L;
+            for (a, r) in acc.iter_mut().zip([r0, r1, r2, r3]) {
+                let rc = &r[o..o + L];
+                for ((a, &wv), &xv) in a.iter_mut().zip(rc).zip(xc) {
+                    *a = madd::<FMA>(wv, xv, *a);
+                }
+            }
+        }
+        for (i, (a, r)) in acc.iter().zip([r0, r1, r2, r3]).enumerate() {
+            let mut s = a.iter().sum::<f32>();
+            for k in full..n_in {
+                s = madd::<FMA>(r[k], x[k], s);
+            }
+            y[j + i] = s + b[j + i];
+        }
+        j += 4;
+    }
+    for (yj, (r, &bj)) in y[j..].iter_mut().zip(rows.zip(&b[j..])) {
+        *yj = row_dot(r) + bj;
+    }
+    apply_act(Act::Tanh, y);
+}
+
+// ---------------------------------------------------------------------------------------
+// The actor alone (what the companion loads)
+// ---------------------------------------------------------------------------------------
+
+/// A trained actor: the candle network (batches) and its f32 copy (batch-1 decisions).
+#[derive(Debug)]
+pub struct Actor {
+    /// Layer sizes from the model card.
+    shape: NetShape,
+    /// The network, `[1, out, in]` weights.
+    net: Net,
+    /// Batch-1 copy of `net`, refreshed after every change to it.
+    fast: ActorF32,
+}
+
+impl Actor {
+    /// Activation of every actor layer, for the model card.
+    pub const ACTIVATION: &'static str = "tanh";
+
+    fn from_net(shape: NetShape, net: Net) -> Result<Self> {
+        let fast = ActorF32::from_net(&net)?;
+        Ok(Actor { shape, net, fast })
+    }
+
+    /// A freshly initialised actor (PyTorch default init from `seed`).
+    pub fn new(shape: NetShape, seed: u64) -> Result<Self> {
+        shape.validate()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let net = Net::actor(&shape, &mut rng)?;
+        Self::from_net(shape, net)
+    }
+
+    /// Loads `actor.safetensors` written by [`Td3::save_actor`]; the file must match `shape`
+    /// exactly (build the shape from the model card first).
+    pub fn load(path: impl AsRef<Path>, shape: &NetShape) -> Result<Self> {
+        let path = path.as_ref();
+        let mut actor = Actor::new(shape.clone(), 0)?;
+        actor
+            .net
+            .load_tensors(path, read_safetensors(path)?, true)?;
+        actor.fast.refresh(&actor.net)?;
+        Ok(actor)
+    }
+
+    /// Writes the actor as safetensors (`actor.l<i>.weight` `[out, in]`, `.bias` `[out]`).
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        write_safetensors(path.as_ref(), &self.net.tensors(true)?)
+    }
+
+    /// The network shape.
+    pub fn shape(&self) -> &NetShape {
+        &self.shape
+    }
+
+    /// `pi(obs)` in [-1, 1], batch 1, through the f32 path.
+    pub fn forward(&self, obs: &[f32]) -> Result<Vec<f32>> {
+        self.fast.forward(obs)
+    }
+
+    /// `pi(obs)` for `n` row-major observations through candle; `n x action_dim` values.
+    pub fn forward_batch(&self, obs: &[f32], n: usize) -> Result<Vec<f32>> {
+        let d = self.shape.obs_dim;
+        if obs.len() != n * d {
+            return Err(Td3Error::Dim {
+                what: "observations",
+                expected: n * d,
+                got: obs.len(),
+            });
+        }
+        let x = Tensor::from_slice(obs, (1, n, d), &Device::Cpu)?;
+        let (y, _) = self.net.forward_seq(&x, 1, false)?;
+        host(&y)
+    }
+
+    /// The f32 batch-1 path (for benchmarks and comparisons).
+    pub fn f32_path(&self) -> &ActorF32 {
+        &self.fast
+    }
+}
+
+fn read_safetensors(path: &Path) -> Result<HashMap<String, Tensor>> {
+    let bytes = std::fs::read(path).map_err(|source| Td3Error::Io {
+        path: path.into(),
+        source,
+    })?;
+    candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|source| Td3Error::Format {
+        path: path.into(),
+        source,
+    })
+}
+
+fn write_safetensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<()> {
+    candle_core::safetensors::save(tensors, path).map_err(|e| match e {
+        candle_core::Error::Io(source) => Td3Error::Io {
+            path: path.into(),
+            source,
+        },
+        other => Td3Error::Candle(other),
+    })
+}
+
+// ---------------------------------------------------------------------------------------
+// TD3
+// ---------------------------------------------------------------------------------------
+
+/// What one [`Td3::update`] measured (CleanRL's metric names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct UpdateStats {
+    /// `losses/qf1_loss`: IS-weighted MSE of critic 1, `mean(w (Q1 - y)^2)`.
+    pub qf1_loss: f32,
+    /// `losses/qf2_loss`: the same for critic 2.
+    pub qf2_loss: f32,
+    /// `losses/qf1_values`: mean Q1(s, a) over the batch.
+    pub qf1_values: f32,
+    /// `losses/actor_loss`: `-mean Q1(s, pi(s))`, when this update ran the actor.
+    pub actor_loss: Option<f32>,
+    /// `|delta_j| = |y_j - min(Q1, Q2)(s_j, a_j)|` per sample (Eq. 32), for the priorities.
+    pub td_abs: Vec<f32>,
+    /// Critic updates so far, this one included.
+    pub critic_updates: u64,
+}
+
+/// The PER-TD3 learner: actor, two critics, their targets and both optimisers.
+#[derive(Debug)]
+pub struct Td3 {
+    /// Hyperparameters.
+    cfg: Td3Config,
+    /// Layer sizes.
+    shape: NetShape,
+    /// Online actor pi_phi.
+    actor: Actor,
+    /// Target actor pi'.
+    actor_target: Net,
+    /// Online critics Q1, Q2 (stacked).
+    critic: Net,
+    /// Target critics Q1', Q2' (stacked).
+    critic_target: Net,
+    /// Adam over the actor's parameters; its step count = actor updates.
+    actor_opt: Adam,
+    /// Adam over both critics' parameters; its step count = critic updates (delay schedule).
+    critic_opt: Adam,
+}
+
+/// File names inside a checkpoint directory.
+const CKPT_FILES: [&str; 6] = [
+    "actor.safetensors",
+    "actor_target.safetensors",
+    "critic.safetensors",
+    "critic_target.safetensors",
+    "adam_actor.safetensors",
+    "adam_critic.safetensors",
+];
+
+impl Td3 {
+    /// Fresh networks from `seed` (targets start as copies of the online networks).
+    pub fn new(cfg: Td3Config, shape: NetShape, seed: u64) -> Result<Self> {
+        cfg.validate()?;
+        shape.validate()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let actor_net = Net::actor(&shape, &mut rng)?;
+        let critic = Net::critic_pair(&shape, &mut rng)?;
+        let actor_target = actor_net.deep_copy()?;
+        let critic_target = critic.deep_copy()?;
+        let actor_opt = actor_net.adam(&cfg);
+        let critic_opt = critic.adam(&cfg);
+        Ok(Td3 {
+            actor: Actor::from_net(shape.clone(), actor_net)?,
+            cfg,
+            shape,
+            actor_target,
+            critic,
+            critic_target,
+            actor_opt,
+            critic_opt,
+        })
+    }
+
+    /// Hyperparameters.
+    pub fn config(&self) -> &Td3Config {
+        &self.cfg
+    }
+
+    /// Layer sizes.
+    pub fn shape(&self) -> &NetShape {
+        &self.shape
+    }
+
+    /// The online actor.
+    pub fn actor(&self) -> &Actor {
+        &self.actor
+    }
+
+    /// Critic updates done (also the critic optimiser's step count).
+    pub fn critic_updates(&self) -> u64 {
+        self.critic_opt.steps()
+    }
+
+    /// Actor updates done.
+    pub fn actor_updates(&self) -> u64 {
+        self.actor_opt.steps()
+    }
+
+    /// Deterministic action `pi(obs)` in [-1, 1] (batch 1, f32 path).
+    pub fn act(&self, obs: &[f32]) -> Result<Vec<f32>> {
+        self.actor.forward(obs)
+    }
+
+    /// Deterministic actions for `n` row-major observations (candle).
+    pub fn act_batch(&self, obs: &[f32], n: usize) -> Result<Vec<f32>> {
+        self.actor.forward_batch(obs, n)
+    }
+
+    /// Exploration action `clamp(pi(obs) + N(0, sigma), -1, 1)` (Eq. 36).
+    pub fn explore(&self, obs: &[f32], rng: &mut impl Rng) -> Result<Vec<f32>> {
+        let mut a = self.act(obs)?;
+        let sigma = self.cfg.exploration_noise;
+        for x in &mut a {
+            *x = (f64::from(*x) + sigma * gaussian(rng)).clamp(-1.0, 1.0) as f32;
+        }
+        Ok(a)
+    }
+
+    fn check_batch(&self, batch: &Batch) -> Result<usize> {
+        let b = batch.len();
+        let (o, a) = (self.shape.obs_dim, self.shape.action_dim);
+        let checks: [(&'static str, usize, usize); 6] = [
+            ("batch obs", batch.obs.len(), b * o),
+            ("batch next_obs", batch.next_obs.len(), b * o),
+            ("batch actions", batch.actions.len(), b * a),
+            ("batch weights", batch.weights.len(), b),
+            ("batch terminated", batch.terminated.len(), b),
+            ("batch indices", batch.indices.len(), b),
+        ];
+        for (what, got, expected) in checks {
+            if got != expected {
+                return Err(Td3Error::Dim {
+                    what,
+                    expected,
+                    got,
+                });
+            }
+        }
+        if b == 0 {
+            return Err(Td3Error::Dim {
+                what: "batch",
+                expected: 1,
+                got: 0,
+            });
+        }
+        Ok(b)
+    }
+
+    /// `x` repeated for both critics: `[2, B, d]`.
+    fn pair_input(x: &[f32], b: usize, d: usize) -> Result<Tensor> {
+        let mut v = Vec::with_capacity(2 * x.len());
+        v.extend_from_slice(x);
+        v.extend_from_slice(x);
+        Ok(Tensor::from_vec(v, (2, b, d), &Device::Cpu)?)
+    }
+
+    /// The clipped double-Q targets `y = r + gamma (1 - terminated) min(Q1', Q2')(s', a~)`
+    /// with `a~ = clamp(pi'(s') + clamp(N(0, sigma~), -c, c), -1, 1)` (Eq. 14, 16-17), the
+    /// noise drawn per sample and action dimension from `rng`.
+    pub fn td_targets(&self, batch: &Batch, rng: &mut impl Rng) -> Result<Vec<f32>> {
+        let b = self.check_batch(batch)?;
+        let (o, a) = (self.shape.obs_dim, self.shape.action_dim);
+        let s2 = Self::pair_input(&batch.next_obs, b, o)?;
+        let (next_pi, _) = self
+            .actor_target
+            .forward_seq(&s2.narrow(0, 0, 1)?, 1, false)?;
+        let mut next_a = host(&next_pi)?;
+        let (sigma, clip) = (self.cfg.policy_noise, self.cfg.noise_clip);
+        for x in &mut next_a {
+            let noise = (sigma * gaussian(rng)).clamp(-clip, clip);
+            *x = (f64::from(*x) + noise).clamp(-1.0, 1.0) as f32;
+        }
+        let a2 = Self::pair_input(&next_a, b, a)?;
+        let (q_next, _) = self.critic_target.critic_forward(2, &s2, &a2, false)?;
+        let q_next = host(&q_next)?;
+        let gamma = self.cfg.gamma;
+        Ok((0..b)
+            .map(|j| {
+                let min_q = f64::from(q_next[j].min(q_next[b + j]));
+                let not_done = 1.0 - f64::from(batch.terminated[j]);
+                (f64::from(batch.rewards[j]) + gamma * not_done * min_q) as f32
+            })
+            .collect())
+    }
+
+    /// One critic update (and, every `policy_delay`-th time, an actor update) on `batch`.
+    pub fn update(&mut self, batch: &Batch, rng: &mut impl Rng) -> Result<UpdateStats> {
+        let b = self.check_batch(batch)?;
+        let (o, a) = (self.shape.obs_dim, self.shape.action_dim);
+
+        // Critics: IS-weighted MSE of both critics against the shared target y.
+        let y = self.td_targets(batch, rng)?;
+        let s = Self::pair_input(&batch.obs, b, o)?;
+        let act = Self::pair_input(&batch.actions, b, a)?;
+        let (q, hs) = self.critic.critic_forward(2, &s, &act, true)?;
+        let q = host(&q)?;
+        let (mut l1, mut l2, mut q1_sum) = (0.0f64, 0.0f64, 0.0f64);
+        let mut gq = vec![0.0f32; 2 * b];
+        let mut td_abs = Vec::with_capacity(b);
+        let inv_b = 1.0 / b as f64;
+        for j in 0..b {
+            let w = f64::from(batch.weights[j]);
+            let (q1, q2, yj) = (f64::from(q[j]), f64::from(q[b + j]), f64::from(y[j]));
+            l1 += w * (q1 - yj).powi(2);
+            l2 += w * (q2 - yj).powi(2);
+            q1_sum += q1;
+            // d/dq of mean(w (q - y)^2).
+            gq[j] = (2.0 * w * (q1 - yj) * inv_b) as f32;
+            gq[b + j] = (2.0 * w * (q2 - yj) * inv_b) as f32;
+            td_abs.push((yj - q1.min(q2)).abs() as f32);
+        }
+        let gq = Tensor::from_vec(gq, (2, b, 1), &Device::Cpu)?;
+        let (grads, _) = self.critic.critic_backward(2, &hs, gq, true, false)?;
+        drop(hs);
+        self.critic_opt.step(&self.critic.params(), &grads)?;
+        drop(grads);
+        self.critic_target
+            .soft_update_from(&self.critic, self.cfg.tau)?;
+
+        // Delayed actor: maximise Q1(s, pi(s)), then the actor target.
+        let critic_updates = self.critic_opt.steps();
+        let actor_loss = if critic_updates % self.cfg.policy_delay == 0 {
+            Some(self.update_actor(&s.narrow(0, 0, 1)?, b)?)
+        } else {
+            None
+        };
+        Ok(UpdateStats {
+            qf1_loss: (l1 * inv_b) as f32,
+            qf2_loss: (l2 * inv_b) as f32,
+            qf1_values: (q1_sum * inv_b) as f32,
+            actor_loss,
+            td_abs,
+            critic_updates,
+        })
+    }
+
+    /// Actor step on `-mean Q1(s, pi(s))` for `s: [1, B, obs]`; returns the loss.
+    fn update_actor(&mut self, s: &Tensor, b: usize) -> Result<f32> {
+        let net = &self.actor.net;
+        let (pi, acts) = net.forward_seq(s, 1, true)?;
+        let (q1, hs) = self.critic.critic_forward(1, s, &pi, true)?;
+        let loss = -host(&q1)?.iter().map(|&x| f64::from(x)).sum::<f64>() / b as f64;
+        let gq = Tensor::from_vec(vec![-1.0f32 / b as f32; b], (1, b, 1), &Device::Cpu)?;
+        let (_, ga) = self.critic.critic_backward(1, &hs, gq, false, true)?;
+        let ga = ga.ok_or_else(|| Td3Error::Config("no action gradient".into()))?;
+        let grads = net.actor_backward(&acts, ga)?;
+        drop(acts);
+        self.actor_opt.step(&net.params(), &grads)?;
+        self.actor_target
+            .soft_update_from(&self.actor.net, self.cfg.tau)?;
+        self.actor.fast.refresh(&self.actor.net)?;
+        Ok(loss as f32)
+    }
+
+    /// Writes the online actor (`actor.l<i>.weight` `[out, in]`, `.bias` `[out]`).
+    pub fn save_actor(&self, path: impl AsRef<Path>) -> Result<()> {
+        self.actor.save(path)
+    }
+
+    /// Writes all six networks and both optimiser states into `dir` (created if missing).
+    pub fn save_checkpoint(&self, dir: impl AsRef<Path>) -> Result<()> {
+        let dir = dir.as_ref();
+        std::fs::create_dir_all(dir).map_err(|source| Td3Error::Io {
+            path: dir.into(),
+            source,
+        })?;
+        let contents = [
+            self.actor.net.tensors(true)?,
+            self.actor_target.tensors(true)?,
+            self.critic.tensors(false)?,
+            self.critic_target.tensors(false)?,
+            self.actor_opt.state_tensors()?,
+            self.critic_opt.state_tensors()?,
+        ];
+        for (file, tensors) in CKPT_FILES.iter().zip(&contents) {
+            write_safetensors(&dir.join(file), tensors)?;
+        }
+        Ok(())
+    }
+
+    /// Loads only the four networks of a checkpoint (transfer, `--init`): fresh optimisers.
+    pub fn load_networks(&mut self, dir: impl AsRef<Path>) -> Result<()> {
+        let dir = dir.as_ref();
+        let p = |i: usize| dir.join(CKPT_FILES[i]);
+        self.actor
+            .net
+            .load_tensors(&p(0), read_safetensors(&p(0))?, true)?;
+        self.actor_target
+            .load_tensors(&p(1), read_safetensors(&p(1))?, true)?;
+        self.critic
+            .load_tensors(&p(2), read_safetensors(&p(2))?, false)?;
+        self.critic_target
+            .load_tensors(&p(3), read_safetensors(&p(3))?, false)?;
+        self.actor.fast.refresh(&self.actor.net)?;
+        Ok(())
+    }
+
+    /// Restores a [`Self::save_checkpoint`] exactly (networks, moments, step counts).
+    pub fn load_checkpoint(dir: impl AsRef<Path>, cfg: Td3Config, shape: NetShape) -> Result<Self> {
+        let dir = dir.as_ref();
+        let mut td3 = Td3::new(cfg, shape, 0)?;
+        td3.load_networks(dir)?;
+        for (i, opt) in [(4, &mut td3.actor_opt), (5, &mut td3.critic_opt)] {
+            let path = dir.join(CKPT_FILES[i]);
+            opt.load_state(&read_safetensors(&path)?)
+                .map_err(|e| match e {
+                    AdamError::Mismatch(m) => Td3Error::Config(format!("{}: {m}", path.display())),
+                    other => Td3Error::Adam(other),
+                })?;
+        }
+        Ok(td3)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Var;
+
+    fn tiny_shape() -> NetShape {
+        NetShape {
+            obs_dim: 3,
+            action_dim: 2,
+            actor_input: 4,
+            actor_hidden: vec![5],
+            critic_input: 3,
+            critic_hidden: vec![6, 4],
+        }
+    }
+
+    fn random_batch(shape: &NetShape, b: usize, seed: u64) -> Batch {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut v = |n: usize, lo: f32, hi: f32| -> Vec<f32> {
+            (0..n).map(|_| rng.random_range(lo..hi)).collect()
+        };
+        Batch {
+            indices: (0..b).collect(),
+            weights: v(b, 0.2, 1.0),
+            obs: v(b * shape.obs_dim, -1.0, 1.0),
+            actions: v(b * shape.action_dim, -1.0, 1.0),
+            rewards: v(b, -1.0, 1.0),
+            next_obs: v(b * shape.obs_dim, -1.0, 1.0),
+            terminated: (0..b).map(|j| if j % 3 == 0 { 1.0 } else { 0.0 }).collect(),
+        }
+    }
+
+    fn set(layer: &mut Layer, w: &[f32], b: &[f32]) {
+        let (wd, bd) = (layer.w.shape().clone(), layer.b.shape().clone());
+        layer.w = Tensor::from_slice(w, wd, &Device::Cpu).unwrap();
+        layer.b = Tensor::from_slice(b, bd, &Device::Cpu).unwrap();
+    }
+
+    fn values(net: &Net) -> Vec<Vec<f32>> {
+        net.params().iter().map(|t| host(t).unwrap()).collect()
+    }
+
+    #[test]
+    fn fast_tanh_is_accurate() {
+        let mut max_err = 0.0f32;
+        for i in -20_000..=20_000 {
+            let x = i as f32 * 5e-4;
+            max_err = max_err.max((fast_tanh(x) - x.tanh()).abs());
+        }
+        assert!(max_err < 1e-6, "max error {max_err}");
+        assert_eq!(fast_tanh(100.0), 1.0);
+        assert_eq!(fast_tanh(-100.0), -1.0);
+    }
+
+    #[test]
+    fn td_target_tiny_hand_example() {
+        // obs 1, action 1, no hidden layers. Target actor: l0 w 0.5 (tanh), l1 w 1 (tanh):
+        //   pi'(s' = 1) = tanh(tanh(0.5)) = tanh(0.4621172) = 0.4318371.
+        // Target critics: relu(s), relu(a) concatenated, out weights [1, 1] (Q1') and [2, 2] (Q2'):
+        //   Q1' = 1 + 0.4318371 = 1.4318371, Q2' = 2.8636742, min = Q1'.
+        // r = 0.5, gamma 0.99, no noise: y = 0.5 + 0.99 * 1.4318371 = 1.9175187;
+        // terminated: y = r = 0.5 (no bootstrap); truncated bootstraps like the first.
+        let cfg = Td3Config {
+            policy_noise: 0.0,
+            ..Td3Config::paper()
+        };
+        let shape = NetShape {
+            obs_dim: 1,
+            action_dim: 1,
+            actor_input: 1,
+            actor_hidden: vec![],
+            critic_input: 1,
+            critic_hidden: vec![],
+        };
+        let mut td3 = Td3::new(cfg, shape, 0).unwrap();
+        set(&mut td3.actor_target.layers[0], &[0.5], &[0.0]);
+        set(&mut td3.actor_target.layers[1], &[1.0], &[0.0]);
+        let ct = &mut td3.critic_target.layers;
+        set(&mut ct[0], &[1.0, 1.0], &[0.0, 0.0]);
+        set(&mut ct[1], &[1.0, 1.0], &[0.0, 0.0]);
+        set(&mut ct[2], &[1.0, 1.0, 2.0, 2.0], &[0.0, 0.0]);
+        let batch = Batch {
+            indices: vec![0, 1],
+            weights: vec![1.0, 1.0],
+            obs: vec![0.0, 0.0],
+            actions: vec![0.0, 0.0],
+            rewards: vec![0.5, 0.5],
+            next_obs: vec![1.0, 1.0],
+            terminated: vec![0.0, 1.0],
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let y = td3.td_targets(&batch, &mut rng).unwrap();
+        assert!((y[0] - 1.917_518_7).abs() < 1e-5, "{y:?}");
+        assert_eq!(y[1], 0.5);
+
+        // Smoothing noise: sigma 100 with clip 0.5 gives +-0.5 (almost surely), so
+        // a~ = 0.9318371 (Q1' = 1.9318371, y = 2.4125187) or -0.0681629 (relu 0: Q1' = 1,
+        // y = 1.49); a~ is clamped to [-1, 1] before the critic.
+        td3.cfg.policy_noise = 100.0;
+        let (mut hi, mut lo) = (0, 0);
+        for _ in 0..50 {
+            let y = td3.td_targets(&batch, &mut rng).unwrap();
+            if (y[0] - 2.412_518_7).abs() < 1e-5 {
+                hi += 1;
+            } else if (y[0] - 1.49).abs() < 1e-5 {
+                lo += 1;
+            } else {
+                panic!("unexpected target {}", y[0]);
+            }
+            assert_eq!(y[1], 0.5);
+        }
+        assert!(hi > 5 && lo > 5);
+    }
+
+    #[test]
+    fn soft_update_arithmetic() {
+        let shape = tiny_shape();
+        let td3 = Td3::new(Td3Config::paper(), shape, 1).unwrap();
+        let target = td3.critic.deep_copy().unwrap();
+        for l in &target.layers {
+            l.w.inplace_op2(&l.w.zeros_like().unwrap(), &SoftUpdate(1.0))
+                .unwrap();
+        }
+        let online = td3.critic.deep_copy().unwrap();
+        for l in &online.layers {
+            l.w.inplace_op2(&l.w.ones_like().unwrap(), &SoftUpdate(1.0))
+                .unwrap();
+        }
+        // target 0, online 1, tau 0.01: 0.01, then 0.01 + 0.01 * (1 - 0.01) = 0.0199.
+        target.soft_update_from(&online, 0.01).unwrap();
+        assert!(host(&target.layers[0].w)
+            .unwrap()
+            .iter()
+            .all(|&x| (x - 0.01).abs() < 1e-7));
+        target.soft_update_from(&online, 0.01).unwrap();
+        assert!(host(&target.layers[3].w)
+            .unwrap()
+            .iter()
+            .all(|&x| (x - 0.0199).abs() < 1e-7));
+        // Biases blend too: b_t' = 0.0199 * b_o + 0.9801 * b_t with b_t = b_o.
+        let bt = host(&target.layers[0].b).unwrap();
+        let bo = host(&online.layers[0].b).unwrap();
+        assert!(bt.iter().zip(&bo).all(|(t, o)| (t - o).abs() < 1e-6));
+        // A target whose names differ is refused.
+        let actor = Net::actor(&tiny_shape(), &mut ChaCha8Rng::seed_from_u64(0)).unwrap();
+        assert!(target.soft_update_from(&actor, 0.01).is_err());
+    }
+
+    #[test]
+    fn actor_updated_exactly_every_policy_delay_critic_updates() {
+        let shape = tiny_shape();
+        let cfg = Td3Config {
+            policy_delay: 10,
+            ..Td3Config::paper()
+        };
+        let mut td3 = Td3::new(cfg, shape.clone(), 2).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for u in 1..=25u64 {
+            let before = values(&td3.actor.net);
+            let target_before = values(&td3.actor_target);
+            let critic_target_before = values(&td3.critic_target);
+            let stats = td3.update(&random_batch(&shape, 8, u), &mut rng).unwrap();
+            let changed = values(&td3.actor.net) != before;
+            assert_eq!(stats.critic_updates, u);
+            assert_eq!(stats.actor_loss.is_some(), u % 10 == 0, "update {u}");
+            assert_eq!(changed, u % 10 == 0, "update {u}");
+            assert_eq!(values(&td3.actor_target) != target_before, u % 10 == 0);
+            assert_ne!(values(&td3.critic_target), critic_target_before);
+            assert_eq!(stats.td_abs.len(), 8);
+        }
+        assert_eq!(td3.actor_updates(), 2);
+        assert_eq!(td3.critic_updates(), 25);
+    }
+
+    /// The same losses written with candle ops, differentiated by candle's autograd.
+    fn autograd_critic_grads(
+        net: &Net,
+        s: &Tensor,
+        a: &Tensor,
+        y: &Tensor,
+        w: &Tensor,
+    ) -> Vec<Vec<f32>> {
+        let vars: Vec<Var> = net
+            .params()
+            .iter()
+            .map(|t| Var::from_tensor(t).unwrap())
+            .collect();
+        let lin = |x: &Tensor, i: usize| {
+            x.matmul(&vars[2 * i].t().unwrap())
+                .unwrap()
+                .broadcast_add(&vars[2 * i + 1].unsqueeze(1).unwrap())
+                .unwrap()
+        };
+        let zs = lin(s, 0).relu().unwrap();
+        let za = lin(a, 1).relu().unwrap();
+        let mut h = Tensor::cat(&[&zs, &za], 2).unwrap();
+        let nl = net.layers.len();
+        for i in 2..nl - 1 {
+            h = lin(&h, i).relu().unwrap();
+        }
+        let q = lin(&h, nl - 1); // [2, B, 1]
+                                 // Loss = mean(w (q1 - y)^2) + mean(w (q2 - y)^2).
+        let loss = q
+            .broadcast_sub(y)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .broadcast_mul(w)
+            .unwrap()
+            .mean(1)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        vars.iter()
+            .map(|v| host(grads.get(v).unwrap()).unwrap())
+            .collect()
+    }
+
+    fn assert_close(a: &[Vec<f32>], b: &[Vec<f32>], tol: f32) {
+        assert_eq!(a.len(), b.len());
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert_eq!(x.len(), y.len(), "param {i}");
+            for (p, q) in x.iter().zip(y) {
+                assert!(
+                    (p - q).abs() <= tol * (1.0 + q.abs()),
+                    "param {i}: {p} vs {q}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn hand_backward_matches_candle_autograd() {
+        let shape = tiny_shape();
+        let td3 = Td3::new(Td3Config::paper(), shape.clone(), 4).unwrap();
+        let b = 6;
+        let batch = random_batch(&shape, b, 9);
+        let s = Td3::pair_input(&batch.obs, b, 3).unwrap();
+        let a = Td3::pair_input(&batch.actions, b, 2).unwrap();
+        let y: Vec<f32> = batch.rewards.clone();
+        let w = &batch.weights;
+
+        // Critic weights.
+        let (q, hs) = td3.critic.critic_forward(2, &s, &a, true).unwrap();
+        let q = host(&q).unwrap();
+        let mut gq = vec![0.0f32; 2 * b];
+        for c in 0..2 {
+            for j in 0..b {
+                gq[c * b + j] = 2.0 * w[j] * (q[c * b + j] - y[j]) / b as f32;
+            }
+        }
+        let gq = Tensor::from_vec(gq, (2, b, 1), &Device::Cpu).unwrap();
+        let (grads, _) = td3.critic.critic_backward(2, &hs, gq, true, false).unwrap();
+        let hand: Vec<Vec<f32>> = grads.iter().map(|g| host(g).unwrap()).collect();
+        let yt = Tensor::from_slice(&y, (1, b, 1), &Device::Cpu).unwrap();
+        let wt = Tensor::from_slice(w, (1, b, 1), &Device::Cpu).unwrap();
+        let auto = autograd_critic_grads(&td3.critic, &s, &a, &yt, &wt);
+        assert_close(&hand, &auto, 1e-5);
+
+        // Actor weights through Q1 (critic frozen): loss = -mean Q1(s, pi(s)).
+        let s1 = s.narrow(0, 0, 1).unwrap();
+        let net = &td3.actor.net;
+        let (pi, acts) = net.forward_seq(&s1, 1, true).unwrap();
+        let (_, hs) = td3.critic.critic_forward(1, &s1, &pi, true).unwrap();
+        let gq = Tensor::from_vec(vec![-1.0f32 / b as f32; b], (1, b, 1), &Device::Cpu).unwrap();
+        let (_, ga) = td3.critic.critic_backward(1, &hs, gq, false, true).unwrap();
+        let grads = net.actor_backward(&acts, ga.unwrap()).unwrap();
+        let hand: Vec<Vec<f32>> = grads.iter().map(|g| host(g).unwrap()).collect();
+
+        let avars: Vec<Var> = net
+            .params()
+            .iter()
+            .map(|t| Var::from_tensor(t).unwrap())
+            .collect();
+        let lin = |x: &Tensor, w: &Tensor, b: &Tensor| {
+            x.matmul(&w.t().unwrap())
+                .unwrap()
+                .broadcast_add(&b.unsqueeze(1).unwrap())
+                .unwrap()
+        };
+        let mut h = s1.clone();
+        for i in 0..net.layers.len() {
+            h = lin(&h, &avars[2 * i], &avars[2 * i + 1]).tanh().unwrap();
+        }
+        let cp: Vec<Tensor> = td3
+            .critic
+            .params()
+            .iter()
+            .map(|t| t.narrow(0, 0, 1).unwrap().detach())
+            .collect();
+        let zs = lin(&s1, &cp[0], &cp[1]).relu().unwrap();
+        let za = lin(&h, &cp[2], &cp[3]).relu().unwrap();
+        let mut x = Tensor::cat(&[&zs, &za], 2).unwrap();
+        let nl = td3.critic.layers.len();
+        for i in 2..nl - 1 {
+            x = lin(&x, &cp[2 * i], &cp[2 * i + 1]).relu().unwrap();
+        }
+        let q1 = lin(&x, &cp[2 * nl - 2], &cp[2 * nl - 1]);
+        let loss = q1.mean_all().unwrap().neg().unwrap();
+        let g = loss.backward().unwrap();
+        let auto: Vec<Vec<f32>> = avars
+            .iter()
+            .map(|v| host(g.get(v).unwrap()).unwrap())
+            .collect();
+        assert_close(&hand, &auto, 1e-5);
+    }
+
+    #[test]
+    fn same_seed_same_networks_and_pytorch_init_bounds() {
+        let shape = NetShape::new(&Td3Config::paper(), 11, 1);
+        let a = Td3::new(Td3Config::paper(), shape.clone(), 7).unwrap();
+        let b = Td3::new(Td3Config::paper(), shape.clone(), 7).unwrap();
+        let c = Td3::new(Td3Config::paper(), shape, 8).unwrap();
+        assert_eq!(values(&a.critic), values(&b.critic));
+        assert_eq!(values(&a.actor.net), values(&b.actor.net));
+        assert_ne!(values(&a.actor.net), values(&c.actor.net));
+        // Hidden actor layer: fan_in 256, bound 1/16; uniform std = bound / sqrt 3 = 0.0361.
+        let w = host(&a.actor.net.layers[3].w).unwrap();
+        assert!(w.iter().all(|x| x.abs() <= 1.0 / 16.0));
+        let std = (w.iter().map(|x| x * x).sum::<f32>() / w.len() as f32).sqrt();
+        assert!((std - 0.0361).abs() < 0.001, "{std}");
+        assert_eq!(
+            a.shape().actor_layers(),
+            [11, 64, 256, 256, 256, 256, 256, 256, 256, 256, 1]
+        );
+    }
+
+    #[test]
+    fn f32_actor_matches_candle() {
+        let shape = NetShape::new(&Td3Config::paper(), 11, 1);
+        let td3 = Td3::new(Td3Config::paper(), shape, 5).unwrap();
+        let batch = random_batch(td3.shape(), 16, 1);
+        let candle = td3.act_batch(&batch.obs, 16).unwrap();
+        for j in 0..16 {
+            let fast = td3.act(&batch.obs[j * 11..(j + 1) * 11]).unwrap();
+            assert!(
+                (fast[0] - candle[j]).abs() < 1e-5,
+                "{} vs {}",
+                fast[0],
+                candle[j]
+            );
+        }
+        assert!(td3.act(&[0.0; 3]).is_err());
+        assert!(td3.act_batch(&[0.0; 3], 2).is_err());
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let e = td3.explore(&batch.obs[..11], &mut rng).unwrap();
+        assert!(e[0].abs() <= 1.0);
+    }
+
+    #[test]
+    fn save_load_round_trip_and_resume_is_exact() {
+        let shape = tiny_shape();
+        let dir = tempfile::tempdir().unwrap();
+        let mut td3 = Td3::new(Td3Config::paper(), shape.clone(), 11).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        for u in 0..12 {
+            td3.update(&random_batch(&shape, 8, u), &mut rng).unwrap();
+        }
+        let actor_path = dir.path().join("actor.safetensors");
+        td3.save_actor(&actor_path).unwrap();
+        let actor = Actor::load(&actor_path, &shape).unwrap();
+        let obs = [0.3f32, -0.2, 0.9];
+        assert_eq!(actor.forward(&obs).unwrap(), td3.act(&obs).unwrap());
+        assert_eq!(
+            actor.forward_batch(&obs, 1).unwrap(),
+            td3.act_batch(&obs, 1).unwrap()
+        );
+
+        let ckpt = dir.path().join("ckpt");
+        td3.save_checkpoint(&ckpt).unwrap();
+        let mut resumed = Td3::load_checkpoint(&ckpt, Td3Config::paper(), shape.clone()).unwrap();
+        assert_eq!(resumed.critic_updates(), 12);
+        assert_eq!(resumed.actor_updates(), 1);
+        // The same next 10 updates (actor at 20) from the same RNG state: identical results.
+        let mut r1 = ChaCha8Rng::seed_from_u64(99);
+        let mut r2 = ChaCha8Rng::seed_from_u64(99);
+        for u in 12..22 {
+            let batch = random_batch(&shape, 8, u);
+            let s1 = td3.update(&batch, &mut r1).unwrap();
+            let s2 = resumed.update(&batch, &mut r2).unwrap();
+            assert_eq!(s1, s2);
+        }
+        assert_eq!(values(&td3.critic_target), values(&resumed.critic_target));
+        assert_eq!(td3.act(&obs).unwrap(), resumed.act(&obs).unwrap());
+    }
+
+    #[test]
+    fn mismatched_shapes_and_bad_files_are_clear_errors() {
+        let shape = tiny_shape();
+        let dir = tempfile::tempdir().unwrap();
+        let td3 = Td3::new(Td3Config::paper(), shape.clone(), 0).unwrap();
+        let path = dir.path().join("actor.safetensors");
+        td3.save_actor(&path).unwrap();
+
+        let wider = NetShape {
+            obs_dim: 4,
+            ..shape.clone()
+        };
+        match Actor::load(&path, &wider) {
+            Err(Td3Error::Shape {
+                name,
+                expected,
+                got,
+                ..
+            }) => {
+                assert_eq!(name, "actor.l0.weight");
+                assert_eq!(expected, [4, 4]);
+                assert_eq!(got, [4, 3]);
+            }
+            other => panic!("expected a shape error, got {other:?}"),
+        }
+        let deeper = NetShape {
+            actor_hidden: vec![5, 5],
+            ..shape.clone()
+        };
+        assert!(matches!(
+            Actor::load(&path, &deeper),
+            Err(Td3Error::Shape { .. } | Td3Error::Missing { .. })
+        ));
+        let shallower = NetShape {
+            actor_hidden: vec![],
+            actor_input: 5,
+            ..shape.clone()
+        };
+        assert!(Actor::load(&path, &shallower).is_err());
+        let err = Actor::load(dir.path().join("missing.safetensors"), &shape).unwrap_err();
+        assert!(matches!(err, Td3Error::Io { .. }), "{err}");
+        std::fs::write(
+            dir.path().join("junk.safetensors"),
+            b"not safetensors at all",
+        )
+        .unwrap();
+        assert!(matches!(
+            Actor::load(dir.path().join("junk.safetensors"), &shape),
+            Err(Td3Error::Format { .. })
+        ));
+        let ckpt = dir.path().join("ckpt");
+        td3.save_checkpoint(&ckpt).unwrap();
+        let other = NetShape {
+            critic_hidden: vec![6, 5],
+            ..shape.clone()
+        };
+        assert!(Td3::load_checkpoint(&ckpt, Td3Config::paper(), other).is_err());
+        let err = Td3::new(
+            Td3Config::paper(),
+            NetShape {
+                obs_dim: 0,
+                ..shape
+            },
+            0,
+        )
+        .unwrap_err();
+        assert!(matches!(err, Td3Error::Config(_)));
+    }
+
+    #[test]
+    fn critics_learn_a_constant_target() {
+        // Sanity of the whole update: with gamma 0 the target is r; the loss must fall.
+        let shape = tiny_shape();
+        let cfg = Td3Config {
+            gamma: 0.0,
+            ..Td3Config::paper()
+        };
+        let mut td3 = Td3::new(cfg, shape.clone(), 3).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let batch = random_batch(&shape, 32, 0);
+        let first = td3.update(&batch, &mut rng).unwrap();
+        let mut last = first.clone();
+        for _ in 0..300 {
+            last = td3.update(&batch, &mut rng).unwrap();
+        }
+        assert!(
+            last.qf1_loss < 0.2 * first.qf1_loss,
+            "{first:?} -> {last:?}"
+        );
+        assert!(last.qf2_loss < 0.2 * first.qf2_loss);
+    }
+}
