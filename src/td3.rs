@@ -43,10 +43,11 @@
 
 use crate::adam::{f32_slice, f32_slice_mut, Adam, AdamConfig, AdamError};
 use crate::per::Batch;
-use candle_core::{CpuStorage, DType, Device, InplaceOp2, Layout, Storage, Tensor};
+use candle_core::{CpuStorage, DType, Device, InplaceOp1, InplaceOp2, Layout, Storage, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -499,9 +500,8 @@ impl Net {
         let mut grads = vec![None; 2 * self.layers.len()];
         let mut g = g_out;
         for (k, layer) in self.layers.iter().enumerate().rev() {
-            g.inplace_op2(&acts[k + 1], &ActGrad(layer.act))?;
+            grads[2 * k + 1] = mask_and_sum(&g, Some(&acts[k + 1]), layer.act, true)?;
             grads[2 * k] = Some(g.t()?.matmul(&acts[k])?);
-            grads[2 * k + 1] = Some(g.sum(1)?);
             if k > 0 {
                 g = g.matmul(&layer.w)?;
             }
@@ -555,28 +555,29 @@ impl Net {
         let mut g = gq;
         for li in (2..nl).rev() {
             let layer = &l[li];
-            if li != nl - 1 {
-                // The output of hidden layer li is the input of layer li + 1 (hs[li - 1]);
-                // the output layer is linear.
-                g.inplace_op2(&hs[li - 1], &ActGrad(layer.act))?;
-            }
+            // The output of hidden layer li is the input of layer li + 1 (hs[li - 1]); the
+            // output layer is linear.
+            let y = (li != nl - 1).then(|| &hs[li - 1]);
+            let act = if y.is_some() { layer.act } else { Act::Linear };
+            grads[2 * li + 1] = mask_and_sum(&g, y, act, weights)?;
             let (w, _) = layer.narrowed(n)?;
             if weights {
                 grads[2 * li] = Some(g.t()?.matmul(&hs[li - 2])?);
-                grads[2 * li + 1] = Some(g.sum(1)?);
             }
             g = g.matmul(&w)?;
         }
         // g = dL/dh0 with h0 = [relu(s Ws + bs), relu(a Wa + ba)]: one mask for both halves.
-        g.inplace_op2(&hs[0], &ActGrad(l[0].act))?;
+        let sums = mask_and_sum(&g, Some(&hs[0]), l[0].act, weights)?;
         let ci = l[0].out_dim();
         let gs = g.narrow(2, 0, ci)?;
         let ga = g.narrow(2, ci, l[1].out_dim())?;
         if weights {
             grads[0] = Some(gs.t()?.matmul(s)?);
-            grads[1] = Some(gs.sum(1)?);
             grads[2] = Some(ga.t()?.matmul(a)?);
-            grads[3] = Some(ga.sum(1)?);
+            if let Some(sums) = sums {
+                grads[1] = Some(sums.narrow(1, 0, ci)?.contiguous()?);
+                grads[3] = Some(sums.narrow(1, ci, l[1].out_dim())?.contiguous()?);
+            }
         }
         let input_grad = if input {
             let (wa, _) = l[1].narrowed(n)?;
@@ -722,8 +723,85 @@ impl InplaceOp2 for BiasAct {
     }
 }
 
-/// `g *= act'(y)` in place, with `y = act(z)` the layer output (same shape as `g`).
-struct ActGrad(Act);
+/// `g *= act'(y)` in place (`y = act(z)` the layer output, same shape as `g: [n, B, out]`),
+/// with the bias gradient `sum_B g` (`[n, out]`) taken in the same pass when `sums` is on.
+fn mask_and_sum(g: &Tensor, y: Option<&Tensor>, act: Act, sums: bool) -> Result<Option<Tensor>> {
+    let dims = g.dims();
+    let (n, out) = (dims[0], dims[dims.len() - 1]);
+    let op = ActGrad {
+        act,
+        sums: RefCell::new(if sums { vec![0.0; n * out] } else { Vec::new() }),
+    };
+    match y {
+        Some(y) => g.inplace_op2(y, &op)?,
+        None if act == Act::Linear => g.inplace_op1(&op)?,
+        None => {
+            return Err(Td3Error::Config(
+                "activation gradient needs the output".into(),
+            ))
+        }
+    }
+    if sums {
+        Ok(Some(Tensor::from_vec(
+            op.sums.into_inner(),
+            (n, out),
+            &Device::Cpu,
+        )?))
+    } else {
+        Ok(None)
+    }
+}
+
+/// The kernel of [`mask_and_sum`].
+struct ActGrad {
+    act: Act,
+    /// `[n, out]` column sums of the masked gradient, or empty when not wanted.
+    sums: RefCell<Vec<f32>>,
+}
+
+impl ActGrad {
+    fn run(&self, g: &mut [f32], y: Option<&[f32]>, l: &Layout) -> candle_core::Result<()> {
+        let out = *l.dims().last().unwrap_or(&1);
+        let n = l.dims().first().copied().unwrap_or(1);
+        if out == 0 || g.len() % (n * out) != 0 || y.is_some_and(|y| y.len() != g.len()) {
+            return Err(candle_core::Error::Msg("act-grad: shape mismatch".into()));
+        }
+        match (self.act, y) {
+            (Act::Linear, _) => {}
+            (Act::Relu, Some(y)) => g
+                .iter_mut()
+                .zip(y)
+                .for_each(|(g, &y)| *g = if y > 0.0 { *g } else { 0.0 }),
+            (Act::Tanh, Some(y)) => g.iter_mut().zip(y).for_each(|(g, &y)| *g *= 1.0 - y * y),
+            (_, None) => {
+                return Err(candle_core::Error::Msg("act-grad: output missing".into()));
+            }
+        }
+        let mut sums = self.sums.borrow_mut();
+        if !sums.is_empty() {
+            if sums.len() != n * out {
+                return Err(candle_core::Error::Msg("act-grad: sums size".into()));
+            }
+            let per_copy = g.len() / n;
+            for (gc, sc) in g.chunks_exact(per_copy).zip(sums.chunks_exact_mut(out)) {
+                for row in gc.chunks_exact(out) {
+                    sc.iter_mut().zip(row).for_each(|(s, &x)| *s += x);
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl InplaceOp1 for ActGrad {
+    fn name(&self) -> &'static str {
+        "act-grad"
+    }
+
+    fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> candle_core::Result<()> {
+        self.run(f32_slice_mut(s, l)?, None, l)
+    }
+}
 
 impl InplaceOp2 for ActGrad {
     fn name(&self) -> &'static str {
@@ -737,20 +815,7 @@ impl InplaceOp2 for ActGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<()> {
-        let g = f32_slice_mut(s1, l1)?;
-        let y = f32_slice(s2, l2)?;
-        if g.len() != y.len() {
-            return Err(candle_core::Error::Msg("act-grad: shape mismatch".into()));
-        }
-        match self.0 {
-            Act::Linear => {}
-            Act::Relu => g
-                .iter_mut()
-                .zip(y)
-                .for_each(|(g, &y)| *g = if y > 0.0 { *g } else { 0.0 }),
-            Act::Tanh => g.iter_mut().zip(y).for_each(|(g, &y)| *g *= 1.0 - y * y),
-        }
-        Ok(())
+        self.run(f32_slice_mut(s1, l1)?, Some(f32_slice(s2, l2)?), l1)
     }
 }
 
@@ -818,12 +883,140 @@ pub fn gaussian(rng: &mut impl Rng) -> f64 {
 // Batch-1 inference: a plain f32 MLP
 // ---------------------------------------------------------------------------------------
 
+/// Output rows per packed block of [`ActorF32`]: 4 AVX registers of 8 lanes.
+const BLK: usize = 32;
+
+/// One layer of [`ActorF32`] in a streaming-friendly layout.
+#[derive(Debug, Clone, Default)]
+struct DenseF32 {
+    /// Output width.
+    out: usize,
+    /// Input width.
+    inp: usize,
+    /// Rows `0 .. out / BLK * BLK` as `[out / BLK][inp][BLK]`: one sequential pass over
+    /// memory per layer (the guidance actor's 1.9 MB do not fit in L2, so the kernel streams
+    /// them from L3 and the hardware prefetcher needs a single stream).
+    packed: Vec<f32>,
+    /// The remaining `out % BLK` rows, row-major `[rest][inp]`.
+    rest: Vec<f32>,
+    /// `[out]` biases.
+    bias: Vec<f32>,
+}
+
+impl DenseF32 {
+    fn refresh(&mut self, layer: &Layer, scratch: &mut Vec<f32>) -> Result<()> {
+        let d = layer.w.dims();
+        let (out, inp) = (d[1], d[2]);
+        read_f32(&layer.w, scratch)?;
+        read_f32(&layer.b, &mut self.bias)?;
+        let nblk = out / BLK;
+        self.out = out;
+        self.inp = inp;
+        self.packed.clear();
+        self.packed.resize(nblk * inp * BLK, 0.0);
+        for blk in 0..nblk {
+            for r in 0..BLK {
+                let row = &scratch[(blk * BLK + r) * inp..(blk * BLK + r + 1) * inp];
+                for (i, &v) in row.iter().enumerate() {
+                    self.packed[(blk * inp + i) * BLK + r] = v;
+                }
+            }
+        }
+        self.rest.clear();
+        self.rest
+            .extend_from_slice(&scratch[nblk * BLK * inp..out * inp]);
+        Ok(())
+    }
+
+    /// `y = tanh(W x + b)`.
+    fn forward(&self, x: &[f32], y: &mut [f32]) {
+        let nblk = self.out / BLK;
+        let (yb, yr) = y.split_at_mut(nblk * BLK);
+        #[cfg(target_arch = "x86_64")]
+        let done = if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has the features the kernel is compiled for; the kernel only
+            // reads `packed` within `nblk * inp * BLK` and `x` within `inp` (checked there).
+            unsafe { packed_avx2(&self.packed, self.inp, x, yb) };
+            true
+        } else {
+            false
+        };
+        #[cfg(not(target_arch = "x86_64"))]
+        let done = false;
+        if !done {
+            packed_portable(&self.packed, self.inp, x, yb);
+        }
+        for (yj, row) in yr.iter_mut().zip(self.rest.chunks_exact(self.inp)) {
+            *yj = row.iter().zip(x).map(|(w, x)| w * x).sum();
+        }
+        for (yj, b) in y.iter_mut().zip(&self.bias) {
+            *yj += b;
+        }
+        apply_act(Act::Tanh, y);
+    }
+}
+
+/// `y[blk * BLK + r] = sum_i packed[blk][i][r] * x[i]`, plain Rust (vectorised by LLVM).
+fn packed_portable(packed: &[f32], inp: usize, x: &[f32], y: &mut [f32]) {
+    for (yblk, wblk) in y.chunks_exact_mut(BLK).zip(packed.chunks_exact(inp * BLK)) {
+        let mut acc = [0.0f32; BLK];
+        for (wi, &xi) in wblk.chunks_exact(BLK).zip(x) {
+            for (a, &w) in acc.iter_mut().zip(wi) {
+                *a += w * xi;
+            }
+        }
+        yblk.copy_from_slice(&acc);
+    }
+}
+
+/// [`packed_portable`] with AVX2 FMA: 8 accumulators (two interleaved input rows of 4
+/// registers) hide the FMA latency; the weights are read once, sequentially.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn packed_avx2(packed: &[f32], inp: usize, x: &[f32], y: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let nblk = y.len() / BLK;
+    if x.len() < inp || packed.len() < nblk * inp * BLK {
+        return packed_portable(packed, inp, x, y);
+    }
+    for blk in 0..nblk {
+        let base = packed.as_ptr().add(blk * inp * BLK);
+        let mut a = [_mm256_setzero_ps(); 4];
+        let mut c = [_mm256_setzero_ps(); 4];
+        let mut i = 0;
+        while i + 2 <= inp {
+            let x0 = _mm256_set1_ps(*x.get_unchecked(i));
+            let x1 = _mm256_set1_ps(*x.get_unchecked(i + 1));
+            let p0 = base.add(i * BLK);
+            let p1 = base.add((i + 1) * BLK);
+            for k in 0..4 {
+                a[k] = _mm256_fmadd_ps(_mm256_loadu_ps(p0.add(8 * k)), x0, a[k]);
+                c[k] = _mm256_fmadd_ps(_mm256_loadu_ps(p1.add(8 * k)), x1, c[k]);
+            }
+            i += 2;
+        }
+        if i < inp {
+            let x0 = _mm256_set1_ps(*x.get_unchecked(i));
+            let p0 = base.add(i * BLK);
+            for k in 0..4 {
+                a[k] = _mm256_fmadd_ps(_mm256_loadu_ps(p0.add(8 * k)), x0, a[k]);
+            }
+        }
+        let out = y.as_mut_ptr().add(blk * BLK);
+        for k in 0..4 {
+            _mm256_storeu_ps(out.add(8 * k), _mm256_add_ps(a[k], c[k]));
+        }
+    }
+}
+
 /// The actor as plain f32 arrays for batch-1 decisions (no tensor allocation, AVX2/FMA when
 /// the CPU has them). Same layers and activation (tanh) as the candle actor.
 #[derive(Debug, Clone, Default)]
 pub struct ActorF32 {
-    /// Per layer: `(out, in, weights [out][in] row-major, bias [out])`.
-    layers: Vec<(usize, usize, Vec<f32>, Vec<f32>)>,
+    /// The layers, input first.
+    layers: Vec<DenseF32>,
     /// Widest layer, for the scratch buffers.
     max_width: usize,
 }
@@ -838,25 +1031,22 @@ impl ActorF32 {
     fn refresh(&mut self, net: &Net) -> Result<()> {
         self.layers.resize_with(net.layers.len(), Default::default);
         self.max_width = 0;
+        let mut scratch = Vec::new();
         for (dst, l) in self.layers.iter_mut().zip(&net.layers) {
-            let d = l.w.dims();
-            dst.0 = d[1];
-            dst.1 = d[2];
-            read_f32(&l.w, &mut dst.2)?;
-            read_f32(&l.b, &mut dst.3)?;
-            self.max_width = self.max_width.max(d[1]).max(d[2]);
+            dst.refresh(l, &mut scratch)?;
+            self.max_width = self.max_width.max(dst.out).max(dst.inp);
         }
         Ok(())
     }
 
     /// Input length.
     pub fn obs_dim(&self) -> usize {
-        self.layers.first().map_or(0, |l| l.1)
+        self.layers.first().map_or(0, |l| l.inp)
     }
 
     /// Output length.
     pub fn action_dim(&self) -> usize {
-        self.layers.last().map_or(0, |l| l.0)
+        self.layers.last().map_or(0, |l| l.out)
     }
 
     /// `pi(obs)` in [-1, 1].
@@ -872,97 +1062,14 @@ impl ActorF32 {
         let mut b = vec![0.0f32; self.max_width];
         a[..obs.len()].copy_from_slice(obs);
         let mut n = obs.len();
-        for (out, inp, w, bias) in &self.layers {
-            debug_assert_eq!(*inp, n);
-            dense_f32(w, bias, &a[..n], &mut b[..*out]);
+        for layer in &self.layers {
+            layer.forward(&a[..n], &mut b[..layer.out]);
             std::mem::swap(&mut a, &mut b);
-            n = *out;
+            n = layer.out;
         }
         a.truncate(n);
         Ok(a)
     }
-}
-
-/// `y = tanh(W x + b)`, `W: [y.len()][x.len()]`.
-fn dense_f32(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU supports the features the function is compiled for.
-            unsafe { dense_f32_avx2(w, b, x, y) };
-            return;
-        }
-    }
-    dense_f32_impl::<false>(w, b, x, y);
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn dense_f32_avx2(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
-    dense_f32_impl::<true>(w, b, x, y);
-}
-
-#[inline(always)]
-fn madd<const FMA: bool>(a: f32, b: f32, c: f32) -> f32 {
-    if FMA {
-        a.mul_add(b, c)
-    } else {
-        a * b + c
-    }
-}
-
-/// Four rows at a time with 16 lanes each (8 AVX accumulators), so the loads of `x` are
-/// shared and the FMA latency is hidden.
-#[inline(always)]
-fn dense_f32_impl<const FMA: bool>(w: &[f32], b: &[f32], x: &[f32], y: &mut [f32]) {
-    const L: usize = 16;
-    let n_in = x.len();
-    let full = n_in / L * L;
-    let row_dot = |r: &[f32]| -> f32 {
-        let mut acc = [0.0f32; L];
-        for (rc, xc) in r[..full].chunks_exact(L).zip(x[..full].chunks_exact(L)) {
-            for ((a, &wv), &xv) in acc.iter_mut().zip(rc).zip(xc) {
-                *a = madd::<FMA>(wv, xv, *a);
-            }
-        }
-        let mut s = acc.iter().sum::<f32>();
-        for k in full..n_in {
-            s = madd::<FMA>(r[k], x[k], s);
-        }
-        s
-    };
-    let mut rows = w.chunks_exact(n_in);
-    let mut j = 0;
-    while j + 4 <= y.len() {
-        let (Some(r0), Some(r1), Some(r2), Some(r3)) =
-            (rows.next(), rows.next(), rows.next(), rows.next())
-        else {
-            break;
-        };
-        let mut acc = [[0.0f32; L]; 4];
-        for (k, xc) in x[..full].chunks_exact(L).enumerate() {
-            let o = k * L;
-            for (a, r) in acc.iter_mut().zip([r0, r1, r2, r3]) {
-                let rc = &r[o..o + L];
-                for ((a, &wv), &xv) in a.iter_mut().zip(rc).zip(xc) {
-                    *a = madd::<FMA>(wv, xv, *a);
-                }
-            }
-        }
-        for (i, (a, r)) in acc.iter().zip([r0, r1, r2, r3]).enumerate() {
-            let mut s = a.iter().sum::<f32>();
-            for k in full..n_in {
-                s = madd::<FMA>(r[k], x[k], s);
-            }
-            y[j + i] = s + b[j + i];
-        }
-        j += 4;
-    }
-    for (yj, (r, &bj)) in y[j..].iter_mut().zip(rows.zip(&b[j..])) {
-        *yj = row_dot(r) + bj;
-    }
-    apply_act(Act::Tanh, y);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1440,10 +1547,10 @@ mod tests {
     #[test]
     fn td_target_tiny_hand_example() {
         // obs 1, action 1, no hidden layers. Target actor: l0 w 0.5 (tanh), l1 w 1 (tanh):
-        //   pi'(s' = 1) = tanh(tanh(0.5)) = tanh(0.4621172) = 0.4318371.
+        //   pi'(s' = 1) = tanh(tanh(0.5)) = tanh(0.4621172) = 0.4318082.
         // Target critics: relu(s), relu(a) concatenated, out weights [1, 1] (Q1') and [2, 2] (Q2'):
-        //   Q1' = 1 + 0.4318371 = 1.4318371, Q2' = 2.8636742, min = Q1'.
-        // r = 0.5, gamma 0.99, no noise: y = 0.5 + 0.99 * 1.4318371 = 1.9175187;
+        //   Q1' = 1 + 0.4318082 = 1.4318082, Q2' = 2.8636164, min = Q1'.
+        // r = 0.5, gamma 0.99, no noise: y = 0.5 + 0.99 * 1.4318082 = 1.9174901;
         // terminated: y = r = 0.5 (no bootstrap); truncated bootstraps like the first.
         let cfg = Td3Config {
             policy_noise: 0.0,
@@ -1475,17 +1582,17 @@ mod tests {
         };
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let y = td3.td_targets(&batch, &mut rng).unwrap();
-        assert!((y[0] - 1.917_518_7).abs() < 1e-5, "{y:?}");
+        assert!((y[0] - 1.917_490_1).abs() < 1e-5, "{y:?}");
         assert_eq!(y[1], 0.5);
 
         // Smoothing noise: sigma 100 with clip 0.5 gives +-0.5 (almost surely), so
-        // a~ = 0.9318371 (Q1' = 1.9318371, y = 2.4125187) or -0.0681629 (relu 0: Q1' = 1,
+        // a~ = 0.9318082 (Q1' = 1.9318082, y = 2.4124901) or -0.0681918 (relu 0: Q1' = 1,
         // y = 1.49); a~ is clamped to [-1, 1] before the critic.
         td3.cfg.policy_noise = 100.0;
         let (mut hi, mut lo) = (0, 0);
         for _ in 0..50 {
             let y = td3.td_targets(&batch, &mut rng).unwrap();
-            if (y[0] - 2.412_518_7).abs() < 1e-5 {
+            if (y[0] - 2.412_490_1).abs() < 1e-5 {
                 hi += 1;
             } else if (y[0] - 1.49).abs() < 1e-5 {
                 lo += 1;
@@ -1841,7 +1948,7 @@ mod tests {
 
     #[test]
     fn critics_learn_a_constant_target() {
-        // Sanity of the whole update: with gamma 0 the target is r; the loss must fall.
+        // Sanity of the whole update: with gamma 0 the target is r = 0.5; the loss must fall.
         let shape = tiny_shape();
         let cfg = Td3Config {
             gamma: 0.0,
@@ -1849,7 +1956,8 @@ mod tests {
         };
         let mut td3 = Td3::new(cfg, shape.clone(), 3).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let batch = random_batch(&shape, 32, 0);
+        let mut batch = random_batch(&shape, 32, 0);
+        batch.rewards = vec![0.5; 32];
         let first = td3.update(&batch, &mut rng).unwrap();
         let mut last = first.clone();
         for _ in 0..300 {
@@ -1859,6 +1967,6 @@ mod tests {
             last.qf1_loss < 0.2 * first.qf1_loss,
             "{first:?} -> {last:?}"
         );
-        assert!(last.qf2_loss < 0.2 * first.qf2_loss);
+        assert!(last.qf2_loss < 0.01 * first.qf2_loss);
     }
 }

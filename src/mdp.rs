@@ -1,0 +1,624 @@
+//! The MDP of paper 2.1 over telemetry-derived state: observations (Eq. 10-11), their fixed
+//! normalisation, rewards (Eq. 13, 18-28, DESIGN.md's deviations) and terminations (Eq. 3, 6).
+//!
+//! One implementation for the companion (`fly`), the offline environment and the link
+//! environment: everything here is a pure function of a [`Kinematics`] (what telemetry says
+//! the vehicle is doing) and a [`MissionGeom`] (what the mission and fence downloads said),
+//! never of simulator internals.
+
+use serde::{Deserialize, Serialize};
+use skydrop_sitl::dynamics::{AircraftState, Airframe, Integrator};
+use skydrop_sitl::geo::wrap_pi;
+use skydrop_sitl::payload::{predict_impact, FallSummary};
+use skydrop_sitl::preset::{Preset, PresetConfig};
+use skydrop_sitl::sensor::{self, SectorReading, Threat};
+use std::f64::consts::PI;
+
+/// Which task a policy flies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Hash)]
+#[serde(rename_all = "lowercase")]
+pub enum Task {
+    /// Long-distance guidance past the threats into R_tgt.
+    Guidance,
+    /// Near-end aiming and release.
+    Aiming,
+}
+
+impl Task {
+    /// Lower-case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::Guidance => "guidance",
+            Task::Aiming => "aiming",
+        }
+    }
+}
+
+/// The observation layouts a model card may name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ObsSpec {
+    /// Guidance, Eq. 10 (11 values).
+    #[serde(rename = "eq10")]
+    Eq10,
+    /// Aiming, Eq. 11 (7 values).
+    #[serde(rename = "eq11")]
+    Eq11,
+    /// Aiming, Eq. 11 plus the predicted impact error's along/cross-track parts (9 values).
+    #[serde(rename = "eq11+impact")]
+    Eq11Impact,
+}
+
+impl ObsSpec {
+    /// Number of values.
+    pub fn dim(self) -> usize {
+        match self {
+            ObsSpec::Eq10 => 11,
+            ObsSpec::Eq11 => 7,
+            ObsSpec::Eq11Impact => 9,
+        }
+    }
+    /// The spec's name as written in model cards.
+    pub fn name(self) -> &'static str {
+        match self {
+            ObsSpec::Eq10 => "eq10",
+            ObsSpec::Eq11 => "eq11",
+            ObsSpec::Eq11Impact => "eq11+impact",
+        }
+    }
+    /// The task the spec belongs to.
+    pub fn task(self) -> Task {
+        match self {
+            ObsSpec::Eq10 => Task::Guidance,
+            _ => Task::Aiming,
+        }
+    }
+    /// Value names in order.
+    pub fn names(self) -> Vec<&'static str> {
+        match self {
+            ObsSpec::Eq10 => vec![
+                "v", "h", "n_z", "d_los", "phi_los", "d_front", "phi_front", "d_left", "phi_left", "d_right", "phi_right",
+            ],
+            ObsSpec::Eq11 => vec!["v", "h", "n_z", "d_los", "phi_los", "theta_los", "a_payload"],
+            ObsSpec::Eq11Impact => vec![
+                "v", "h", "n_z", "d_los", "phi_los", "theta_los", "a_payload", "impact_along", "impact_cross",
+            ],
+        }
+    }
+    /// The fixed scales (value / scale is about in [-1, 1]) for `preset`.
+    pub fn scales(self, preset: &PresetConfig) -> Vec<f64> {
+        let v = preset.airspeed_m_s[1];
+        let h = preset.alt_m[1];
+        let nz = preset.nz_max;
+        let a = a_payload_scale(preset.preset);
+        let e = preset.e_max_factor * a;
+        match self {
+            ObsSpec::Eq10 => {
+                let ds = preset.d_sensor_m;
+                vec![v, h, nz, preset.start_dist_m[1], PI, ds, PI / 2.0, ds, PI / 2.0, ds, PI / 2.0]
+            }
+            ObsSpec::Eq11 => vec![v, h, nz, e, PI, PI / 2.0, a],
+            ObsSpec::Eq11Impact => vec![v, h, nz, e, PI, PI / 2.0, a, e, e],
+        }
+    }
+}
+
+/// Scale of a_payload in observations: the preset's largest a_payload, rounded (DESIGN.md's
+/// table: about 1.4 km for `paper`, 171 m for `small`). Fixed numbers, so cards stay valid.
+pub fn a_payload_scale(p: Preset) -> f64 {
+    match p {
+        Preset::Paper => 1400.0,
+        Preset::Small => 175.0,
+    }
+}
+
+/// What telemetry says the vehicle is doing, in local NED around home.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Kinematics {
+    /// Metres north of home.
+    pub n: f64,
+    /// Metres east of home.
+    pub e: f64,
+    /// Ground velocity north, m/s.
+    pub vn: f64,
+    /// Ground velocity east, m/s.
+    pub ve: f64,
+    /// Height above home, m (relative_alt).
+    pub h: f64,
+    /// Achieved load factor, tan(roll).
+    pub nz: f64,
+    /// Vehicle clock, ms (time_boot_ms).
+    pub time_ms: u64,
+}
+
+impl Kinematics {
+    /// Groundspeed v, m/s.
+    pub fn groundspeed(&self) -> f64 {
+        self.vn.hypot(self.ve)
+    }
+    /// Course over ground, rad.
+    pub fn course(&self) -> f64 {
+        self.ve.atan2(self.vn)
+    }
+}
+
+/// The mission as downloaded from the vehicle plus the preset's numbers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MissionGeom {
+    /// Drop target (N, E), m.
+    pub target: [f64; 2],
+    /// Threats from the fence.
+    pub threats: Vec<Threat>,
+    /// Centre of the mission area (N, E).
+    pub area_centre: [f64; 2],
+    /// Half side of the mission area, m.
+    pub area_half_m: f64,
+    /// Still-air fall of this episode's airspeed and height (cached).
+    pub fall: FallSummary,
+    /// R_tgt, m.
+    pub r_tgt_m: f64,
+    /// e_max, m.
+    pub e_max_m: f64,
+    /// R_fine, m.
+    pub r_fine_m: f64,
+    /// d_sensor, m.
+    pub d_sensor_m: f64,
+    /// Mean wind estimate (N, E), m/s.
+    pub wind_ne: [f64; 2],
+    /// Initial d_los of the guidance episode (d_max of Phi_d).
+    pub d_los0_m: f64,
+}
+
+impl MissionGeom {
+    /// Builds the geometry from the pieces the companion knows.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(cfg: &PresetConfig, target: [f64; 2], threats: Vec<Threat>, start: [f64; 2], area_half_m: f64, fall: FallSummary, wind_ne: [f64; 2]) -> Self {
+        Self {
+            target,
+            threats,
+            area_centre: [(start[0] + target[0]) / 2.0, (start[1] + target[1]) / 2.0],
+            area_half_m,
+            fall,
+            r_tgt_m: cfg.r_tgt_factor * fall.range_m,
+            e_max_m: cfg.e_max_factor * fall.range_m,
+            r_fine_m: cfg.r_fine_m,
+            d_sensor_m: cfg.d_sensor_m,
+            wind_ne,
+            d_los0_m: (target[0] - start[0]).hypot(target[1] - start[1]),
+        }
+    }
+    /// From a SITL scenario (offline env, tests): the same numbers a download would give.
+    pub fn from_scenario(cfg: &PresetConfig, s: &skydrop_sitl::scenario::Scenario) -> Self {
+        let mut g = Self::new(cfg, s.target, s.threats.clone(), [s.start.n, s.start.e], s.area_half_m, s.fall, s.wind_ne_m_s);
+        g.area_centre = s.area_centre;
+        g
+    }
+    /// a_payload, m.
+    pub fn a_payload(&self) -> f64 {
+        self.fall.range_m
+    }
+}
+
+/// Everything derived from one telemetry state that observations, rewards and terminations use.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Derived {
+    /// Distance to the target, m.
+    pub d_los: f64,
+    /// Bearing to the target minus course, (-pi, pi].
+    pub phi_los: f64,
+    /// Sensor readings (front, left, right).
+    pub sectors: [SectorReading; 3],
+    /// Predicted impact point (N, E).
+    pub impact: [f64; 2],
+    /// Predicted impact error |X_tgt - X_payload|, m.
+    pub impact_err: f64,
+    /// Along-track part of X_tgt - X_payload, m (positive: the target is still ahead).
+    pub impact_along: f64,
+    /// Cross-track part of X_tgt - X_payload, m (positive: target to the right).
+    pub impact_cross: f64,
+    /// Least distance to any threat's edge, m (negative inside).
+    pub min_edge: f64,
+    /// Index of a threat containing the vehicle.
+    pub inside_threat: Option<usize>,
+}
+
+/// Derives the shared quantities of one state.
+pub fn derive(k: &Kinematics, m: &MissionGeom) -> Derived {
+    let course = k.course();
+    let dn = m.target[0] - k.n;
+    let de = m.target[1] - k.e;
+    let d_los = dn.hypot(de);
+    let phi_los = wrap_pi(de.atan2(dn) - course);
+    let sectors = sensor::sense([k.n, k.e], course, &m.threats, m.d_sensor_m);
+    let impact = predict_impact([k.n, k.e], [k.vn, k.ve], m.wind_ne, &m.fall);
+    let w = [m.target[0] - impact[0], m.target[1] - impact[1]];
+    let (s, c) = course.sin_cos();
+    let mut min_edge = f64::INFINITY;
+    let mut inside = None;
+    for (i, t) in m.threats.iter().enumerate() {
+        let d = (k.n - t.n).hypot(k.e - t.e) - t.radius_m;
+        if d < min_edge {
+            min_edge = d;
+        }
+        if d < 0.0 && inside.is_none() {
+            inside = Some(i);
+        }
+    }
+    Derived {
+        d_los,
+        phi_los,
+        sectors,
+        impact,
+        impact_err: w[0].hypot(w[1]),
+        impact_along: w[0] * c + w[1] * s,
+        impact_cross: -w[0] * s + w[1] * c,
+        min_edge,
+        inside_threat: inside,
+    }
+}
+
+/// The normalised observation of `spec` (f32, as the actor takes it).
+pub fn observation(spec: ObsSpec, scales: &[f64], k: &Kinematics, m: &MissionGeom, d: &Derived, out: &mut Vec<f32>) {
+    out.clear();
+    let v = k.groundspeed();
+    match spec {
+        ObsSpec::Eq10 => {
+            let raw = [
+                v,
+                k.h,
+                k.nz,
+                d.d_los,
+                d.phi_los,
+                d.sectors[0].edge_dist_m,
+                d.sectors[0].bearing_rad,
+                d.sectors[1].edge_dist_m,
+                d.sectors[1].bearing_rad,
+                d.sectors[2].edge_dist_m,
+                d.sectors[2].bearing_rad,
+            ];
+            out.extend(raw.iter().zip(scales).map(|(x, s)| (x / s) as f32));
+        }
+        ObsSpec::Eq11 | ObsSpec::Eq11Impact => {
+            let theta = (k.h / d.d_los.max(1e-6)).atan();
+            let raw = [v, k.h, k.nz, d.d_los, d.phi_los, theta, m.a_payload(), d.impact_along, d.impact_cross];
+            out.extend(raw[..spec.dim()].iter().zip(scales).map(|(x, s)| (x / s) as f32));
+        }
+    }
+}
+
+/// How an episode (or a task) ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Hash)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    /// Guidance reached R_tgt, or aiming released with the predicted error <= R_fine.
+    Success,
+    /// Inside a threat.
+    Breach,
+    /// Outside the mission area.
+    OutOfArea,
+    /// Aiming: farther than e_max from the target.
+    Missed,
+    /// T steps without an end (a truncation, not a terminal state).
+    Timeout,
+}
+
+impl Outcome {
+    /// snake_case name as in result.json and eval failures.
+    pub fn name(self) -> &'static str {
+        match self {
+            Outcome::Success => "success",
+            Outcome::Breach => "breach",
+            Outcome::OutOfArea => "out_of_area",
+            Outcome::Missed => "missed",
+            Outcome::Timeout => "timeout",
+        }
+    }
+}
+
+/// Terminal condition of a state (Eq. 3 for guidance, Eq. 6 for aiming), release excluded
+/// (see [`find_release`]). Truncation is the caller's step count.
+pub fn terminal(task: Task, k: &Kinematics, m: &MissionGeom, d: &Derived) -> Option<Outcome> {
+    match task {
+        Task::Guidance => {
+            if d.inside_threat.is_some() {
+                Some(Outcome::Breach)
+            } else if d.d_los <= m.r_tgt_m {
+                Some(Outcome::Success)
+            } else if (k.n - m.area_centre[0]).abs() > m.area_half_m || (k.e - m.area_centre[1]).abs() > m.area_half_m {
+                Some(Outcome::OutOfArea)
+            } else {
+                None
+            }
+        }
+        Task::Aiming => {
+            if d.d_los > m.e_max_m {
+                Some(Outcome::Missed)
+            } else {
+                None
+            }
+        }
+    }
+}
+
+/// Which reward.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RewardKind {
+    /// Eq. 13 only.
+    Sparse,
+    /// Sparse + PBRS (Eq. 18).
+    Base,
+    /// Base + the advice penalty lambda_adv (R_dagger - 1).
+    Advice,
+}
+
+/// Reward parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RewardParams {
+    /// Which reward.
+    pub kind: RewardKind,
+    /// Discount used in F = gamma Phi(s') - Phi(s); must equal the learner's gamma.
+    pub gamma: f64,
+    /// Scale of Phi.
+    pub potential_scale: f64,
+    /// lambda_adv.
+    pub lambda_adv: f64,
+}
+
+impl Default for RewardParams {
+    fn default() -> Self {
+        Self { kind: RewardKind::Advice, gamma: 0.99, potential_scale: 1.0, lambda_adv: 0.01 }
+    }
+}
+
+/// The potential Phi(s) (Eq. 20-23 guidance, Eq. 26-27 aiming), before potential_scale.
+pub fn potential(task: Task, m: &MissionGeom, d: &Derived) -> f64 {
+    let phi_phi = (PI - d.phi_los.abs()) / PI;
+    match task {
+        Task::Guidance => {
+            let span = (m.d_los0_m - m.r_tgt_m).max(1.0);
+            let phi_d = (m.d_los0_m - d.d_los) / span;
+            let mut phi_thr = 0.0;
+            for s in &d.sectors {
+                if let Some(i) = s.threat {
+                    let r = m.threats[i].radius_m;
+                    // Deviation (DESIGN.md): a penalty, growing as the centre gets closer.
+                    phi_thr -= (m.d_sensor_m - s.centre_dist_m) / (m.d_sensor_m - r).max(1.0);
+                }
+            }
+            phi_d + phi_phi + phi_thr
+        }
+        Task::Aiming => {
+            let dmax = m.e_max_m + m.a_payload();
+            (dmax - d.impact_err) / dmax + phi_phi
+        }
+    }
+}
+
+/// The advice R_dagger in [0, 1] for the transition d -> d2.
+pub fn advice(task: Task, d: &Derived, d2: &Derived) -> f64 {
+    match task {
+        Task::Guidance => {
+            let a = if d2.d_los <= d.d_los { 0.5 } else { 0.0 };
+            let b = if sensor::seen_count(&d2.sectors) <= sensor::seen_count(&d.sectors) { 0.5 } else { 0.0 };
+            a + b
+        }
+        Task::Aiming => {
+            if d2.impact_err <= d.impact_err {
+                1.0
+            } else {
+                0.0
+            }
+        }
+    }
+}
+
+/// The reward of the transition d -> d2 that ended with `end` (None: not terminal; Some(Timeout)
+/// is a truncation: Phi(s') is kept, no sparse term).
+pub fn reward(p: &RewardParams, task: Task, m: &MissionGeom, d: &Derived, d2: &Derived, end: Option<Outcome>) -> f64 {
+    let sparse = match end {
+        Some(Outcome::Success) => 1.0,
+        Some(Outcome::Timeout) | None => 0.0,
+        Some(_) => -1.0,
+    };
+    if p.kind == RewardKind::Sparse {
+        return sparse;
+    }
+    let terminated = matches!(end, Some(o) if o != Outcome::Timeout);
+    let phi2 = if terminated { 0.0 } else { potential(task, m, d2) };
+    let f = p.potential_scale * (p.gamma * phi2 - potential(task, m, d));
+    let mut r = sparse + f;
+    if p.kind == RewardKind::Advice {
+        r += p.lambda_adv * (advice(task, d, d2) - 1.0);
+    }
+    r
+}
+
+/// Finds the release instant inside one decision period: propagates the last telemetry under
+/// the commanded N_z with the companion's model airframe at the physics rate, following the
+/// predicted impact error; the payload is released at the error's minimum once it is
+/// <= R_fine (the predicted impact point's closest approach to the target). Returns
+/// `Some((substep, predicted_error))` when the release falls at substep `0..substeps`
+/// (0 = now), None when the error is still shrinking at the period's end or above R_fine.
+/// Once past the minimum with the error still <= R_fine, that is "now".
+pub fn find_release(k: &Kinematics, m: &MissionGeom, nz_cmd: f64, airframe: &Airframe, substeps: u32) -> Option<(u32, f64)> {
+    let air = [k.vn - m.wind_ne[0], k.ve - m.wind_ne[1]];
+    let mut s = AircraftState { n: k.n, e: k.e, h: k.h, psi: air[1].atan2(air[0]), nz: k.nz, airspeed: air[0].hypot(air[1]) };
+    let it = Integrator::new(*airframe, skydrop_sitl::preset::timing::PHYSICS_DT);
+    let err_of = |s: &AircraftState| {
+        let v = s.ground_velocity(m.wind_ne);
+        let p = predict_impact([s.n, s.e], v, m.wind_ne, &m.fall);
+        (m.target[0] - p[0]).hypot(m.target[1] - p[1])
+    };
+    let mut cur = err_of(&s);
+    for j in 0..substeps {
+        it.step(&mut s, nz_cmd, m.wind_ne);
+        let next = err_of(&s);
+        if cur <= m.r_fine_m && next > cur {
+            return Some((j, cur));
+        }
+        cur = next;
+    }
+    None
+}
+
+/// The companion's model of the airframe: ideal turn (eta 1) and the preset's lag.
+pub fn model_airframe(cfg: &PresetConfig) -> Airframe {
+    Airframe { eta_turn: 1.0, tau_s: cfg.tau_s, nz_limit: cfg.nz_max }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use skydrop_sitl::payload::FallSummary;
+
+    fn geom() -> MissionGeom {
+        let cfg = PresetConfig::small();
+        MissionGeom::new(
+            &cfg,
+            [3000.0, 0.0],
+            vec![Threat { n: 1400.0, e: 100.0, radius_m: 200.0 }],
+            [0.0, 0.0],
+            3000.0,
+            FallSummary { range_m: 100.0, fall_time_s: 5.0 },
+            [0.0, 0.0],
+        )
+    }
+
+    fn north(n: f64, e: f64) -> Kinematics {
+        Kinematics { n, e, vn: 20.0, ve: 0.0, h: 150.0, nz: 0.0, time_ms: 0 }
+    }
+
+    #[test]
+    fn derived_quantities_by_hand() {
+        let m = geom();
+        let k = north(0.0, 0.0);
+        let d = derive(&k, &m);
+        assert!((d.d_los - 3000.0).abs() < 1e-9);
+        assert!(d.phi_los.abs() < 1e-12);
+        // Impact 100 m ahead: error 2900 m, all along-track.
+        assert!((d.impact_err - 2900.0).abs() < 1e-9 && (d.impact_along - 2900.0).abs() < 1e-9);
+        assert!(d.impact_cross.abs() < 1e-9);
+        // The threat at (1400, 100) is 1403.6 m away at bearing atan(100/1400) = 4.09 deg: front.
+        assert_eq!(d.sectors[0].threat, Some(0));
+        assert!((d.sectors[0].edge_dist_m - (1400f64.hypot(100.0) - 200.0)).abs() < 1e-9);
+        assert!((d.min_edge - 1203.57).abs() < 0.01);
+    }
+
+    #[test]
+    fn observations_are_normalised_in_order() {
+        let cfg = PresetConfig::small();
+        let m = geom();
+        let k = north(0.0, 0.0);
+        let d = derive(&k, &m);
+        let mut o = Vec::new();
+        let sc = ObsSpec::Eq10.scales(&cfg);
+        observation(ObsSpec::Eq10, &sc, &k, &m, &d, &mut o);
+        assert_eq!(o.len(), 11);
+        assert!((o[0] - 20.0 / 28.0).abs() < 1e-6);
+        assert!((o[1] - 0.5).abs() < 1e-6);
+        assert!((o[3] - 0.75).abs() < 1e-6);
+        // Left and right empty: d_sensor / d_sensor = 1, phi 0.
+        assert_eq!((o[7], o[8], o[9], o[10]), (1.0, 0.0, 1.0, 0.0));
+        let sc = ObsSpec::Eq11Impact.scales(&cfg);
+        observation(ObsSpec::Eq11Impact, &sc, &k, &m, &d, &mut o);
+        assert_eq!(o.len(), 9);
+        // theta_los = atan(150/3000) = 0.04996 rad, / (pi/2).
+        assert!((o[5] as f64 - 0.049958 / (PI / 2.0)).abs() < 1e-5);
+    }
+
+    #[test]
+    fn terminations() {
+        let m = geom();
+        let inside = north(1400.0, 100.0);
+        assert_eq!(terminal(Task::Guidance, &inside, &m, &derive(&inside, &m)), Some(Outcome::Breach));
+        let near = north(2850.0, 0.0); // 150 m from target < R_tgt = 200
+        assert_eq!(terminal(Task::Guidance, &near, &m, &derive(&near, &m)), Some(Outcome::Success));
+        let out = north(-10.0, 3100.0);
+        assert_eq!(terminal(Task::Guidance, &out, &m, &derive(&out, &m)), Some(Outcome::OutOfArea));
+        let far = north(2700.0, 0.0); // 300 m > e_max = 250
+        assert_eq!(terminal(Task::Aiming, &far, &m, &derive(&far, &m)), Some(Outcome::Missed));
+        let ok = north(2800.0, 0.0);
+        assert_eq!(terminal(Task::Aiming, &ok, &m, &derive(&ok, &m)), None);
+    }
+
+    #[test]
+    fn rewards_by_hand() {
+        let m = geom();
+        let k1 = north(0.0, 0.0);
+        let k2 = north(10.0, 0.0);
+        let (d1, d2) = (derive(&k1, &m), derive(&k2, &m));
+        let sparse = RewardParams { kind: RewardKind::Sparse, ..Default::default() };
+        assert_eq!(reward(&sparse, Task::Guidance, &m, &d1, &d2, None), 0.0);
+        assert_eq!(reward(&sparse, Task::Guidance, &m, &d1, &d2, Some(Outcome::Breach)), -1.0);
+        assert_eq!(reward(&sparse, Task::Guidance, &m, &d1, &d2, Some(Outcome::Success)), 1.0);
+        assert_eq!(reward(&sparse, Task::Guidance, &m, &d1, &d2, Some(Outcome::Timeout)), 0.0);
+        // Phi at k1: Phi_d = 0, Phi_phi = 1, and the threat is seen (centre 1403.6 m away):
+        // Phi_thr = -(1500 - 1403.57)/(1500 - 200).
+        let dc1 = 1400f64.hypot(100.0);
+        let phi1 = 1.0 - (1500.0 - dc1) / 1300.0;
+        assert!((potential(Task::Guidance, &m, &d1) - phi1).abs() < 1e-12);
+        // At k2 the centre is 1393.6 m away.
+        let dc = 1390f64.hypot(100.0);
+        let phi2 = 10.0 / 2800.0 + 1.0 - (1500.0 - dc) / 1300.0;
+        assert!((potential(Task::Guidance, &m, &d2) - phi2).abs() < 1e-12);
+        let base = RewardParams { kind: RewardKind::Base, ..Default::default() };
+        let r = reward(&base, Task::Guidance, &m, &d1, &d2, None);
+        assert!((r - (0.99 * phi2 - phi1)).abs() < 1e-12);
+        // Terminal: Phi(s') = 0.
+        let r = reward(&base, Task::Guidance, &m, &d1, &d2, Some(Outcome::Breach));
+        assert!((r - (-1.0 - phi1)).abs() < 1e-12);
+        // Advice: d_los shrank and the seen count held: R_dagger = 1, no penalty.
+        let adv = RewardParams::default();
+        let r = reward(&adv, Task::Guidance, &m, &d1, &d2, None);
+        assert!((r - (0.99 * phi2 - phi1)).abs() < 1e-12);
+        // Flying away (d_los grows): R_dagger = 0.5, penalty 0.01 * -0.5.
+        let r = reward(&adv, Task::Guidance, &m, &d2, &d1, None);
+        assert!((r - (0.99 * phi1 - phi2 - 0.005)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn pbrs_telescopes_over_an_episode() {
+        // Sum_t gamma^t F_t = gamma^T Phi(s_T) - Phi(s_0), with Phi(s_T) = 0 when terminated.
+        let m = geom();
+        let p = RewardParams { kind: RewardKind::Base, ..Default::default() };
+        let states: Vec<Derived> = (0..30).map(|i| derive(&north(50.0 * i as f64, 3.0 * i as f64), &m)).collect();
+        for end in [Some(Outcome::Timeout), Some(Outcome::Breach)] {
+            let t = states.len() - 1;
+            let mut sum = 0.0;
+            for i in 0..t {
+                let e = if i == t - 1 { end } else { None };
+                let r = reward(&p, Task::Guidance, &m, &states[i], &states[i + 1], e);
+                let sparse = match e {
+                    Some(Outcome::Breach) => -1.0,
+                    _ => 0.0,
+                };
+                sum += 0.99f64.powi(i as i32) * (r - sparse);
+            }
+            let phi_t = if end == Some(Outcome::Timeout) { potential(Task::Guidance, &m, &states[t]) } else { 0.0 };
+            let expect = 0.99f64.powi(t as i32) * phi_t - potential(Task::Guidance, &m, &states[0]);
+            assert!((sum - expect).abs() < 1e-9, "{end:?}: {sum} vs {expect}");
+        }
+    }
+
+    #[test]
+    fn release_at_closest_approach() {
+        let cfg = PresetConfig::small();
+        let m = geom();
+        // Flying north along the target line: the impact point (100 m ahead) crosses the target
+        // when n = 2900. Start at n = 2890 (error 10 m, shrinking at 20 m/s -> 0 after 0.5 s).
+        let k = north(2890.0, 0.0);
+        let af = model_airframe(&cfg);
+        let r = find_release(&k, &m, 0.0, &af, 25);
+        // The error falls to ~0 at t = 0.5 s (substep 25): not yet released in this period.
+        assert!(r.is_none(), "{r:?}");
+        let k2 = north(2900.2, 0.0);
+        let r = find_release(&k2, &m, 0.0, &af, 25);
+        assert_eq!(r.map(|x| x.0), Some(0));
+        // Offset 3 m to the side: closest approach 3 m at n = 2900.
+        let k3 = north(2895.0, 3.0);
+        let (j, err) = find_release(&k3, &m, 0.0, &af, 25).expect("release");
+        assert!((12..=13).contains(&j), "{j}");
+        assert!((err - 3.0).abs() < 0.1, "{err}");
+    }
+}

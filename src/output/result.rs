@@ -1,0 +1,778 @@
+//! The result files of DESIGN.md "Commands and files": `result.json` of `fly`/`demo`
+//! ([`FlightResult`]), the `eval --json` summary ([`EvalSummary`]) and `episodes.csv`
+//! ([`EpisodeRow`], [`EpisodeCsvWriter`]).
+//!
+//! Field names are the contract: scripts and CI read these files, so the serde names here are
+//! exactly DESIGN.md's and the tests check them key by key. Optional values are written as
+//! JSON `null` (never omitted) so that every key is always present, except
+//! `real_impact_error_m`, which the summary only has for the `mission` task. JSON is written
+//! atomically (temporary file + rename) so a reader never sees half a file. The statistics
+//! (Wilson interval, numpy-style percentiles) are small pure functions, tested against values
+//! computed by hand.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::fs::{self, File};
+use std::io::{self, BufWriter, Read, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Deserializer, Serialize};
+use sha2::{Digest, Sha256};
+use skydrop_sitl::preset::Preset;
+
+/// Why a result file could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    /// Creating, writing or renaming the file failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file concerned.
+        path: PathBuf,
+        /// The underlying error.
+        source: io::Error,
+    },
+    /// Serialising to JSON failed.
+    #[error("{path}: encoding JSON: {source}")]
+    Json {
+        /// The file concerned.
+        path: PathBuf,
+        /// The underlying error.
+        source: serde_json::Error,
+    },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(io::Error) -> OutputError + '_ {
+    move |source| OutputError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// How a flight or an evaluation episode ended (`outcome` in `result.json`, the keys of
+/// `failures` and the `outcome` column of `episodes.csv`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    /// Released, no breach, impact error within R_fine.
+    Success,
+    /// Entered a no-fly zone.
+    Breach,
+    /// Left the mission area.
+    OutOfArea,
+    /// Aiming failed: released outside R_fine, or flew beyond e_max of the target.
+    Missed,
+    /// Ran out of steps (a truncated episode counts as a failure).
+    Timeout,
+    /// The telemetry link went silent.
+    LinkLost,
+    /// The pilot or GCS took the vehicle out of GUIDED.
+    PilotOverride,
+    /// Stopped for any other reason (ctrl-c, a refused command).
+    Aborted,
+}
+
+impl Outcome {
+    /// The contract's spelling, as serialised.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Outcome::Success => "success",
+            Outcome::Breach => "breach",
+            Outcome::OutOfArea => "out_of_area",
+            Outcome::Missed => "missed",
+            Outcome::Timeout => "timeout",
+            Outcome::LinkLost => "link_lost",
+            Outcome::PilotOverride => "pilot_override",
+            Outcome::Aborted => "aborted",
+        }
+    }
+}
+
+impl fmt::Display for Outcome {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Where `impact_error_m` came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ImpactSource {
+    /// The vehicle reported the impact (NAMED_VALUE_FLOAT `IMPACT_ERR`).
+    Vehicle,
+    /// No report arrived: the companion's prediction at release.
+    Predicted,
+}
+
+/// Which policy flew.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PolicyKind {
+    /// A trained actor loaded from a safetensors file.
+    Model,
+    /// The hand-written expert controller.
+    Expert,
+}
+
+/// The release point (`release` in `result.json`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Release {
+    /// Latitude of the vehicle at release, degrees WGS84: where a GCS would put a pin.
+    pub lat: f64,
+    /// Longitude at release, degrees WGS84.
+    pub lon: f64,
+    /// Altitude above home at release, m: with the groundspeed it fixes the fall.
+    pub alt_m: f64,
+    /// Groundspeed at release, m/s.
+    pub groundspeed_m_s: f64,
+    /// Flight time at release, s since the policy took control.
+    pub time_s: f64,
+}
+
+/// `result.json` of `fly` and `demo`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FlightResult {
+    /// How the flight ended.
+    pub outcome: Outcome,
+    /// Released, no breach, and impact error <= R_fine: the one bit CI checks.
+    pub success: bool,
+    /// The best known impact error, m (the vehicle's report, else the prediction; null when
+    /// not released).
+    pub impact_error_m: Option<f64>,
+    /// Which of the two `impact_error_m` is, so a predicted number is never mistaken for a
+    /// measured one.
+    pub impact_error_source: ImpactSource,
+    /// The companion's predicted impact error at release, m (null when not released).
+    pub predicted_impact_error_m: Option<f64>,
+    /// The error the vehicle reported at ground contact, m (null if none arrived).
+    pub reported_impact_error_m: Option<f64>,
+    /// The preset the policy was flown with.
+    pub preset: Preset,
+    /// Trained model or expert.
+    pub policy: PolicyKind,
+    /// Path of the model flown (null for the expert).
+    pub model: Option<String>,
+    /// Scenario seed (demo; null for `fly`, whose scenario is the vehicle's).
+    pub seed: Option<u64>,
+    /// Time from taking control to the end of the flight, s.
+    pub flight_time_s: f64,
+    /// Where and how the payload was released (null if not released).
+    pub release: Option<Release>,
+    /// Closest approach to any threat's edge over the flight, m (negative inside one): the
+    /// safety margin actually flown. Written as null, and read back as infinity, when there
+    /// were no threats.
+    #[serde(deserialize_with = "null_as_infinity")]
+    pub min_threat_edge_m: f64,
+}
+
+/// serde_json writes non-finite floats as `null`; read that back as +infinity.
+fn null_as_infinity<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
+}
+
+impl FlightResult {
+    /// Writes `result.json` atomically.
+    pub fn write_json(&self, path: &Path) -> Result<(), OutputError> {
+        write_json_atomic(path, self)
+    }
+}
+
+/// Median and 90th percentile of a sample (null when the sample is empty).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Percentiles {
+    /// 50th percentile.
+    pub median: Option<f64>,
+    /// 90th percentile: the tail a user plans for.
+    pub p90: Option<f64>,
+}
+
+/// Median and p90 of `values`, interpolated linearly as numpy's default (`method="linear"`);
+/// NaNs are ignored. Both are None for an empty sample.
+pub fn percentiles(values: &[f64]) -> Percentiles {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| !x.is_nan()).collect();
+    v.sort_by(f64::total_cmp);
+    Percentiles {
+        median: quantile_sorted(&v, 0.5),
+        p90: quantile_sorted(&v, 0.9),
+    }
+}
+
+fn quantile_sorted(v: &[f64], q: f64) -> Option<f64> {
+    let last = v.len().checked_sub(1)?;
+    let pos = q * last as f64;
+    let lo = pos.floor() as usize;
+    let hi = (lo + 1).min(last);
+    let frac = pos - lo as f64;
+    Some(v[lo] + (v[hi] - v[lo]) * frac)
+}
+
+/// Wilson score interval at z = 1.96 for `successes` out of `n`: well-behaved at 0 and n,
+/// where the normal approximation collapses to a point. `[0, 1]` when `n` is 0.
+pub fn wilson_ci95(successes: u64, n: u64) -> [f64; 2] {
+    const Z: f64 = 1.96;
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let n_f = n as f64;
+    let p = successes.min(n) as f64 / n_f;
+    let z2 = Z * Z;
+    let denom = 1.0 + z2 / n_f;
+    let centre = (p + z2 / (2.0 * n_f)) / denom;
+    let half = Z * (p * (1.0 - p) / n_f + z2 / (4.0 * n_f * n_f)).sqrt() / denom;
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+/// Lower-case hex SHA-256 of a file's contents (the model's `model_sha256`).
+pub fn sha256_file(path: &Path) -> io::Result<String> {
+    let mut file = File::open(path)?;
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 64 * 1024];
+    loop {
+        let n = file.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    Ok(hasher
+        .finalize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
+}
+
+/// What an evaluation was run on: the part of [`EvalSummary`] the episodes do not determine.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalMeta {
+    /// `guidance`, `aiming` or `mission`.
+    pub task: String,
+    /// The preset evaluated.
+    pub preset: Preset,
+    /// Trained model or expert.
+    pub policy: PolicyKind,
+    /// Model path(s) evaluated (null for the expert).
+    pub model: Option<String>,
+    /// SHA-256 of the model file, so a number can be tied to the exact weights.
+    pub model_sha256: Option<String>,
+    /// Scenario seed of episode 0; episode i flies seed_base + i.
+    pub seed_base: u64,
+}
+
+/// The `eval --json` summary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalSummary {
+    /// `guidance`, `aiming` or `mission`.
+    pub task: String,
+    /// The preset evaluated.
+    pub preset: Preset,
+    /// Trained model or expert.
+    pub policy: PolicyKind,
+    /// Model path(s) evaluated (null for the expert).
+    pub model: Option<String>,
+    /// SHA-256 of the model file (null for the expert), so the figure names its weights.
+    pub model_sha256: Option<String>,
+    /// Number of episodes flown.
+    pub episodes: u64,
+    /// Scenario seed of episode 0 (episode i flies seed_base + i): reproduces the run.
+    pub seed_base: u64,
+    /// Successes / episodes, a fraction in [0, 1].
+    pub success_rate: f64,
+    /// Wilson 95 % interval of the success rate: how much the figure can be trusted.
+    pub success_ci95: [f64; 2],
+    /// Count of each failure outcome; with the successes they sum to `episodes`.
+    pub failures: BTreeMap<Outcome, u64>,
+    /// Episode flight time, s.
+    pub flight_time_s: Percentiles,
+    /// Predicted impact error over the episodes that have one, m.
+    pub predicted_impact_error_m: Percentiles,
+    /// Impact error the SITL reported (task `mission` only), m: the figure that counts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub real_impact_error_m: Option<Percentiles>,
+}
+
+impl EvalSummary {
+    /// Summarises `rows`; `real_impact_error_m` is filled for the `mission` task only.
+    pub fn from_episodes(meta: EvalMeta, rows: &[EpisodeRow]) -> Self {
+        let episodes = rows.len() as u64;
+        let successes = rows.iter().filter(|r| r.success).count() as u64;
+        let mut failures = BTreeMap::new();
+        for r in rows.iter().filter(|r| !r.success) {
+            *failures.entry(r.outcome).or_insert(0) += 1;
+        }
+        let flight: Vec<f64> = rows.iter().map(|r| r.flight_time_s).collect();
+        let predicted: Vec<f64> = rows
+            .iter()
+            .filter_map(|r| r.predicted_impact_error_m)
+            .collect();
+        let real = (meta.task == "mission").then(|| {
+            let v: Vec<f64> = rows.iter().filter_map(|r| r.real_impact_error_m).collect();
+            percentiles(&v)
+        });
+        Self {
+            task: meta.task,
+            preset: meta.preset,
+            policy: meta.policy,
+            model: meta.model,
+            model_sha256: meta.model_sha256,
+            episodes,
+            seed_base: meta.seed_base,
+            success_rate: if episodes == 0 {
+                0.0
+            } else {
+                successes as f64 / episodes as f64
+            },
+            success_ci95: wilson_ci95(successes, episodes),
+            failures,
+            flight_time_s: percentiles(&flight),
+            predicted_impact_error_m: percentiles(&predicted),
+            real_impact_error_m: real,
+        }
+    }
+
+    /// Writes the summary atomically.
+    pub fn write_json(&self, path: &Path) -> Result<(), OutputError> {
+        write_json_atomic(path, self)
+    }
+}
+
+/// Serialises `value` as pretty JSON into `path` via a temporary file in the same directory
+/// and a rename, so readers see the old file or the new one, never a torn one.
+pub fn write_json_atomic<T: Serialize + ?Sized>(path: &Path, value: &T) -> Result<(), OutputError> {
+    let mut text = serde_json::to_string_pretty(value).map_err(|source| OutputError::Json {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    text.push('\n');
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".to_owned());
+    let tmp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
+    let written = (|| {
+        let mut f = File::create(&tmp)?;
+        f.write_all(text.as_bytes())?;
+        f.sync_all()
+    })();
+    if let Err(e) = written {
+        let _ = fs::remove_file(&tmp);
+        return Err(io_err(&tmp)(e));
+    }
+    fs::rename(&tmp, path).map_err(|e| {
+        let _ = fs::remove_file(&tmp);
+        io_err(path)(e)
+    })
+}
+
+/// One row of `episodes.csv`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodeRow {
+    /// Episode index within the evaluation, from 0.
+    pub episode: u64,
+    /// Scenario seed flown (seed_base + episode), to replay one episode with `demo --seed`.
+    pub seed: u64,
+    /// How it ended.
+    pub outcome: Outcome,
+    /// The task's success condition held.
+    pub success: bool,
+    /// Decision steps taken.
+    pub steps: u64,
+    /// Episode duration, s of vehicle time.
+    pub flight_time_s: f64,
+    /// Predicted impact error at release, m (empty when there was no release or prediction).
+    pub predicted_impact_error_m: Option<f64>,
+    /// Impact error the simulator reported, m (empty if none).
+    pub real_impact_error_m: Option<f64>,
+    /// Closest approach to a threat's edge, m (`inf` without threats).
+    pub min_threat_edge_m: f64,
+}
+
+/// Column names of `episodes.csv`, in order.
+pub const EPISODE_CSV_COLUMNS: [&str; 9] = [
+    "episode",
+    "seed",
+    "outcome",
+    "success",
+    "steps",
+    "flight_time_s",
+    "predicted_impact_error_m",
+    "real_impact_error_m",
+    "min_threat_edge_m",
+];
+
+impl EpisodeRow {
+    /// The row as one CSV line (no newline). None is an empty cell; floats use Rust's
+    /// shortest round-trip form, so the file reads back bit-exact.
+    pub fn to_csv_line(&self) -> String {
+        fn opt(v: Option<f64>) -> String {
+            v.map(|x| x.to_string()).unwrap_or_default()
+        }
+        format!(
+            "{},{},{},{},{},{},{},{},{}",
+            self.episode,
+            self.seed,
+            self.outcome,
+            self.success,
+            self.steps,
+            self.flight_time_s,
+            opt(self.predicted_impact_error_m),
+            opt(self.real_impact_error_m),
+            self.min_threat_edge_m
+        )
+    }
+}
+
+/// Streaming writer of `episodes.csv`: the header on creation, then one row per episode.
+#[derive(Debug)]
+pub struct EpisodeCsvWriter {
+    /// Buffered file; rows are small and many.
+    out: BufWriter<File>,
+    /// Kept for error messages.
+    path: PathBuf,
+}
+
+impl EpisodeCsvWriter {
+    /// Creates (or truncates) `path` and writes the header.
+    pub fn create(path: &Path) -> Result<Self, OutputError> {
+        let file = File::create(path).map_err(io_err(path))?;
+        let mut w = Self {
+            out: BufWriter::new(file),
+            path: path.to_path_buf(),
+        };
+        writeln!(w.out, "{}", EPISODE_CSV_COLUMNS.join(",")).map_err(io_err(path))?;
+        Ok(w)
+    }
+
+    /// Appends one row.
+    pub fn write_row(&mut self, row: &EpisodeRow) -> Result<(), OutputError> {
+        writeln!(self.out, "{}", row.to_csv_line()).map_err(io_err(&self.path))
+    }
+
+    /// Flushes buffered rows to the file.
+    pub fn flush(&mut self) -> Result<(), OutputError> {
+        self.out.flush().map_err(io_err(&self.path))
+    }
+}
+
+/// Writes all of `rows` to `path` as `episodes.csv`.
+pub fn write_episodes_csv(path: &Path, rows: &[EpisodeRow]) -> Result<(), OutputError> {
+    let mut w = EpisodeCsvWriter::create(path)?;
+    for r in rows {
+        w.write_row(r)?;
+    }
+    w.flush()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::Value;
+
+    fn keys(v: &Value) -> Vec<String> {
+        let mut k: Vec<String> = v
+            .as_object()
+            .expect("a JSON object")
+            .keys()
+            .cloned()
+            .collect();
+        k.sort();
+        k
+    }
+
+    fn sorted(k: &[&str]) -> Vec<String> {
+        let mut k: Vec<String> = k.iter().map(|s| s.to_string()).collect();
+        k.sort();
+        k
+    }
+
+    fn flight() -> FlightResult {
+        FlightResult {
+            outcome: Outcome::Success,
+            success: true,
+            impact_error_m: Some(4.25),
+            impact_error_source: ImpactSource::Vehicle,
+            predicted_impact_error_m: Some(3.5),
+            reported_impact_error_m: Some(4.25),
+            preset: Preset::Small,
+            policy: PolicyKind::Model,
+            model: Some("models/small-mission.safetensors".into()),
+            seed: Some(7_000_123),
+            flight_time_s: 212.5,
+            release: Some(Release {
+                lat: -35.36,
+                lon: 149.17,
+                alt_m: 150.0,
+                groundspeed_m_s: 22.0,
+                time_s: 200.0,
+            }),
+            min_threat_edge_m: 84.0,
+        }
+    }
+
+    #[test]
+    fn flight_result_has_exactly_the_contract_keys() {
+        let v = serde_json::to_value(flight()).expect("serialise");
+        assert_eq!(
+            keys(&v),
+            sorted(&[
+                "outcome",
+                "success",
+                "impact_error_m",
+                "impact_error_source",
+                "predicted_impact_error_m",
+                "reported_impact_error_m",
+                "preset",
+                "policy",
+                "model",
+                "seed",
+                "flight_time_s",
+                "release",
+                "min_threat_edge_m",
+            ])
+        );
+        assert_eq!(
+            keys(&v["release"]),
+            sorted(&["lat", "lon", "alt_m", "groundspeed_m_s", "time_s"])
+        );
+        assert_eq!(v["outcome"], "success");
+        assert_eq!(v["impact_error_source"], "vehicle");
+        assert_eq!(v["preset"], "small");
+        assert_eq!(v["policy"], "model");
+    }
+
+    #[test]
+    fn flight_result_nulls_are_written_not_omitted() {
+        let r = FlightResult {
+            outcome: Outcome::LinkLost,
+            success: false,
+            impact_error_m: None,
+            impact_error_source: ImpactSource::Predicted,
+            predicted_impact_error_m: None,
+            reported_impact_error_m: None,
+            policy: PolicyKind::Expert,
+            model: None,
+            seed: None,
+            release: None,
+            min_threat_edge_m: f64::INFINITY,
+            ..flight()
+        };
+        let v = serde_json::to_value(&r).expect("serialise");
+        assert_eq!(keys(&v).len(), 13);
+        for k in [
+            "impact_error_m",
+            "predicted_impact_error_m",
+            "reported_impact_error_m",
+            "model",
+            "seed",
+            "release",
+            "min_threat_edge_m",
+        ] {
+            assert!(v[k].is_null(), "{k} should be null");
+        }
+        assert_eq!(v["outcome"], "link_lost");
+        assert_eq!(v["impact_error_source"], "predicted");
+        let back: FlightResult = serde_json::from_value(v).expect("deserialise");
+        assert_eq!(back, r);
+    }
+
+    #[test]
+    fn outcome_spellings() {
+        let all = [
+            (Outcome::Success, "success"),
+            (Outcome::Breach, "breach"),
+            (Outcome::OutOfArea, "out_of_area"),
+            (Outcome::Missed, "missed"),
+            (Outcome::Timeout, "timeout"),
+            (Outcome::LinkLost, "link_lost"),
+            (Outcome::PilotOverride, "pilot_override"),
+            (Outcome::Aborted, "aborted"),
+        ];
+        for (o, s) in all {
+            assert_eq!(serde_json::to_value(o).expect("ser"), s);
+            assert_eq!(o.as_str(), s);
+            let back: Outcome = serde_json::from_value(Value::from(s)).expect("de");
+            assert_eq!(back, o);
+        }
+    }
+
+    #[test]
+    fn flight_result_write_json_round_trip() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("result.json");
+        let r = flight();
+        r.write_json(&path).expect("write");
+        r.write_json(&path).expect("overwrite");
+        let text = std::fs::read_to_string(&path).expect("read");
+        let back: FlightResult = serde_json::from_str(&text).expect("parse");
+        assert_eq!(back, r);
+        let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+            .expect("list")
+            .filter_map(Result::ok)
+            .map(|e| e.file_name())
+            .collect();
+        assert_eq!(leftovers, vec![std::ffi::OsString::from("result.json")]);
+    }
+
+    fn row(i: u64, outcome: Outcome, t: f64, pred: Option<f64>, real: Option<f64>) -> EpisodeRow {
+        EpisodeRow {
+            episode: i,
+            seed: 7_000_000 + i,
+            outcome,
+            success: outcome == Outcome::Success,
+            steps: 400 + i,
+            flight_time_s: t,
+            predicted_impact_error_m: pred,
+            real_impact_error_m: real,
+            min_threat_edge_m: 120.5,
+        }
+    }
+
+    fn rows() -> Vec<EpisodeRow> {
+        vec![
+            row(0, Outcome::Success, 100.0, Some(2.0), Some(3.0)),
+            row(1, Outcome::Success, 110.0, Some(4.0), Some(5.0)),
+            row(2, Outcome::Breach, 50.0, None, None),
+            row(3, Outcome::Missed, 130.0, Some(40.0), Some(41.5)),
+            row(4, Outcome::Breach, 60.0, None, None),
+        ]
+    }
+
+    fn meta(task: &str) -> EvalMeta {
+        EvalMeta {
+            task: task.into(),
+            preset: Preset::Small,
+            policy: PolicyKind::Model,
+            model: Some("a.safetensors".into()),
+            model_sha256: Some("00".repeat(32)),
+            seed_base: 7_000_000,
+        }
+    }
+
+    #[test]
+    fn eval_summary_keys_and_values() {
+        let s = EvalSummary::from_episodes(meta("mission"), &rows());
+        let v = serde_json::to_value(&s).expect("serialise");
+        assert_eq!(
+            keys(&v),
+            sorted(&[
+                "task",
+                "preset",
+                "policy",
+                "model",
+                "model_sha256",
+                "episodes",
+                "seed_base",
+                "success_rate",
+                "success_ci95",
+                "failures",
+                "flight_time_s",
+                "predicted_impact_error_m",
+                "real_impact_error_m",
+            ])
+        );
+        assert_eq!(keys(&v["flight_time_s"]), sorted(&["median", "p90"]));
+        assert_eq!(v["failures"]["breach"], 2);
+        assert_eq!(v["failures"]["missed"], 1);
+        assert_eq!(s.episodes, 5);
+        let failed: u64 = s.failures.values().sum();
+        assert_eq!(failed + 2, s.episodes);
+        assert!((s.success_rate - 0.4).abs() < 1e-12);
+        assert_eq!(s.success_ci95, wilson_ci95(2, 5));
+        // flight times sorted [50, 60, 100, 110, 130]: median 100, p90 at 3.6 -> 110 + 0.6*20.
+        assert_eq!(s.flight_time_s.median, Some(100.0));
+        assert!((s.flight_time_s.p90.expect("p90") - 122.0).abs() < 1e-9);
+        assert_eq!(s.predicted_impact_error_m.median, Some(4.0));
+        assert_eq!(s.real_impact_error_m.and_then(|p| p.median), Some(5.0));
+        let back: EvalSummary = serde_json::from_value(v).expect("deserialise");
+        assert_eq!(back, s);
+
+        let g = EvalSummary::from_episodes(meta("guidance"), &rows());
+        let v = serde_json::to_value(&g).expect("serialise");
+        assert!(v.get("real_impact_error_m").is_none());
+        assert_eq!(keys(&v).len(), 12);
+        let back: EvalSummary = serde_json::from_value(v).expect("deserialise");
+        assert_eq!(back, g);
+    }
+
+    #[test]
+    fn eval_summary_write_json_round_trip() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("eval.json");
+        let s = EvalSummary::from_episodes(meta("aiming"), &rows());
+        s.write_json(&path).expect("write");
+        let text = std::fs::read_to_string(&path).expect("read");
+        let back: EvalSummary = serde_json::from_str(&text).expect("parse");
+        assert_eq!(back, s);
+    }
+
+    #[test]
+    fn wilson_ci95_matches_hand_values() {
+        // p = 0.95, z^2/n = 0.038416: centre = 0.969208 / 1.038416 = 0.933352,
+        // half = 1.96 * sqrt(0.000475 + 0.00009604) / 1.038416 = 0.045104.
+        let close = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).abs() < 5e-5 && (a[1] - b[1]).abs() < 5e-5;
+        assert!(close(wilson_ci95(95, 100), [0.8882, 0.9785]), "{:?}", wilson_ci95(95, 100));
+        // 50/100: centre 0.5, half = 1.96 * 0.0509514 / 1.038416 = 0.096170.
+        assert!(close(wilson_ci95(50, 100), [0.4038, 0.5962]));
+        // 0/10: hi = (z^2/n) / (1 + z^2/n) = 0.38416 / 1.38416 = 0.27754.
+        assert!(close(wilson_ci95(0, 10), [0.0, 0.2775]));
+        assert!(close(wilson_ci95(10, 10), [0.7225, 1.0]));
+        assert_eq!(wilson_ci95(0, 0), [0.0, 1.0]);
+    }
+
+    #[test]
+    fn percentiles_match_numpy_linear() {
+        // numpy.percentile([1, 2, 3, 4], [50, 90]) == [2.5, 3.7]
+        let p = percentiles(&[4.0, 1.0, 3.0, 2.0]);
+        assert_eq!(p.median, Some(2.5));
+        assert!((p.p90.expect("p90") - 3.7).abs() < 1e-12);
+        // numpy.percentile([1, 2, 3], [50, 90]) == [2.0, 2.8]
+        let p = percentiles(&[3.0, 1.0, 2.0, f64::NAN]);
+        assert_eq!(p.median, Some(2.0));
+        assert!((p.p90.expect("p90") - 2.8).abs() < 1e-12);
+        let p = percentiles(&[7.0]);
+        assert_eq!((p.median, p.p90), (Some(7.0), Some(7.0)));
+        let p = percentiles(&[]);
+        assert_eq!((p.median, p.p90), (None, None));
+    }
+
+    #[test]
+    fn sha256_of_known_content() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("abc");
+        std::fs::write(&path, b"abc").expect("write");
+        assert_eq!(
+            sha256_file(&path).expect("hash"),
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
+        assert!(sha256_file(&dir.path().join("missing")).is_err());
+    }
+
+    #[test]
+    fn episodes_csv_columns_and_round_trip() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("episodes.csv");
+        let rs = rows();
+        write_episodes_csv(&path, &rs).expect("write");
+        let text = std::fs::read_to_string(&path).expect("read");
+        let mut lines = text.lines();
+        assert_eq!(
+            lines.next(),
+            Some(
+                "episode,seed,outcome,success,steps,flight_time_s,\
+                 predicted_impact_error_m,real_impact_error_m,min_threat_edge_m"
+            )
+        );
+        let parsed: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+        assert_eq!(parsed.len(), rs.len());
+        assert_eq!(parsed[2], ["2", "7000002", "breach", "false", "402", "50", "", "", "120.5"]);
+        for (cells, r) in parsed.iter().zip(&rs) {
+            assert_eq!(cells.len(), EPISODE_CSV_COLUMNS.len());
+            let f = |s: &str| (!s.is_empty()).then(|| s.parse::<f64>().expect("float"));
+            assert_eq!(cells[0].parse::<u64>().ok(), Some(r.episode));
+            assert_eq!(cells[2], r.outcome.as_str());
+            assert_eq!(cells[3].parse::<bool>().ok(), Some(r.success));
+            assert_eq!(f(cells[5]), Some(r.flight_time_s));
+            assert_eq!(f(cells[6]), r.predicted_impact_error_m);
+            assert_eq!(f(cells[7]), r.real_impact_error_m);
+            assert_eq!(f(cells[8]), Some(r.min_threat_edge_m));
+        }
+    }
+}

@@ -1,0 +1,268 @@
+//! Vehicle state from MAVLink telemetry, in the local NED frame around home.
+//!
+//! Fed every message the link receives; [`Telemetry::kinematics`] gives the MDP's view
+//! (DESIGN.md's quantities: groundspeed and course from GLOBAL_POSITION_INT vx/vy, h =
+//! relative_alt, N_z = tan(ATTITUDE.roll)). Pure: no clock, no socket.
+
+use crate::mdp::Kinematics;
+use mavlink::dialects::ardupilotmega::MavMessage;
+use skydrop_sitl::geo::{units, Geodetic, Origin};
+
+/// ArduPlane custom mode numbers.
+pub mod mode {
+    /// MANUAL.
+    pub const MANUAL: u32 = 0;
+    /// CIRCLE.
+    pub const CIRCLE: u32 = 1;
+    /// FBWA.
+    pub const FBWA: u32 = 5;
+    /// AUTO.
+    pub const AUTO: u32 = 10;
+    /// RTL.
+    pub const RTL: u32 = 11;
+    /// LOITER.
+    pub const LOITER: u32 = 12;
+    /// GUIDED.
+    pub const GUIDED: u32 = 15;
+    /// Name of a mode number.
+    pub fn name(m: u32) -> &'static str {
+        match m {
+            MANUAL => "MANUAL",
+            CIRCLE => "CIRCLE",
+            FBWA => "FBWA",
+            AUTO => "AUTO",
+            RTL => "RTL",
+            LOITER => "LOITER",
+            GUIDED => "GUIDED",
+            16 => "INITIALISING",
+            _ => "OTHER",
+        }
+    }
+}
+
+/// The vehicle's impact report (NAMED_VALUE_FLOAT IMPACT_ERR / IMPACT_N / IMPACT_E).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ImpactReport {
+    /// Distance from the target, m.
+    pub err_m: f64,
+    /// Impact minus target, north, m.
+    pub n_m: f64,
+    /// Impact minus target, east, m.
+    pub e_m: f64,
+    /// Which of the three values have arrived (err, n, e).
+    pub have: [bool; 3],
+}
+
+/// Last GLOBAL_POSITION_INT, in MAVLink units.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Fix {
+    /// Vehicle clock, ms.
+    pub time_boot_ms: u32,
+    /// Latitude, degE7.
+    pub lat: i32,
+    /// Longitude, degE7.
+    pub lon: i32,
+    /// Altitude AMSL, mm.
+    pub alt_mm: i32,
+    /// Height above home, mm.
+    pub relative_alt_mm: i32,
+    /// Ground velocity north, cm/s.
+    pub vx: i16,
+    /// Ground velocity east, cm/s.
+    pub vy: i16,
+    /// Ground velocity down, cm/s.
+    pub vz: i16,
+}
+
+/// Everything the companion knows about the vehicle.
+#[derive(Debug, Clone, Default)]
+pub struct Telemetry {
+    /// Home (from HOME_POSITION, or set from the mission's seq 0): the local frame's origin.
+    pub home: Option<Origin>,
+    /// Last position fix.
+    pub fix: Option<Fix>,
+    /// Number of GLOBAL_POSITION_INT received (for the rate check).
+    pub fixes: u64,
+    /// Roll, rad (ATTITUDE).
+    pub roll: f64,
+    /// Airspeed, m/s (VFR_HUD).
+    pub airspeed: Option<f64>,
+    /// Wind, where the air moves to (N, E) m/s, from WIND (which gives where it comes from).
+    pub wind_ne: [f64; 2],
+    /// Last HEARTBEAT custom mode.
+    pub custom_mode: Option<u32>,
+    /// Armed flag of the last HEARTBEAT.
+    pub armed: bool,
+    /// HEARTBEATs received from the autopilot.
+    pub heartbeats: u64,
+    /// The vehicle reported a fence breach (FENCE_STATUS breach_status != 0).
+    pub breach: bool,
+    /// Impact report, once any part arrived.
+    pub impact: Option<ImpactReport>,
+    /// STATUSTEXTs received (text only).
+    pub texts: Vec<String>,
+}
+
+impl Telemetry {
+    /// Updates from one message of the autopilot.
+    pub fn update(&mut self, msg: &MavMessage) {
+        match msg {
+            MavMessage::HEARTBEAT(h) => {
+                self.custom_mode = Some(h.custom_mode);
+                self.armed = h.base_mode.bits() & 128 != 0;
+                self.heartbeats += 1;
+            }
+            MavMessage::GLOBAL_POSITION_INT(g) => {
+                self.fix = Some(Fix {
+                    time_boot_ms: g.time_boot_ms,
+                    lat: g.lat,
+                    lon: g.lon,
+                    alt_mm: g.alt,
+                    relative_alt_mm: g.relative_alt,
+                    vx: g.vx,
+                    vy: g.vy,
+                    vz: g.vz,
+                });
+                self.fixes += 1;
+            }
+            MavMessage::ATTITUDE(a) => {
+                if a.roll.is_finite() {
+                    self.roll = a.roll as f64;
+                }
+            }
+            MavMessage::VFR_HUD(v) => {
+                if v.airspeed.is_finite() {
+                    self.airspeed = Some(v.airspeed as f64);
+                }
+            }
+            MavMessage::WIND(w) => {
+                if w.direction.is_finite() && w.speed.is_finite() {
+                    let from = (w.direction as f64).to_radians();
+                    let sp = w.speed as f64;
+                    self.wind_ne = [-sp * from.cos(), -sp * from.sin()];
+                }
+            }
+            MavMessage::HOME_POSITION(h) => {
+                self.home = Some(Origin::new(Geodetic {
+                    lat_deg: units::e7_to_deg(h.latitude),
+                    lon_deg: units::e7_to_deg(h.longitude),
+                    alt_m: units::mm_to_m(h.altitude),
+                }));
+            }
+            MavMessage::FENCE_STATUS(f) => {
+                if f.breach_status != 0 {
+                    self.breach = true;
+                }
+            }
+            MavMessage::NAMED_VALUE_FLOAT(n) => {
+                let name: String = n.name.iter().take_while(|c| **c != 0).map(|c| *c as char).collect();
+                let idx = match name.as_str() {
+                    "IMPACT_ERR" => 0,
+                    "IMPACT_N" => 1,
+                    "IMPACT_E" => 2,
+                    _ => return,
+                };
+                if !n.value.is_finite() {
+                    return;
+                }
+                let r = self.impact.get_or_insert_with(ImpactReport::default);
+                match idx {
+                    0 => r.err_m = n.value as f64,
+                    1 => r.n_m = n.value as f64,
+                    _ => r.e_m = n.value as f64,
+                }
+                r.have[idx] = true;
+            }
+            MavMessage::STATUSTEXT(s) => {
+                let t: String = s.text.iter().take_while(|c| **c != 0).map(|c| *c as char).collect();
+                self.texts.push(t);
+            }
+            _ => {}
+        }
+    }
+
+    /// The MDP's view of the vehicle, once home and a fix are known.
+    pub fn kinematics(&self) -> Option<Kinematics> {
+        let home = self.home?;
+        let f = self.fix?;
+        let p = home.to_ned(Geodetic {
+            lat_deg: units::e7_to_deg(f.lat),
+            lon_deg: units::e7_to_deg(f.lon),
+            alt_m: units::mm_to_m(f.alt_mm),
+        });
+        Some(Kinematics {
+            n: p.n,
+            e: p.e,
+            vn: units::cm_s_to_m_s(f.vx),
+            ve: units::cm_s_to_m_s(f.vy),
+            h: units::mm_to_m(f.relative_alt_mm),
+            nz: self.roll.tan(),
+            time_ms: f.time_boot_ms as u64,
+        })
+    }
+
+    /// Vehicle clock of the last fix, ms.
+    pub fn time_ms(&self) -> Option<u32> {
+        self.fix.map(|f| f.time_boot_ms)
+    }
+
+    /// True when the vehicle is in GUIDED.
+    pub fn guided(&self) -> bool {
+        self.custom_mode == Some(mode::GUIDED)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::ardupilotmega::*;
+
+    #[test]
+    fn wind_from_north_blows_south() {
+        let mut t = Telemetry::default();
+        t.update(&MavMessage::WIND(WIND_DATA { direction: 0.0, speed: 5.0, speed_z: 0.0 }));
+        assert!((t.wind_ne[0] + 5.0).abs() < 1e-9 && t.wind_ne[1].abs() < 1e-6);
+    }
+
+    #[test]
+    fn kinematics_from_a_fix() {
+        let mut t = Telemetry::default();
+        let o = Origin::default();
+        t.home = Some(o);
+        let g = o.to_geodetic(skydrop_sitl::geo::Ned { n: 1000.0, e: -500.0, d: -150.0 });
+        t.update(&MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
+            time_boot_ms: 1234,
+            lat: units::deg_to_e7(g.lat_deg),
+            lon: units::deg_to_e7(g.lon_deg),
+            alt: units::m_to_mm(g.alt_m),
+            relative_alt: 150_000,
+            vx: 2000,
+            vy: -1000,
+            vz: 0,
+            hdg: 0,
+        }));
+        t.update(&MavMessage::ATTITUDE(ATTITUDE_DATA { roll: 0.5, ..Default::default() }));
+        let k = t.kinematics().expect("kinematics");
+        assert!((k.n - 1000.0).abs() < 0.01 && (k.e + 500.0).abs() < 0.01);
+        assert!((k.vn - 20.0).abs() < 1e-9 && (k.ve + 10.0).abs() < 1e-9);
+        assert!((k.h - 150.0).abs() < 1e-9);
+        assert!((k.nz - 0.5f64.tan()).abs() < 1e-6);
+        assert_eq!(k.time_ms, 1234);
+    }
+
+    #[test]
+    fn impact_report_assembles_and_ignores_nan() {
+        let mut t = Telemetry::default();
+        let mk = |name: &str, v: f32| {
+            let mut n = [0u8; 10];
+            n[..name.len()].copy_from_slice(name.as_bytes());
+            MavMessage::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA { time_boot_ms: 0, value: v, name: n.into() })
+        };
+        t.update(&mk("IMPACT_ERR", 3.5));
+        t.update(&mk("IMPACT_N", f32::NAN));
+        t.update(&mk("IMPACT_E", -1.0));
+        let r = t.impact.expect("report");
+        assert_eq!(r.have, [true, false, true]);
+        assert!((r.err_m - 3.5).abs() < 1e-6);
+    }
+}
