@@ -636,12 +636,12 @@ mod tests {
         let total: f64 = (0..37).map(|i| b.priority(i)).sum();
         assert!((total - b.total_priority()).abs() < 1e-9);
         let mut chi2 = 0.0;
-        for i in 0..37 {
+        for (i, &count) in counts.iter().enumerate() {
             let expected = draws as f64 * b.priority(i) / total;
             if expected > 5.0 {
-                chi2 += (counts[i] as f64 - expected).powi(2) / expected;
+                chi2 += (count as f64 - expected).powi(2) / expected;
             } else {
-                assert!(counts[i] < 30, "slot {i}: {} draws", counts[i]);
+                assert!(count < 30, "slot {i}: {count} draws");
             }
         }
         // 35 degrees of freedom (36 cells used minus 1): the 99.9% quantile is 66.6.

@@ -668,8 +668,8 @@ const TANH_CLAMP: f32 = 7.905_311;
 pub fn fast_tanh(x: f32) -> f32 {
     let x = x.clamp(-TANH_CLAMP, TANH_CLAMP);
     let x2 = x * x;
-    let mut p = x2 * -2.760_768_5e-16 + 2.000_187_9e-13;
-    p = x2 * p + -8.604_671_5e-11;
+    let mut p = x2 * -2.760_768_5e-16 + 2.000_188e-13;
+    p = x2 * p + -8.604_672e-11;
     p = x2 * p + 5.122_297e-8;
     p = x2 * p + 1.485_722_4e-5;
     p = x2 * p + 6.372_619_3e-4;
@@ -726,6 +726,9 @@ impl InplaceOp2 for BiasAct {
 /// `g *= act'(y)` in place (`y = act(z)` the layer output, same shape as `g: [n, B, out]`),
 /// with the bias gradient `sum_B g` (`[n, out]`) taken in the same pass when `sums` is on.
 fn mask_and_sum(g: &Tensor, y: Option<&Tensor>, act: Act, sums: bool) -> Result<Option<Tensor>> {
+    if !sums && act == Act::Linear {
+        return Ok(None);
+    }
     let dims = g.dims();
     let (n, out) = (dims[0], dims[dims.len() - 1]);
     let op = ActGrad {
@@ -763,7 +766,7 @@ impl ActGrad {
     fn run(&self, g: &mut [f32], y: Option<&[f32]>, l: &Layout) -> candle_core::Result<()> {
         let out = *l.dims().last().unwrap_or(&1);
         let n = l.dims().first().copied().unwrap_or(1);
-        if out == 0 || g.len() % (n * out) != 0 || y.is_some_and(|y| y.len() != g.len()) {
+        if out == 0 || !g.len().is_multiple_of(n * out) || y.is_some_and(|y| y.len() != g.len()) {
             return Err(candle_core::Error::Msg("act-grad: shape mismatch".into()));
         }
         match (self.act, y) {
@@ -991,22 +994,22 @@ unsafe fn packed_avx2(packed: &[f32], inp: usize, x: &[f32], y: &mut [f32]) {
             let x1 = _mm256_set1_ps(*x.get_unchecked(i + 1));
             let p0 = base.add(i * BLK);
             let p1 = base.add((i + 1) * BLK);
-            for k in 0..4 {
-                a[k] = _mm256_fmadd_ps(_mm256_loadu_ps(p0.add(8 * k)), x0, a[k]);
-                c[k] = _mm256_fmadd_ps(_mm256_loadu_ps(p1.add(8 * k)), x1, c[k]);
+            for (k, (ak, ck)) in a.iter_mut().zip(c.iter_mut()).enumerate() {
+                *ak = _mm256_fmadd_ps(_mm256_loadu_ps(p0.add(8 * k)), x0, *ak);
+                *ck = _mm256_fmadd_ps(_mm256_loadu_ps(p1.add(8 * k)), x1, *ck);
             }
             i += 2;
         }
         if i < inp {
             let x0 = _mm256_set1_ps(*x.get_unchecked(i));
             let p0 = base.add(i * BLK);
-            for k in 0..4 {
-                a[k] = _mm256_fmadd_ps(_mm256_loadu_ps(p0.add(8 * k)), x0, a[k]);
+            for (k, ak) in a.iter_mut().enumerate() {
+                *ak = _mm256_fmadd_ps(_mm256_loadu_ps(p0.add(8 * k)), x0, *ak);
             }
         }
         let out = y.as_mut_ptr().add(blk * BLK);
-        for k in 0..4 {
-            _mm256_storeu_ps(out.add(8 * k), _mm256_add_ps(a[k], c[k]));
+        for (k, (ak, ck)) in a.iter().zip(&c).enumerate() {
+            _mm256_storeu_ps(out.add(8 * k), _mm256_add_ps(*ak, *ck));
         }
     }
 }
@@ -1397,7 +1400,7 @@ impl Td3 {
 
         // Delayed actor: maximise Q1(s, pi(s)), then the actor target.
         let critic_updates = self.critic_opt.steps();
-        let actor_loss = if critic_updates % self.cfg.policy_delay == 0 {
+        let actor_loss = if critic_updates.is_multiple_of(self.cfg.policy_delay) {
             Some(self.update_actor(&s.narrow(0, 0, 1)?, b)?)
         } else {
             None
@@ -1819,19 +1822,37 @@ mod tests {
     }
 
     #[test]
+    fn packed_kernels_agree() {
+        // 70 outputs = 2 packed blocks + 6 rest rows; 13 inputs (odd, exercises the tail).
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let layer = Layer::new("l".into(), 1, 13, 70, Act::Tanh, &mut rng).unwrap();
+        let mut d = DenseF32::default();
+        d.refresh(&layer, &mut Vec::new()).unwrap();
+        let x: Vec<f32> = (0..13).map(|i| (i as f32 * 0.7).cos()).collect();
+        let w = host(&layer.w).unwrap();
+        let b = host(&layer.b).unwrap();
+        let mut y = vec![0.0; 70];
+        d.forward(&x, &mut y);
+        let mut portable = vec![0.0; 64];
+        packed_portable(&d.packed, 13, &x, &mut portable);
+        for j in 0..70 {
+            let z: f32 = (0..13).map(|i| w[j * 13 + i] * x[i]).sum::<f32>() + b[j];
+            assert!((y[j] - z.tanh()).abs() < 1e-6, "row {j}");
+            if j < 64 {
+                assert!((fast_tanh(portable[j] + b[j]) - z.tanh()).abs() < 1e-6);
+            }
+        }
+    }
+
+    #[test]
     fn f32_actor_matches_candle() {
         let shape = NetShape::new(&Td3Config::paper(), 11, 1);
         let td3 = Td3::new(Td3Config::paper(), shape, 5).unwrap();
         let batch = random_batch(td3.shape(), 16, 1);
         let candle = td3.act_batch(&batch.obs, 16).unwrap();
-        for j in 0..16 {
-            let fast = td3.act(&batch.obs[j * 11..(j + 1) * 11]).unwrap();
-            assert!(
-                (fast[0] - candle[j]).abs() < 1e-5,
-                "{} vs {}",
-                fast[0],
-                candle[j]
-            );
+        for (obs, &c) in batch.obs.chunks_exact(11).zip(&candle) {
+            let fast = td3.act(obs).unwrap();
+            assert!((fast[0] - c).abs() < 1e-5, "{} vs {c}", fast[0]);
         }
         assert!(td3.act(&[0.0; 3]).is_err());
         assert!(td3.act_batch(&[0.0; 3], 2).is_err());

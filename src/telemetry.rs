@@ -85,6 +85,8 @@ pub struct Telemetry {
     pub fixes: u64,
     /// Roll, rad (ATTITUDE).
     pub roll: f64,
+    /// Vehicle clock of the last ATTITUDE, ms (lockstep waits for a whole burst).
+    pub roll_time_ms: Option<u32>,
     /// Airspeed, m/s (VFR_HUD).
     pub airspeed: Option<f64>,
     /// Wind, where the air moves to (N, E) m/s, from WIND (which gives where it comes from).
@@ -128,6 +130,7 @@ impl Telemetry {
             MavMessage::ATTITUDE(a) => {
                 if a.roll.is_finite() {
                     self.roll = a.roll as f64;
+                    self.roll_time_ms = Some(a.time_boot_ms);
                 }
             }
             MavMessage::VFR_HUD(v) => {

@@ -8,12 +8,22 @@
 //! - [`sensor`]: the three-sector threat sensor (Eq. 1-2).
 //! - [`preset`]: the `paper` and `small` presets and the shared timing.
 //! - [`scenario`]: seeded scenario generator and TOML scenario files.
+//! - [`fc`]: the flight controller (ArduPlane personality, modes, params, mission protocol,
+//!   payload, lockstep commands): MAVLink messages in and out, transport- and clock-free.
+//! - [`server`]: tokio server owning the sockets (TCP, UDP out, UDP in, signing, real-time
+//!   pacing or lockstep) around one [`FlightController`].
 //!
-//! Everything above is pure: no sockets, clocks or global state.
+//! Everything above `fc` is pure: no sockets, clocks or global state. `fc` is a state machine
+//! over the vehicle clock; only `server` touches sockets and wall time.
 pub mod atmosphere;
 pub mod dynamics;
+pub mod fc;
 pub mod geo;
 pub mod payload;
 pub mod preset;
 pub mod scenario;
 pub mod sensor;
+pub mod server;
+
+pub use fc::{Dest, FcConfig, FlightController, Mode, Outgoing};
+pub use server::{BoundAddrs, Server, ServerConfig};

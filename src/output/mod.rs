@@ -13,11 +13,12 @@ pub mod result;
 pub mod tlog;
 
 pub use plot::{
-    plot_monte_carlo, plot_training_curves, plot_trajectory, MonteCarloEpisode, MonteCarloPlot,
-    PlotError, TrackPoint, TrajectoryPlot,
+    plot_monte_carlo, plot_training_curves, plot_trajectory, read_metrics_csv, MetricsRow,
+    MonteCarloEpisode, MonteCarloPlot, PlotError, TrackPoint, TrajectoryPlot,
 };
 pub use result::{
-    percentiles, sha256_file, wilson_ci95, EpisodeCsvWriter, EpisodeRow, EvalSummary,
-    FlightResult, ImpactSource, Outcome, OutputError, Percentiles, PolicyKind, Release,
+    percentiles, sha256_file, wilson_ci95, write_episodes_csv, write_json_atomic, EpisodeCsvWriter,
+    EpisodeRow, EvalMeta, EvalSummary, FlightResult, ImpactSource, Outcome, OutputError,
+    Percentiles, PolicyKind, Release,
 };
-pub use tlog::{TlogError, TlogReader, TlogWriter};
+pub use tlog::{unix_us, TlogError, TlogReader, TlogRecord, TlogWriter};

@@ -707,8 +707,13 @@ mod tests {
     fn wilson_ci95_matches_hand_values() {
         // p = 0.95, z^2/n = 0.038416: centre = 0.969208 / 1.038416 = 0.933352,
         // half = 1.96 * sqrt(0.000475 + 0.00009604) / 1.038416 = 0.045104.
-        let close = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).abs() < 5e-5 && (a[1] - b[1]).abs() < 5e-5;
-        assert!(close(wilson_ci95(95, 100), [0.8882, 0.9785]), "{:?}", wilson_ci95(95, 100));
+        let close =
+            |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).abs() < 5e-5 && (a[1] - b[1]).abs() < 5e-5;
+        assert!(
+            close(wilson_ci95(95, 100), [0.8882, 0.9785]),
+            "{:?}",
+            wilson_ci95(95, 100)
+        );
         // 50/100: centre 0.5, half = 1.96 * 0.0509514 / 1.038416 = 0.096170.
         assert!(close(wilson_ci95(50, 100), [0.4038, 0.5962]));
         // 0/10: hi = (z^2/n) / (1 + z^2/n) = 0.38416 / 1.38416 = 0.27754.
@@ -762,7 +767,10 @@ mod tests {
         );
         let parsed: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
         assert_eq!(parsed.len(), rs.len());
-        assert_eq!(parsed[2], ["2", "7000002", "breach", "false", "402", "50", "", "", "120.5"]);
+        assert_eq!(
+            parsed[2],
+            ["2", "7000002", "breach", "false", "402", "50", "", "", "120.5"]
+        );
         for (cells, r) in parsed.iter().zip(&rs) {
             assert_eq!(cells.len(), EPISODE_CSV_COLUMNS.len());
             let f = |s: &str| (!s.is_empty()).then(|| s.parse::<f64>().expect("float"));

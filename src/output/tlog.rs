@@ -303,7 +303,8 @@ mod tests {
         let mut w = TlogWriter::from_writer(Vec::new());
         w.write_frame(1, &v1).expect("write");
         w.write_frame(2, &signed).expect("write");
-        w.write_frame(3, &frame_v2(1, 4, &heartbeat())).expect("write");
+        w.write_frame(3, &frame_v2(1, 4, &heartbeat()))
+            .expect("write");
         let bytes = w.into_inner();
         let recs: Vec<TlogRecord> = TlogReader::new(&bytes[..])
             .collect::<Result<_, _>>()
@@ -322,7 +323,10 @@ mod tests {
         let mut bytes = w.into_inner();
         let cut = &bytes[..bytes.len() - 1];
         let mut r = TlogReader::new(cut);
-        assert!(matches!(r.next(), Some(Err(TlogError::Truncated { offset: 0 }))));
+        assert!(matches!(
+            r.next(),
+            Some(Err(TlogError::Truncated { offset: 0 }))
+        ));
         assert!(r.next().is_none());
 
         bytes[8] = 0x42;

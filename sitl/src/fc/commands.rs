@@ -1,0 +1,506 @@
+//! Message and command handlers: COMMAND_LONG / COMMAND_INT (each answered with COMMAND_ACK
+//! carrying the result ArduPlane would give), SET_MODE, SET_ATTITUDE_TARGET, parameters,
+//! REQUEST_DATA_STREAM and the mission protocol.
+//!
+//! Results: a command this vehicle does not implement is UNSUPPORTED; NaN or out-of-range
+//! parameters are DENIED; a valid request the vehicle cannot honour now is FAILED (unknown
+//! mode number, GUIDED_CHANGE_HEADING outside GUIDED, disarming in flight without force,
+//! a message it cannot send); MAV_CMD_USER_2 in real time is TEMPORARILY_REJECTED.
+
+// ArduPlane still speaks the superseded messages (SET_MODE, REQUEST_DATA_STREAM, MISSION_ITEM,
+// MISSION_REQUEST, ...) and GCSs still send them, so this vehicle must too.
+#![allow(deprecated)]
+
+use super::mission::Change;
+use super::params::{self, SetOutcome};
+use super::{
+    range_opt, statustext, Dest, FlightController, HeadingHold, Mode, Outgoing, Setpoint,
+    MAX_ADVANCE_SUBSTEPS,
+};
+use crate::atmosphere::G0;
+use crate::preset::timing;
+use crate::scenario::StartKind;
+use mavlink::dialects::ardupilotmega::{
+    MavCmd, MavMessage, MavMissionType, MavResult, MavSeverity, COMMAND_ACK_DATA,
+    MESSAGE_INTERVAL_DATA, PARAM_VALUE_DATA, SET_ATTITUDE_TARGET_DATA,
+};
+use mavlink::MavHeader;
+
+/// ArduPilot's magic force value for COMPONENT_ARM_DISARM param2.
+const FORCE_DISARM: f32 = 21196.0;
+
+/// What follows the COMMAND_ACK.
+enum Post {
+    /// Nothing.
+    None,
+    /// One telemetry burst (lockstep reset and advance).
+    Burst,
+    /// A message for the requester.
+    Reply(MavMessage),
+}
+
+fn int_in(v: f32, lo: f64, hi: f64) -> Option<u32> {
+    let v = v as f64;
+    (v.is_finite() && v.fract() == 0.0 && v >= lo && v <= hi).then_some(v as u32)
+}
+
+impl FlightController {
+    pub(super) fn dispatch(&mut self, from: MavHeader, msg: &MavMessage, out: &mut Vec<Outgoing>) {
+        match msg {
+            MavMessage::SET_ATTITUDE_TARGET(m) => {
+                if self.mode == Mode::Guided {
+                    self.apply_attitude_target(m);
+                }
+                if self.cfg.lockstep {
+                    let k = self.pending_advance.take().unwrap_or(timing::SUBSTEPS_PER_DECISION);
+                    self.advance(k, out);
+                    self.burst(out);
+                }
+            }
+            MavMessage::COMMAND_LONG(c) => {
+                let p = [c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7];
+                self.command(from, c.command, p, out);
+            }
+            MavMessage::COMMAND_INT(c) => {
+                let p = [c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z];
+                self.command(from, c.command, p, out);
+            }
+            MavMessage::SET_MODE(m) => {
+                let r = self.set_mode_common(m.base_mode.bits() as f32, m.custom_mode as f32, out);
+                self.ack(from, MavCmd::MAV_CMD_DO_SET_MODE, r, out);
+            }
+            MavMessage::PARAM_REQUEST_LIST(_) => {
+                for i in 0..self.params.len() {
+                    out.push(Outgoing {
+                        msg: self.param_value(i),
+                        to: Dest::Reply,
+                    });
+                }
+            }
+            MavMessage::PARAM_REQUEST_READ(m) => {
+                let idx = if m.param_index >= 0 {
+                    Some(m.param_index as usize).filter(|&i| i < self.params.len())
+                } else {
+                    self.params.index_of(m.param_id.to_str().unwrap_or(""))
+                };
+                if let Some(i) = idx {
+                    out.push(Outgoing {
+                        msg: self.param_value(i),
+                        to: Dest::Reply,
+                    });
+                }
+            }
+            MavMessage::PARAM_SET(m) => {
+                let name = m.param_id.to_str().unwrap_or("").to_string();
+                match self.params.set(&name, m.param_value) {
+                    SetOutcome::Changed(i) => {
+                        self.apply_param(&name);
+                        out.push(Outgoing {
+                            msg: self.param_value(i),
+                            to: Dest::All,
+                        });
+                    }
+                    SetOutcome::Unchanged(i) => out.push(Outgoing {
+                        msg: self.param_value(i),
+                        to: Dest::Reply,
+                    }),
+                    SetOutcome::Unknown => {}
+                }
+            }
+            MavMessage::REQUEST_DATA_STREAM(m) => {
+                let now = self.time_ms();
+                self.streams.request_stream(m.req_stream_id, m.req_message_rate, m.start_stop != 0, now);
+            }
+            MavMessage::MISSION_SET_CURRENT(m) => {
+                self.set_mission_current(m.seq);
+                out.push(Outgoing {
+                    msg: self.mission_current_msg(),
+                    to: Dest::All,
+                });
+            }
+            MavMessage::MISSION_REQUEST_LIST(_)
+            | MavMessage::MISSION_REQUEST_INT(_)
+            | MavMessage::MISSION_REQUEST(_)
+            | MavMessage::MISSION_COUNT(_)
+            | MavMessage::MISSION_WRITE_PARTIAL_LIST(_)
+            | MavMessage::MISSION_ITEM_INT(_)
+            | MavMessage::MISSION_ITEM(_)
+            | MavMessage::MISSION_CLEAR_ALL(_) => {
+                let now = self.time_ms();
+                if let Change::Replaced(ty) = self.mission.handle(from, msg, now, out) {
+                    self.mission_changed(ty);
+                }
+            }
+            _ => {}
+        }
+    }
+
+    fn mission_changed(&mut self, ty: MavMissionType) {
+        let all = ty == MavMissionType::MAV_MISSION_TYPE_ALL;
+        if all || ty == MavMissionType::MAV_MISSION_TYPE_MISSION {
+            self.refresh_mission();
+            self.mission_current = 1;
+            self.auto_done = false;
+            self.prev_wp_dist = f64::INFINITY;
+        }
+        if all || ty == MavMissionType::MAV_MISSION_TYPE_FENCE {
+            self.refresh_fence();
+        }
+    }
+
+    fn set_mission_current(&mut self, seq: u16) -> bool {
+        let n = self.mission.items(MavMissionType::MAV_MISSION_TYPE_MISSION).len();
+        if (seq as usize) < n {
+            self.mission_current = seq.max(1);
+            self.auto_done = false;
+            self.prev_wp_dist = f64::INFINITY;
+            true
+        } else {
+            false
+        }
+    }
+
+    fn apply_attitude_target(&mut self, m: &SET_ATTITUDE_TARGET_DATA) {
+        let mask = m.type_mask.bits();
+        // ArduPlane's rule: invert the mask; the quaternion's roll is used when the attitude
+        // or the roll rate is not ignored (type_mask 254 is "roll only").
+        let used = !mask & 0b1000_0111;
+        let lim = self.nz_limit;
+        let nz = if used & 0b1000_0001 != 0 {
+            let roll = super::quaternion_roll(m.q);
+            if !roll.is_finite() {
+                return;
+            }
+            let rl = lim.atan();
+            roll.clamp(-rl, rl).tan()
+        } else if mask & 128 != 0 && mask & 4 == 0 {
+            let r = m.body_yaw_rate as f64;
+            if !r.is_finite() {
+                return;
+            }
+            (r * self.state.airspeed / G0).clamp(-lim, lim)
+        } else {
+            return;
+        };
+        self.setpoint = Some(Setpoint {
+            nz,
+            at_ms: self.time_ms(),
+        });
+        self.heading = None;
+    }
+
+    fn param_value(&self, i: usize) -> MavMessage {
+        let p = self.params.get(i).expect("index from the table");
+        MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+            param_value: p.value,
+            param_count: self.params.len() as u16,
+            param_index: i as u16,
+            param_id: p.name.into(),
+            param_type: p.ty,
+        })
+    }
+
+    fn apply_param(&mut self, name: &str) {
+        let v = self.params.value(name);
+        match name {
+            "ROLL_LIMIT_DEG" => {
+                self.nz_limit = v.to_radians().tan();
+                self.rebuild_airframe(self.integrator.airframe);
+            }
+            "GUID_TIMEOUT" => self.guid_timeout_ms = (v * 1000.0).round() as u64,
+            "WP_LOITER_RAD" => self.loiter_rad = v,
+            "WP_RADIUS" => self.wp_radius = v,
+            "FENCE_ENABLE" => self.fence_enable = v != 0.0,
+            "SIM_WIND_N" | "SIM_WIND_E" => {
+                let w = [self.params.value("SIM_WIND_N"), self.params.value("SIM_WIND_E")];
+                self.set_mean_wind(w);
+            }
+            "SIM_WIND_SPD" | "SIM_WIND_DIR" => {
+                let w = params::wind_ne_from(self.params.value("SIM_WIND_SPD"), self.params.value("SIM_WIND_DIR"));
+                self.set_mean_wind(w);
+            }
+            "SIM_WSPD_MIN" | "SIM_WSPD_MAX" => {
+                self.sim.wind_speed_range = range_opt(self.params.value("SIM_WSPD_MIN"), self.params.value("SIM_WSPD_MAX"));
+            }
+            "SIM_GUST_STD" => {
+                self.sim.gust_std_m_s = v;
+                self.refresh_gust();
+            }
+            "SIM_GUST_TAU" => {
+                self.sim.gust_tau_s = v;
+                self.refresh_gust();
+            }
+            "SIM_ETA_TURN" => {
+                self.sim.eta_turn = v;
+                let mut af = self.integrator.airframe;
+                af.eta_turn = v;
+                self.rebuild_airframe(af);
+            }
+            "SIM_ETA_MIN" | "SIM_ETA_MAX" => {
+                self.sim.eta_turn_range = range_opt(self.params.value("SIM_ETA_MIN"), self.params.value("SIM_ETA_MAX"));
+            }
+            "SIM_TAU" => {
+                self.sim.tau_s = Some(v);
+                let mut af = self.integrator.airframe;
+                af.tau_s = v;
+                self.rebuild_airframe(af);
+            }
+            "SIM_TAU_MIN" | "SIM_TAU_MAX" => {
+                self.sim.tau_range = range_opt(self.params.value("SIM_TAU_MIN"), self.params.value("SIM_TAU_MAX"));
+            }
+            _ => {}
+        }
+    }
+
+    fn set_mean_wind(&mut self, w: [f64; 2]) {
+        self.mean_wind = w;
+        self.sim.wind_ne_m_s = w;
+        self.put_wind_params(w);
+    }
+
+    fn ack(&self, from: MavHeader, command: MavCmd, result: MavResult, out: &mut Vec<Outgoing>) {
+        out.push(Outgoing {
+            msg: MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                command,
+                result,
+                progress: 0,
+                result_param2: 0,
+                target_system: from.system_id as u8,
+                target_component: from.component_id,
+            }),
+            to: Dest::Reply,
+        });
+    }
+
+    fn set_mode_common(&mut self, base: f32, custom: f32, out: &mut Vec<Outgoing>) -> MavResult {
+        let Some(base) = int_in(base, 0.0, 255.0) else {
+            return MavResult::MAV_RESULT_DENIED;
+        };
+        if base & 1 == 0 {
+            return MavResult::MAV_RESULT_DENIED;
+        }
+        let Some(custom) = int_in(custom, 0.0, u32::MAX as f64) else {
+            return MavResult::MAV_RESULT_DENIED;
+        };
+        match Mode::from_custom(custom) {
+            Some(m) => {
+                self.set_mode(m, out);
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            None => MavResult::MAV_RESULT_FAILED,
+        }
+    }
+
+    fn text(&self, s: &str, out: &mut Vec<Outgoing>) {
+        out.push(Outgoing {
+            msg: statustext(MavSeverity::MAV_SEVERITY_INFO, s),
+            to: Dest::All,
+        });
+    }
+
+    fn gripper(&mut self, release: bool, out: &mut Vec<Outgoing>) {
+        if release {
+            self.text("Gripper load releasing", out);
+            self.release_payload();
+            self.text("Gripper load released", out);
+        } else {
+            self.text("Gripper load grabbing", out);
+            self.loaded = true;
+            self.text("Gripper load grabbed", out);
+        }
+    }
+
+    fn command(&mut self, from: MavHeader, cmd: MavCmd, p: [f32; 7], out: &mut Vec<Outgoing>) {
+        let (result, post) = self.command_result(cmd, p, out);
+        self.ack(from, cmd, result, out);
+        match post {
+            Post::None => {}
+            Post::Burst => self.burst(out),
+            Post::Reply(msg) => out.push(Outgoing { msg, to: Dest::Reply }),
+        }
+    }
+
+    fn command_result(&mut self, cmd: MavCmd, p: [f32; 7], out: &mut Vec<Outgoing>) -> (MavResult, Post) {
+        use MavResult::*;
+        let r = match cmd {
+            MavCmd::MAV_CMD_DO_SET_MODE => self.set_mode_common(p[0], p[1], out),
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
+                if !p[0].is_finite() {
+                    MAV_RESULT_DENIED
+                } else if p[0] == 1.0 {
+                    if !self.armed {
+                        self.armed = true;
+                        self.text("Throttle armed", out);
+                    }
+                    MAV_RESULT_ACCEPTED
+                } else if p[0] == 0.0 {
+                    if !self.armed {
+                        MAV_RESULT_ACCEPTED
+                    } else if p[1] == FORCE_DISARM {
+                        self.armed = false;
+                        self.text("Throttle disarmed", out);
+                        MAV_RESULT_ACCEPTED
+                    } else {
+                        // A flying plane refuses an unforced disarm.
+                        MAV_RESULT_FAILED
+                    }
+                } else {
+                    MAV_RESULT_UNSUPPORTED
+                }
+            }
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+                let Some(id) = int_in(p[0], 0.0, 16_777_215.0) else {
+                    return (MAV_RESULT_DENIED, Post::None);
+                };
+                let us = p[1] as f64;
+                let iv = if !us.is_finite() || us < -1.0 {
+                    return (MAV_RESULT_DENIED, Post::None);
+                } else if us == -1.0 {
+                    Some(0)
+                } else if us == 0.0 {
+                    None
+                } else {
+                    Some(((us / 1000.0).round() as u32).max(1))
+                };
+                let now = self.time_ms();
+                if self.streams.set_interval(id, iv, now) {
+                    MAV_RESULT_ACCEPTED
+                } else {
+                    MAV_RESULT_FAILED
+                }
+            }
+            MavCmd::MAV_CMD_GET_MESSAGE_INTERVAL => {
+                let Some(id) = int_in(p[0], 0.0, 65_535.0) else {
+                    return (MAV_RESULT_DENIED, Post::None);
+                };
+                let interval_us = match self.streams.interval(id) {
+                    Some(0) => -1,
+                    Some(ms) => ms as i32 * 1000,
+                    None => 0,
+                };
+                return (
+                    MAV_RESULT_ACCEPTED,
+                    Post::Reply(MavMessage::MESSAGE_INTERVAL(MESSAGE_INTERVAL_DATA {
+                        interval_us,
+                        message_id: id as u16,
+                    })),
+                );
+            }
+            MavCmd::MAV_CMD_REQUEST_MESSAGE => {
+                let Some(id) = int_in(p[0], 0.0, 16_777_215.0) else {
+                    return (MAV_RESULT_DENIED, Post::None);
+                };
+                return match self.message(id) {
+                    Some(m) => (MAV_RESULT_ACCEPTED, Post::Reply(m)),
+                    None => (MAV_RESULT_FAILED, Post::None),
+                };
+            }
+            MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES => {
+                return (MAV_RESULT_ACCEPTED, Post::Reply(self.message(148).expect("known id")));
+            }
+            MavCmd::MAV_CMD_GET_HOME_POSITION => {
+                return (MAV_RESULT_ACCEPTED, Post::Reply(self.message(242).expect("known id")));
+            }
+            MavCmd::MAV_CMD_DO_GRIPPER => {
+                if !p[1].is_finite() {
+                    MAV_RESULT_DENIED
+                } else if p[1] == 0.0 {
+                    self.gripper(true, out);
+                    MAV_RESULT_ACCEPTED
+                } else if p[1] == 1.0 {
+                    self.gripper(false, out);
+                    MAV_RESULT_ACCEPTED
+                } else {
+                    MAV_RESULT_FAILED
+                }
+            }
+            MavCmd::MAV_CMD_DO_SET_SERVO => {
+                let (Some(ch), Some(pwm)) = (int_in(p[0], 1.0, 32.0), int_in(p[1].round(), 0.0, 3000.0)) else {
+                    return (MAV_RESULT_DENIED, Post::None);
+                };
+                let drop_ch = self.params.value("SIM_DROP_SERVO") as u32;
+                if drop_ch != 0 && ch == drop_ch {
+                    let pwm = pwm as f64;
+                    if (pwm - self.params.value("SIM_DROP_PWM")).abs() <= 50.0 {
+                        self.gripper(true, out);
+                    } else if (pwm - self.params.value("SIM_GRAB_PWM")).abs() <= 50.0 {
+                        self.gripper(false, out);
+                    }
+                }
+                MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING => {
+                if !(p[0].is_finite() && p[1].is_finite() && p[2].is_finite()) {
+                    MAV_RESULT_DENIED
+                } else if self.mode != Mode::Guided {
+                    MAV_RESULT_FAILED
+                } else if p[0] == 2.0 {
+                    self.heading = None;
+                    MAV_RESULT_ACCEPTED
+                } else if (p[0] == 0.0 || p[0] == 1.0) && (0.0..360.0).contains(&p[1]) && p[2] >= 0.0 {
+                    self.heading = Some(HeadingHold {
+                        target: (p[1] as f64).to_radians(),
+                        course: p[0] == 0.0,
+                        nz_cap: if p[2] > 0.0 { p[2] as f64 / G0 } else { f64::INFINITY },
+                    });
+                    self.setpoint = None;
+                    MAV_RESULT_ACCEPTED
+                } else {
+                    MAV_RESULT_DENIED
+                }
+            }
+            MavCmd::MAV_CMD_MISSION_START => {
+                self.set_mission_current(1);
+                self.set_mode(Mode::Auto, out);
+                MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_DO_SET_MISSION_CURRENT => match int_in(p[0], 0.0, 65_535.0) {
+                Some(seq) if self.set_mission_current(seq as u16) => {
+                    out.push(Outgoing {
+                        msg: self.mission_current_msg(),
+                        to: Dest::All,
+                    });
+                    MAV_RESULT_ACCEPTED
+                }
+                _ => MAV_RESULT_DENIED,
+            },
+            MavCmd::MAV_CMD_NAV_RETURN_TO_LAUNCH => {
+                self.set_mode(Mode::Rtl, out);
+                MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_NAV_LOITER_UNLIM => {
+                self.set_mode(Mode::Loiter, out);
+                MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_USER_1 => {
+                let (Some(lo), Some(hi)) = (int_in(p[0], 0.0, 65_535.0), int_in(p[1], 0.0, 65_535.0)) else {
+                    return (MAV_RESULT_DENIED, Post::None);
+                };
+                let kind = match int_in(p[2], 0.0, 1.0) {
+                    Some(0) => StartKind::Guidance,
+                    Some(_) => StartKind::Aiming,
+                    None => return (MAV_RESULT_DENIED, Post::None),
+                };
+                self.reset(lo | (hi << 16), kind, out);
+                let post = if self.cfg.lockstep { Post::Burst } else { Post::None };
+                return (MAV_RESULT_ACCEPTED, post);
+            }
+            MavCmd::MAV_CMD_USER_2 => {
+                if !self.cfg.lockstep {
+                    return (MAV_RESULT_TEMPORARILY_REJECTED, Post::None);
+                }
+                let (Some(k), Some(mode)) = (int_in(p[0], 1.0, MAX_ADVANCE_SUBSTEPS as f64), int_in(p[1], 0.0, 1.0)) else {
+                    return (MAV_RESULT_DENIED, Post::None);
+                };
+                if mode == 1 {
+                    self.pending_advance = Some(k);
+                    return (MAV_RESULT_ACCEPTED, Post::None);
+                }
+                self.advance(k, out);
+                return (MAV_RESULT_ACCEPTED, Post::Burst);
+            }
+            _ => MAV_RESULT_UNSUPPORTED,
+        };
+        (r, Post::None)
+    }
+}

@@ -1,0 +1,1084 @@
+//! The flight controller: MAVLink messages in, MAVLink messages out, physics on a vehicle clock.
+//!
+//! [`FlightController`] is transport-free and clock-free. A server (or the offline training
+//! environment, through an in-memory queue) feeds it every received message with
+//! [`FlightController::handle`] and advances the vehicle clock with
+//! [`FlightController::advance`] in 20 ms physics substeps; both append what the vehicle
+//! sends to an [`Outgoing`] list the caller owns and reuses. [`FlightController::burst`]
+//! appends one of each streamed message (the lockstep telemetry burst).
+//!
+//! It presents itself as ArduPlane (DESIGN.md "MAVLink personality"): HEARTBEAT type
+//! FIXED_WING, autopilot ARDUPILOTMEGA, base_mode 81 disarmed / 217 armed, ArduPlane's custom
+//! mode numbers, and what each mode does on a plane with no RC input:
+//! MANUAL / FBWA hold wings level; LOITER and CIRCLE circle (radius WP_LOITER_RAD, positive =
+//! clockwise) about the point where they were entered; RTL flies home and circles it; AUTO flies
+//! the mission's NAV_WAYPOINTs in turn (pursuit, accepted within WP_RADIUS or on passing) and
+//! circles the last; GUIDED obeys SET_ATTITUDE_TARGET (roll of the quaternion when ArduPlane's
+//! mask rule selects it, e.g. type_mask 254; body_yaw_rate r, as N_z = r V / g, when bit 128 is
+//! set and bit 4 clear), clamped to ROLL_LIMIT_DEG, dropped GUID_TIMEOUT after the last one;
+//! MAV_CMD_GUIDED_CHANGE_HEADING holds a course or heading; otherwise GUIDED circles the guided
+//! point (where GUIDED was entered, or where the last setpoint timed out).
+//!
+//! # Lockstep control (no real autopilot has these; numbers fixed for every client)
+//! - `MAV_CMD_USER_1` (31010), reset the episode: param1 = low 16 bits of the 32-bit seed,
+//!   param2 = high 16 bits (each an integer 0..=65535 carried exactly as a float), param3 =
+//!   0 guidance start / 1 aiming start. Regenerates the scenario with [`scenario::generate`]
+//!   (the preset, the current SIM_* values and the home of [`FcConfig`]), serves its mission
+//!   and fence, puts the vehicle at the start pose in LOITER, armed, payload loaded, fence
+//!   counters cleared, then sends COMMAND_ACK ACCEPTED (in lockstep followed by one burst).
+//!   The vehicle clock stays monotonic. Bad parameters: DENIED.
+//! - `MAV_CMD_USER_2` (31011), advance (lockstep only; in real time TEMPORARILY_REJECTED):
+//!   param1 = k substeps of 20 ms, an integer in 1..=1_000_000 (else DENIED). param2 = 0:
+//!   advance k substeps now, then COMMAND_ACK ACCEPTED, then one burst. param2 = 1: the next
+//!   SET_ATTITUDE_TARGET advances k substeps instead of one decision period (one shot), ACK.
+//! - In lockstep every SET_ATTITUDE_TARGET addressed to the vehicle (applied as a setpoint in
+//!   GUIDED, ignored as one elsewhere) advances one decision period (25 substeps) and is
+//!   answered with one burst; nothing is streamed on the vehicle clock (the burst replaces the
+//!   streams); events (STATUSTEXT, FENCE_STATUS on breach, impact reports, mission requests)
+//!   are sent at the substep they happen, before the burst.
+//!
+//! The burst is, in this order: HEARTBEAT, SYS_STATUS, GPS_RAW_INT, GLOBAL_POSITION_INT,
+//! ATTITUDE, VFR_HUD, WIND, FENCE_STATUS.
+
+mod commands;
+pub mod mission;
+pub mod params;
+mod telemetry;
+
+use crate::dynamics::{AircraftState, Airframe, Integrator};
+use crate::geo::{self, Geodetic, Origin};
+use crate::payload::{self, FallState, Impact};
+use crate::preset::{timing, Preset, PresetConfig};
+use crate::scenario::{self, Scenario, SimParams, StartKind};
+use crate::sensor::Threat;
+use mavlink::dialects::ardupilotmega::{
+    MavCmd, MavFrame, MavMessage, MavMissionType, MavSeverity, MISSION_ITEM_INT_DATA,
+    MISSION_ITEM_REACHED_DATA, NAMED_VALUE_FLOAT_DATA, STATUSTEXT_DATA,
+};
+use mavlink::MavHeader;
+use mission::MissionProtocol;
+use params::{ParamDefaults, Params};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::f64::consts::FRAC_PI_2;
+pub use telemetry::{Streams, BURST_IDS};
+
+/// `MAV_CMD_USER_1`: reset the episode (see the module doc).
+pub const CMD_RESET: MavCmd = MavCmd::MAV_CMD_USER_1;
+/// `MAV_CMD_USER_2`: advance a lockstep vehicle (see the module doc).
+pub const CMD_ADVANCE: MavCmd = MavCmd::MAV_CMD_USER_2;
+/// Largest k of one `MAV_CMD_USER_2`.
+pub const MAX_ADVANCE_SUBSTEPS: u32 = 1_000_000;
+
+/// Where an outgoing message goes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Dest {
+    /// Every link (streams, events).
+    All,
+    /// The link the message being handled came from (acks, params, mission replies).
+    Reply,
+    /// Wherever this GCS was last heard (mission retries sent from `advance`).
+    Sys {
+        /// The GCS's system id.
+        system_id: u32,
+        /// The GCS's component id.
+        component_id: u8,
+    },
+}
+
+/// A message the vehicle sends.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Outgoing {
+    /// The message.
+    pub msg: MavMessage,
+    /// Its destination.
+    pub to: Dest,
+}
+
+/// ArduPlane flight modes this vehicle flies (custom_mode numbers as ArduPlane's).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// 0: wings level (no RC input).
+    Manual,
+    /// 1: circle about the entry point.
+    Circle,
+    /// 5: wings level (no RC input).
+    Fbwa,
+    /// 10: fly the mission.
+    Auto,
+    /// 11: return home and circle it.
+    Rtl,
+    /// 12: circle about the entry point.
+    Loiter,
+    /// 15: obey setpoints, else circle the guided point.
+    Guided,
+}
+
+impl Mode {
+    /// ArduPlane custom_mode number.
+    pub fn custom_mode(self) -> u32 {
+        match self {
+            Mode::Manual => 0,
+            Mode::Circle => 1,
+            Mode::Fbwa => 5,
+            Mode::Auto => 10,
+            Mode::Rtl => 11,
+            Mode::Loiter => 12,
+            Mode::Guided => 15,
+        }
+    }
+    /// The mode of an ArduPlane custom_mode number, if flown here.
+    pub fn from_custom(n: u32) -> Option<Self> {
+        Some(match n {
+            0 => Mode::Manual,
+            1 => Mode::Circle,
+            5 => Mode::Fbwa,
+            10 => Mode::Auto,
+            11 => Mode::Rtl,
+            12 => Mode::Loiter,
+            15 => Mode::Guided,
+            _ => return None,
+        })
+    }
+    /// ArduPlane's name (as MAVProxy and pymavlink spell it).
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Manual => "MANUAL",
+            Mode::Circle => "CIRCLE",
+            Mode::Fbwa => "FBWA",
+            Mode::Auto => "AUTO",
+            Mode::Rtl => "RTL",
+            Mode::Loiter => "LOITER",
+            Mode::Guided => "GUIDED",
+        }
+    }
+}
+
+/// Everything a flight controller is built from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FcConfig {
+    /// The preset's numbers (episode generation on reset, N_z max, payload).
+    pub preset: PresetConfig,
+    /// Simulator parameters (SIM_* defaults; changed live by PARAM_SET).
+    pub sim: SimParams,
+    /// Home = origin of the local frame (ground level, flat terrain).
+    pub home: Geodetic,
+    /// Lockstep: physics only advances on setpoints / MAV_CMD_USER_2, one burst per step.
+    pub lockstep: bool,
+    /// Real-time speed-up (SIM_SPEEDUP; the server paces with it).
+    pub speedup: f64,
+    /// MAVLink system id of the vehicle.
+    pub system_id: u8,
+    /// MAVLink component id of the autopilot.
+    pub component_id: u8,
+}
+
+impl FcConfig {
+    /// DESIGN.md's defaults for `preset`: CMAC home, real time at speed-up 1, sysid 1 comp 1.
+    pub fn new(preset: Preset) -> Self {
+        Self {
+            preset: preset.config(),
+            sim: SimParams::default(),
+            home: Origin::CMAC,
+            lockstep: false,
+            speedup: 1.0,
+            system_id: 1,
+            component_id: 1,
+        }
+    }
+
+    /// The scenario of `seed` under this configuration (what MAV_CMD_USER_1 regenerates).
+    pub fn generate(&self, seed: u64, kind: StartKind) -> Scenario {
+        scenario::generate(&self.preset, &self.sim, seed, kind, self.home.alt_m)
+    }
+}
+
+/// A payload impact, as reported.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImpactReport {
+    /// Impact point, m north of home.
+    pub n: f64,
+    /// Impact point, m east of home.
+    pub e: f64,
+    /// Impact minus target, north, m.
+    pub err_n: f64,
+    /// Impact minus target, east, m.
+    pub err_e: f64,
+    /// Horizontal distance from the target, m.
+    pub err_m: f64,
+    /// Vehicle time of the release, ms.
+    pub release_ms: u64,
+    /// Vehicle time of the report (first substep at or after ground contact), ms.
+    pub report_ms: u64,
+    /// Fall time from the ballistic model, s.
+    pub fall_time_s: f64,
+}
+
+/// A payload in the air.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Fall {
+    /// Where and when it lands (payload::fall at release).
+    impact: Impact,
+    /// Vehicle time of the release, ms.
+    release_ms: u64,
+}
+
+/// A navigation target from the mission list.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Waypoint {
+    /// Mission sequence number.
+    seq: u16,
+    /// m north of home.
+    n: f64,
+    /// m east of home.
+    e: f64,
+    /// A loiter command: circle it and stop there.
+    loiter: bool,
+}
+
+/// A GUIDED attitude setpoint.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Setpoint {
+    /// Commanded N_z (already clamped to ROLL_LIMIT_DEG).
+    nz: f64,
+    /// Vehicle time it arrived, ms.
+    at_ms: u64,
+}
+
+/// A GUIDED_CHANGE_HEADING hold.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct HeadingHold {
+    /// Wanted direction, rad from north.
+    target: f64,
+    /// Track the course over ground (true) or the heading (false).
+    course: bool,
+    /// |N_z| cap from the command's max lateral acceleration.
+    nz_cap: f64,
+}
+
+/// The transport-free, clock-free ArduPlane-like flight controller.
+#[derive(Debug, Clone)]
+pub struct FlightController {
+    /// Construction inputs (SIM values in `sim` follow PARAM_SET).
+    cfg: FcConfig,
+    /// Live simulator parameters used for the next reset.
+    sim: SimParams,
+    /// Local frame around home.
+    origin: Origin,
+    /// The episode's fixed world.
+    scenario: Scenario,
+    /// Aircraft state in local NED.
+    state: AircraftState,
+    /// Physics at 20 ms.
+    integrator: Integrator,
+    /// Substeps since boot (the vehicle clock).
+    substeps: u64,
+    /// Flight mode.
+    mode: Mode,
+    /// Armed flag (reported in base_mode).
+    armed: bool,
+    /// Parameter table.
+    params: Params,
+    /// tan(ROLL_LIMIT_DEG).
+    nz_limit: f64,
+    /// GUID_TIMEOUT in ms (0 = never).
+    guid_timeout_ms: u64,
+    /// WP_LOITER_RAD, m (signed: positive clockwise).
+    loiter_rad: f64,
+    /// WP_RADIUS, m.
+    wp_radius: f64,
+    /// FENCE_ENABLE.
+    fence_enable: bool,
+    /// Course-loop gain, 1/s (0.5 / tau: about 0.7 damping against the N_z lag).
+    k_course: f64,
+    /// Mean wind (N, E), m/s.
+    mean_wind: [f64; 2],
+    /// Current gust (N, E), m/s.
+    gust: [f64; 2],
+    /// Gust Gauss-Markov decay per substep.
+    gust_a: f64,
+    /// Gust innovation scale per substep.
+    gust_b: f64,
+    /// Gust draws (stream scenario::GUST_STREAM of the seed).
+    gust_rng: ChaCha8Rng,
+    /// Centre of LOITER / CIRCLE.
+    loiter_centre: [f64; 2],
+    /// Centre GUIDED circles without a setpoint.
+    guided_point: [f64; 2],
+    /// Current GUIDED attitude setpoint.
+    setpoint: Option<Setpoint>,
+    /// Current GUIDED heading hold.
+    heading: Option<HeadingHold>,
+    /// MISSION_CURRENT seq.
+    mission_current: u16,
+    /// AUTO has reached its last waypoint (circles it).
+    auto_done: bool,
+    /// Distance to the AUTO waypoint at the last substep (passing detection).
+    prev_wp_dist: f64,
+    /// Mission/fence/rally store and upload state machine.
+    mission: MissionProtocol,
+    /// Navigation targets from the mission list.
+    waypoints: Vec<Waypoint>,
+    /// Drop target (N, E): the first NAV_WAYPOINT with seq >= 1, else the scenario's.
+    target: [f64; 2],
+    /// Exclusion zones used for breach detection (from the fence list).
+    threats: Vec<Threat>,
+    /// Fence seq of each entry of `threats` (names the zone in the breach text).
+    threat_seq: Vec<u16>,
+    /// Index into `threats` of the zone the vehicle is in.
+    inside: Option<usize>,
+    /// FENCE_STATUS breach_count.
+    breach_count: u16,
+    /// FENCE_STATUS breach_time (time_boot_ms of the last breach).
+    breach_time_ms: u32,
+    /// Mission failed by a breach this episode.
+    breached: bool,
+    /// A payload is on board.
+    loaded: bool,
+    /// Payloads in the air.
+    falls: Vec<Fall>,
+    /// The last impact of this episode.
+    impact: Option<ImpactReport>,
+    /// Stream rates and due times.
+    streams: Streams,
+    /// One-shot substep count for the next lockstep SET_ATTITUDE_TARGET.
+    pending_advance: Option<u32>,
+}
+
+/// Default WP_LOITER_RAD: 1.5 times the tightest turn of the preset's fastest airframe, rounded
+/// up to 10 m (120 m small, 1110 m paper): every episode's airframe can fly it.
+pub fn default_loiter_radius(p: &PresetConfig) -> f64 {
+    let v = p.airspeed_m_s[1];
+    let r = 1.5 * v * v / (crate::atmosphere::G0 * p.nz_max.max(0.1));
+    (r / 10.0).ceil() * 10.0
+}
+
+/// Default WP_RADIUS: 30 m on the small preset (ArduPlane-class), 200 m on the paper's.
+pub fn default_wp_radius(p: &PresetConfig) -> f64 {
+    if p.airspeed_m_s[1] > 60.0 {
+        200.0
+    } else {
+        30.0
+    }
+}
+
+/// The mission list of a scenario: seq 0 home (frame GLOBAL, AMSL), seq 1 the target
+/// (NAV_WAYPOINT, frame GLOBAL_RELATIVE_ALT, at the scenario height).
+pub fn mission_items(origin: &Origin, s: &Scenario) -> Vec<MISSION_ITEM_INT_DATA> {
+    let home = origin.geo;
+    let tgt = origin.to_geodetic(geo::Ned {
+        n: s.target[0],
+        e: s.target[1],
+        d: 0.0,
+    });
+    let item = |seq, lat, lon, z, frame| MISSION_ITEM_INT_DATA {
+        seq,
+        x: geo::units::deg_to_e7(lat),
+        y: geo::units::deg_to_e7(lon),
+        z: z as f32,
+        command: MavCmd::MAV_CMD_NAV_WAYPOINT,
+        frame,
+        autocontinue: 1,
+        mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+        ..Default::default()
+    };
+    vec![
+        item(0, home.lat_deg, home.lon_deg, home.alt_m, MavFrame::MAV_FRAME_GLOBAL),
+        item(1, tgt.lat_deg, tgt.lon_deg, s.alt_m, MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT),
+    ]
+}
+
+/// The fence list of a scenario: one NAV_FENCE_CIRCLE_EXCLUSION per threat (frame 0, z = 0,
+/// param1 = radius).
+pub fn fence_items(origin: &Origin, s: &Scenario) -> Vec<MISSION_ITEM_INT_DATA> {
+    s.threats
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            let g = origin.to_geodetic(geo::Ned { n: t.n, e: t.e, d: 0.0 });
+            MISSION_ITEM_INT_DATA {
+                seq: i as u16,
+                param1: t.radius_m as f32,
+                x: geo::units::deg_to_e7(g.lat_deg),
+                y: geo::units::deg_to_e7(g.lon_deg),
+                z: 0.0,
+                command: MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION,
+                frame: MavFrame::MAV_FRAME_GLOBAL,
+                mission_type: MavMissionType::MAV_MISSION_TYPE_FENCE,
+                ..Default::default()
+            }
+        })
+        .collect()
+}
+
+/// A STATUSTEXT message.
+pub fn statustext(severity: MavSeverity, text: &str) -> MavMessage {
+    MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+        severity,
+        text: text.into(),
+        id: 0,
+        chunk_seq: 0,
+    })
+}
+
+fn range_opt(lo: f64, hi: f64) -> Option<[f64; 2]> {
+    if hi > 0.0 && hi >= lo {
+        Some([lo, hi])
+    } else {
+        None
+    }
+}
+
+impl FlightController {
+    /// A vehicle flying `scenario` (airborne, armed, LOITER at the start pose).
+    pub fn new(cfg: FcConfig, scenario: Scenario) -> Self {
+        let origin = Origin::new(cfg.home);
+        let sim = cfg.sim.clone();
+        let nz_limit = cfg.preset.nz_max;
+        let d = ParamDefaults {
+            roll_limit_deg: cfg.preset.roll_limit_deg(),
+            loiter_rad_m: default_loiter_radius(&cfg.preset),
+            wp_radius_m: default_wp_radius(&cfg.preset),
+            airspeed_m_s: scenario.airspeed_m_s,
+            wind_ne: scenario.wind_ne_m_s,
+            wind_speed_range: sim.wind_speed_range.unwrap_or([0.0, 0.0]),
+            gust_std: sim.gust_std_m_s,
+            gust_tau: sim.gust_tau_s,
+            eta_turn: scenario.airframe.eta_turn,
+            eta_range: sim.eta_turn_range.unwrap_or([0.0, 0.0]),
+            tau: scenario.airframe.tau_s,
+            tau_range: sim.tau_range.unwrap_or([0.0, 0.0]),
+            speedup: cfg.speedup,
+            seed: scenario.seed,
+            lockstep: cfg.lockstep,
+            preset: match cfg.preset.preset {
+                Preset::Paper => 0,
+                Preset::Small => 1,
+            },
+            sysid: cfg.system_id,
+        };
+        let params = Params::new(&d);
+        let mut fc = Self {
+            mission: MissionProtocol::new(mission_items(&origin, &scenario), fence_items(&origin, &scenario)),
+            integrator: Integrator::new(scenario.airframe, timing::PHYSICS_DT),
+            state: AircraftState::default(),
+            substeps: 0,
+            mode: Mode::Loiter,
+            armed: true,
+            nz_limit,
+            guid_timeout_ms: 3000,
+            loiter_rad: d.loiter_rad_m,
+            wp_radius: d.wp_radius_m,
+            fence_enable: true,
+            k_course: 1.0,
+            mean_wind: scenario.wind_ne_m_s,
+            gust: [0.0; 2],
+            gust_a: 1.0,
+            gust_b: 0.0,
+            gust_rng: ChaCha8Rng::seed_from_u64(0),
+            loiter_centre: [0.0; 2],
+            guided_point: [0.0; 2],
+            setpoint: None,
+            heading: None,
+            mission_current: 1,
+            auto_done: false,
+            prev_wp_dist: f64::INFINITY,
+            waypoints: Vec::new(),
+            target: scenario.target,
+            threats: Vec::new(),
+            threat_seq: Vec::new(),
+            inside: None,
+            breach_count: 0,
+            breach_time_ms: 0,
+            breached: false,
+            loaded: true,
+            falls: Vec::new(),
+            impact: None,
+            streams: Streams::new(),
+            pending_advance: None,
+            params,
+            origin,
+            sim,
+            cfg,
+            scenario,
+        };
+        fc.start_episode();
+        fc
+    }
+
+    /// Puts the vehicle at the scenario's start (shared by `new` and resets).
+    fn start_episode(&mut self) {
+        let s = &self.scenario;
+        self.state = AircraftState {
+            n: s.start.n,
+            e: s.start.e,
+            h: s.alt_m,
+            psi: s.start.psi,
+            nz: 0.0,
+            airspeed: s.airspeed_m_s,
+        };
+        self.mean_wind = s.wind_ne_m_s;
+        self.gust = [0.0; 2];
+        let mut rng = ChaCha8Rng::seed_from_u64(s.seed);
+        rng.set_stream(scenario::GUST_STREAM);
+        self.gust_rng = rng;
+        self.mode = Mode::Loiter;
+        self.armed = true;
+        self.loiter_centre = [s.start.n, s.start.e];
+        self.guided_point = self.loiter_centre;
+        self.setpoint = None;
+        self.heading = None;
+        self.mission_current = 1;
+        self.auto_done = false;
+        self.prev_wp_dist = f64::INFINITY;
+        self.inside = None;
+        self.breach_count = 0;
+        self.breach_time_ms = 0;
+        self.breached = false;
+        self.loaded = true;
+        self.falls.clear();
+        self.impact = None;
+        self.pending_advance = None;
+        let af = s.airframe;
+        let seed = s.seed;
+        let airspeed = s.airspeed_m_s;
+        let wind = s.wind_ne_m_s;
+        self.params.put("AIRSPEED_CRUISE", airspeed);
+        self.params.put("SIM_SEED", seed as f64);
+        self.params.put("SIM_ETA_TURN", af.eta_turn);
+        self.params.put("SIM_TAU", af.tau_s);
+        self.put_wind_params(wind);
+        self.rebuild_airframe(af);
+        self.refresh_gust();
+        self.refresh_mission();
+        self.refresh_fence();
+        // An episode's first decision must not see a breach already inside (the start is
+        // clear of every generated threat; an uploaded fence may not be).
+        self.inside = self.threat_at(self.state.n, self.state.e);
+    }
+
+    fn put_wind_params(&mut self, w: [f64; 2]) {
+        let (spd, dir) = params::wind_speed_dir(w);
+        self.params.put("SIM_WIND_N", w[0]);
+        self.params.put("SIM_WIND_E", w[1]);
+        self.params.put("SIM_WIND_SPD", spd);
+        self.params.put("SIM_WIND_DIR", dir);
+    }
+
+    fn rebuild_airframe(&mut self, af: Airframe) {
+        let af = Airframe {
+            nz_limit: self.nz_limit,
+            ..af
+        };
+        self.integrator = Integrator::new(af, timing::PHYSICS_DT);
+        self.k_course = 0.5 / af.tau_s.max(0.1);
+    }
+
+    fn refresh_gust(&mut self) {
+        let std = self.sim.gust_std_m_s.max(0.0);
+        if std > 0.0 {
+            let a = (-timing::PHYSICS_DT / self.sim.gust_tau_s.max(0.1)).exp();
+            self.gust_a = a;
+            self.gust_b = std * (1.0 - a * a).sqrt();
+        } else {
+            self.gust_a = 1.0;
+            self.gust_b = 0.0;
+            self.gust = [0.0; 2];
+        }
+    }
+
+    /// Rebuilds waypoints and the target from the MISSION list.
+    fn refresh_mission(&mut self) {
+        self.waypoints.clear();
+        let mut target = None;
+        for it in self.mission.items(MavMissionType::MAV_MISSION_TYPE_MISSION) {
+            if it.seq == 0 || !mission::is_global(it.frame) || (it.x == 0 && it.y == 0) {
+                continue;
+            }
+            let loiter = match it.command {
+                MavCmd::MAV_CMD_NAV_WAYPOINT => false,
+                MavCmd::MAV_CMD_NAV_LOITER_UNLIM
+                | MavCmd::MAV_CMD_NAV_LOITER_TURNS
+                | MavCmd::MAV_CMD_NAV_LOITER_TIME
+                | MavCmd::MAV_CMD_NAV_LOITER_TO_ALT => true,
+                _ => continue,
+            };
+            let p = self.origin.to_ned(Geodetic {
+                lat_deg: geo::units::e7_to_deg(it.x),
+                lon_deg: geo::units::e7_to_deg(it.y),
+                alt_m: self.origin.geo.alt_m,
+            });
+            if !loiter && target.is_none() {
+                target = Some([p.n, p.e]);
+            }
+            self.waypoints.push(Waypoint {
+                seq: it.seq,
+                n: p.n,
+                e: p.e,
+                loiter,
+            });
+        }
+        self.target = target.unwrap_or(self.scenario.target);
+    }
+
+    /// Rebuilds the exclusion zones from the FENCE list.
+    fn refresh_fence(&mut self) {
+        self.threats.clear();
+        self.threat_seq.clear();
+        for it in self.mission.items(MavMissionType::MAV_MISSION_TYPE_FENCE) {
+            if it.command != MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION {
+                continue;
+            }
+            let p = self.origin.to_ned(Geodetic {
+                lat_deg: geo::units::e7_to_deg(it.x),
+                lon_deg: geo::units::e7_to_deg(it.y),
+                alt_m: self.origin.geo.alt_m,
+            });
+            self.threats.push(Threat {
+                n: p.n,
+                e: p.e,
+                radius_m: it.param1 as f64,
+            });
+            self.threat_seq.push(it.seq);
+        }
+        // The generated threats exactly (the fence items carry them quantised to degE7).
+        if self.threats.len() == self.scenario.threats.len()
+            && self
+                .threats
+                .iter()
+                .zip(&self.scenario.threats)
+                .all(|(a, b)| (a.n - b.n).abs() < 0.05 && (a.e - b.e).abs() < 0.05 && a.radius_m == b.radius_m as f32 as f64)
+        {
+            self.threats.clone_from(&self.scenario.threats);
+        }
+        self.inside = None;
+    }
+
+    /// Regenerates the episode of `seed` (see the module doc) and announces it.
+    pub fn reset(&mut self, seed: u32, kind: StartKind, out: &mut Vec<Outgoing>) {
+        let sc = scenario::generate(&self.cfg.preset, &self.sim, seed as u64, kind, self.cfg.home.alt_m);
+        self.load_scenario(sc);
+        let k = match kind {
+            StartKind::Guidance => "guidance",
+            StartKind::Aiming => "aiming",
+        };
+        out.push(Outgoing {
+            msg: statustext(MavSeverity::MAV_SEVERITY_INFO, &format!("Episode reset: seed {seed} ({k})")),
+            to: Dest::All,
+        });
+    }
+
+    /// Flies `scenario` from its start (serves its mission and fence), keeping the clock.
+    pub fn load_scenario(&mut self, scenario: Scenario) {
+        self.mission.replace(mission_items(&self.origin, &scenario), fence_items(&self.origin, &scenario));
+        self.scenario = scenario;
+        self.start_episode();
+    }
+
+    // ----- accessors -----
+
+    /// Vehicle clock, ms since boot.
+    pub fn time_ms(&self) -> u64 {
+        self.substeps * timing::PHYSICS_DT_MS as u64
+    }
+    /// Vehicle clock as MAVLink's time_boot_ms.
+    pub fn time_boot_ms(&self) -> u32 {
+        self.time_ms() as u32
+    }
+    /// Substeps since boot.
+    pub fn substeps(&self) -> u64 {
+        self.substeps
+    }
+    /// Aircraft state.
+    pub fn state(&self) -> &AircraftState {
+        &self.state
+    }
+    /// The episode's scenario (as generated or loaded; uploads do not change it).
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+    /// The configuration the controller was built with.
+    pub fn config(&self) -> &FcConfig {
+        &self.cfg
+    }
+    /// Live simulator parameters (used by the next reset).
+    pub fn sim_params(&self) -> &SimParams {
+        &self.sim
+    }
+    /// The local frame.
+    pub fn origin(&self) -> &Origin {
+        &self.origin
+    }
+    /// Flight mode.
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+    /// Armed flag.
+    pub fn armed(&self) -> bool {
+        self.armed
+    }
+    /// A payload is on board.
+    pub fn payload_loaded(&self) -> bool {
+        self.loaded
+    }
+    /// Payloads released and not yet on the ground.
+    pub fn payloads_falling(&self) -> usize {
+        self.falls.len()
+    }
+    /// The last impact of this episode.
+    pub fn impact(&self) -> Option<&ImpactReport> {
+        self.impact.as_ref()
+    }
+    /// The vehicle entered an exclusion zone this episode.
+    pub fn breached(&self) -> bool {
+        self.breached
+    }
+    /// FENCE_STATUS breach_count this episode.
+    pub fn breach_count(&self) -> u16 {
+        self.breach_count
+    }
+    /// Exclusion zones in force (generated or uploaded).
+    pub fn threats(&self) -> &[Threat] {
+        &self.threats
+    }
+    /// Drop target (N, E).
+    pub fn target(&self) -> [f64; 2] {
+        self.target
+    }
+    /// Wind now (mean + gust), air velocity N, E.
+    pub fn wind_ne(&self) -> [f64; 2] {
+        [self.mean_wind[0] + self.gust[0], self.mean_wind[1] + self.gust[1]]
+    }
+    /// Ground velocity (N, E).
+    pub fn ground_velocity(&self) -> [f64; 2] {
+        self.state.ground_velocity(self.wind_ne())
+    }
+    /// Lockstep vehicle.
+    pub fn lockstep(&self) -> bool {
+        self.cfg.lockstep
+    }
+    /// SIM_SPEEDUP (the server's real-time pacing).
+    pub fn speedup(&self) -> f64 {
+        self.params.value("SIM_SPEEDUP")
+    }
+    /// The parameter table.
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+    /// The mission/fence/rally store.
+    pub fn mission(&self) -> &MissionProtocol {
+        &self.mission
+    }
+    /// MAVLink system id.
+    pub fn system_id(&self) -> u8 {
+        self.cfg.system_id
+    }
+    /// MAVLink component id.
+    pub fn component_id(&self) -> u8 {
+        self.cfg.component_id
+    }
+
+    // ----- physics and autopilot -----
+
+    /// Advances the vehicle clock by `substeps` physics steps of 20 ms: autopilot, physics,
+    /// fence, payload, mission retries, and (not in lockstep) the streams that fall due.
+    pub fn advance(&mut self, substeps: u32, out: &mut Vec<Outgoing>) {
+        for _ in 0..substeps {
+            let nz_cmd = self.nz_command(out);
+            if self.gust_b > 0.0 {
+                self.step_gust();
+            }
+            let wind = self.wind_ne();
+            self.integrator.step(&mut self.state, nz_cmd, wind);
+            self.substeps += 1;
+            if self.fence_enable && !self.threats.is_empty() {
+                self.check_fence(out);
+            }
+            if !self.falls.is_empty() {
+                self.check_impacts(out);
+            }
+            let now = self.time_ms();
+            if let Some(d) = self.mission.next_deadline_ms() {
+                if now >= d {
+                    self.mission.tick(now, out);
+                }
+            }
+            if !self.cfg.lockstep && now >= self.streams.earliest() {
+                self.emit_streams(now, out);
+            }
+        }
+    }
+
+    fn step_gust(&mut self) {
+        // Box-Muller: two independent normals per substep, one per axis.
+        let u1: f64 = 1.0 - self.gust_rng.random::<f64>();
+        let u2: f64 = self.gust_rng.random::<f64>();
+        let r = (-2.0 * u1.ln()).sqrt();
+        let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+        self.gust[0] = self.gust_a * self.gust[0] + self.gust_b * r * c;
+        self.gust[1] = self.gust_a * self.gust[1] + self.gust_b * r * s;
+    }
+
+    fn threat_at(&self, n: f64, e: f64) -> Option<usize> {
+        self.threats.iter().position(|t| {
+            let dn = n - t.n;
+            let de = e - t.e;
+            dn * dn + de * de < t.radius_m * t.radius_m
+        })
+    }
+
+    fn check_fence(&mut self, out: &mut Vec<Outgoing>) {
+        let now_in = self.threat_at(self.state.n, self.state.e);
+        if now_in.is_some() && now_in != self.inside {
+            let i = now_in.expect("checked");
+            self.breach_count = self.breach_count.wrapping_add(1);
+            self.breach_time_ms = self.time_boot_ms();
+            self.breached = true;
+            out.push(Outgoing {
+                msg: statustext(
+                    MavSeverity::MAV_SEVERITY_CRITICAL,
+                    &format!("Fence breach: exclusion zone {}", self.threat_seq[i]),
+                ),
+                to: Dest::All,
+            });
+            self.inside = now_in;
+            out.push(Outgoing {
+                msg: self.fence_status(),
+                to: Dest::All,
+            });
+        } else if now_in.is_none() && self.inside.is_some() {
+            self.inside = None;
+        }
+    }
+
+    fn check_impacts(&mut self, out: &mut Vec<Outgoing>) {
+        let now = self.time_ms();
+        let mut k = 0;
+        while k < self.falls.len() {
+            let f = self.falls[k];
+            let due = f.release_ms as f64 + f.impact.fall_time_s * 1000.0;
+            if (now as f64) < due {
+                k += 1;
+                continue;
+            }
+            self.falls.swap_remove(k);
+            let err_n = f.impact.n - self.target[0];
+            let err_e = f.impact.e - self.target[1];
+            let rep = ImpactReport {
+                n: f.impact.n,
+                e: f.impact.e,
+                err_n,
+                err_e,
+                err_m: err_n.hypot(err_e),
+                release_ms: f.release_ms,
+                report_ms: now,
+                fall_time_s: f.impact.fall_time_s,
+            };
+            self.impact = Some(rep);
+            out.push(Outgoing {
+                msg: statustext(
+                    MavSeverity::MAV_SEVERITY_INFO,
+                    &format!("Payload impact: {:.1} m from target ({:.1} N, {:.1} E)", rep.err_m, err_n, err_e),
+                ),
+                to: Dest::All,
+            });
+            let tb = self.time_boot_ms();
+            for (name, v) in [("IMPACT_ERR", rep.err_m), ("IMPACT_N", err_n), ("IMPACT_E", err_e)] {
+                out.push(Outgoing {
+                    msg: MavMessage::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA {
+                        time_boot_ms: tb,
+                        value: v as f32,
+                        name: name.into(),
+                    }),
+                    to: Dest::All,
+                });
+            }
+        }
+    }
+
+    /// Releases the payload now with the vehicle's full 3-D ground velocity; false if none.
+    fn release_payload(&mut self) -> bool {
+        if !self.loaded {
+            return false;
+        }
+        self.loaded = false;
+        let wind = self.wind_ne();
+        let v = self.state.ground_velocity(wind);
+        let impact = payload::fall(
+            FallState {
+                pos: [self.state.n, self.state.e, -self.state.h],
+                vel: [v[0], v[1], 0.0],
+            },
+            wind,
+            &self.cfg.preset.payload,
+            self.cfg.home.alt_m,
+            None,
+        );
+        self.falls.push(Fall {
+            impact,
+            release_ms: self.time_ms(),
+        });
+        true
+    }
+
+    fn course(&self) -> f64 {
+        let v = self.ground_velocity();
+        v[1].atan2(v[0])
+    }
+
+    /// N_z that turns the course (or heading) towards `want` at the course-loop gain.
+    fn steer(&self, want: f64, current: f64, ff_rate: f64) -> f64 {
+        let err = geo::wrap_pi(want - current);
+        let rate = self.k_course * err + ff_rate;
+        (rate * self.state.airspeed / crate::atmosphere::G0).clamp(-self.nz_limit, self.nz_limit)
+    }
+
+    /// Circles `c` at the signed radius `r` (positive clockwise) with a vector field.
+    fn loiter_nz(&self, c: [f64; 2], r: f64) -> f64 {
+        let dir = if r < 0.0 { -1.0 } else { 1.0 };
+        let rad = r.abs().max(1.0);
+        let dn = self.state.n - c[0];
+        let de = self.state.e - c[1];
+        let d = dn.hypot(de);
+        let out_bearing = de.atan2(dn);
+        let err = (d - rad) / rad;
+        let want = out_bearing + dir * (FRAC_PI_2 + (2.0 * err).atan());
+        let gs = self.ground_velocity();
+        let ff = if err.abs() < 1.0 {
+            dir * gs[0].hypot(gs[1]) / rad * (1.0 - err.abs())
+        } else {
+            0.0
+        };
+        self.steer(want, self.course(), ff)
+    }
+
+    fn nz_command(&mut self, out: &mut Vec<Outgoing>) -> f64 {
+        match self.mode {
+            Mode::Manual | Mode::Fbwa => 0.0,
+            Mode::Loiter | Mode::Circle => self.loiter_nz(self.loiter_centre, self.loiter_rad),
+            Mode::Rtl => self.loiter_nz([0.0, 0.0], self.loiter_rad),
+            Mode::Guided => {
+                if let Some(sp) = self.setpoint {
+                    let now = self.time_ms();
+                    if self.guid_timeout_ms == 0 || now < sp.at_ms + self.guid_timeout_ms {
+                        return sp.nz;
+                    }
+                    self.setpoint = None;
+                    self.guided_point = [self.state.n, self.state.e];
+                }
+                if let Some(h) = self.heading {
+                    let cur = if h.course { self.course() } else { self.state.psi };
+                    let cap = h.nz_cap.min(self.nz_limit);
+                    return self.steer(h.target, cur, 0.0).clamp(-cap, cap);
+                }
+                self.loiter_nz(self.guided_point, self.loiter_rad)
+            }
+            Mode::Auto => self.auto_nz(out),
+        }
+    }
+
+    fn auto_nz(&mut self, out: &mut Vec<Outgoing>) -> f64 {
+        let Some(k) = self.waypoints.iter().position(|w| w.seq >= self.mission_current) else {
+            // Nothing (left) to fly: circle where AUTO ran out.
+            let c = self.waypoints.last().map_or(self.loiter_centre, |w| [w.n, w.e]);
+            return self.loiter_nz(c, self.loiter_rad);
+        };
+        let w = self.waypoints[k];
+        if self.auto_done || w.loiter {
+            return self.loiter_nz([w.n, w.e], self.loiter_rad);
+        }
+        let dn = w.n - self.state.n;
+        let de = w.e - self.state.e;
+        let d = dn.hypot(de);
+        let v = self.state.airspeed;
+        let turn_r = v * v / (crate::atmosphere::G0 * self.nz_limit.max(0.05));
+        let passed = d < 2.0 * turn_r && d > self.prev_wp_dist;
+        if d < self.wp_radius || passed {
+            out.push(Outgoing {
+                msg: MavMessage::MISSION_ITEM_REACHED(MISSION_ITEM_REACHED_DATA { seq: w.seq }),
+                to: Dest::All,
+            });
+            out.push(Outgoing {
+                msg: statustext(MavSeverity::MAV_SEVERITY_INFO, &format!("Reached waypoint #{} dist {:.0}m", w.seq, d)),
+                to: Dest::All,
+            });
+            self.prev_wp_dist = f64::INFINITY;
+            match self.waypoints.get(k + 1) {
+                Some(nx) => {
+                    self.mission_current = nx.seq;
+                }
+                None => {
+                    self.auto_done = true;
+                    return self.loiter_nz([w.n, w.e], self.loiter_rad);
+                }
+            }
+            out.push(Outgoing {
+                msg: self.mission_current_msg(),
+                to: Dest::All,
+            });
+            return 0.0;
+        }
+        self.prev_wp_dist = d;
+        self.steer(de.atan2(dn), self.course(), 0.0)
+    }
+
+    /// Switches mode (what entering each mode does) and announces it.
+    fn set_mode(&mut self, m: Mode, out: &mut Vec<Outgoing>) {
+        let here = [self.state.n, self.state.e];
+        match m {
+            Mode::Loiter | Mode::Circle => self.loiter_centre = here,
+            Mode::Guided => {
+                self.guided_point = here;
+                self.setpoint = None;
+                self.heading = None;
+            }
+            Mode::Auto => {
+                self.auto_done = false;
+                self.prev_wp_dist = f64::INFINITY;
+            }
+            _ => {}
+        }
+        if m != Mode::Guided {
+            self.setpoint = None;
+            self.heading = None;
+        }
+        let changed = m != self.mode;
+        self.mode = m;
+        if changed {
+            out.push(Outgoing {
+                msg: statustext(MavSeverity::MAV_SEVERITY_INFO, &format!("Mode {}", m.name())),
+                to: Dest::All,
+            });
+        }
+    }
+
+    /// Dispatches one received message (see the module doc for what each does).
+    pub fn handle(&mut self, from: MavHeader, msg: &MavMessage, out: &mut Vec<Outgoing>) {
+        if let Some(t) = mavlink::Message::target_system_id(msg) {
+            if t != 0 && t != self.cfg.system_id {
+                return;
+            }
+        }
+        if let Some(c) = mavlink::Message::target_component_id(msg) {
+            if c != 0 && c != self.cfg.component_id {
+                return;
+            }
+        }
+        self.dispatch(from, msg, out);
+    }
+}
+
+/// Roll (rad) of a MAVLink quaternion [w, x, y, z].
+pub fn quaternion_roll(q: [f32; 4]) -> f64 {
+    let [w, x, y, z] = q.map(|v| v as f64);
+    (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y))
+}
+
+/// The quaternion of a pure roll (what the companion sends for bank `roll` rad).
+pub fn roll_quaternion(roll: f64) -> [f32; 4] {
+    let (s, c) = (0.5 * roll).sin_cos();
+    [c as f32, s as f32, 0.0, 0.0]
+}
+
+#[cfg(test)]
+mod tests;

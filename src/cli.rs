@@ -1,0 +1,424 @@
+//! Command-line front end: `skydrop demo|fly|train|eval|plot` (DESIGN.md "Commands and files").
+//!
+//! Exit codes of `fly` and `demo`: 0 success, 1 flown but failed, 2 usage error, 3 could not be
+//! flown (no link, no target, bad model).
+
+use crate::companion::{self, FlyConfig, FlightReport, ReleaseMethod, SetpointForm};
+use crate::link::{parse_key, Conn, Session};
+use crate::mdp::Task;
+use crate::output::{plot_trajectory, FlightResult, PolicyKind, TlogWriter, TrajectoryPlot};
+use crate::policy::{default_model_path, ExpertPolicy, ModelPolicy, TaskPolicy};
+use clap::{Parser, Subcommand, ValueEnum};
+use skydrop_sitl::geo::Ned;
+use skydrop_sitl::preset::{Preset, PresetConfig};
+use skydrop_sitl::scenario::{ScenarioFile, SimParams};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// Exit code: the mission was flown but failed.
+pub const EXIT_FAILED: i32 = 1;
+/// Exit code: usage error.
+pub const EXIT_USAGE: i32 = 2;
+/// Exit code: the mission could not be flown.
+pub const EXIT_CANNOT_FLY: i32 = 3;
+
+/// skydrop: a policy autopilot companion for fixed-wing air delivery.
+#[derive(Debug, Parser)]
+#[command(name = "skydrop", version, about, long_about = None)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub cmd: Command,
+}
+
+/// Which policy flies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PolicyArg {
+    /// The trained actors (models/<preset>-<task>.safetensors by default).
+    Model,
+    /// The hand-written expert baseline.
+    Expert,
+}
+
+/// Setpoint form.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum SetpointArg {
+    /// Coordinated-turn bank, SET_ATTITUDE_TARGET type_mask 254 (ArduPlane).
+    Bank,
+    /// Body yaw rate (PX4 style).
+    YawRate,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Fly one mission against the built-in SITL in lockstep over loopback UDP (ends by itself).
+    Demo(DemoArgs),
+    /// Fly the mission over a MAVLink link (built-in SITL, ArduPlane SITL, a telemetry radio).
+    Fly(FlyArgs),
+}
+
+/// Policy selection shared by demo and fly.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PolicyArgs {
+    /// Scenario preset.
+    #[arg(long, value_enum, default_value = "paper")]
+    pub preset: PresetArg,
+    /// Policy: the shipped model of the preset when it exists, else the expert.
+    #[arg(long, value_enum)]
+    pub policy: Option<PolicyArg>,
+    /// Guidance model (safetensors; its card is the same path with .json). The aiming model
+    /// is the same name with `guidance` replaced by `aiming`.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Output directory: result.json, trajectory.png, flight.tlog.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Preset names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PresetArg {
+    /// The paper's airframe and 100 km scenarios.
+    Paper,
+    /// ArduPlane-class airframe, 6 km scenarios.
+    Small,
+}
+
+impl From<PresetArg> for Preset {
+    fn from(p: PresetArg) -> Self {
+        match p {
+            PresetArg::Paper => Preset::Paper,
+            PresetArg::Small => Preset::Small,
+        }
+    }
+}
+
+/// `skydrop demo`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DemoArgs {
+    /// Policy and outputs.
+    #[command(flatten)]
+    pub p: PolicyArgs,
+    /// Scenario seed (the same seed gives the same scenario in skydrop-sitl, train and eval).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u32,
+}
+
+/// `skydrop fly`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct FlyArgs {
+    /// Connection: udpin:ADDR:PORT, udpout:HOST:PORT, tcpin:ADDR:PORT, tcp:HOST:PORT, serial:PATH:BAUD.
+    #[arg(long)]
+    pub connect: String,
+    /// Policy and outputs.
+    #[command(flatten)]
+    pub p: PolicyArgs,
+    /// Mission item to use as the target (default: the first NAV_WAYPOINT with seq >= 1).
+    #[arg(long)]
+    pub target_seq: Option<u16>,
+    /// Upload this scenario's target and threats (TOML, as skydrop-sitl --scenario) first.
+    #[arg(long)]
+    pub mission: Option<PathBuf>,
+    /// Never change the vehicle's mode (the operator selects GUIDED).
+    #[arg(long)]
+    pub no_mode_change: bool,
+    /// Turn setpoint form.
+    #[arg(long, value_enum, default_value = "bank")]
+    pub setpoint: SetpointArg,
+    /// Release: `gripper` (MAV_CMD_DO_GRIPPER) or `servo:N:PWM` (MAV_CMD_DO_SET_SERVO).
+    #[arg(long, default_value = "gripper", value_parser = parse_release)]
+    pub release: ReleaseMethod,
+    /// Release this many ms before the predicted instant (link and gripper latency).
+    #[arg(long, default_value_t = 0)]
+    pub release_lead_ms: u32,
+    /// Own MAVLink system id.
+    #[arg(long, default_value_t = 255)]
+    pub sysid: u8,
+    /// Own MAVLink component id (191 = onboard computer).
+    #[arg(long, default_value_t = 191)]
+    pub compid: u8,
+    /// MAVLink 2 signing key (64 hex digits): outgoing frames signed, signatures required.
+    #[arg(long, value_parser = parse_key_arg)]
+    pub signing_key: Option<[u8; 32]>,
+    /// Abort (RTL) when closer than this to a threat's edge, m.
+    #[arg(long, default_value_t = 0.0)]
+    pub threat_margin: f64,
+    /// Abort (RTL) when closer than this to the mission area's edge, m.
+    #[arg(long, default_value_t = 0.0)]
+    pub area_margin: f64,
+    /// Give up with link_lost after this many seconds without the autopilot.
+    #[arg(long, default_value_t = 30.0)]
+    pub link_timeout: f64,
+}
+
+fn parse_release(s: &str) -> Result<ReleaseMethod, String> {
+    if s == "gripper" {
+        return Ok(ReleaseMethod::Gripper);
+    }
+    let parts: Vec<&str> = s.split(':').collect();
+    if parts.len() == 3 && parts[0] == "servo" {
+        let ch = parts[1].parse::<u16>().map_err(|_| format!("servo channel `{}` is not a number", parts[1]))?;
+        let pwm = parts[2].parse::<u16>().map_err(|_| format!("PWM `{}` is not a number", parts[2]))?;
+        return Ok(ReleaseMethod::Servo(ch, pwm));
+    }
+    Err(format!("`{s}`: expected gripper or servo:N:PWM"))
+}
+
+fn parse_key_arg(s: &str) -> Result<[u8; 32], String> {
+    parse_key(s).map_err(|e| e.to_string())
+}
+
+/// The two task policies of a mission and how to describe them.
+pub struct Policies {
+    /// Guidance policy.
+    pub guidance: Box<dyn TaskPolicy>,
+    /// Aiming policy.
+    pub aiming: Box<dyn TaskPolicy>,
+    /// Model or expert.
+    pub kind: PolicyKind,
+    /// Model paths, for result.json.
+    pub desc: Option<String>,
+}
+
+/// Loads the policies the flags ask for; Err is a message for exit code 3.
+pub fn load_policies(p: &PolicyArgs, cfg: &PresetConfig) -> Result<Policies, String> {
+    let preset: Preset = p.preset.into();
+    let (g_path, a_path) = match &p.model {
+        Some(m) => {
+            let name = m.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+            let a = if name.contains("guidance") { m.with_file_name(name.replace("guidance", "aiming")) } else { default_model_path(preset, Task::Aiming) };
+            (m.clone(), a)
+        }
+        None => (default_model_path(preset, Task::Guidance), default_model_path(preset, Task::Aiming)),
+    };
+    let want_model = match p.policy {
+        Some(PolicyArg::Model) => true,
+        Some(PolicyArg::Expert) => false,
+        None => p.model.is_some() || (g_path.exists() && a_path.exists()),
+    };
+    if want_model {
+        let g = ModelPolicy::load(&g_path, cfg, Task::Guidance).map_err(|e| e.to_string())?;
+        let a = ModelPolicy::load(&a_path, cfg, Task::Aiming).map_err(|e| e.to_string())?;
+        eprintln!("policy: model {} + {}", g_path.display(), a_path.display());
+        Ok(Policies { guidance: Box::new(g), aiming: Box::new(a), kind: PolicyKind::Model, desc: Some(format!("{},{}", g_path.display(), a_path.display())) })
+    } else {
+        if p.policy.is_none() {
+            eprintln!("policy: expert (no trained model for preset {preset} in {})", g_path.parent().map(|d| d.display().to_string()).unwrap_or_default());
+        } else {
+            eprintln!("policy: expert");
+        }
+        Ok(Policies {
+            guidance: Box::new(ExpertPolicy { task: Task::Guidance, nz_max: cfg.nz_max }),
+            aiming: Box::new(ExpertPolicy { task: Task::Aiming, nz_max: cfg.nz_max }),
+            kind: PolicyKind::Expert,
+            desc: None,
+        })
+    }
+}
+
+/// Writes result.json and trajectory.png into `dir`.
+pub fn write_outputs(dir: &Path, r: &FlightReport) -> anyhow::Result<()> {
+    use anyhow::Context;
+    r.result.write_json(&dir.join("result.json")).context("writing result.json")?;
+    if let Some(g) = &r.geom {
+        let plot = TrajectoryPlot {
+            title: format!("skydrop {} — {} ({})", r.result.preset, r.result.outcome, if r.result.policy == PolicyKind::Model { "model" } else { "expert" }),
+            info: vec![
+                format!("flight time {:.1} s", r.result.flight_time_s),
+                match r.result.impact_error_m {
+                    Some(e) => format!("impact error {e:.1} m ({:?})", r.result.impact_error_source).to_lowercase(),
+                    None => "not released".into(),
+                },
+            ],
+            threats: g.threats.clone(),
+            influence_m: 0.0,
+            d_sensor_m: g.d_sensor_m,
+            start: r.track.first().map(|t| [t.n, t.e]).unwrap_or([0.0, 0.0]),
+            target: g.target,
+            r_tgt_m: g.r_tgt_m,
+            r_fine_m: g.r_fine_m,
+            track: r.track.clone(),
+            release: r.release_ne,
+            payload_path: r.payload_path.iter().map(|p| [p[0], p[1]]).collect(),
+            impact: r.impact_ne,
+        };
+        plot_trajectory(&dir.join("trajectory.png"), &plot).context("writing trajectory.png")?;
+    }
+    Ok(())
+}
+
+/// Prints the final summary.
+pub fn summary(r: &FlightResult) {
+    let f = |v: Option<f64>| v.map(|x| format!("{x:.1} m")).unwrap_or_else(|| "-".into());
+    eprintln!(
+        "outcome: {} (success: {})  flight time {:.1} s  predicted impact error {}  reported {}",
+        r.outcome,
+        r.success,
+        r.flight_time_s,
+        f(r.predicted_impact_error_m),
+        f(r.reported_impact_error_m)
+    );
+}
+
+fn exit_for(r: &FlightResult) -> i32 {
+    if r.success {
+        0
+    } else {
+        EXIT_FAILED
+    }
+}
+
+fn fly_config(p: &PolicyArgs, pol: &Policies, cfg: PresetConfig) -> FlyConfig {
+    let _ = p;
+    FlyConfig {
+        preset: cfg,
+        policy: pol.kind,
+        model_desc: pol.desc.clone(),
+        target_seq: None,
+        upload: None,
+        no_mode_change: false,
+        setpoint: SetpointForm::Bank,
+        release: ReleaseMethod::Gripper,
+        release_lead_ms: 0,
+        threat_margin_m: 0.0,
+        area_margin_m: 0.0,
+        link_timeout: Duration::from_secs(30),
+        seed: None,
+        status: true,
+    }
+}
+
+fn prepare_out(dir: &Option<PathBuf>) -> Result<Option<TlogWriter>, String> {
+    match dir {
+        Some(d) => {
+            std::fs::create_dir_all(d).map_err(|e| format!("cannot create {}: {e}", d.display()))?;
+            TlogWriter::create(&d.join("flight.tlog")).map(Some).map_err(|e| format!("cannot create flight.tlog: {e}"))
+        }
+        None => Ok(None),
+    }
+}
+
+/// `skydrop fly`.
+pub async fn run_fly(a: FlyArgs) -> i32 {
+    let conn = match Conn::parse(&a.connect) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_USAGE;
+        }
+    };
+    let preset: Preset = a.p.preset.into();
+    let cfg = preset.config();
+    let upload = match &a.mission {
+        Some(path) => match ScenarioFile::load(path) {
+            Ok(f) => Some((Ned { n: f.target.n, e: f.target.e, d: -f.alt_m }, f.threats.clone())),
+            Err(e) => {
+                eprintln!("error: {e}");
+                return EXIT_USAGE;
+            }
+        },
+        None => None,
+    };
+    let mut pol = match load_policies(&a.p, &cfg) {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_CANNOT_FLY;
+        }
+    };
+    let tlog = match prepare_out(&a.p.out) {
+        Ok(t) => t,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_CANNOT_FLY;
+        }
+    };
+    let mut fc = fly_config(&a.p, &pol, cfg);
+    fc.target_seq = a.target_seq;
+    fc.upload = upload;
+    fc.no_mode_change = a.no_mode_change;
+    fc.setpoint = if a.setpoint == SetpointArg::Bank { SetpointForm::Bank } else { SetpointForm::YawRate };
+    fc.release = a.release;
+    fc.release_lead_ms = a.release_lead_ms;
+    fc.threat_margin_m = a.threat_margin;
+    fc.area_margin_m = a.area_margin;
+    fc.link_timeout = Duration::from_secs_f64(a.link_timeout.max(1.0));
+    let s = match Session::open(&conn, a.sysid, a.compid, a.signing_key, tlog).await {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_CANNOT_FLY;
+        }
+    };
+    let rep = tokio::select! {
+        r = companion::fly(s, &fc, None, pol.guidance.as_mut(), pol.aiming.as_mut()) => r,
+        _ = tokio::signal::ctrl_c() => { eprintln!("interrupted"); return EXIT_FAILED; }
+    };
+    finish(rep, &a.p.out)
+}
+
+fn finish(rep: Result<FlightReport, companion::FlyError>, out: &Option<PathBuf>) -> i32 {
+    match rep {
+        Ok(r) => {
+            summary(&r.result);
+            if let Some(d) = out {
+                if let Err(e) = write_outputs(d, &r) {
+                    eprintln!("error: {e:#}");
+                }
+            }
+            exit_for(&r.result)
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            EXIT_CANNOT_FLY
+        }
+    }
+}
+
+/// `skydrop demo`: SITL in-process, lockstep over loopback UDP.
+pub async fn run_demo(a: DemoArgs) -> i32 {
+    let preset: Preset = a.p.preset.into();
+    let cfg = preset.config();
+    let mut pol = match load_policies(&a.p, &cfg) {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_CANNOT_FLY;
+        }
+    };
+    let tlog = match prepare_out(&a.p.out) {
+        Ok(t) => t,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_CANNOT_FLY;
+        }
+    };
+    let sitl = match crate::demo::start_sitl(preset, SimParams::default(), a.seed).await {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("error: cannot start the SITL: {e:#}");
+            return EXIT_CANNOT_FLY;
+        }
+    };
+    eprintln!("demo: preset {preset}, seed {}, SITL in lockstep at {}", a.seed, sitl.conn);
+    let mut fc = fly_config(&a.p, &pol, cfg);
+    fc.seed = Some(a.seed as u64);
+    let conn = match Conn::parse(&sitl.conn) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_CANNOT_FLY;
+        }
+    };
+    let s = match Session::open(&conn, 255, 191, None, tlog).await {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_CANNOT_FLY;
+        }
+    };
+    let rep = companion::fly(s, &fc, Some(true), pol.guidance.as_mut(), pol.aiming.as_mut()).await;
+    sitl.stop().await;
+    finish(rep, &a.p.out)
+}

@@ -1,0 +1,406 @@
+//! The MAVLink link of the companion: connection strings users know, and a session that owns
+//! the connection (receive task, 1 Hz heartbeat task, tlog, request/ack helpers with retries).
+//!
+//! Connection strings (MAVProxy / pymavlink spelling): `udpin:ADDR:PORT` (listen),
+//! `udpout:HOST:PORT` (send first), `udp:ADDR:PORT` (= udpin, as pymavlink), `tcpin:ADDR:PORT`,
+//! `tcp:HOST:PORT` / `tcpout:HOST:PORT` (connect), `serial:PATH:BAUD`.
+
+use crate::output::tlog::TlogWriter;
+use crate::telemetry::Telemetry;
+use mavlink::dialects::ardupilotmega::*;
+use mavlink::{AsyncMavConnection, MavHeader};
+use std::net::ToSocketAddrs;
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::mpsc;
+
+/// Errors of connection strings and the link.
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    /// The connection string is malformed.
+    #[error("bad connection string `{0}`: {1}")]
+    BadConn(String, String),
+    /// Connecting failed.
+    #[error("cannot open {0}: {1}")]
+    Open(String, std::io::Error),
+    /// A signing key is not 64 hex digits.
+    #[error("bad signing key: {0}")]
+    BadKey(String),
+    /// Nothing heard from the vehicle.
+    #[error("no autopilot heartbeat on {0} within {1:?}")]
+    NoHeartbeat(String, Duration),
+    /// A request went unanswered.
+    #[error("{0}: no answer after {1} tries")]
+    NoAnswer(String, u32),
+}
+
+/// A parsed connection string.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Conn {
+    /// Listen for UDP datagrams and answer the sender.
+    UdpIn(String),
+    /// Send UDP datagrams to a host (speaks first).
+    UdpOut(String),
+    /// Listen for one TCP client.
+    TcpIn(String),
+    /// Connect to a TCP server.
+    TcpOut(String),
+    /// A serial port at a baud rate.
+    Serial(String, u32),
+}
+
+fn host_port(orig: &str, rest: &str) -> Result<String, LinkError> {
+    let (host, port) = rest
+        .rsplit_once(':')
+        .ok_or_else(|| LinkError::BadConn(orig.into(), "expected HOST:PORT".into()))?;
+    if host.is_empty() {
+        return Err(LinkError::BadConn(orig.into(), "empty host".into()));
+    }
+    let p: u16 = port
+        .parse()
+        .map_err(|_| LinkError::BadConn(orig.into(), format!("port `{port}` is not a number in 0..65535")))?;
+    let addr = format!("{host}:{p}");
+    if addr.to_socket_addrs().is_err() {
+        return Err(LinkError::BadConn(orig.into(), format!("cannot resolve `{host}`")));
+    }
+    Ok(addr)
+}
+
+impl Conn {
+    /// Parses a connection string.
+    pub fn parse(s: &str) -> Result<Self, LinkError> {
+        let (proto, rest) = s
+            .split_once(':')
+            .ok_or_else(|| LinkError::BadConn(s.into(), "expected PROTOCOL:... (udpin:, udpout:, tcpin:, tcp:, serial:)".into()))?;
+        Ok(match proto {
+            "udpin" | "udp" => Conn::UdpIn(host_port(s, rest)?),
+            "udpout" => Conn::UdpOut(host_port(s, rest)?),
+            "tcpin" => Conn::TcpIn(host_port(s, rest)?),
+            "tcp" | "tcpout" => Conn::TcpOut(host_port(s, rest)?),
+            "serial" => {
+                let (path, baud) = rest
+                    .rsplit_once(':')
+                    .ok_or_else(|| LinkError::BadConn(s.into(), "expected serial:PATH:BAUD".into()))?;
+                let b: u32 = baud
+                    .parse()
+                    .map_err(|_| LinkError::BadConn(s.into(), format!("baud `{baud}` is not a number")))?;
+                if path.is_empty() || b == 0 {
+                    return Err(LinkError::BadConn(s.into(), "expected serial:PATH:BAUD".into()));
+                }
+                Conn::Serial(path.into(), b)
+            }
+            other => return Err(LinkError::BadConn(s.into(), format!("unknown protocol `{other}`"))),
+        })
+    }
+
+    /// The address in the `mavlink` crate's spelling.
+    pub fn mavlink_address(&self) -> String {
+        match self {
+            Conn::UdpIn(a) => format!("udpin:{a}"),
+            Conn::UdpOut(a) => format!("udpout:{a}"),
+            Conn::TcpIn(a) => format!("tcpin:{a}"),
+            Conn::TcpOut(a) => format!("tcpout:{a}"),
+            Conn::Serial(p, b) => format!("serial:{p}:{b}"),
+        }
+    }
+}
+
+/// Parses a 32-byte signing key given as 64 hex digits.
+pub fn parse_key(hex: &str) -> Result<[u8; 32], LinkError> {
+    let h = hex.trim();
+    if h.len() != 64 || !h.bytes().all(|b| b.is_ascii_hexdigit()) {
+        return Err(LinkError::BadKey("expected 64 hex digits (32 bytes)".into()));
+    }
+    let mut k = [0u8; 32];
+    for (i, c) in k.iter_mut().enumerate() {
+        *c = u8::from_str_radix(&h[2 * i..2 * i + 2], 16).map_err(|e| LinkError::BadKey(e.to_string()))?;
+    }
+    Ok(k)
+}
+
+/// Serializes a message as a MAVLink 2 frame (for the tlog).
+pub fn frame_bytes(h: &MavHeader, m: &MavMessage) -> Vec<u8> {
+    let mut v = Vec::with_capacity(64);
+    let _ = mavlink::write_v2_msg(&mut v, *h, m);
+    v
+}
+
+fn unix_us() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_micros() as u64)
+        .unwrap_or(0)
+}
+
+type Connection = mavlink::AsyncConnection<MavMessage>;
+
+/// An open link to one autopilot.
+pub struct Session {
+    /// The connection, shared with the receive and heartbeat tasks.
+    conn: Arc<Connection>,
+    /// Messages from the receive task.
+    rx: mpsc::Receiver<(MavHeader, MavMessage)>,
+    /// What we know of the vehicle.
+    pub tel: Telemetry,
+    /// Our own header (sysid, compid); the sequence lives in `seq`.
+    own: MavHeader,
+    /// Outgoing sequence number, shared with the heartbeat task.
+    seq: Arc<AtomicU8>,
+    /// The autopilot's (sysid, compid), once heard.
+    pub target: (u8, u8),
+    /// Telemetry log, if `--out` was given.
+    tlog: Option<TlogWriter>,
+    /// Wall time of the last autopilot HEARTBEAT (link-loss detection is on wall time).
+    pub last_heartbeat: Instant,
+    /// Frames sent, by message id (tests and diagnostics).
+    pub sent_setpoints: u64,
+    /// Background tasks to stop on drop.
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+}
+
+impl Drop for Session {
+    fn drop(&mut self) {
+        for t in &self.tasks {
+            t.abort();
+        }
+        if let Some(t) = self.tlog.as_mut() {
+            let _ = t.flush();
+        }
+    }
+}
+
+impl Session {
+    /// Opens the link, starts the receive and heartbeat tasks.
+    pub async fn open(conn: &Conn, sysid: u8, compid: u8, key: Option<[u8; 32]>, tlog: Option<TlogWriter>) -> Result<Self, LinkError> {
+        let addr = conn.mavlink_address();
+        let mut c = mavlink::connect_async::<MavMessage>(&addr)
+            .await
+            .map_err(|e| LinkError::Open(addr.clone(), e))?;
+        c.set_protocol_version(mavlink::MavlinkVersion::V2);
+        if let Some(k) = key {
+            c.setup_signing(Some(mavlink::SigningConfig::new(k, 0, true, false)));
+        }
+        let conn = Arc::new(c);
+        let (tx, rx) = mpsc::channel(4096);
+        let rc = conn.clone();
+        let recv = tokio::spawn(async move {
+            loop {
+                match rc.recv().await {
+                    Ok(m) => {
+                        if tx.send(m).await.is_err() {
+                            break;
+                        }
+                    }
+                    Err(mavlink::error::MessageReadError::Io(e)) if e.kind() == std::io::ErrorKind::UnexpectedEof => {
+                        // TCP peer closed: keep the task alive but idle, the link-loss
+                        // failsafe notices the silence.
+                        tokio::time::sleep(Duration::from_millis(200)).await;
+                    }
+                    Err(_) => tokio::task::yield_now().await,
+                }
+            }
+        });
+        let seq = Arc::new(AtomicU8::new(0));
+        let own = MavHeader { system_id: sysid as u32, component_id: compid, sequence: 0 };
+        let hc = conn.clone();
+        let hseq = seq.clone();
+        let hb = tokio::spawn(async move {
+            let mut iv = tokio::time::interval(Duration::from_secs(1));
+            loop {
+                iv.tick().await;
+                let h = MavHeader { sequence: hseq.fetch_add(1, Ordering::Relaxed), ..own };
+                let _ = hc.send(&h, &heartbeat()).await;
+            }
+        });
+        Ok(Self {
+            conn,
+            rx,
+            tel: Telemetry::default(),
+            own,
+            seq,
+            target: (1, 1),
+            tlog,
+            last_heartbeat: Instant::now(),
+            sent_setpoints: 0,
+            tasks: vec![recv, hb],
+        })
+    }
+
+    /// Sends a message to the vehicle (and logs it).
+    pub async fn send(&mut self, m: &MavMessage) {
+        let h = MavHeader { sequence: self.seq.fetch_add(1, Ordering::Relaxed), ..self.own };
+        if let Some(t) = self.tlog.as_mut() {
+            let _ = t.write_frame(unix_us(), &frame_bytes(&h, m));
+        }
+        if matches!(m, MavMessage::SET_ATTITUDE_TARGET(_)) {
+            self.sent_setpoints += 1;
+        }
+        // A send error (no peer yet on udpin, a closed TCP socket) is the link-loss
+        // failsafe's business, never fatal here.
+        let _ = self.conn.send(&h, m).await;
+    }
+
+    /// Receives the next message from the autopilot within `wait`, updating telemetry.
+    pub async fn next(&mut self, wait: Duration) -> Option<MavMessage> {
+        let deadline = tokio::time::Instant::now() + wait;
+        loop {
+            let (h, m) = tokio::time::timeout_at(deadline, self.rx.recv()).await.ok()??;
+            if let Some(t) = self.tlog.as_mut() {
+                let _ = t.write_frame(unix_us(), &frame_bytes(&h, &m));
+            }
+            // Only the autopilot we fly (the first one heard) counts; GCS heartbeats do not.
+            if let MavMessage::HEARTBEAT(hb) = &m {
+                if hb.autopilot == MavAutopilot::MAV_AUTOPILOT_INVALID || hb.mavtype == MavType::MAV_TYPE_GCS {
+                    continue;
+                }
+                if self.tel.heartbeats == 0 {
+                    self.target = (h.system_id as u8, h.component_id);
+                }
+                if (h.system_id as u8, h.component_id) != self.target {
+                    continue;
+                }
+                self.last_heartbeat = Instant::now();
+            } else if self.tel.heartbeats > 0 && h.system_id as u8 != self.target.0 {
+                continue;
+            }
+            self.tel.update(&m);
+            return Some(m);
+        }
+    }
+
+    /// Waits up to `wait` for the first autopilot heartbeat.
+    pub async fn wait_heartbeat(&mut self, wait: Duration, what: &str) -> Result<(), LinkError> {
+        let deadline = Instant::now() + wait;
+        while self.tel.heartbeats == 0 {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(LinkError::NoHeartbeat(what.into(), wait));
+            }
+            self.next(left).await;
+        }
+        Ok(())
+    }
+
+    /// Sends COMMAND_LONG and waits for its COMMAND_ACK (3 tries, 1 s each).
+    pub async fn command(&mut self, cmd: MavCmd, p: [f32; 7]) -> Result<MavResult, LinkError> {
+        for attempt in 0..3u8 {
+            let m = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                param1: p[0],
+                param2: p[1],
+                param3: p[2],
+                param4: p[3],
+                param5: p[4],
+                param6: p[5],
+                param7: p[6],
+                command: cmd,
+                target_system: self.target.0,
+                target_component: self.target.1,
+                confirmation: attempt,
+            });
+            self.send(&m).await;
+            let deadline = Instant::now() + Duration::from_secs(1);
+            loop {
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    break;
+                }
+                if let Some(MavMessage::COMMAND_ACK(a)) = self.next(left).await {
+                    if a.command == cmd {
+                        return Ok(a.result);
+                    }
+                }
+            }
+        }
+        Err(LinkError::NoAnswer(format!("{cmd:?}"), 3))
+    }
+
+    /// Waits up to `wait` for a message matching `pred`.
+    pub async fn wait_for(&mut self, wait: Duration, mut pred: impl FnMut(&MavMessage) -> bool) -> Option<MavMessage> {
+        let deadline = Instant::now() + wait;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return None;
+            }
+            if let Some(m) = self.next(left).await {
+                if pred(&m) {
+                    return Some(m);
+                }
+            }
+        }
+    }
+
+    /// Reads one parameter by name (1.5 s), None if the vehicle has no such parameter.
+    pub async fn param(&mut self, name: &str) -> Option<f32> {
+        let mut id = [0u8; 16];
+        for (d, s) in id.iter_mut().zip(name.bytes()) {
+            *d = s;
+        }
+        let m = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+            param_index: -1,
+            target_system: self.target.0,
+            target_component: self.target.1,
+            param_id: id.into(),
+        });
+        self.send(&m).await;
+        let want = name.to_string();
+        match self
+            .wait_for(Duration::from_millis(1500), |m| {
+                matches!(m, MavMessage::PARAM_VALUE(p) if p.param_id.iter().take_while(|c| **c != 0).map(|c| *c as char).collect::<String>() == want)
+            })
+            .await
+        {
+            Some(MavMessage::PARAM_VALUE(p)) => Some(p.param_value),
+            _ => None,
+        }
+    }
+
+    /// Flushes the tlog.
+    pub fn flush(&mut self) {
+        if let Some(t) = self.tlog.as_mut() {
+            let _ = t.flush();
+        }
+    }
+}
+
+/// The companion's HEARTBEAT (an onboard controller, not an autopilot).
+pub fn heartbeat() -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+        base_mode: MavModeFlag::empty(),
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn connection_strings() {
+        assert_eq!(Conn::parse("udpin:0.0.0.0:14550").unwrap(), Conn::UdpIn("0.0.0.0:14550".into()));
+        assert_eq!(Conn::parse("udp:127.0.0.1:14550").unwrap(), Conn::UdpIn("127.0.0.1:14550".into()));
+        assert_eq!(Conn::parse("udpout:127.0.0.1:14551").unwrap(), Conn::UdpOut("127.0.0.1:14551".into()));
+        assert_eq!(Conn::parse("tcp:127.0.0.1:5760").unwrap(), Conn::TcpOut("127.0.0.1:5760".into()));
+        assert_eq!(Conn::parse("tcpout:localhost:5760").unwrap().mavlink_address(), "tcpout:localhost:5760");
+        assert_eq!(Conn::parse("tcpin:0.0.0.0:5762").unwrap(), Conn::TcpIn("0.0.0.0:5762".into()));
+        assert_eq!(Conn::parse("serial:/dev/ttyUSB0:57600").unwrap(), Conn::Serial("/dev/ttyUSB0".into(), 57600));
+        for bad in ["", "udpin", "udpin:", "udpin:0.0.0.0", "udpin:0.0.0.0:99999", "foo:1.2.3.4:5", "tcp::5760", "serial:/dev/ttyUSB0", "serial:/dev/ttyUSB0:fast"] {
+            let e = Conn::parse(bad);
+            assert!(e.is_err(), "{bad} should fail");
+            assert!(e.unwrap_err().to_string().contains("bad connection string"));
+        }
+    }
+
+    #[test]
+    fn signing_keys() {
+        let k = parse_key(&"0f".repeat(32)).unwrap();
+        assert_eq!(k, [0x0f; 32]);
+        assert!(parse_key("abc").is_err());
+        assert!(parse_key(&"zz".repeat(32)).is_err());
+    }
+}
