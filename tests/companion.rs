@@ -80,3 +80,150 @@ async fn a_nan_policy_flies_wings_level_until_the_step_limit() {
     let cross = ((b0.n - a0.n) * (mid.e - a0.e) - (b0.e - a0.e) * (mid.n - a0.n)).abs() / (b0.n - a0.n).hypot(b0.e - a0.e);
     assert!(cross < 1.0, "track not straight: {cross} m off");
 }
+
+use mavlink::dialects::ardupilotmega::*;
+use mavlink::{AsyncMavConnection, MavHeader};
+use skydrop_sitl::fc::FcConfig;
+use skydrop_sitl::scenario::StartKind;
+use skydrop_sitl::server::{Server, ServerConfig};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+
+/// A real-time SITL (sped up) with a UDP port and a TCP port on loopback.
+async fn realtime_sitl(seed: u64, speedup: f64) -> (Server, std::net::SocketAddr, std::net::SocketAddr) {
+    let mut fc = FcConfig::new(Preset::Small);
+    fc.speedup = speedup;
+    let sc = fc.generate(seed, StartKind::Guidance);
+    let mut c = ServerConfig::new(fc, sc);
+    c.tcp = vec!["127.0.0.1:0".parse().unwrap()];
+    c.out = vec![];
+    c.udpin = vec!["127.0.0.1:0".parse().unwrap()];
+    let s = Server::bind(c).await.expect("bind");
+    let udp = s.addrs().udpin[0];
+    let tcp = s.addrs().tcp[0];
+    (s, udp, tcp)
+}
+
+/// A UDP relay between the companion and the SITL that counts SET_ATTITUDE_TARGET frames
+/// crossing it and can cut the vehicle side (the SITL "killed").
+async fn relay(to: std::net::SocketAddr, count: Arc<AtomicU64>, cut: Arc<AtomicBool>) -> std::net::SocketAddr {
+    let front = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let back = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    back.connect(to).await.unwrap();
+    let addr = front.local_addr().unwrap();
+    let front = Arc::new(front);
+    let back = Arc::new(back);
+    let peer: Arc<tokio::sync::Mutex<Option<std::net::SocketAddr>>> = Default::default();
+    let (f, b, p, c2) = (front.clone(), back.clone(), peer.clone(), cut.clone());
+    tokio::spawn(async move {
+        let mut buf = vec![0u8; 65536];
+        while let Ok((n, from)) = f.recv_from(&mut buf).await {
+            *p.lock().await = Some(from);
+            let mut r = mavlink::MavlinkReader::new(&buf[..n]);
+            while let Ok((_, m)) = r.read_any_message::<MavMessage>() {
+                if matches!(m, MavMessage::SET_ATTITUDE_TARGET(_)) {
+                    count.fetch_add(1, Ordering::SeqCst);
+                }
+            }
+            if !c2.load(Ordering::SeqCst) {
+                let _ = b.send(&buf[..n]).await;
+            }
+        }
+    });
+    tokio::spawn(async move {
+        let mut buf = vec![0u8; 65536];
+        while let Ok(n) = back.recv(&mut buf).await {
+            if cut.load(Ordering::SeqCst) {
+                continue;
+            }
+            if let Some(to) = *peer.lock().await {
+                let _ = front.send_to(&buf[..n], to).await;
+            }
+        }
+    });
+    addr
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sitl_killed_mid_flight_stops_commanding_and_ends_link_lost() {
+    let (server, udp, _tcp) = realtime_sitl(11, 10.0).await;
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let srv = tokio::spawn(server.run(async {
+        let _ = stop_rx.await;
+    }));
+    let count = Arc::new(AtomicU64::new(0));
+    let cut = Arc::new(AtomicBool::new(false));
+    let front = relay(udp, count.clone(), cut.clone()).await;
+    let s = Session::open(&Conn::parse(&format!("udpout:{front}")).unwrap(), 255, 191, None, None).await.expect("open");
+    let pc = Preset::Small.config();
+    let flight = tokio::spawn(async move {
+        let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
+        let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
+        let c = cfg(pc.clone(), 11);
+        fly(s, &c, Some(false), &mut g, &mut a).await
+    });
+    // Let it fly: wait until setpoints flow.
+    let t0 = std::time::Instant::now();
+    while count.load(Ordering::SeqCst) < 20 {
+        assert!(t0.elapsed() < Duration::from_secs(30), "no setpoints after 30 s");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // Kill the vehicle: stop the SITL and cut the relay.
+    cut.store(true, Ordering::SeqCst);
+    let _ = stop_tx.send(());
+    let _ = srv.await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let after_kill = count.load(Ordering::SeqCst);
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    assert_eq!(count.load(Ordering::SeqCst), after_kill, "setpoints kept flowing to a dead vehicle");
+    let r = tokio::time::timeout(Duration::from_secs(20), flight).await.expect("the flight must end").expect("join").expect("flown");
+    assert_eq!(r.result.outcome, Outcome::LinkLost, "{:?}", r.result);
+    assert!(!r.result.success);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_second_client_switching_to_loiter_is_a_pilot_override() {
+    let (server, udp, tcp) = realtime_sitl(12, 10.0).await;
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let srv = tokio::spawn(server.run(async {
+        let _ = stop_rx.await;
+    }));
+    let count = Arc::new(AtomicU64::new(0));
+    let front = relay(udp, count.clone(), Arc::new(AtomicBool::new(false))).await;
+    let s = Session::open(&Conn::parse(&format!("udpout:{front}")).unwrap(), 255, 191, None, None).await.expect("open");
+    let pc = Preset::Small.config();
+    let flight = tokio::spawn(async move {
+        let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
+        let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
+        fly(s, &cfg(pc.clone(), 12), Some(false), &mut g, &mut a).await
+    });
+    let t0 = std::time::Instant::now();
+    while count.load(Ordering::SeqCst) < 20 {
+        assert!(t0.elapsed() < Duration::from_secs(30), "no setpoints after 30 s");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // The pilot (a GCS on TCP) selects LOITER.
+    let gcs = mavlink::connect_async::<MavMessage>(&format!("tcpout:{tcp}")).await.expect("gcs");
+    let h = MavHeader { system_id: 250, component_id: 190, sequence: 0 };
+    let cmd = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA { param1: 1.0, param2: 12.0, command: MavCmd::MAV_CMD_DO_SET_MODE, target_system: 1, target_component: 1, ..Default::default() });
+    gcs.send(&h, &cmd).await.expect("send");
+    let r = tokio::time::timeout(Duration::from_secs(20), flight).await.expect("ends").expect("join").expect("flown");
+    assert_eq!(r.result.outcome, Outcome::PilotOverride, "{:?}", r.result);
+    // The companion stopped commanding and never switched back: the vehicle stays in LOITER.
+    let n = count.load(Ordering::SeqCst);
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    assert_eq!(count.load(Ordering::SeqCst), n);
+    let mut loiter = false;
+    let t1 = std::time::Instant::now();
+    while t1.elapsed() < Duration::from_secs(5) {
+        if let Ok(Ok((_, MavMessage::HEARTBEAT(hb)))) = tokio::time::timeout(Duration::from_secs(2), gcs.recv()).await {
+            if hb.autopilot == MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA {
+                loiter = hb.custom_mode == 12;
+                break;
+            }
+        }
+    }
+    assert!(loiter, "the vehicle is not in LOITER after the override");
+    let _ = stop_tx.send(());
+    let _ = srv.await;
+}

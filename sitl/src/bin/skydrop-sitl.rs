@@ -213,6 +213,7 @@ fn main() -> anyhow::Result<()> {
         );
         let mode = if cfg.fc.lockstep { "lockstep".to_string() } else { format!("real time x{}", cfg.fc.speedup) };
         let signed = cfg.signing_key.is_some();
+        let outs = cfg.out.clone();
         let server = match Server::bind(cfg).await {
             Ok(s) => s,
             Err(e) => {
@@ -224,11 +225,7 @@ fn main() -> anyhow::Result<()> {
         for t in &a.tcp {
             tracing::info!("listening on tcp:{t}");
         }
-        for (o, l) in cli.out.iter().zip(&a.out_local).chain(
-            (if cli.out.is_empty() { vec![SocketAddr::from(([127, 0, 0, 1], 14550))] } else { vec![] })
-                .iter()
-                .zip(&a.out_local),
-        ) {
+        for (o, l) in outs.iter().zip(&a.out_local) {
             tracing::info!("streaming to udp:{o} (from {l})");
         }
         for u in &a.udpin {

@@ -550,7 +550,7 @@ mod tests {
         out.clear();
         let mut w1 = wp(1, ty);
         w1.param2 = 7.5;
-        assert_eq!(p.handle(GCS, &MavMessage::MISSION_ITEM_INT(w1), 1030, &mut out), Change::None);
+        assert_eq!(p.handle(GCS, &MavMessage::MISSION_ITEM_INT(w1.clone()), 1030, &mut out), Change::None);
         let c = p.handle(GCS, &MavMessage::MISSION_ITEM_INT(wp(2, ty)), 1040, &mut out);
         assert_eq!(c, Change::Replaced(ty));
         assert_eq!(acks(&out), vec![MavMissionResult::MAV_MISSION_ACCEPTED]);

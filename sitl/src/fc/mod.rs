@@ -343,6 +343,8 @@ pub struct FlightController {
     streams: Streams,
     /// One-shot substep count for the next lockstep SET_ATTITUDE_TARGET.
     pending_advance: Option<u32>,
+    /// Id of the last chunked STATUSTEXT.
+    text_id: u16,
 }
 
 /// Default WP_LOITER_RAD: 1.5 times the tightest turn of the preset's fastest airframe, rounded
@@ -411,7 +413,7 @@ pub fn fence_items(origin: &Origin, s: &Scenario) -> Vec<MISSION_ITEM_INT_DATA> 
         .collect()
 }
 
-/// A STATUSTEXT message.
+/// A STATUSTEXT message (text up to 50 bytes; see [`push_statustext`] for longer ones).
 pub fn statustext(severity: MavSeverity, text: &str) -> MavMessage {
     MavMessage::STATUSTEXT(STATUSTEXT_DATA {
         severity,
@@ -419,6 +421,42 @@ pub fn statustext(severity: MavSeverity, text: &str) -> MavMessage {
         id: 0,
         chunk_seq: 0,
     })
+}
+
+/// Appends `text` as STATUSTEXT for every link: one message when it fits in 50 bytes, else
+/// MAVLink 2 chunks (same non-zero `id`, `chunk_seq` 0, 1, ..., the last chunk shorter than
+/// 50 bytes, an empty one added if needed) as ArduPilot sends long texts.
+pub fn push_statustext(out: &mut Vec<Outgoing>, severity: MavSeverity, text: &str, next_id: &mut u16) {
+    let b = text.as_bytes();
+    if b.len() <= 50 {
+        out.push(Outgoing {
+            msg: statustext(severity, text),
+            to: Dest::All,
+        });
+        return;
+    }
+    *next_id = next_id.wrapping_add(1).max(1);
+    let mut seq = 0u8;
+    let mut k = 0;
+    loop {
+        let end = (k + 50).min(b.len());
+        let mut data = [0u8; 50];
+        data[..end - k].copy_from_slice(&b[k..end]);
+        out.push(Outgoing {
+            msg: MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+                severity,
+                text: mavlink::types::CharArray::new(data),
+                id: *next_id,
+                chunk_seq: seq,
+            }),
+            to: Dest::All,
+        });
+        if end - k < 50 {
+            break;
+        }
+        k = end;
+        seq = seq.wrapping_add(1);
+    }
 }
 
 fn range_opt(lo: f64, hi: f64) -> Option<[f64; 2]> {
@@ -496,6 +534,7 @@ impl FlightController {
             impact: None,
             streams: Streams::new(),
             pending_advance: None,
+            text_id: 0,
             params,
             origin,
             sim,
@@ -875,13 +914,8 @@ impl FlightController {
                 fall_time_s: f.impact.fall_time_s,
             };
             self.impact = Some(rep);
-            out.push(Outgoing {
-                msg: statustext(
-                    MavSeverity::MAV_SEVERITY_INFO,
-                    &format!("Payload impact: {:.1} m from target ({:.1} N, {:.1} E)", rep.err_m, err_n, err_e),
-                ),
-                to: Dest::All,
-            });
+            let text = format!("Payload impact: {:.1} m from target ({:.1} N, {:.1} E)", rep.err_m, err_n, err_e);
+            push_statustext(out, MavSeverity::MAV_SEVERITY_INFO, &text, &mut self.text_id);
             let tb = self.time_boot_ms();
             for (name, v) in [("IMPACT_ERR", rep.err_m), ("IMPACT_N", err_n), ("IMPACT_E", err_e)] {
                 out.push(Outgoing {
