@@ -255,6 +255,8 @@ struct Flight<'a> {
     min_edge: f64,
     start_ms: u64,
     last_status: Instant,
+    /// (wall, vehicle ms) when commanding started, for the clock rate.
+    clock0: Option<(Instant, u64)>,
 }
 
 /// What ended the flight before or at the release.
@@ -266,6 +268,19 @@ enum End {
 impl Flight<'_> {
     fn kin(&self) -> Option<Kinematics> {
         self.s.tel.kinematics()
+    }
+
+    /// Vehicle ms per wall ms, measured since commanding started (1 for a real vehicle,
+    /// SIM_SPEEDUP for a sped-up SITL).
+    fn clock_rate(&mut self, k: &Kinematics) -> f64 {
+        let (w0, t0) = *self.clock0.get_or_insert((Instant::now(), k.time_ms));
+        let dw = w0.elapsed().as_secs_f64() * 1000.0;
+        let dv = k.time_ms.saturating_sub(t0) as f64;
+        if dw > 500.0 && dv > 0.0 {
+            (dv / dw).clamp(0.01, 1000.0)
+        } else {
+            1.0
+        }
     }
 
     fn status(&mut self, task: Task, k: &Kinematics, nz: f64, d_los: f64, edge: f64) {
@@ -326,6 +341,8 @@ impl Flight<'_> {
                 return Err(ResultOutcome::PilotOverride);
             }
             if self.s.tel.fixes > before {
+                // Decide on the newest fix: a sped-up vehicle may have queued several.
+                self.s.drain().await;
                 return Ok(());
             }
         }
@@ -353,13 +370,13 @@ impl Flight<'_> {
     async fn run(&mut self, guidance: &mut dyn TaskPolicy, aiming: &mut dyn TaskPolicy) -> End {
         let Some(k0) = self.kin() else { return End::Failed(ResultOutcome::Aborted) };
         self.start_ms = k0.time_ms;
+        self.clock0 = Some((Instant::now(), k0.time_ms));
         let mut task = if derive(&k0, &self.geom).d_los <= self.geom.r_tgt_m { Task::Aiming } else { Task::Guidance };
         let mut steps = 0u32;
         let af = model_airframe(&self.cfg.preset);
         let mut next_decision_ms = k0.time_ms;
         let mut nz = 0.0;
         let mut lost: Option<Instant> = None;
-        let mut pending_release: Option<(u64, f64)> = None;
         loop {
             let Some(k) = self.kin() else { return End::Failed(ResultOutcome::Aborted) };
             let d = derive(&k, &self.geom);
@@ -382,12 +399,6 @@ impl Flight<'_> {
             if to_edge < self.cfg.area_margin_m {
                 eprintln!("abort: {to_edge:.0} m from the mission area's edge (margin {} m)", self.cfg.area_margin_m);
                 return End::Failed(ResultOutcome::Aborted);
-            }
-            if let Some((t_rel, err)) = pending_release {
-                if k.time_ms >= t_rel {
-                    self.release().await;
-                    return End::Released { k, predicted_err: err };
-                }
             }
             let decide = k.time_ms >= next_decision_ms;
             if decide {
@@ -459,15 +470,19 @@ impl Flight<'_> {
                     let sp = setpoint_msg(&self.s, self.cfg.setpoint, nz, v, k.time_ms as u32);
                     self.s.send(&sp).await;
                 }
-                if task == Task::Aiming && pending_release.is_none() {
-                    // Follow the predicted error until the next fix (~100 ms) at the physics rate.
+                if task == Task::Aiming {
+                    // Follow the predicted error until the next fix (~100 ms) at the physics
+                    // rate, and time the release on the vehicle clock (wall = vehicle / rate).
                     if let Some((j, err)) = find_release(&k, &self.geom, nz, &af, 10) {
-                        let t = k.time_ms + j as u64 * timing::PHYSICS_DT_MS as u64;
-                        pending_release = Some((t.saturating_sub(self.cfg.release_lead_ms as u64), err));
-                        if j == 0 || self.cfg.release_lead_ms as u64 >= j as u64 * 20 {
-                            self.release().await;
-                            return End::Released { k, predicted_err: err };
+                        let lead = self.cfg.release_lead_ms as f64;
+                        let vehicle_ms = (j as f64 * timing::PHYSICS_DT_MS as f64 - lead).max(0.0);
+                        let rate = self.clock_rate(&k);
+                        if vehicle_ms > 0.0 {
+                            tokio::time::sleep(Duration::from_secs_f64(vehicle_ms / 1000.0 / rate)).await;
                         }
+                        self.release().await;
+                        let kr = self.kin().unwrap_or(k);
+                        return End::Released { k: kr, predicted_err: err };
                     }
                 }
                 if let Err(o) = self.next_fix(&mut lost).await {
@@ -584,7 +599,7 @@ pub async fn fly(mut s: Session, cfg: &FlyConfig, lockstep: Option<bool>, guidan
     }
 
     if !cfg.no_mode_change {
-        let mut f = Flight { s, cfg, lockstep, home, geom: geom.clone(), track: vec![], min_edge: f64::INFINITY, start_ms: 0, last_status: Instant::now() };
+        let mut f = Flight { s, cfg, lockstep, home, geom: geom.clone(), track: vec![], min_edge: f64::INFINITY, start_ms: 0, last_status: Instant::now(), clock0: None };
         if !f.set_mode(mode::GUIDED).await {
             return Err(FlyError::Preflight("the vehicle refused GUIDED".into()));
         }
@@ -602,7 +617,7 @@ pub async fn fly(mut s: Session, cfg: &FlyConfig, lockstep: Option<bool>, guidan
         }
         s.next(Duration::from_millis(500)).await;
     }
-    let f = Flight { s, cfg, lockstep, home, geom, track: vec![], min_edge: f64::INFINITY, start_ms: 0, last_status: Instant::now() };
+    let f = Flight { s, cfg, lockstep, home, geom, track: vec![], min_edge: f64::INFINITY, start_ms: 0, last_status: Instant::now(), clock0: None };
     finish(f, guidance, aiming).await
 }
 

@@ -227,3 +227,22 @@ async fn a_second_client_switching_to_loiter_is_a_pilot_override() {
     let _ = stop_tx.send(());
     let _ = srv.await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_real_time_sped_up_mission_releases_on_the_vehicle_clock() {
+    let sp: f64 = std::env::var("SPD").ok().and_then(|s| s.parse().ok()).unwrap_or(10.0);
+    let (server, udp, _tcp) = realtime_sitl(2, sp).await;
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let srv = tokio::spawn(server.run(async {
+        let _ = stop_rx.await;
+    }));
+    let s = Session::open(&Conn::parse(&format!("udpout:{udp}")).unwrap(), 255, 191, None, None).await.expect("open");
+    let pc = Preset::Small.config();
+    let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
+    let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
+    let r = tokio::time::timeout(Duration::from_secs(90), fly(s, &cfg(pc.clone(), 2), None, &mut g, &mut a)).await.expect("in time").expect("flown");
+    let _ = stop_tx.send(());
+    let _ = srv.await;
+    assert!(r.result.reported_impact_error_m.is_some(), "{:?}", r.result);
+    assert!(r.result.success, "{:?}", r.result);
+}

@@ -114,11 +114,15 @@ pub enum ServerError {
 pub fn parse_signing_key(hex: &str) -> Result<[u8; 32], String> {
     let h = hex.trim();
     if h.len() != 64 {
-        return Err(format!("signing key must be 64 hex digits (32 bytes), got {} characters", h.len()));
+        return Err(format!(
+            "signing key must be 64 hex digits (32 bytes), got {} characters",
+            h.len()
+        ));
     }
     let mut k = [0u8; 32];
     for (i, b) in k.iter_mut().enumerate() {
-        *b = u8::from_str_radix(&h[2 * i..2 * i + 2], 16).map_err(|_| format!("signing key: '{}' is not hex", &h[2 * i..2 * i + 2]))?;
+        *b = u8::from_str_radix(&h[2 * i..2 * i + 2], 16)
+            .map_err(|_| format!("signing key: '{}' is not hex", &h[2 * i..2 * i + 2]))?;
     }
     Ok(k)
 }
@@ -199,7 +203,13 @@ impl Server {
             udpin: Vec::new(),
         };
         for &a in &cfg.tcp {
-            let l = TcpListener::bind(a).await.map_err(|source| ServerError::Bind { kind: "tcp", addr: a, source })?;
+            let l = TcpListener::bind(a)
+                .await
+                .map_err(|source| ServerError::Bind {
+                    kind: "tcp",
+                    addr: a,
+                    source,
+                })?;
             addrs.tcp.push(l.local_addr().unwrap_or(a));
             listeners.push(l);
         }
@@ -214,11 +224,20 @@ impl Server {
             } else {
                 "[::]:0".parse().expect("literal")
             };
-            let s = UdpSocket::bind(local).await.map_err(|source| ServerError::Bind { kind: "udp out", addr: dest, source })?;
+            let s = UdpSocket::bind(local)
+                .await
+                .map_err(|source| ServerError::Bind {
+                    kind: "udp out",
+                    addr: dest,
+                    source,
+                })?;
             addrs.out_local.push(s.local_addr().unwrap_or(local));
             links.push(Link {
                 id: next_id,
-                kind: LinkKind::Udp { sock: socks.len(), addr: dest },
+                kind: LinkKind::Udp {
+                    sock: socks.len(),
+                    addr: dest,
+                },
                 seq: 0,
                 born: next_id,
             });
@@ -226,11 +245,21 @@ impl Server {
             socks.push(s);
         }
         for &a in &cfg.udpin {
-            let s = UdpSocket::bind(a).await.map_err(|source| ServerError::Bind { kind: "udp in", addr: a, source })?;
+            let s = UdpSocket::bind(a)
+                .await
+                .map_err(|source| ServerError::Bind {
+                    kind: "udp in",
+                    addr: a,
+                    source,
+                })?;
             addrs.udpin.push(s.local_addr().unwrap_or(a));
             socks.push(s);
         }
-        let signing = cfg.signing_key.map(|k| Arc::new(SigningData::from_config(SigningConfig::new(k, 0, true, false))));
+        let signing = cfg.signing_key.map(|k| {
+            Arc::new(SigningData::from_config(SigningConfig::new(
+                k, 0, true, false,
+            )))
+        });
         let lockstep = cfg.fc.lockstep;
         Ok(Self {
             core: Core {
@@ -291,7 +320,9 @@ impl Server {
             });
         }
         tokio::pin!(shutdown);
-        let mut tick = tokio::time::interval(Duration::from_millis(crate::preset::timing::PHYSICS_DT_MS as u64));
+        let mut tick = tokio::time::interval(Duration::from_millis(
+            crate::preset::timing::PHYSICS_DT_MS as u64,
+        ));
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut hb = tokio::time::interval(heartbeat_period);
         hb.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -366,7 +397,8 @@ impl Pace {
             return 0;
         }
         let dt = crate::preset::timing::PHYSICS_DT;
-        let target = self.s0 + (now.duration_since(self.t0).as_secs_f64() * self.speedup / dt).floor() as u64;
+        let target = self.s0
+            + (now.duration_since(self.t0).as_secs_f64() * self.speedup / dt).floor() as u64;
         let n = target.saturating_sub(fc.substeps());
         if n > MAX_SUBSTEPS_PER_TICK {
             // Too far behind (a stalled machine): run one tick's worth and fall behind.
@@ -398,7 +430,13 @@ async fn recv_any(socks: &[UdpSocket], buf: &mut [u8]) -> (usize, usize, SocketA
 }
 
 impl Core {
-    fn accept(&mut self, s: TcpStream, addr: SocketAddr, ev_tx: &mpsc::Sender<Event>, tasks: &mut tokio::task::JoinSet<()>) {
+    fn accept(
+        &mut self,
+        s: TcpStream,
+        addr: SocketAddr,
+        ev_tx: &mpsc::Sender<Event>,
+        tasks: &mut tokio::task::JoinSet<()>,
+    ) {
         let _ = s.set_nodelay(true);
         let id = self.next_id;
         self.next_id += 1;
@@ -417,7 +455,10 @@ impl Core {
         tasks.spawn(async move {
             let mut r = AsyncMavlinkReader::new(rd);
             loop {
-                match r.read_any_message_signed::<MavMessage>(signing.as_deref()).await {
+                match r
+                    .read_any_message_signed::<MavMessage>(signing.as_deref())
+                    .await
+                {
                     Ok((h, m)) => {
                         if ev.send(Event::Msg(id, h, Box::new(m))).await.is_err() {
                             return;
@@ -440,7 +481,9 @@ impl Core {
 
     /// The link of UDP peer `addr` on socket `sock`, created on first contact.
     fn udp_link(&mut self, sock: usize, addr: SocketAddr) -> u64 {
-        if let Some(l) = self.links.iter().find(|l| matches!(l.kind, LinkKind::Udp { sock: s, addr: a } if s == sock && a == addr)) {
+        if let Some(l) = self.links.iter().find(
+            |l| matches!(l.kind, LinkKind::Udp { sock: s, addr: a } if s == sock && a == addr),
+        ) {
             return l.id;
         }
         let peers: Vec<(u64, u64)> = self
@@ -501,7 +544,10 @@ impl Core {
                 let wanted = match o.to {
                     Dest::All => true,
                     Dest::Reply => from == Some(link.id),
-                    Dest::Sys { system_id, component_id } => match self.routes.get(&(system_id, component_id)) {
+                    Dest::Sys {
+                        system_id,
+                        component_id,
+                    } => match self.routes.get(&(system_id, component_id)) {
                         Some(&l) => l == link.id,
                         None => true,
                     },
@@ -515,7 +561,14 @@ impl Core {
                     component_id: compid,
                     sequence: link.seq,
                 };
-                if mavlink::write_v2_msg_signed(&mut self.buf, header, &o.msg, self.signing.as_deref()).is_err() {
+                if mavlink::write_v2_msg_signed(
+                    &mut self.buf,
+                    header,
+                    &o.msg,
+                    self.signing.as_deref(),
+                )
+                .is_err()
+                {
                     self.buf.truncate(before);
                     continue;
                 }
@@ -538,7 +591,9 @@ impl Core {
                 }
                 LinkKind::Tcp { tx } => match tx.try_send(self.buf.clone()) {
                     Ok(()) => {}
-                    Err(mpsc::error::TrySendError::Full(_)) => tracing::debug!("tcp link {} slow: frames dropped", link.id),
+                    Err(mpsc::error::TrySendError::Full(_)) => {
+                        tracing::debug!("tcp link {} slow: frames dropped", link.id)
+                    }
                     Err(mpsc::error::TrySendError::Closed(_)) => dead.push(link.id),
                 },
             }

@@ -121,7 +121,9 @@ fn floats<const N: usize>(s: &str, what: &str) -> Result<[f64; N], String> {
 fn parse_home(s: &str) -> Result<Geodetic, String> {
     let [lat, lon, alt] = floats::<3>(s, "LAT,LON,ALT")?;
     if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
-        return Err(format!("'{s}': latitude must be in [-90, 90], longitude in [-180, 180]"));
+        return Err(format!(
+            "'{s}': latitude must be in [-90, 90], longitude in [-180, 180]"
+        ));
     }
     Ok(Geodetic {
         lat_deg: lat,
@@ -148,13 +150,23 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .init();
 
     let mut fc = FcConfig::new(cli.preset);
     if let Some(p) = &cli.config {
-        let text = std::fs::read_to_string(p).unwrap_or_else(|e| usage_exit(format!("cannot read config file {}: {e}", p.display())));
-        let f: ConfigFile = toml::from_str(&text).unwrap_or_else(|e| usage_exit(format!("config file {}: {}", p.display(), e.to_string().trim())));
+        let text = std::fs::read_to_string(p).unwrap_or_else(|e| {
+            usage_exit(format!("cannot read config file {}: {e}", p.display()))
+        });
+        let f: ConfigFile = toml::from_str(&text).unwrap_or_else(|e| {
+            usage_exit(format!(
+                "config file {}: {}",
+                p.display(),
+                e.to_string().trim()
+            ))
+        });
         fc.sim = f.sim;
     }
     if let Some(w) = cli.wind {
@@ -178,7 +190,14 @@ fn main() -> anyhow::Result<()> {
             }
             s
         }
-        None => fc.generate(cli.seed as u64, if cli.aiming { StartKind::Aiming } else { StartKind::Guidance }),
+        None => fc.generate(
+            cli.seed as u64,
+            if cli.aiming {
+                StartKind::Aiming
+            } else {
+                StartKind::Guidance
+            },
+        ),
     };
 
     let mut cfg = ServerConfig::new(fc, scenario);
@@ -192,7 +211,10 @@ fn main() -> anyhow::Result<()> {
     cfg.signing_key = cli.signing_key;
     cfg.heartbeat_period = Duration::from_secs(1);
 
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("tokio runtime")?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("tokio runtime")?;
     rt.block_on(async move {
         let s = &cfg.scenario;
         let summary = format!(

@@ -36,7 +36,7 @@ enum Post {
     /// One telemetry burst (lockstep reset and advance).
     Burst,
     /// A message for the requester.
-    Reply(MavMessage),
+    Reply(Box<MavMessage>),
 }
 
 fn int_in(v: f32, lo: f64, hi: f64) -> Option<u32> {
@@ -52,17 +52,24 @@ impl FlightController {
                     self.apply_attitude_target(m);
                 }
                 if self.cfg.lockstep {
-                    let k = self.pending_advance.take().unwrap_or(timing::SUBSTEPS_PER_DECISION);
+                    let k = self
+                        .pending_advance
+                        .take()
+                        .unwrap_or(timing::SUBSTEPS_PER_DECISION);
                     self.advance(k, out);
                     self.burst(out);
                 }
             }
             MavMessage::COMMAND_LONG(c) => {
-                let p = [c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7];
+                let p = [
+                    c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
+                ];
                 self.command(from, c.command, p, out);
             }
             MavMessage::COMMAND_INT(c) => {
-                let p = [c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z];
+                let p = [
+                    c.param1, c.param2, c.param3, c.param4, c.x as f32, c.y as f32, c.z,
+                ];
                 self.command(from, c.command, p, out);
             }
             MavMessage::SET_MODE(m) => {
@@ -109,7 +116,12 @@ impl FlightController {
             }
             MavMessage::REQUEST_DATA_STREAM(m) => {
                 let now = self.time_ms();
-                self.streams.request_stream(m.req_stream_id, m.req_message_rate, m.start_stop != 0, now);
+                self.streams.request_stream(
+                    m.req_stream_id,
+                    m.req_message_rate,
+                    m.start_stop != 0,
+                    now,
+                );
             }
             MavMessage::MISSION_SET_CURRENT(m) => {
                 self.set_mission_current(m.seq);
@@ -149,7 +161,10 @@ impl FlightController {
     }
 
     fn set_mission_current(&mut self, seq: u16) -> bool {
-        let n = self.mission.items(MavMissionType::MAV_MISSION_TYPE_MISSION).len();
+        let n = self
+            .mission
+            .items(MavMissionType::MAV_MISSION_TYPE_MISSION)
+            .len();
         if (seq as usize) < n {
             self.mission_current = seq.max(1);
             self.auto_done = false;
@@ -212,15 +227,24 @@ impl FlightController {
             "WP_RADIUS" => self.wp_radius = v,
             "FENCE_ENABLE" => self.fence_enable = v != 0.0,
             "SIM_WIND_N" | "SIM_WIND_E" => {
-                let w = [self.params.value("SIM_WIND_N"), self.params.value("SIM_WIND_E")];
+                let w = [
+                    self.params.value("SIM_WIND_N"),
+                    self.params.value("SIM_WIND_E"),
+                ];
                 self.set_mean_wind(w);
             }
             "SIM_WIND_SPD" | "SIM_WIND_DIR" => {
-                let w = params::wind_ne_from(self.params.value("SIM_WIND_SPD"), self.params.value("SIM_WIND_DIR"));
+                let w = params::wind_ne_from(
+                    self.params.value("SIM_WIND_SPD"),
+                    self.params.value("SIM_WIND_DIR"),
+                );
                 self.set_mean_wind(w);
             }
             "SIM_WSPD_MIN" | "SIM_WSPD_MAX" => {
-                self.sim.wind_speed_range = range_opt(self.params.value("SIM_WSPD_MIN"), self.params.value("SIM_WSPD_MAX"));
+                self.sim.wind_speed_range = range_opt(
+                    self.params.value("SIM_WSPD_MIN"),
+                    self.params.value("SIM_WSPD_MAX"),
+                );
             }
             "SIM_GUST_STD" => {
                 self.sim.gust_std_m_s = v;
@@ -237,7 +261,10 @@ impl FlightController {
                 self.rebuild_airframe(af);
             }
             "SIM_ETA_MIN" | "SIM_ETA_MAX" => {
-                self.sim.eta_turn_range = range_opt(self.params.value("SIM_ETA_MIN"), self.params.value("SIM_ETA_MAX"));
+                self.sim.eta_turn_range = range_opt(
+                    self.params.value("SIM_ETA_MIN"),
+                    self.params.value("SIM_ETA_MAX"),
+                );
             }
             "SIM_TAU" => {
                 self.sim.tau_s = Some(v);
@@ -246,7 +273,10 @@ impl FlightController {
                 self.rebuild_airframe(af);
             }
             "SIM_TAU_MIN" | "SIM_TAU_MAX" => {
-                self.sim.tau_range = range_opt(self.params.value("SIM_TAU_MIN"), self.params.value("SIM_TAU_MAX"));
+                self.sim.tau_range = range_opt(
+                    self.params.value("SIM_TAU_MIN"),
+                    self.params.value("SIM_TAU_MAX"),
+                );
             }
             _ => {}
         }
@@ -316,11 +346,19 @@ impl FlightController {
         match post {
             Post::None => {}
             Post::Burst => self.burst(out),
-            Post::Reply(msg) => out.push(Outgoing { msg, to: Dest::Reply }),
+            Post::Reply(msg) => out.push(Outgoing {
+                msg: *msg,
+                to: Dest::Reply,
+            }),
         }
     }
 
-    fn command_result(&mut self, cmd: MavCmd, p: [f32; 7], out: &mut Vec<Outgoing>) -> (MavResult, Post) {
+    fn command_result(
+        &mut self,
+        cmd: MavCmd,
+        p: [f32; 7],
+        out: &mut Vec<Outgoing>,
+    ) -> (MavResult, Post) {
         use MavResult::*;
         let r = match cmd {
             MavCmd::MAV_CMD_DO_SET_MODE => self.set_mode_common(p[0], p[1], out),
@@ -380,10 +418,12 @@ impl FlightController {
                 };
                 return (
                     MAV_RESULT_ACCEPTED,
-                    Post::Reply(MavMessage::MESSAGE_INTERVAL(MESSAGE_INTERVAL_DATA {
-                        interval_us,
-                        message_id: id as u16,
-                    })),
+                    Post::Reply(Box::new(MavMessage::MESSAGE_INTERVAL(
+                        MESSAGE_INTERVAL_DATA {
+                            interval_us,
+                            message_id: id as u16,
+                        },
+                    ))),
                 );
             }
             MavCmd::MAV_CMD_REQUEST_MESSAGE => {
@@ -391,15 +431,21 @@ impl FlightController {
                     return (MAV_RESULT_DENIED, Post::None);
                 };
                 return match self.message(id) {
-                    Some(m) => (MAV_RESULT_ACCEPTED, Post::Reply(m)),
+                    Some(m) => (MAV_RESULT_ACCEPTED, Post::Reply(Box::new(m))),
                     None => (MAV_RESULT_FAILED, Post::None),
                 };
             }
             MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES => {
-                return (MAV_RESULT_ACCEPTED, Post::Reply(self.message(148).expect("known id")));
+                return (
+                    MAV_RESULT_ACCEPTED,
+                    Post::Reply(Box::new(self.message(148).expect("known id"))),
+                );
             }
             MavCmd::MAV_CMD_GET_HOME_POSITION => {
-                return (MAV_RESULT_ACCEPTED, Post::Reply(self.message(242).expect("known id")));
+                return (
+                    MAV_RESULT_ACCEPTED,
+                    Post::Reply(Box::new(self.message(242).expect("known id"))),
+                );
             }
             MavCmd::MAV_CMD_DO_GRIPPER => {
                 if !p[1].is_finite() {
@@ -415,7 +461,9 @@ impl FlightController {
                 }
             }
             MavCmd::MAV_CMD_DO_SET_SERVO => {
-                let (Some(ch), Some(pwm)) = (int_in(p[0], 1.0, 32.0), int_in(p[1].round(), 0.0, 3000.0)) else {
+                let (Some(ch), Some(pwm)) =
+                    (int_in(p[0], 1.0, 32.0), int_in(p[1].round(), 0.0, 3000.0))
+                else {
                     return (MAV_RESULT_DENIED, Post::None);
                 };
                 let drop_ch = self.params.value("SIM_DROP_SERVO") as u32;
@@ -437,11 +485,18 @@ impl FlightController {
                 } else if p[0] == 2.0 {
                     self.heading = None;
                     MAV_RESULT_ACCEPTED
-                } else if (p[0] == 0.0 || p[0] == 1.0) && (0.0..360.0).contains(&p[1]) && p[2] >= 0.0 {
+                } else if (p[0] == 0.0 || p[0] == 1.0)
+                    && (0.0..360.0).contains(&p[1])
+                    && p[2] >= 0.0
+                {
                     self.heading = Some(HeadingHold {
                         target: (p[1] as f64).to_radians(),
                         course: p[0] == 0.0,
-                        nz_cap: if p[2] > 0.0 { p[2] as f64 / G0 } else { f64::INFINITY },
+                        nz_cap: if p[2] > 0.0 {
+                            p[2] as f64 / G0
+                        } else {
+                            f64::INFINITY
+                        },
                     });
                     self.setpoint = None;
                     MAV_RESULT_ACCEPTED
@@ -473,7 +528,9 @@ impl FlightController {
                 MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_USER_1 => {
-                let (Some(lo), Some(hi)) = (int_in(p[0], 0.0, 65_535.0), int_in(p[1], 0.0, 65_535.0)) else {
+                let (Some(lo), Some(hi)) =
+                    (int_in(p[0], 0.0, 65_535.0), int_in(p[1], 0.0, 65_535.0))
+                else {
                     return (MAV_RESULT_DENIED, Post::None);
                 };
                 let kind = match int_in(p[2], 0.0, 1.0) {
@@ -482,14 +539,21 @@ impl FlightController {
                     None => return (MAV_RESULT_DENIED, Post::None),
                 };
                 self.reset(lo | (hi << 16), kind, out);
-                let post = if self.cfg.lockstep { Post::Burst } else { Post::None };
+                let post = if self.cfg.lockstep {
+                    Post::Burst
+                } else {
+                    Post::None
+                };
                 return (MAV_RESULT_ACCEPTED, post);
             }
             MavCmd::MAV_CMD_USER_2 => {
                 if !self.cfg.lockstep {
                     return (MAV_RESULT_TEMPORARILY_REJECTED, Post::None);
                 }
-                let (Some(k), Some(mode)) = (int_in(p[0], 1.0, MAX_ADVANCE_SUBSTEPS as f64), int_in(p[1], 0.0, 1.0)) else {
+                let (Some(k), Some(mode)) = (
+                    int_in(p[0], 1.0, MAX_ADVANCE_SUBSTEPS as f64),
+                    int_in(p[1], 0.0, 1.0),
+                ) else {
                     return (MAV_RESULT_DENIED, Post::None);
                 };
                 if mode == 1 {

@@ -186,7 +186,11 @@ impl MissionProtocol {
     }
 
     /// Replaces the served lists (an episode reset); abandons any upload.
-    pub fn replace(&mut self, mission: Vec<MISSION_ITEM_INT_DATA>, fence: Vec<MISSION_ITEM_INT_DATA>) {
+    pub fn replace(
+        &mut self,
+        mission: Vec<MISSION_ITEM_INT_DATA>,
+        fence: Vec<MISSION_ITEM_INT_DATA>,
+    ) {
         *self = Self::new(mission, fence);
     }
 
@@ -221,7 +225,15 @@ impl MissionProtocol {
         }
     }
 
-    fn begin(&mut self, gcs: (u32, u8), ty: MavMissionType, start: u16, end: u16, now_ms: u64, out: &mut Vec<Outgoing>) {
+    fn begin(
+        &mut self,
+        gcs: (u32, u8),
+        ty: MavMissionType,
+        start: u16,
+        end: u16,
+        now_ms: u64,
+        out: &mut Vec<Outgoing>,
+    ) {
         let u = Upload {
             ty,
             start,
@@ -241,9 +253,20 @@ impl MissionProtocol {
     }
 
     /// Handles a mission-protocol message; returns what changed. Other messages are ignored.
-    pub fn handle(&mut self, from: MavHeader, msg: &MavMessage, now_ms: u64, out: &mut Vec<Outgoing>) -> Change {
+    pub fn handle(
+        &mut self,
+        from: MavHeader,
+        msg: &MavMessage,
+        now_ms: u64,
+        out: &mut Vec<Outgoing>,
+    ) -> Change {
         let gcs = (from.system_id, from.component_id);
-        let reply = |out: &mut Vec<Outgoing>, msg| out.push(Outgoing { msg, to: Dest::Reply });
+        let reply = |out: &mut Vec<Outgoing>, msg| {
+            out.push(Outgoing {
+                msg,
+                to: Dest::Reply,
+            })
+        };
         match msg {
             MavMessage::MISSION_REQUEST_LIST(m) => {
                 if slot(m.mission_type).is_some() {
@@ -258,7 +281,14 @@ impl MissionProtocol {
                         }),
                     );
                 } else {
-                    reply(out, ack(gcs, m.mission_type, MavMissionResult::MAV_MISSION_UNSUPPORTED));
+                    reply(
+                        out,
+                        ack(
+                            gcs,
+                            m.mission_type,
+                            MavMissionResult::MAV_MISSION_UNSUPPORTED,
+                        ),
+                    );
                 }
                 Change::None
             }
@@ -270,7 +300,14 @@ impl MissionProtocol {
                         it.target_component = gcs.1;
                         reply(out, MavMessage::MISSION_ITEM_INT(it));
                     }
-                    None => reply(out, ack(gcs, m.mission_type, MavMissionResult::MAV_MISSION_INVALID_SEQUENCE)),
+                    None => reply(
+                        out,
+                        ack(
+                            gcs,
+                            m.mission_type,
+                            MavMissionResult::MAV_MISSION_INVALID_SEQUENCE,
+                        ),
+                    ),
                 }
                 Change::None
             }
@@ -282,23 +319,43 @@ impl MissionProtocol {
                         it.target_component = gcs.1;
                         reply(out, MavMessage::MISSION_ITEM(it));
                     }
-                    None => reply(out, ack(gcs, m.mission_type, MavMissionResult::MAV_MISSION_INVALID_SEQUENCE)),
+                    None => reply(
+                        out,
+                        ack(
+                            gcs,
+                            m.mission_type,
+                            MavMissionResult::MAV_MISSION_INVALID_SEQUENCE,
+                        ),
+                    ),
                 }
                 Change::None
             }
             MavMessage::MISSION_COUNT(m) => {
                 if slot(m.mission_type).is_none() {
-                    reply(out, ack(gcs, m.mission_type, MavMissionResult::MAV_MISSION_UNSUPPORTED));
+                    reply(
+                        out,
+                        ack(
+                            gcs,
+                            m.mission_type,
+                            MavMissionResult::MAV_MISSION_UNSUPPORTED,
+                        ),
+                    );
                     return Change::None;
                 }
                 if m.count > MAX_ITEMS {
-                    reply(out, ack(gcs, m.mission_type, MavMissionResult::MAV_MISSION_NO_SPACE));
+                    reply(
+                        out,
+                        ack(gcs, m.mission_type, MavMissionResult::MAV_MISSION_NO_SPACE),
+                    );
                     return Change::None;
                 }
                 self.upload = None;
                 if m.count == 0 {
                     self.clear(m.mission_type);
-                    reply(out, ack(gcs, m.mission_type, MavMissionResult::MAV_MISSION_ACCEPTED));
+                    reply(
+                        out,
+                        ack(gcs, m.mission_type, MavMissionResult::MAV_MISSION_ACCEPTED),
+                    );
                     return Change::Replaced(m.mission_type);
                 }
                 self.begin(gcs, m.mission_type, 0, m.count, now_ms, out);
@@ -306,18 +363,43 @@ impl MissionProtocol {
             }
             MavMessage::MISSION_WRITE_PARTIAL_LIST(m) => {
                 let Some(s) = slot(m.mission_type) else {
-                    reply(out, ack(gcs, m.mission_type, MavMissionResult::MAV_MISSION_UNSUPPORTED));
+                    reply(
+                        out,
+                        ack(
+                            gcs,
+                            m.mission_type,
+                            MavMissionResult::MAV_MISSION_UNSUPPORTED,
+                        ),
+                    );
                     return Change::None;
                 };
                 let len = self.lists[s].len() as i32;
                 let start = m.start_index as i32;
-                let end = if m.end_index == -1 { len - 1 } else { m.end_index as i32 };
+                let end = if m.end_index == -1 {
+                    len - 1
+                } else {
+                    m.end_index as i32
+                };
                 if start < 0 || start >= len || end < start || end >= len {
-                    reply(out, ack(gcs, m.mission_type, MavMissionResult::MAV_MISSION_INVALID_SEQUENCE));
+                    reply(
+                        out,
+                        ack(
+                            gcs,
+                            m.mission_type,
+                            MavMissionResult::MAV_MISSION_INVALID_SEQUENCE,
+                        ),
+                    );
                     return Change::None;
                 }
                 self.upload = None;
-                self.begin(gcs, m.mission_type, start as u16, end as u16 + 1, now_ms, out);
+                self.begin(
+                    gcs,
+                    m.mission_type,
+                    start as u16,
+                    end as u16 + 1,
+                    now_ms,
+                    out,
+                );
                 Change::None
             }
             MavMessage::MISSION_ITEM_INT(it) => self.item(gcs, it.clone(), false, now_ms, out),
@@ -360,7 +442,14 @@ impl MissionProtocol {
         }
     }
 
-    fn item(&mut self, gcs: (u32, u8), it: MISSION_ITEM_INT_DATA, legacy: bool, now_ms: u64, out: &mut Vec<Outgoing>) -> Change {
+    fn item(
+        &mut self,
+        gcs: (u32, u8),
+        it: MISSION_ITEM_INT_DATA,
+        legacy: bool,
+        now_ms: u64,
+        out: &mut Vec<Outgoing>,
+    ) -> Change {
         let Some(u) = self.upload.as_mut().filter(|u| u.ty == it.mission_type) else {
             // A re-sent last item whose ack was lost: repeat the ack.
             if let Some((ty, seq, g)) = self.last_done {
@@ -381,7 +470,10 @@ impl MissionProtocol {
             // Duplicate or out of order: ask again for the one wanted.
             u.last_ms = now_ms;
             let m = self.request(self.upload.as_ref().expect("checked above"));
-            out.push(Outgoing { msg: m, to: Dest::Reply });
+            out.push(Outgoing {
+                msg: m,
+                to: Dest::Reply,
+            });
             return Change::None;
         }
         if let Some(bad) = validate(&it) {
@@ -399,7 +491,10 @@ impl MissionProtocol {
         u.last_ms = now_ms;
         if u.next < u.end {
             let m = self.request(self.upload.as_ref().expect("checked above"));
-            out.push(Outgoing { msg: m, to: Dest::Reply });
+            out.push(Outgoing {
+                msg: m,
+                to: Dest::Reply,
+            });
             return Change::None;
         }
         let u = self.upload.take().expect("checked above");
@@ -432,7 +527,11 @@ impl MissionProtocol {
             component_id: u.gcs.1,
         };
         if u.retries >= MAX_RETRIES {
-            let msg = ack(u.gcs, u.ty, MavMissionResult::MAV_MISSION_OPERATION_CANCELLED);
+            let msg = ack(
+                u.gcs,
+                u.ty,
+                MavMissionResult::MAV_MISSION_OPERATION_CANCELLED,
+            );
             self.upload = None;
             out.push(Outgoing { msg, to });
             return;
@@ -453,7 +552,8 @@ impl MissionProtocol {
 fn validate(it: &MISSION_ITEM_INT_DATA) -> Option<MavMissionResult> {
     if it.mission_type == MavMissionType::MAV_MISSION_TYPE_FENCE {
         match it.command {
-            MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION | MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION => {
+            MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION
+            | MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION => {
                 if !(it.param1.is_finite() && it.param1 > 0.0) {
                     return Some(MavMissionResult::MAV_MISSION_INVALID_PARAM1);
                 }
@@ -496,7 +596,13 @@ mod tests {
     }
 
     fn proto() -> MissionProtocol {
-        MissionProtocol::new(vec![wp(0, MavMissionType::MAV_MISSION_TYPE_MISSION), wp(1, MavMissionType::MAV_MISSION_TYPE_MISSION)], vec![])
+        MissionProtocol::new(
+            vec![
+                wp(0, MavMissionType::MAV_MISSION_TYPE_MISSION),
+                wp(1, MavMissionType::MAV_MISSION_TYPE_MISSION),
+            ],
+            vec![],
+        )
     }
 
     fn requested(out: &[Outgoing]) -> Vec<(u16, bool)> {
@@ -546,22 +652,55 @@ mod tests {
         assert!(out.is_empty());
         p.tick(1020, &mut out);
         assert_eq!(requested(&out), vec![(1, false)]);
-        assert!(matches!(out[0].to, Dest::Sys { system_id: 255, component_id: 190 }));
+        assert!(matches!(
+            out[0].to,
+            Dest::Sys {
+                system_id: 255,
+                component_id: 190
+            }
+        ));
         out.clear();
         let mut w1 = wp(1, ty);
         w1.param2 = 7.5;
-        assert_eq!(p.handle(GCS, &MavMessage::MISSION_ITEM_INT(w1.clone()), 1030, &mut out), Change::None);
-        let c = p.handle(GCS, &MavMessage::MISSION_ITEM_INT(wp(2, ty)), 1040, &mut out);
+        assert_eq!(
+            p.handle(
+                GCS,
+                &MavMessage::MISSION_ITEM_INT(w1.clone()),
+                1030,
+                &mut out
+            ),
+            Change::None
+        );
+        let c = p.handle(
+            GCS,
+            &MavMessage::MISSION_ITEM_INT(wp(2, ty)),
+            1040,
+            &mut out,
+        );
         assert_eq!(c, Change::Replaced(ty));
         assert_eq!(acks(&out), vec![MavMissionResult::MAV_MISSION_ACCEPTED]);
         assert_eq!(p.items(ty), &[wp(0, ty), w1, wp(2, ty)]);
         // Lost final ack: the re-sent last item is acked again, nothing changes.
         out.clear();
-        p.handle(GCS, &MavMessage::MISSION_ITEM_INT(wp(2, ty)), 1050, &mut out);
+        p.handle(
+            GCS,
+            &MavMessage::MISSION_ITEM_INT(wp(2, ty)),
+            1050,
+            &mut out,
+        );
         assert_eq!(acks(&out), vec![MavMissionResult::MAV_MISSION_ACCEPTED]);
         // Download, both flavours.
         out.clear();
-        p.handle(GCS, &MavMessage::MISSION_REQUEST_INT(MISSION_REQUEST_INT_DATA { seq: 1, mission_type: ty, ..Default::default() }), 0, &mut out);
+        p.handle(
+            GCS,
+            &MavMessage::MISSION_REQUEST_INT(MISSION_REQUEST_INT_DATA {
+                seq: 1,
+                mission_type: ty,
+                ..Default::default()
+            }),
+            0,
+            &mut out,
+        );
         match &out[0].msg {
             MavMessage::MISSION_ITEM_INT(it) => {
                 assert_eq!(it.param2, 7.5);
@@ -570,8 +709,20 @@ mod tests {
             m => panic!("{m:?}"),
         }
         out.clear();
-        p.handle(GCS, &MavMessage::MISSION_REQUEST(MISSION_REQUEST_DATA { seq: 9, mission_type: ty, ..Default::default() }), 0, &mut out);
-        assert_eq!(acks(&out), vec![MavMissionResult::MAV_MISSION_INVALID_SEQUENCE]);
+        p.handle(
+            GCS,
+            &MavMessage::MISSION_REQUEST(MISSION_REQUEST_DATA {
+                seq: 9,
+                mission_type: ty,
+                ..Default::default()
+            }),
+            0,
+            &mut out,
+        );
+        assert_eq!(
+            acks(&out),
+            vec![MavMissionResult::MAV_MISSION_INVALID_SEQUENCE]
+        );
     }
 
     #[test]
@@ -588,7 +739,10 @@ mod tests {
         assert_eq!(requested(&out).len(), MAX_RETRIES as usize);
         out.clear();
         p.tick((MAX_RETRIES as u64 + 1) * RETRY_MS, &mut out);
-        assert_eq!(acks(&out), vec![MavMissionResult::MAV_MISSION_OPERATION_CANCELLED]);
+        assert_eq!(
+            acks(&out),
+            vec![MavMissionResult::MAV_MISSION_OPERATION_CANCELLED]
+        );
         assert!(!p.uploading());
         assert!(p.items(ty).is_empty());
     }
@@ -600,12 +754,14 @@ mod tests {
         let mut out = Vec::new();
         p.handle(
             GCS,
-            &MavMessage::MISSION_WRITE_PARTIAL_LIST(mavlink::dialects::ardupilotmega::MISSION_WRITE_PARTIAL_LIST_DATA {
-                start_index: 1,
-                end_index: 1,
-                mission_type: ty,
-                ..Default::default()
-            }),
+            &MavMessage::MISSION_WRITE_PARTIAL_LIST(
+                mavlink::dialects::ardupilotmega::MISSION_WRITE_PARTIAL_LIST_DATA {
+                    start_index: 1,
+                    end_index: 1,
+                    mission_type: ty,
+                    ..Default::default()
+                },
+            ),
             0,
             &mut out,
         );
@@ -620,7 +776,17 @@ mod tests {
         // f32 degrees carry about 7 digits: within a metre of the original.
         assert!((p.items(ty)[1].x - wp(1, ty).x).abs() < 100);
         out.clear();
-        p.handle(GCS, &MavMessage::MISSION_CLEAR_ALL(mavlink::dialects::ardupilotmega::MISSION_CLEAR_ALL_DATA { mission_type: ty, ..Default::default() }), 0, &mut out);
+        p.handle(
+            GCS,
+            &MavMessage::MISSION_CLEAR_ALL(
+                mavlink::dialects::ardupilotmega::MISSION_CLEAR_ALL_DATA {
+                    mission_type: ty,
+                    ..Default::default()
+                },
+            ),
+            0,
+            &mut out,
+        );
         assert_eq!(p.items(ty).len(), 1, "home stays at seq 0");
         // Bad fence radius is refused.
         out.clear();
@@ -629,6 +795,9 @@ mod tests {
         let mut bad = wp(0, f);
         bad.param1 = f32::NAN;
         p.handle(GCS, &MavMessage::MISSION_ITEM_INT(bad), 0, &mut out);
-        assert_eq!(acks(&out), vec![MavMissionResult::MAV_MISSION_INVALID_PARAM1]);
+        assert_eq!(
+            acks(&out),
+            vec![MavMissionResult::MAV_MISSION_INVALID_PARAM1]
+        );
     }
 }

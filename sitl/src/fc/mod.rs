@@ -385,8 +385,20 @@ pub fn mission_items(origin: &Origin, s: &Scenario) -> Vec<MISSION_ITEM_INT_DATA
         ..Default::default()
     };
     vec![
-        item(0, home.lat_deg, home.lon_deg, home.alt_m, MavFrame::MAV_FRAME_GLOBAL),
-        item(1, tgt.lat_deg, tgt.lon_deg, s.alt_m, MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT),
+        item(
+            0,
+            home.lat_deg,
+            home.lon_deg,
+            home.alt_m,
+            MavFrame::MAV_FRAME_GLOBAL,
+        ),
+        item(
+            1,
+            tgt.lat_deg,
+            tgt.lon_deg,
+            s.alt_m,
+            MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT,
+        ),
     ]
 }
 
@@ -397,7 +409,11 @@ pub fn fence_items(origin: &Origin, s: &Scenario) -> Vec<MISSION_ITEM_INT_DATA> 
         .iter()
         .enumerate()
         .map(|(i, t)| {
-            let g = origin.to_geodetic(geo::Ned { n: t.n, e: t.e, d: 0.0 });
+            let g = origin.to_geodetic(geo::Ned {
+                n: t.n,
+                e: t.e,
+                d: 0.0,
+            });
             MISSION_ITEM_INT_DATA {
                 seq: i as u16,
                 param1: t.radius_m as f32,
@@ -426,7 +442,12 @@ pub fn statustext(severity: MavSeverity, text: &str) -> MavMessage {
 /// Appends `text` as STATUSTEXT for every link: one message when it fits in 50 bytes, else
 /// MAVLink 2 chunks (same non-zero `id`, `chunk_seq` 0, 1, ..., the last chunk shorter than
 /// 50 bytes, an empty one added if needed) as ArduPilot sends long texts.
-pub fn push_statustext(out: &mut Vec<Outgoing>, severity: MavSeverity, text: &str, next_id: &mut u16) {
+pub fn push_statustext(
+    out: &mut Vec<Outgoing>,
+    severity: MavSeverity,
+    text: &str,
+    next_id: &mut u16,
+) {
     let b = text.as_bytes();
     if b.len() <= 50 {
         out.push(Outgoing {
@@ -497,7 +518,10 @@ impl FlightController {
         };
         let params = Params::new(&d);
         let mut fc = Self {
-            mission: MissionProtocol::new(mission_items(&origin, &scenario), fence_items(&origin, &scenario)),
+            mission: MissionProtocol::new(
+                mission_items(&origin, &scenario),
+                fence_items(&origin, &scenario),
+            ),
             integrator: Integrator::new(scenario.airframe, timing::PHYSICS_DT),
             state: AircraftState::default(),
             substeps: 0,
@@ -686,7 +710,11 @@ impl FlightController {
                 .threats
                 .iter()
                 .zip(&self.scenario.threats)
-                .all(|(a, b)| (a.n - b.n).abs() < 0.05 && (a.e - b.e).abs() < 0.05 && a.radius_m == b.radius_m as f32 as f64)
+                .all(|(a, b)| {
+                    (a.n - b.n).abs() < 0.05
+                        && (a.e - b.e).abs() < 0.05
+                        && a.radius_m == b.radius_m as f32 as f64
+                })
         {
             self.threats.clone_from(&self.scenario.threats);
         }
@@ -695,21 +723,33 @@ impl FlightController {
 
     /// Regenerates the episode of `seed` (see the module doc) and announces it.
     pub fn reset(&mut self, seed: u32, kind: StartKind, out: &mut Vec<Outgoing>) {
-        let sc = scenario::generate(&self.cfg.preset, &self.sim, seed as u64, kind, self.cfg.home.alt_m);
+        let sc = scenario::generate(
+            &self.cfg.preset,
+            &self.sim,
+            seed as u64,
+            kind,
+            self.cfg.home.alt_m,
+        );
         self.load_scenario(sc);
         let k = match kind {
             StartKind::Guidance => "guidance",
             StartKind::Aiming => "aiming",
         };
         out.push(Outgoing {
-            msg: statustext(MavSeverity::MAV_SEVERITY_INFO, &format!("Episode reset: seed {seed} ({k})")),
+            msg: statustext(
+                MavSeverity::MAV_SEVERITY_INFO,
+                &format!("Episode reset: seed {seed} ({k})"),
+            ),
             to: Dest::All,
         });
     }
 
     /// Flies `scenario` from its start (serves its mission and fence), keeping the clock.
     pub fn load_scenario(&mut self, scenario: Scenario) {
-        self.mission.replace(mission_items(&self.origin, &scenario), fence_items(&self.origin, &scenario));
+        self.mission.replace(
+            mission_items(&self.origin, &scenario),
+            fence_items(&self.origin, &scenario),
+        );
         self.scenario = scenario;
         self.start_episode();
     }
@@ -786,7 +826,10 @@ impl FlightController {
     }
     /// Wind now (mean + gust), air velocity N, E.
     pub fn wind_ne(&self) -> [f64; 2] {
-        [self.mean_wind[0] + self.gust[0], self.mean_wind[1] + self.gust[1]]
+        [
+            self.mean_wind[0] + self.gust[0],
+            self.mean_wind[1] + self.gust[1],
+        ]
     }
     /// Ground velocity (N, E).
     pub fn ground_velocity(&self) -> [f64; 2] {
@@ -868,8 +911,7 @@ impl FlightController {
 
     fn check_fence(&mut self, out: &mut Vec<Outgoing>) {
         let now_in = self.threat_at(self.state.n, self.state.e);
-        if now_in.is_some() && now_in != self.inside {
-            let i = now_in.expect("checked");
+        if let Some(i) = now_in.filter(|_| now_in != self.inside) {
             self.breach_count = self.breach_count.wrapping_add(1);
             self.breach_time_ms = self.time_boot_ms();
             self.breached = true;
@@ -914,10 +956,22 @@ impl FlightController {
                 fall_time_s: f.impact.fall_time_s,
             };
             self.impact = Some(rep);
-            let text = format!("Payload impact: {:.1} m from target ({:.1} N, {:.1} E)", rep.err_m, err_n, err_e);
-            push_statustext(out, MavSeverity::MAV_SEVERITY_INFO, &text, &mut self.text_id);
+            let text = format!(
+                "Payload impact: {:.1} m from target ({:.1} N, {:.1} E)",
+                rep.err_m, err_n, err_e
+            );
+            push_statustext(
+                out,
+                MavSeverity::MAV_SEVERITY_INFO,
+                &text,
+                &mut self.text_id,
+            );
             let tb = self.time_boot_ms();
-            for (name, v) in [("IMPACT_ERR", rep.err_m), ("IMPACT_N", err_n), ("IMPACT_E", err_e)] {
+            for (name, v) in [
+                ("IMPACT_ERR", rep.err_m),
+                ("IMPACT_N", err_n),
+                ("IMPACT_E", err_e),
+            ] {
                 out.push(Outgoing {
                     msg: MavMessage::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA {
                         time_boot_ms: tb,
@@ -1001,7 +1055,11 @@ impl FlightController {
                     self.guided_point = [self.state.n, self.state.e];
                 }
                 if let Some(h) = self.heading {
-                    let cur = if h.course { self.course() } else { self.state.psi };
+                    let cur = if h.course {
+                        self.course()
+                    } else {
+                        self.state.psi
+                    };
                     let cap = h.nz_cap.min(self.nz_limit);
                     return self.steer(h.target, cur, 0.0).clamp(-cap, cap);
                 }
@@ -1012,9 +1070,16 @@ impl FlightController {
     }
 
     fn auto_nz(&mut self, out: &mut Vec<Outgoing>) -> f64 {
-        let Some(k) = self.waypoints.iter().position(|w| w.seq >= self.mission_current) else {
+        let Some(k) = self
+            .waypoints
+            .iter()
+            .position(|w| w.seq >= self.mission_current)
+        else {
             // Nothing (left) to fly: circle where AUTO ran out.
-            let c = self.waypoints.last().map_or(self.loiter_centre, |w| [w.n, w.e]);
+            let c = self
+                .waypoints
+                .last()
+                .map_or(self.loiter_centre, |w| [w.n, w.e]);
             return self.loiter_nz(c, self.loiter_rad);
         };
         let w = self.waypoints[k];
@@ -1033,7 +1098,10 @@ impl FlightController {
                 to: Dest::All,
             });
             out.push(Outgoing {
-                msg: statustext(MavSeverity::MAV_SEVERITY_INFO, &format!("Reached waypoint #{} dist {:.0}m", w.seq, d)),
+                msg: statustext(
+                    MavSeverity::MAV_SEVERITY_INFO,
+                    &format!("Reached waypoint #{} dist {:.0}m", w.seq, d),
+                ),
                 to: Dest::All,
             });
             self.prev_wp_dist = f64::INFINITY;
@@ -1080,7 +1148,10 @@ impl FlightController {
         self.mode = m;
         if changed {
             out.push(Outgoing {
-                msg: statustext(MavSeverity::MAV_SEVERITY_INFO, &format!("Mode {}", m.name())),
+                msg: statustext(
+                    MavSeverity::MAV_SEVERITY_INFO,
+                    &format!("Mode {}", m.name()),
+                ),
                 to: Dest::All,
             });
         }

@@ -90,11 +90,20 @@ impl Streams {
 
     /// Interval of `id` in ms (0 off), if streamable.
     pub fn interval(&self, id: u32) -> Option<u32> {
-        STREAMED.iter().position(|&m| m == id).map(|i| self.interval_ms[i])
+        STREAMED
+            .iter()
+            .position(|&m| m == id)
+            .map(|i| self.interval_ms[i])
     }
 
     /// REQUEST_DATA_STREAM: `rate_hz` 0 or `start` false stops the group.
-    pub fn request_stream(&mut self, stream: MavDataStream, rate_hz: u16, start: bool, now_ms: u64) {
+    pub fn request_stream(
+        &mut self,
+        stream: MavDataStream,
+        rate_hz: u16,
+        start: bool,
+        now_ms: u64,
+    ) {
         let ids: &[u32] = match stream {
             MavDataStream::MAV_DATA_STREAM_ALL => &[1, 24, 42, 162, 33, 30, 74, 168],
             MavDataStream::MAV_DATA_STREAM_EXTENDED_STATUS => &[1, 24, 42, 162],
@@ -115,6 +124,7 @@ impl Streams {
     }
 
     /// Pushes the ids due at `now_ms` into `due` and schedules their next time.
+    #[allow(clippy::needless_range_loop)] // three arrays indexed in step
     fn take_due(&mut self, now_ms: u64, due: &mut [u32; 10]) -> usize {
         let mut n = 0;
         for i in 0..STREAMED.len() {
@@ -150,14 +160,38 @@ impl FlightController {
 
     /// Appends the lockstep telemetry burst: one of each of [`BURST_IDS`], in that order.
     pub fn burst(&self, out: &mut Vec<super::Outgoing>) {
-        out.push(super::Outgoing { msg: self.heartbeat(), to: super::Dest::All });
-        out.push(super::Outgoing { msg: self.sys_status(), to: super::Dest::All });
-        out.push(super::Outgoing { msg: self.gps_raw_int(), to: super::Dest::All });
-        out.push(super::Outgoing { msg: self.global_position_int(), to: super::Dest::All });
-        out.push(super::Outgoing { msg: self.attitude(), to: super::Dest::All });
-        out.push(super::Outgoing { msg: self.vfr_hud(), to: super::Dest::All });
-        out.push(super::Outgoing { msg: self.wind(), to: super::Dest::All });
-        out.push(super::Outgoing { msg: self.fence_status(), to: super::Dest::All });
+        out.push(super::Outgoing {
+            msg: self.heartbeat(),
+            to: super::Dest::All,
+        });
+        out.push(super::Outgoing {
+            msg: self.sys_status(),
+            to: super::Dest::All,
+        });
+        out.push(super::Outgoing {
+            msg: self.gps_raw_int(),
+            to: super::Dest::All,
+        });
+        out.push(super::Outgoing {
+            msg: self.global_position_int(),
+            to: super::Dest::All,
+        });
+        out.push(super::Outgoing {
+            msg: self.attitude(),
+            to: super::Dest::All,
+        });
+        out.push(super::Outgoing {
+            msg: self.vfr_hud(),
+            to: super::Dest::All,
+        });
+        out.push(super::Outgoing {
+            msg: self.wind(),
+            to: super::Dest::All,
+        });
+        out.push(super::Outgoing {
+            msg: self.fence_status(),
+            to: super::Dest::All,
+        });
     }
 
     /// The message `id` as the vehicle would send it now, if it can produce it

@@ -96,11 +96,23 @@ fn starts_airborne_armed_loitering_as_arduplane() {
 #[test]
 fn mode_commands_and_their_results() {
     let mut f = fc(false);
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 15.0)).0, MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 15.0)).0,
+        MavResult::MAV_RESULT_ACCEPTED
+    );
     assert_eq!(f.mode(), Mode::Guided);
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 3.0)).0, MavResult::MAV_RESULT_FAILED);
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, f32::NAN)).0, MavResult::MAV_RESULT_DENIED);
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(0.0, 12.0)).0, MavResult::MAV_RESULT_DENIED);
+    assert_eq!(
+        cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 3.0)).0,
+        MavResult::MAV_RESULT_FAILED
+    );
+    assert_eq!(
+        cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, f32::NAN)).0,
+        MavResult::MAV_RESULT_DENIED
+    );
+    assert_eq!(
+        cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(0.0, 12.0)).0,
+        MavResult::MAV_RESULT_DENIED
+    );
     assert_eq!(f.mode(), Mode::Guided);
     // The legacy SET_MODE message is acked as DO_SET_MODE.
     let mut out = Vec::new();
@@ -116,14 +128,39 @@ fn mode_commands_and_their_results() {
     assert_eq!(f.mode(), Mode::Rtl);
     assert!(out.iter().any(|o| matches!(&o.msg, MavMessage::COMMAND_ACK(a) if a.command == MavCmd::MAV_CMD_DO_SET_MODE && a.result == MavResult::MAV_RESULT_ACCEPTED)));
     // Arming: unforced disarm in flight fails, forced works, arm again.
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, p2(0.0, 0.0)).0, MavResult::MAV_RESULT_FAILED);
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, p2(0.0, 21196.0)).0, MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        cmd(&mut f, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, p2(0.0, 0.0)).0,
+        MavResult::MAV_RESULT_FAILED
+    );
+    assert_eq!(
+        cmd(
+            &mut f,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            p2(0.0, 21196.0)
+        )
+        .0,
+        MavResult::MAV_RESULT_ACCEPTED
+    );
     assert!(!f.armed());
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, p2(f32::NAN, 0.0)).0, MavResult::MAV_RESULT_DENIED);
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, p2(1.0, 0.0)).0, MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        cmd(
+            &mut f,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            p2(f32::NAN, 0.0)
+        )
+        .0,
+        MavResult::MAV_RESULT_DENIED
+    );
+    assert_eq!(
+        cmd(&mut f, MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, p2(1.0, 0.0)).0,
+        MavResult::MAV_RESULT_ACCEPTED
+    );
     assert!(f.armed());
     // Unknown to this vehicle.
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_DO_SET_HOME, p2(0.0, 0.0)).0, MavResult::MAV_RESULT_UNSUPPORTED);
+    assert_eq!(
+        cmd(&mut f, MavCmd::MAV_CMD_DO_SET_HOME, p2(0.0, 0.0)).0,
+        MavResult::MAV_RESULT_UNSUPPORTED
+    );
     // Messages for another system are not ours.
     let mut out = Vec::new();
     f.handle(
@@ -152,7 +189,11 @@ fn guided_bank_is_clamped_and_times_out_to_the_guided_point() {
     bank(&mut f, 80.0, &mut out);
     assert!(out.is_empty(), "never acknowledged");
     f.advance(150, &mut out); // 3 s = 4.3 tau
-    assert!((f.state().nz - 1.0).abs() < 0.02, "clamped to tan(45 deg): {}", f.state().nz);
+    assert!(
+        (f.state().nz - 1.0).abs() < 0.02,
+        "clamped to tan(45 deg): {}",
+        f.state().nz
+    );
     bank(&mut f, -30.0, &mut out);
     f.advance(149, &mut out); // 2.98 s: still held
     let held = 30f64.to_radians().tan();
@@ -186,14 +227,38 @@ fn yaw_rate_form_and_change_heading() {
     );
     f.advance(140, &mut out);
     assert!((f.state().nz - 0.1 * v / crate::atmosphere::G0).abs() < 0.01);
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING, [0.0, 400.0, 0.0, 0.0, 0.0, 0.0, 0.0]).0, MavResult::MAV_RESULT_DENIED);
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING, [0.0, 90.0, 5.0, 0.0, 0.0, 0.0, 0.0]).0, MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(
+        cmd(
+            &mut f,
+            MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING,
+            [0.0, 400.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        )
+        .0,
+        MavResult::MAV_RESULT_DENIED
+    );
+    assert_eq!(
+        cmd(
+            &mut f,
+            MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING,
+            [0.0, 90.0, 5.0, 0.0, 0.0, 0.0, 0.0]
+        )
+        .0,
+        MavResult::MAV_RESULT_ACCEPTED
+    );
     f.advance(3000, &mut out);
     let gv = f.ground_velocity();
     let course = gv[1].atan2(gv[0]).to_degrees();
     assert!((course - 90.0).abs() < 1.0, "{course}");
     cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 12.0));
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING, [0.0, 90.0, 5.0, 0.0, 0.0, 0.0, 0.0]).0, MavResult::MAV_RESULT_FAILED);
+    assert_eq!(
+        cmd(
+            &mut f,
+            MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING,
+            [0.0, 90.0, 5.0, 0.0, 0.0, 0.0, 0.0]
+        )
+        .0,
+        MavResult::MAV_RESULT_FAILED
+    );
 }
 
 #[test]
@@ -219,7 +284,9 @@ fn params_set_read_only_and_wind() {
     assert_eq!(f.wind_ne(), [0.0, 5.0]);
     assert_eq!(f.params().value("SIM_WIND_DIR"), 270.0);
     match f.message(168) {
-        Some(MavMessage::WIND(w)) => assert!((w.direction - 270.0).abs() < 1e-3 && (w.speed - 5.0).abs() < 1e-6),
+        Some(MavMessage::WIND(w)) => {
+            assert!((w.direction - 270.0).abs() < 1e-3 && (w.speed - 5.0).abs() < 1e-6)
+        }
         m => panic!("{m:?}"),
     }
     set(&mut f, "SIM_SEED", 99.0, &mut out);
@@ -242,12 +309,24 @@ fn lockstep_setpoints_step_one_decision_and_burst() {
     assert!(out.is_empty(), "no streams in lockstep");
     bank(&mut f, 10.0, &mut out); // LOITER: ignored as a setpoint, still a step
     assert_eq!(f.time_ms(), t0 + 200 + 500);
-    let ids: Vec<u32> = out.iter().map(|o| mavlink::Message::message_id(&o.msg)).collect();
+    let ids: Vec<u32> = out
+        .iter()
+        .map(|o| mavlink::Message::message_id(&o.msg))
+        .collect();
     assert_eq!(ids, BURST_IDS.to_vec());
     out.clear();
-    assert_eq!(cmd(&mut f, CMD_ADVANCE, p2(0.0, 0.0)).0, MavResult::MAV_RESULT_DENIED);
-    assert_eq!(cmd(&mut f, CMD_ADVANCE, p2(2.5, 0.0)).0, MavResult::MAV_RESULT_DENIED);
-    assert_eq!(cmd(&mut f, CMD_ADVANCE, p2(f32::NAN, 0.0)).0, MavResult::MAV_RESULT_DENIED);
+    assert_eq!(
+        cmd(&mut f, CMD_ADVANCE, p2(0.0, 0.0)).0,
+        MavResult::MAV_RESULT_DENIED
+    );
+    assert_eq!(
+        cmd(&mut f, CMD_ADVANCE, p2(2.5, 0.0)).0,
+        MavResult::MAV_RESULT_DENIED
+    );
+    assert_eq!(
+        cmd(&mut f, CMD_ADVANCE, p2(f32::NAN, 0.0)).0,
+        MavResult::MAV_RESULT_DENIED
+    );
     let (r, o) = cmd(&mut f, CMD_ADVANCE, p2(7.0, 1.0));
     assert_eq!((r, o.len()), (MavResult::MAV_RESULT_ACCEPTED, 1));
     let t1 = f.time_ms();
@@ -261,7 +340,10 @@ fn lockstep_setpoints_step_one_decision_and_burst() {
     assert!(matches!(o[0].msg, MavMessage::COMMAND_ACK(_)));
     // Real time refuses USER_2.
     let mut rt = fc(false);
-    assert_eq!(cmd(&mut rt, CMD_ADVANCE, p2(3.0, 0.0)).0, MavResult::MAV_RESULT_TEMPORARILY_REJECTED);
+    assert_eq!(
+        cmd(&mut rt, CMD_ADVANCE, p2(3.0, 0.0)).0,
+        MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+    );
 }
 
 #[test]
@@ -269,14 +351,18 @@ fn resets_are_deterministic_and_keep_the_clock() {
     let run = |f: &mut FlightController| {
         let (r, o) = cmd(f, CMD_RESET, [1234.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0]);
         assert_eq!(r, MavResult::MAV_RESULT_ACCEPTED);
-        assert!(texts(&o).iter().any(|t| t.contains("seed 66770")), "{:?}", texts(&o));
+        assert!(
+            texts(&o).iter().any(|t| t.contains("seed 66770")),
+            "{:?}",
+            texts(&o)
+        );
         cmd(f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 15.0));
         let mut out = Vec::new();
         for k in 0..40 {
             bank(f, (k as f64 * 7.0) % 40.0 - 20.0, &mut out);
         }
         f.burst(&mut out);
-        (f.state().clone(), out.pop())
+        (*f.state(), out.pop())
     };
     let mut a = fc(true);
     let mut b = fc(true);
@@ -289,8 +375,14 @@ fn resets_are_deterministic_and_keep_the_clock() {
     assert_eq!(ra.0, rb.0);
     assert_eq!(a.scenario().seed, 66770);
     assert_eq!(a.scenario().kind, StartKind::Aiming);
-    assert_eq!(cmd(&mut a, CMD_RESET, [70000.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).0, MavResult::MAV_RESULT_DENIED);
-    assert_eq!(cmd(&mut a, CMD_RESET, [1.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0]).0, MavResult::MAV_RESULT_DENIED);
+    assert_eq!(
+        cmd(&mut a, CMD_RESET, [70000.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).0,
+        MavResult::MAV_RESULT_DENIED
+    );
+    assert_eq!(
+        cmd(&mut a, CMD_RESET, [1.0, 0.0, 2.0, 0.0, 0.0, 0.0, 0.0]).0,
+        MavResult::MAV_RESULT_DENIED
+    );
 }
 
 #[test]
@@ -313,7 +405,10 @@ fn gripper_release_reports_the_modelled_impact_at_ground_contact() {
     let t_rel = f.time_ms();
     let (r, o) = cmd(&mut f, MavCmd::MAV_CMD_DO_GRIPPER, p2(1.0, 0.0));
     assert_eq!(r, MavResult::MAV_RESULT_ACCEPTED);
-    assert_eq!(texts(&o), vec!["Gripper load releasing", "Gripper load released"]);
+    assert_eq!(
+        texts(&o),
+        vec!["Gripper load releasing", "Gripper load released"]
+    );
     assert!(!f.payload_loaded());
     let mut reported = None;
     for _ in 0..100_000 {
@@ -332,7 +427,13 @@ fn gripper_release_reports_the_modelled_impact_at_ground_contact() {
     let tg = f.target();
     assert!((imp.err_n - (expect.n - tg[0])).abs() < 1e-9);
     let txt = texts(&out).concat();
-    assert_eq!(txt, format!("Payload impact: {:.1} m from target ({:.1} N, {:.1} E)", imp.err_m, imp.err_n, imp.err_e));
+    assert_eq!(
+        txt,
+        format!(
+            "Payload impact: {:.1} m from target ({:.1} N, {:.1} E)",
+            imp.err_m, imp.err_n, imp.err_e
+        )
+    );
     let names: Vec<String> = out
         .iter()
         .filter_map(|o| match &o.msg {
@@ -342,7 +443,10 @@ fn gripper_release_reports_the_modelled_impact_at_ground_contact() {
         .collect();
     assert_eq!(names, vec!["IMPACT_ERR", "IMPACT_N", "IMPACT_E"]);
     // Grab reloads; NaN is denied.
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_DO_GRIPPER, p2(1.0, f32::NAN)).0, MavResult::MAV_RESULT_DENIED);
+    assert_eq!(
+        cmd(&mut f, MavCmd::MAV_CMD_DO_GRIPPER, p2(1.0, f32::NAN)).0,
+        MavResult::MAV_RESULT_DENIED
+    );
     cmd(&mut f, MavCmd::MAV_CMD_DO_GRIPPER, p2(1.0, 1.0));
     assert!(f.payload_loaded());
     // DO_SET_SERVO on SIM_DROP_SERVO at SIM_DROP_PWM releases too.
@@ -357,14 +461,24 @@ fn entering_a_threat_is_a_reported_breach_and_the_vehicle_keeps_flying() {
     let t = f.threats()[0];
     cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 15.0));
     // Point the aircraft at the threat and hold the heading.
-    let brg = (t.e - f.state().e).atan2(t.n - f.state().n).to_degrees().rem_euclid(360.0);
-    cmd(&mut f, MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING, [1.0, brg as f32, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    let brg = (t.e - f.state().e)
+        .atan2(t.n - f.state().n)
+        .to_degrees()
+        .rem_euclid(360.0);
+    cmd(
+        &mut f,
+        MavCmd::MAV_CMD_GUIDED_CHANGE_HEADING,
+        [1.0, brg as f32, 0.0, 0.0, 0.0, 0.0, 0.0],
+    );
     let mut out = Vec::new();
     let mut saw = false;
     for _ in 0..30_000 {
         out.clear();
         f.advance(1, &mut out);
-        if texts(&out).iter().any(|s| s.starts_with("Fence breach: exclusion zone")) {
+        if texts(&out)
+            .iter()
+            .any(|s| s.starts_with("Fence breach: exclusion zone"))
+        {
             saw = true;
             assert!(out.iter().any(|o| matches!(&o.msg, MavMessage::FENCE_STATUS(s) if s.breach_status == 1 && s.breach_count == 1)));
             break;
@@ -379,21 +493,58 @@ fn streams_follow_the_vehicle_clock_and_requested_rates() {
     let mut f = fc(false);
     let mut out = Vec::new();
     f.advance(49, &mut out); // 20..980 ms
-    let count = |out: &[Outgoing], id: u32| out.iter().filter(|o| mavlink::Message::message_id(&o.msg) == id).count();
+    let count = |out: &[Outgoing], id: u32| {
+        out.iter()
+            .filter(|o| mavlink::Message::message_id(&o.msg) == id)
+            .count()
+    };
     assert_eq!(count(&out, 33), 4, "GLOBAL_POSITION_INT at 4 Hz");
     assert_eq!(count(&out, 0), 1, "HEARTBEAT at 1 Hz");
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, p2(33.0, 50_000.0)).0, MavResult::MAV_RESULT_ACCEPTED);
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, p2(30.0, -1.0)).0, MavResult::MAV_RESULT_ACCEPTED);
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, p2(33.0, f32::NAN)).0, MavResult::MAV_RESULT_DENIED);
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, p2(9999.0, 1000.0)).0, MavResult::MAV_RESULT_FAILED);
+    assert_eq!(
+        cmd(
+            &mut f,
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            p2(33.0, 50_000.0)
+        )
+        .0,
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    assert_eq!(
+        cmd(&mut f, MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, p2(30.0, -1.0)).0,
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    assert_eq!(
+        cmd(
+            &mut f,
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            p2(33.0, f32::NAN)
+        )
+        .0,
+        MavResult::MAV_RESULT_DENIED
+    );
+    assert_eq!(
+        cmd(
+            &mut f,
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            p2(9999.0, 1000.0)
+        )
+        .0,
+        MavResult::MAV_RESULT_FAILED
+    );
     out.clear();
     f.advance(49, &mut out);
     assert_eq!(count(&out, 33), 20, "20 Hz");
     assert_eq!(count(&out, 30), 0, "ATTITUDE off");
     let (r, o) = cmd(&mut f, MavCmd::MAV_CMD_REQUEST_MESSAGE, p2(242.0, 0.0));
     assert_eq!(r, MavResult::MAV_RESULT_ACCEPTED);
-    assert!(matches!(o.last().map(|x| &x.msg), Some(MavMessage::HOME_POSITION(_))));
-    assert_eq!(cmd(&mut f, MavCmd::MAV_CMD_REQUEST_MESSAGE, p2(f32::NAN, 0.0)).0, MavResult::MAV_RESULT_DENIED);
+    assert!(matches!(
+        o.last().map(|x| &x.msg),
+        Some(MavMessage::HOME_POSITION(_))
+    ));
+    assert_eq!(
+        cmd(&mut f, MavCmd::MAV_CMD_REQUEST_MESSAGE, p2(f32::NAN, 0.0)).0,
+        MavResult::MAV_RESULT_DENIED
+    );
 }
 
 #[test]
