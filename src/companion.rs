@@ -16,6 +16,7 @@
 #![allow(deprecated)] // MISSION_REQUEST and REQUEST_DATA_STREAM: ArduPilot still uses both.
 
 use crate::link::{LinkError, Session};
+use crate::mission::Download;
 use crate::mdp::{derive, find_release, model_airframe, terminal, Kinematics, MissionGeom, Outcome, Task};
 use crate::output::result::{FlightResult, ImpactSource, Outcome as ResultOutcome, PolicyKind, Release};
 use crate::policy::TaskPolicy;
@@ -139,45 +140,25 @@ fn mission_item_int(seq: u16, cmd: MavCmd, frame: MavFrame, lat: i32, lon: i32, 
     }
 }
 
-/// Downloads all items of one mission type (MISSION_REQUEST_LIST, then each item, then ACK).
+/// Downloads all items of one mission type with the shared [`Download`] machine (5 tries
+/// of 1 s per request).
 pub async fn download(s: &mut Session, mission_type: MavMissionType) -> Result<Vec<MISSION_ITEM_INT_DATA>, FlyError> {
-    let t = s.target;
-    let mut count = None;
-    for _ in 0..5 {
-        s.send(&MavMessage::MISSION_REQUEST_LIST(MISSION_REQUEST_LIST_DATA { target_system: t.0, target_component: t.1, mission_type })).await;
-        if let Some(MavMessage::MISSION_COUNT(c)) = s
-            .wait_for(Duration::from_millis(1000), |m| matches!(m, MavMessage::MISSION_COUNT(c) if c.mission_type == mission_type))
-            .await
-        {
-            count = Some(c.count);
-            break;
-        }
-    }
-    let count = count.ok_or_else(|| FlyError::Mission(format!("no MISSION_COUNT for {mission_type:?}")))?;
-    let mut items = Vec::with_capacity(count as usize);
-    for seq in 0..count {
-        let mut got = None;
+    let mut d = Download::new(mission_type, s.target);
+    while !d.done() {
+        let mut ok = false;
         for _ in 0..5 {
-            s.send(&MavMessage::MISSION_REQUEST_INT(MISSION_REQUEST_INT_DATA { seq, target_system: t.0, target_component: t.1, mission_type })).await;
-            if let Some(MavMessage::MISSION_ITEM_INT(i)) = s
-                .wait_for(Duration::from_millis(1000), |m| matches!(m, MavMessage::MISSION_ITEM_INT(i) if i.seq == seq && i.mission_type == mission_type))
-                .await
-            {
-                got = Some(i);
+            s.send(&d.request()).await;
+            if s.wait_for(Duration::from_millis(1000), |m| d.on(m)).await.is_some() {
+                ok = true;
                 break;
             }
         }
-        items.push(got.ok_or_else(|| FlyError::Mission(format!("{mission_type:?} item {seq} never arrived")))?);
+        if !ok {
+            return Err(FlyError::Mission(format!("no {} after 5 tries", d.waiting_for())));
+        }
     }
-    s.send(&MavMessage::MISSION_ACK(MISSION_ACK_DATA {
-        target_system: t.0,
-        target_component: t.1,
-        mavtype: MavMissionResult::MAV_MISSION_ACCEPTED,
-        mission_type,
-        opaque_id: 0,
-    }))
-    .await;
-    Ok(items)
+    s.send(&d.ack()).await;
+    Ok(d.items)
 }
 
 /// Uploads items of one mission type (MISSION_COUNT, answer each request, wait for the ACK).
@@ -220,6 +201,12 @@ pub async fn upload(s: &mut Session, mission_type: MavMissionType, items: &[MISS
 }
 
 fn setpoint_msg(s: &Session, form: SetpointForm, nz: f64, v: f64, time_ms: u32) -> MavMessage {
+    setpoint(s.target, form, nz, v, time_ms)
+}
+
+/// The turn setpoint for `nz` at groundspeed `v`: bank atan(N_z) (type_mask 254) or the
+/// yaw rate g N_z / V.
+pub fn setpoint(target: (u8, u8), form: SetpointForm, nz: f64, v: f64, time_ms: u32) -> MavMessage {
     let (q, mask, rate) = match form {
         SetpointForm::Bank => {
             let phi = nz.atan();
@@ -234,14 +221,15 @@ fn setpoint_msg(s: &Session, form: SetpointForm, nz: f64, v: f64, time_ms: u32) 
         body_pitch_rate: 0.0,
         body_yaw_rate: rate,
         thrust: 0.0,
-        target_system: s.target.0,
-        target_component: s.target.1,
+        target_system: target.0,
+        target_component: target.1,
         type_mask: AttitudeTargetTypemask::from_bits_retain(mask),
         ..Default::default()
     })
 }
 
-fn cmd_id(n: u32) -> MavCmd {
+/// A MavCmd from its number (the MAV_CMD_USER_* ones).
+pub fn cmd_id(n: u32) -> MavCmd {
     num_traits::FromPrimitive::from_u32(n).unwrap_or(MavCmd::MAV_CMD_USER_1)
 }
 

@@ -1,0 +1,643 @@
+//! Gym-like training environments: `reset(seed) -> obs`, `step(action) -> reward, terminated,
+//! truncated, outcome`, for task guidance or aiming and preset paper or small.
+//!
+//! One episode driver, [`Env`], over a [`Port`] to a vehicle that speaks MAVLink:
+//! - [`MemPort`] (`offline`): the SITL's [`FlightController`] in lockstep behind an in-memory
+//!   message queue (no socket, no serialization);
+//! - [`SocketPort`] (`link:CONN`): a `skydrop-sitl --lockstep` over UDP or TCP.
+//!
+//! Both run the companion's telemetry -> observation -> reward/termination code on what the
+//! vehicle sends, reset with the seeded MAV_CMD_USER_1, download mission and fence with the
+//! companion's [`Download`], and release mid-period with MAV_CMD_USER_2 exactly as `fly`
+//! does; so the same seed and actions give bit-identical observations, rewards and flags.
+
+use crate::companion::{cmd_id, setpoint, SetpointForm, MAV_CMD_USER_1, MAV_CMD_USER_2};
+use crate::link::Conn;
+use crate::mdp::{self, derive, find_release, model_airframe, Derived, Kinematics, MissionGeom, ObsSpec, Outcome, RewardParams, Task};
+use crate::mission::Download;
+use crate::telemetry::{ImpactReport, Telemetry};
+use mavlink::dialects::ardupilotmega::*;
+use mavlink::MavHeader;
+use skydrop_sitl::dynamics::Airframe;
+use skydrop_sitl::fc::{FcConfig, FlightController, Outgoing};
+use skydrop_sitl::geo::{units, Geodetic};
+use skydrop_sitl::payload;
+use skydrop_sitl::preset::{PresetConfig, Preset};
+use skydrop_sitl::scenario::{SimParams, StartKind};
+use skydrop_sitl::sensor::Threat;
+use std::collections::VecDeque;
+use std::io::{Read, Write};
+use std::time::{Duration, Instant};
+
+/// Errors of an environment (a dead link, a vehicle that does not answer).
+#[derive(Debug, thiserror::Error)]
+pub enum EnvError {
+    /// The socket failed.
+    #[error("link: {0}")]
+    Io(#[from] std::io::Error),
+    /// The connection string is not one the link env supports.
+    #[error("link env: {0}")]
+    Conn(String),
+    /// The vehicle did not answer in time.
+    #[error("the vehicle stopped answering: {0}")]
+    Timeout(String),
+    /// The vehicle answered, but not usefully.
+    #[error("vehicle: {0}")]
+    Vehicle(String),
+}
+
+/// How the learner talks to the vehicle.
+pub trait Port {
+    /// Sends one message to the vehicle.
+    fn send(&mut self, m: &MavMessage) -> Result<(), EnvError>;
+    /// The next message from the vehicle, waiting at most `wait`; None when nothing came
+    /// (an in-memory vehicle never makes anyone wait: None means nothing more is queued).
+    fn recv(&mut self, wait: Duration) -> Result<Option<MavMessage>, EnvError>;
+    /// A message already received, without waiting.
+    fn try_recv(&mut self) -> Option<MavMessage>;
+}
+
+const OWN: MavHeader = MavHeader { system_id: 255, component_id: 190, sequence: 0 };
+
+/// The flight controller behind an in-memory queue.
+pub struct MemPort {
+    /// The simulated vehicle.
+    pub fc: FlightController,
+    /// Reused output buffer of the controller.
+    out: Vec<Outgoing>,
+    /// What the vehicle sent, not yet read.
+    queue: VecDeque<MavMessage>,
+}
+
+impl MemPort {
+    /// A lockstep vehicle of `preset` with simulator parameters `sim`.
+    pub fn new(preset: &PresetConfig, sim: &SimParams) -> Self {
+        let mut cfg = FcConfig::new(preset.preset);
+        cfg.preset = preset.clone();
+        cfg.sim = sim.clone();
+        cfg.lockstep = true;
+        let sc = cfg.generate(0, StartKind::Guidance);
+        Self { fc: FlightController::new(cfg, sc), out: Vec::with_capacity(32), queue: VecDeque::with_capacity(64) }
+    }
+}
+
+impl Port for MemPort {
+    fn send(&mut self, m: &MavMessage) -> Result<(), EnvError> {
+        self.out.clear();
+        self.fc.handle(OWN, m, &mut self.out);
+        self.queue.extend(self.out.drain(..).map(|o| o.msg));
+        Ok(())
+    }
+    fn recv(&mut self, _wait: Duration) -> Result<Option<MavMessage>, EnvError> {
+        Ok(self.queue.pop_front())
+    }
+    fn try_recv(&mut self) -> Option<MavMessage> {
+        self.queue.pop_front()
+    }
+}
+
+enum Sock {
+    Udp(std::net::UdpSocket, Option<std::net::SocketAddr>),
+    Tcp(std::net::TcpStream),
+}
+
+/// A lockstep SITL over a socket (`link:udpout:HOST:PORT`, `link:udpin:ADDR:PORT`,
+/// `link:tcp:HOST:PORT`).
+pub struct SocketPort {
+    sock: Sock,
+    /// Bytes received and not yet parsed into whole frames (TCP).
+    pending: Vec<u8>,
+    /// Parsed messages not yet read.
+    queue: VecDeque<MavMessage>,
+    /// Outgoing sequence number.
+    seq: u8,
+    /// Receive buffer.
+    buf: Vec<u8>,
+    /// SET_ATTITUDE_TARGET frames written to the socket (proof that it really goes over it).
+    pub setpoints_sent: u64,
+}
+
+impl SocketPort {
+    /// Connects to a lockstep SITL.
+    pub fn connect(conn: &str) -> Result<Self, EnvError> {
+        let c = Conn::parse(conn).map_err(|e| EnvError::Conn(e.to_string()))?;
+        let sock = match c {
+            Conn::UdpOut(a) => {
+                let s = std::net::UdpSocket::bind("0.0.0.0:0")?;
+                s.connect(&a)?;
+                Sock::Udp(s, None)
+            }
+            Conn::UdpIn(a) => Sock::Udp(std::net::UdpSocket::bind(&a)?, None),
+            Conn::TcpOut(a) => {
+                let s = std::net::TcpStream::connect(&a)?;
+                s.set_nodelay(true)?;
+                Sock::Tcp(s)
+            }
+            other => return Err(EnvError::Conn(format!("{other:?}: use udpout:, udpin: or tcp:"))),
+        };
+        Ok(Self { sock, pending: Vec::new(), queue: VecDeque::new(), seq: 0, buf: vec![0u8; 65536], setpoints_sent: 0 })
+    }
+
+    fn parse_pending(&mut self) {
+        let mut r = mavlink::MavlinkReader::new(&self.pending[..]);
+        let mut consumed_all = true;
+        loop {
+            match r.read_any_message::<MavMessage>() {
+                Ok((_, m)) => self.queue.push_back(m),
+                Err(mavlink::error::MessageReadError::Io(_)) => break,
+                Err(_) => {}
+            }
+        }
+        // A UDP datagram holds whole frames; on TCP keep a possibly partial tail (at most one
+        // frame) for the next read.
+        if let Sock::Tcp(_) = self.sock {
+            let tail = self.pending.len().min(280);
+            let keep = self.pending.split_off(self.pending.len() - tail);
+            // Re-parse the tail next time only if it did not parse now (cheap heuristic: keep
+            // it when the last byte read was not the end of a frame).
+            consumed_all = false;
+            self.pending = if self.queue.is_empty() { keep } else { Vec::new() };
+        }
+        if consumed_all {
+            self.pending.clear();
+        }
+    }
+}
+
+impl Port for SocketPort {
+    fn send(&mut self, m: &MavMessage) -> Result<(), EnvError> {
+        let h = MavHeader { sequence: self.seq, ..OWN };
+        self.seq = self.seq.wrapping_add(1);
+        let mut v = Vec::with_capacity(64);
+        let _ = mavlink::write_v2_msg(&mut v, h, m);
+        if matches!(m, MavMessage::SET_ATTITUDE_TARGET(_)) {
+            self.setpoints_sent += 1;
+        }
+        match &mut self.sock {
+            Sock::Udp(s, peer) => {
+                match peer {
+                    Some(p) => s.send_to(&v, *p)?,
+                    None => s.send(&v)?,
+                };
+            }
+            Sock::Tcp(s) => s.write_all(&v)?,
+        }
+        Ok(())
+    }
+
+    fn recv(&mut self, wait: Duration) -> Result<Option<MavMessage>, EnvError> {
+        let deadline = Instant::now() + wait;
+        while self.queue.is_empty() {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Ok(None);
+            }
+            let n = match &mut self.sock {
+                Sock::Udp(s, peer) => {
+                    s.set_read_timeout(Some(left))?;
+                    match s.recv_from(&mut self.buf) {
+                        Ok((n, from)) => {
+                            if peer.is_none() && s.peer_addr().is_err() {
+                                *peer = Some(from);
+                            }
+                            n
+                        }
+                        Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => return Ok(None),
+                        // ECONNREFUSED on loopback while the SITL is down: keep waiting.
+                        Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => {
+                            std::thread::sleep(left.min(Duration::from_millis(50)));
+                            continue;
+                        }
+                        Err(e) => return Err(e.into()),
+                    }
+                }
+                Sock::Tcp(s) => {
+                    s.set_read_timeout(Some(left))?;
+                    match s.read(&mut self.buf) {
+                        Ok(0) => return Err(EnvError::Timeout("the TCP connection closed".into())),
+                        Ok(n) => n,
+                        Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => return Ok(None),
+                        Err(e) => return Err(e.into()),
+                    }
+                }
+            };
+            self.pending.extend_from_slice(&self.buf[..n]);
+            self.parse_pending();
+        }
+        Ok(self.queue.pop_front())
+    }
+
+    fn try_recv(&mut self) -> Option<MavMessage> {
+        self.queue.pop_front()
+    }
+}
+
+/// Configuration of an environment.
+#[derive(Debug, Clone)]
+pub struct EnvConfig {
+    /// Preset numbers.
+    pub preset: PresetConfig,
+    /// Simulator parameters (offline only; a link SITL has its own).
+    pub sim: SimParams,
+    /// The task the episodes train.
+    pub task: Task,
+    /// Reward.
+    pub reward: RewardParams,
+    /// Observation layout.
+    pub obs_spec: ObsSpec,
+}
+
+impl EnvConfig {
+    /// The default observation spec of a task (eq10 guidance, eq11 aiming).
+    pub fn new(preset: Preset, task: Task, reward: RewardParams) -> Self {
+        Self {
+            preset: preset.config(),
+            sim: SimParams::default(),
+            task,
+            reward,
+            obs_spec: if task == Task::Guidance { ObsSpec::Eq10 } else { ObsSpec::Eq11 },
+        }
+    }
+}
+
+/// The result of one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOut {
+    /// Reward of the transition.
+    pub reward: f64,
+    /// A terminal state (success or failure): no bootstrapping.
+    pub terminated: bool,
+    /// The step limit T: bootstrap through it.
+    pub truncated: bool,
+    /// How the episode ended, when it did.
+    pub outcome: Option<Outcome>,
+    /// Aiming: the predicted impact error at release.
+    pub release_err: Option<f64>,
+}
+
+/// How long the learner waits for the vehicle before calling the link dead.
+pub const LINK_WAIT: Duration = Duration::from_secs(3);
+
+/// The episode driver over any [`Port`].
+pub struct Env<P: Port> {
+    /// The vehicle.
+    pub port: P,
+    /// Configuration.
+    pub cfg: EnvConfig,
+    /// Telemetry of the current episode.
+    pub tel: Telemetry,
+    /// Mission geometry of the current episode.
+    pub geom: Option<MissionGeom>,
+    /// Current task (a mission switches guidance -> aiming).
+    pub task: Task,
+    /// Kinematics of the current state.
+    k: Kinematics,
+    /// Derived quantities of the current state.
+    d: Option<Derived>,
+    /// Steps in the current task.
+    pub steps: u32,
+    /// The companion's model airframe (release propagation).
+    af: Airframe,
+    /// Observation scales of the spec.
+    scales: Vec<f64>,
+    /// Current observation.
+    obs: Vec<f32>,
+    /// The vehicle's (sysid, compid).
+    target: (u8, u8),
+    /// Episode over.
+    done: bool,
+}
+
+/// The offline environment.
+pub type OfflineEnv = Env<MemPort>;
+/// The link environment.
+pub type LinkEnv = Env<SocketPort>;
+
+impl OfflineEnv {
+    /// An offline environment: the flight controller behind an in-memory queue.
+    pub fn offline(cfg: EnvConfig) -> Self {
+        let port = MemPort::new(&cfg.preset, &cfg.sim);
+        Env::new(port, cfg)
+    }
+}
+
+impl LinkEnv {
+    /// A link environment against a lockstep SITL at `conn`.
+    pub fn link(conn: &str, cfg: EnvConfig) -> Result<Self, EnvError> {
+        Ok(Env::new(SocketPort::connect(conn)?, cfg))
+    }
+}
+
+fn command_long(target: (u8, u8), cmd: MavCmd, p: [f32; 3]) -> MavMessage {
+    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+        param1: p[0],
+        param2: p[1],
+        param3: p[2],
+        command: cmd,
+        target_system: target.0,
+        target_component: target.1,
+        ..Default::default()
+    })
+}
+
+impl<P: Port> Env<P> {
+    /// Wraps a port.
+    pub fn new(port: P, cfg: EnvConfig) -> Self {
+        let af = model_airframe(&cfg.preset);
+        let scales = cfg.obs_spec.scales(&cfg.preset);
+        let task = cfg.task;
+        Self { port, cfg, tel: Telemetry::default(), geom: None, task, k: Kinematics::default(), d: None, steps: 0, af, scales, obs: Vec::with_capacity(16), target: (1, 1), done: true }
+    }
+
+    /// The observation dimension.
+    pub fn obs_dim(&self) -> usize {
+        self.cfg.obs_spec.dim()
+    }
+
+    /// The current observation.
+    pub fn obs(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// The current kinematics.
+    pub fn kinematics(&self) -> &Kinematics {
+        &self.k
+    }
+
+    /// The current derived quantities.
+    pub fn derived(&self) -> Option<&Derived> {
+        self.d.as_ref()
+    }
+
+    fn recv(&mut self) -> Result<MavMessage, EnvError> {
+        match self.port.recv(LINK_WAIT)? {
+            Some(m) => {
+                self.tel.update(&m);
+                Ok(m)
+            }
+            None => Err(EnvError::Timeout("no message".into())),
+        }
+    }
+
+    /// Sends a command and waits for its ack (3 tries on a link).
+    fn command(&mut self, cmd: MavCmd, p: [f32; 3]) -> Result<MavResult, EnvError> {
+        let m = command_long(self.target, cmd, p);
+        for _ in 0..3 {
+            self.port.send(&m)?;
+            loop {
+                match self.recv() {
+                    Ok(MavMessage::COMMAND_ACK(a)) if a.command == cmd => return Ok(a.result),
+                    Ok(_) => {}
+                    Err(EnvError::Timeout(_)) => break,
+                    Err(e) => return Err(e),
+                }
+            }
+        }
+        Err(EnvError::Timeout(format!("no COMMAND_ACK for {cmd:?}")))
+    }
+
+    /// Reads until the burst of a new vehicle time (GLOBAL_POSITION_INT and ATTITUDE of the
+    /// same time_boot_ms, after `before`), then whatever is already queued.
+    fn wait_burst(&mut self, before: Option<u32>) -> Result<(), EnvError> {
+        loop {
+            self.recv()?;
+            if let (Some(f), Some(r)) = (self.tel.time_ms(), self.tel.roll_time_ms) {
+                if r == f && before.is_none_or(|b| f > b) {
+                    break;
+                }
+            }
+        }
+        while let Some(m) = self.port.try_recv() {
+            self.tel.update(&m);
+        }
+        Ok(())
+    }
+
+    fn download(&mut self, ty: MavMissionType) -> Result<Vec<MISSION_ITEM_INT_DATA>, EnvError> {
+        let mut d = Download::new(ty, self.target);
+        while !d.done() {
+            let mut ok = false;
+            for _ in 0..5 {
+                self.port.send(&d.request())?;
+                loop {
+                    match self.recv() {
+                        Ok(m) if d.on(&m) => {
+                            ok = true;
+                            break;
+                        }
+                        Ok(_) => {}
+                        Err(EnvError::Timeout(_)) => break,
+                        Err(e) => return Err(e),
+                    }
+                }
+                if ok {
+                    break;
+                }
+            }
+            if !ok {
+                return Err(EnvError::Timeout(d.waiting_for()));
+            }
+        }
+        self.port.send(&d.ack())?;
+        Ok(d.items)
+    }
+
+    /// Starts the episode of `seed` (guidance or aiming start per the task) and returns its
+    /// first observation.
+    pub fn reset(&mut self, seed: u32) -> Result<&[f32], EnvError> {
+        self.task = self.cfg.task;
+        let kind = if self.task == Task::Aiming { 1.0 } else { 0.0 };
+        // Keep home across episodes (it never moves); start the rest afresh.
+        let home = self.tel.home;
+        self.tel = Telemetry { home, ..Telemetry::default() };
+        let r = self.command(cmd_id(MAV_CMD_USER_1), [(seed & 0xffff) as f32, (seed >> 16) as f32, kind])?;
+        if r != MavResult::MAV_RESULT_ACCEPTED {
+            return Err(EnvError::Vehicle(format!("reset refused: {r:?} (is it a skydrop-sitl --lockstep?)")));
+        }
+        // The burst after the ack: forget any fix read before it.
+        self.tel.fix = None;
+        self.tel.roll_time_ms = None;
+        self.wait_burst(None)?;
+        if self.tel.home.is_none() {
+            self.command(MavCmd::MAV_CMD_REQUEST_MESSAGE, [242.0, 0.0, 0.0])?;
+            while self.tel.home.is_none() {
+                self.recv()?;
+            }
+        }
+        let mission = self.download(MavMissionType::MAV_MISSION_TYPE_MISSION)?;
+        let fence = self.download(MavMissionType::MAV_MISSION_TYPE_FENCE)?;
+        let r = self.command(MavCmd::MAV_CMD_DO_SET_MODE, [1.0, 15.0, 0.0])?;
+        if r != MavResult::MAV_RESULT_ACCEPTED {
+            return Err(EnvError::Vehicle(format!("GUIDED refused: {r:?}")));
+        }
+        let home = self.tel.home.ok_or_else(|| EnvError::Vehicle("no HOME_POSITION".into()))?;
+        let tgt = mission
+            .iter()
+            .find(|i| i.seq >= 1 && i.command == MavCmd::MAV_CMD_NAV_WAYPOINT)
+            .ok_or_else(|| EnvError::Vehicle("the mission has no target".into()))?;
+        let at = |lat: i32, lon: i32| home.to_ned(Geodetic { lat_deg: units::e7_to_deg(lat), lon_deg: units::e7_to_deg(lon), alt_m: home.geo.alt_m });
+        let t = at(tgt.x, tgt.y);
+        let threats: Vec<Threat> = fence
+            .iter()
+            .filter(|i| i.command == MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION && i.param1 > 0.0)
+            .map(|i| {
+                let p = at(i.x, i.y);
+                Threat { n: p.n, e: p.e, radius_m: i.param1 as f64 }
+            })
+            .collect();
+        let k = self.tel.kinematics().ok_or_else(|| EnvError::Vehicle("no position".into()))?;
+        let wind = self.tel.wind_ne;
+        let air = self.tel.airspeed.unwrap_or_else(|| (k.vn - wind[0]).hypot(k.ve - wind[1]));
+        let fall = payload::still_air_fall(air, k.h, &self.cfg.preset.payload, home.geo.alt_m);
+        let start = if self.task == Task::Guidance { [k.n, k.e] } else { [0.0, 0.0] };
+        let geom = MissionGeom::new(&self.cfg.preset, [t.n, t.e], threats, start, self.cfg.preset.area_m / 2.0, fall, wind);
+        self.geom = Some(geom);
+        self.steps = 0;
+        self.done = false;
+        self.set_state(k);
+        Ok(&self.obs)
+    }
+
+    fn set_state(&mut self, k: Kinematics) {
+        if let Some(g) = &self.geom {
+            let d = derive(&k, g);
+            mdp::observation(self.cfg.obs_spec, &self.scales, &k, g, &d, &mut self.obs);
+            self.d = Some(d);
+        }
+        self.k = k;
+    }
+
+    /// Switches the task inside an episode (a mission's hand-over to aiming), with the
+    /// observation of `spec`.
+    pub fn switch_task(&mut self, task: Task, spec: ObsSpec) {
+        self.task = task;
+        self.cfg.obs_spec = spec;
+        self.scales = spec.scales(&self.cfg.preset);
+        self.steps = 0;
+        let k = self.k;
+        self.set_state(k);
+    }
+
+    /// One decision: the normalised action in [-1, 1] (N_z = N_z max * action).
+    pub fn step(&mut self, action: f32) -> Result<StepOut, EnvError> {
+        let (Some(geom), Some(d)) = (self.geom.clone(), self.d) else {
+            return Err(EnvError::Vehicle("step before reset".into()));
+        };
+        if self.done {
+            return Err(EnvError::Vehicle("step after the episode ended".into()));
+        }
+        let a = if action.is_finite() { action.clamp(-1.0, 1.0) as f64 } else { 0.0 };
+        let nz = a * self.cfg.preset.nz_max;
+        let k = self.k;
+        let sp = setpoint(self.target, SetpointForm::Bank, nz, k.groundspeed(), k.time_ms as u32);
+        let before = self.tel.time_ms();
+        let rel = if self.task == Task::Aiming { find_release(&k, &geom, nz, &self.af, 25) } else { None };
+        let mut end = None;
+        let mut release_err = None;
+        match rel {
+            Some((j, err)) => {
+                if j > 0 {
+                    self.command(cmd_id(MAV_CMD_USER_2), [j as f32, 1.0, 0.0])?;
+                    self.port.send(&sp)?;
+                    self.wait_burst(before)?;
+                }
+                end = Some(Outcome::Success);
+                release_err = Some(err);
+            }
+            None => {
+                self.port.send(&sp)?;
+                self.wait_burst(before)?;
+            }
+        }
+        let k2 = self.tel.kinematics().ok_or_else(|| EnvError::Vehicle("no position".into()))?;
+        let d2 = derive(&k2, &geom);
+        if end.is_none() {
+            end = mdp::terminal(self.task, &k2, &geom, &d2);
+        }
+        self.steps += 1;
+        let truncated = end.is_none() && self.steps >= self.cfg.preset.max_steps;
+        let reward_end = if truncated { Some(Outcome::Timeout) } else { end };
+        let reward = mdp::reward(&self.cfg.reward, self.task, &geom, &d, &d2, reward_end);
+        self.set_state(k2);
+        let terminated = end.is_some();
+        self.done = terminated || truncated;
+        Ok(StepOut { reward, terminated, truncated, outcome: reward_end, release_err })
+    }
+
+    /// Full missions: releases the payload now (DO_GRIPPER) and steps the lockstep vehicle
+    /// until it reports the impact (at most fall time + 5 s of vehicle time).
+    pub fn release_and_wait(&mut self) -> Result<Option<ImpactReport>, EnvError> {
+        let r = self.command(MavCmd::MAV_CMD_DO_GRIPPER, [1.0, 0.0, 0.0])?;
+        if r != MavResult::MAV_RESULT_ACCEPTED {
+            return Err(EnvError::Vehicle(format!("DO_GRIPPER refused: {r:?}")));
+        }
+        let fall_ms = self.geom.as_ref().map(|g| g.fall.fall_time_s * 1000.0).unwrap_or(60_000.0) as u64;
+        let limit = self.k.time_ms + fall_ms + 5000;
+        self.tel.impact = None;
+        loop {
+            if let Some(r) = self.tel.impact.filter(|r| r.have == [true; 3]) {
+                return Ok(Some(r));
+            }
+            if self.tel.time_ms().unwrap_or(0) as u64 >= limit {
+                return Ok(None);
+            }
+            let before = self.tel.time_ms();
+            let m = command_long(self.target, cmd_id(MAV_CMD_USER_2), [25.0, 0.0, 0.0]);
+            self.port.send(&m)?;
+            self.wait_burst(before)?;
+        }
+    }
+
+    /// The vehicle reported a fence breach in this episode.
+    pub fn breached(&self) -> bool {
+        self.tel.breach
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn offline_episodes_run_and_are_deterministic() {
+        let cfg = EnvConfig::new(Preset::Small, Task::Guidance, RewardParams::default());
+        let mut a = OfflineEnv::offline(cfg.clone());
+        let mut b = OfflineEnv::offline(cfg);
+        let o1 = a.reset(5).expect("reset").to_vec();
+        let o2 = b.reset(5).expect("reset").to_vec();
+        assert_eq!(o1, o2);
+        assert_eq!(o1.len(), 11);
+        for i in 0..50 {
+            let act = ((i as f32) * 0.1).sin();
+            let s1 = a.step(act).expect("step");
+            let s2 = b.step(act).expect("step");
+            assert_eq!(s1, s2);
+            assert_eq!(a.obs(), b.obs());
+            if s1.terminated || s1.truncated {
+                break;
+            }
+        }
+    }
+
+    #[test]
+    fn aiming_with_the_expert_releases_within_r_fine() {
+        let cfg = EnvConfig::new(Preset::Small, Task::Aiming, RewardParams::default());
+        let mut env = OfflineEnv::offline(cfg);
+        let mut ok = 0;
+        for seed in 0..20u32 {
+            env.reset(seed).expect("reset");
+            loop {
+                let (k, g, d) = (*env.kinematics(), env.geom.clone().expect("geom"), *env.derived().expect("d"));
+                let nz = crate::expert::command(Task::Aiming, &k, &g, &d, 1.0);
+                let s = env.step(nz as f32).expect("step");
+                if s.terminated || s.truncated {
+                    if s.outcome == Some(Outcome::Success) && s.release_err.is_some_and(|e| e <= 10.0) {
+                        ok += 1;
+                    }
+                    break;
+                }
+            }
+        }
+        assert!(ok >= 18, "{ok}/20");
+    }
+}
