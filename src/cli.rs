@@ -293,7 +293,7 @@ fn prepare_out(dir: &Option<PathBuf>) -> Result<Option<TlogWriter>, String> {
     match dir {
         Some(d) => {
             std::fs::create_dir_all(d).map_err(|e| format!("cannot create {}: {e}", d.display()))?;
-            TlogWriter::create(&d.join("flight.tlog")).map(Some).map_err(|e| format!("cannot create flight.tlog: {e}"))
+            TlogWriter::create(d.join("flight.tlog")).map(Some).map_err(|e| format!("cannot create flight.tlog: {e}"))
         }
         None => Ok(None),
     }

@@ -16,9 +16,13 @@
 #![allow(deprecated)] // MISSION_REQUEST and REQUEST_DATA_STREAM: ArduPilot still uses both.
 
 use crate::link::{LinkError, Session};
+use crate::mdp::{
+    derive, find_release, model_airframe, terminal, Kinematics, MissionGeom, Outcome, Task,
+};
 use crate::mission::Download;
-use crate::mdp::{derive, find_release, model_airframe, terminal, Kinematics, MissionGeom, Outcome, Task};
-use crate::output::result::{FlightResult, ImpactSource, Outcome as ResultOutcome, PolicyKind, Release};
+use crate::output::result::{
+    FlightResult, ImpactSource, Outcome as ResultOutcome, PolicyKind, Release,
+};
 use crate::policy::TaskPolicy;
 use crate::telemetry::mode;
 use mavlink::dialects::ardupilotmega::*;
@@ -120,7 +124,18 @@ pub struct FlightReport {
     pub setpoints_sent: u64,
 }
 
-fn mission_item_int(seq: u16, cmd: MavCmd, frame: MavFrame, lat: i32, lon: i32, z: f32, p1: f32, mission_type: MavMissionType, target: (u8, u8)) -> MISSION_ITEM_INT_DATA {
+#[allow(clippy::too_many_arguments)]
+fn mission_item_int(
+    seq: u16,
+    cmd: MavCmd,
+    frame: MavFrame,
+    lat: i32,
+    lon: i32,
+    z: f32,
+    p1: f32,
+    mission_type: MavMissionType,
+    target: (u8, u8),
+) -> MISSION_ITEM_INT_DATA {
     MISSION_ITEM_INT_DATA {
         param1: p1,
         param2: 0.0,
@@ -142,19 +157,28 @@ fn mission_item_int(seq: u16, cmd: MavCmd, frame: MavFrame, lat: i32, lon: i32, 
 
 /// Downloads all items of one mission type with the shared [`Download`] machine (5 tries
 /// of 1 s per request).
-pub async fn download(s: &mut Session, mission_type: MavMissionType) -> Result<Vec<MISSION_ITEM_INT_DATA>, FlyError> {
+pub async fn download(
+    s: &mut Session,
+    mission_type: MavMissionType,
+) -> Result<Vec<MISSION_ITEM_INT_DATA>, FlyError> {
     let mut d = Download::new(mission_type, s.target);
     while !d.done() {
         let mut ok = false;
         for _ in 0..5 {
             s.send(&d.request()).await;
-            if s.wait_for(Duration::from_millis(1000), |m| d.on(m)).await.is_some() {
+            if s.wait_for(Duration::from_millis(1000), |m| d.on(m))
+                .await
+                .is_some()
+            {
                 ok = true;
                 break;
             }
         }
         if !ok {
-            return Err(FlyError::Mission(format!("no {} after 5 tries", d.waiting_for())));
+            return Err(FlyError::Mission(format!(
+                "no {} after 5 tries",
+                d.waiting_for()
+            )));
         }
     }
     s.send(&d.ack()).await;
@@ -162,9 +186,19 @@ pub async fn download(s: &mut Session, mission_type: MavMissionType) -> Result<V
 }
 
 /// Uploads items of one mission type (MISSION_COUNT, answer each request, wait for the ACK).
-pub async fn upload(s: &mut Session, mission_type: MavMissionType, items: &[MISSION_ITEM_INT_DATA]) -> Result<(), FlyError> {
+pub async fn upload(
+    s: &mut Session,
+    mission_type: MavMissionType,
+    items: &[MISSION_ITEM_INT_DATA],
+) -> Result<(), FlyError> {
     let t = s.target;
-    let count = MavMessage::MISSION_COUNT(MISSION_COUNT_DATA { count: items.len() as u16, target_system: t.0, target_component: t.1, mission_type, opaque_id: 0 });
+    let count = MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
+        count: items.len() as u16,
+        target_system: t.0,
+        target_component: t.1,
+        mission_type,
+        opaque_id: 0,
+    });
     s.send(&count).await;
     let deadline = Instant::now() + Duration::from_secs(10);
     let mut last = Instant::now();
@@ -186,7 +220,10 @@ pub async fn upload(s: &mut Session, mission_type: MavMissionType, items: &[MISS
                 return if a.mavtype == MavMissionResult::MAV_MISSION_ACCEPTED {
                     Ok(())
                 } else {
-                    Err(FlyError::Mission(format!("{mission_type:?} upload refused: {:?}", a.mavtype)))
+                    Err(FlyError::Mission(format!(
+                        "{mission_type:?} upload refused: {:?}",
+                        a.mavtype
+                    )))
                 };
             }
             _ => {
@@ -197,7 +234,9 @@ pub async fn upload(s: &mut Session, mission_type: MavMissionType, items: &[MISS
             }
         }
     }
-    Err(FlyError::Mission(format!("{mission_type:?} upload timed out")))
+    Err(FlyError::Mission(format!(
+        "{mission_type:?} upload timed out"
+    )))
 }
 
 fn setpoint_msg(s: &Session, form: SetpointForm, nz: f64, v: f64, time_ms: u32) -> MavMessage {
@@ -210,9 +249,17 @@ pub fn setpoint(target: (u8, u8), form: SetpointForm, nz: f64, v: f64, time_ms: 
     let (q, mask, rate) = match form {
         SetpointForm::Bank => {
             let phi = nz.atan();
-            ([(phi / 2.0).cos() as f32, (phi / 2.0).sin() as f32, 0.0, 0.0], 254u8, 0.0)
+            (
+                [(phi / 2.0).cos() as f32, (phi / 2.0).sin() as f32, 0.0, 0.0],
+                254u8,
+                0.0,
+            )
         }
-        SetpointForm::YawRate => ([1.0, 0.0, 0.0, 0.0], 128 | 64 | 2 | 1, (G0 * nz / v.max(1.0)) as f32),
+        SetpointForm::YawRate => (
+            [1.0, 0.0, 0.0, 0.0],
+            128 | 64 | 2 | 1,
+            (G0 * nz / v.max(1.0)) as f32,
+        ),
     };
     MavMessage::SET_ATTITUDE_TARGET(SET_ATTITUDE_TARGET_DATA {
         time_boot_ms: time_ms,
@@ -325,7 +372,8 @@ impl Flight<'_> {
             if lost_since.take().is_some() {
                 eprintln!("link back");
             }
-            if !self.cfg.no_mode_change && !self.s.tel.guided() && self.s.tel.custom_mode.is_some() {
+            if !self.cfg.no_mode_change && !self.s.tel.guided() && self.s.tel.custom_mode.is_some()
+            {
                 return Err(ResultOutcome::PilotOverride);
             }
             if self.s.tel.fixes > before {
@@ -338,15 +386,26 @@ impl Flight<'_> {
 
     async fn set_mode(&mut self, m: u32) -> bool {
         matches!(
-            self.s.command(MavCmd::MAV_CMD_DO_SET_MODE, [1.0, m as f32, 0.0, 0.0, 0.0, 0.0, 0.0]).await,
+            self.s
+                .command(
+                    MavCmd::MAV_CMD_DO_SET_MODE,
+                    [1.0, m as f32, 0.0, 0.0, 0.0, 0.0, 0.0]
+                )
+                .await,
             Ok(MavResult::MAV_RESULT_ACCEPTED)
         )
     }
 
     async fn release(&mut self) {
         let (cmd, p) = match self.cfg.release {
-            ReleaseMethod::Gripper => (MavCmd::MAV_CMD_DO_GRIPPER, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
-            ReleaseMethod::Servo(ch, pwm) => (MavCmd::MAV_CMD_DO_SET_SERVO, [ch as f32, pwm as f32, 0.0, 0.0, 0.0, 0.0, 0.0]),
+            ReleaseMethod::Gripper => (
+                MavCmd::MAV_CMD_DO_GRIPPER,
+                [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            ),
+            ReleaseMethod::Servo(ch, pwm) => (
+                MavCmd::MAV_CMD_DO_SET_SERVO,
+                [ch as f32, pwm as f32, 0.0, 0.0, 0.0, 0.0, 0.0],
+            ),
         };
         match self.s.command(cmd, p).await {
             Ok(MavResult::MAV_RESULT_ACCEPTED) => {}
@@ -356,26 +415,41 @@ impl Flight<'_> {
 
     /// Guidance then aiming until release or failure.
     async fn run(&mut self, guidance: &mut dyn TaskPolicy, aiming: &mut dyn TaskPolicy) -> End {
-        let Some(k0) = self.kin() else { return End::Failed(ResultOutcome::Aborted) };
+        let Some(k0) = self.kin() else {
+            return End::Failed(ResultOutcome::Aborted);
+        };
         self.start_ms = k0.time_ms;
         self.clock0 = Some((Instant::now(), k0.time_ms));
-        let mut task = if derive(&k0, &self.geom).d_los <= self.geom.r_tgt_m { Task::Aiming } else { Task::Guidance };
+        let mut task = if derive(&k0, &self.geom).d_los <= self.geom.r_tgt_m {
+            Task::Aiming
+        } else {
+            Task::Guidance
+        };
         let mut steps = 0u32;
         let af = model_airframe(&self.cfg.preset);
         let mut next_decision_ms = k0.time_ms;
         let mut nz = 0.0;
         let mut lost: Option<Instant> = None;
         loop {
-            let Some(k) = self.kin() else { return End::Failed(ResultOutcome::Aborted) };
+            let Some(k) = self.kin() else {
+                return End::Failed(ResultOutcome::Aborted);
+            };
             let d = derive(&k, &self.geom);
             self.min_edge = self.min_edge.min(d.min_edge);
-            self.track.push(TrackPoint { n: k.n, e: k.e, aiming: task == Task::Aiming });
+            self.track.push(TrackPoint {
+                n: k.n,
+                e: k.e,
+                aiming: task == Task::Aiming,
+            });
             // Failsafes and terminations, from telemetry.
             if self.s.tel.breach || d.inside_threat.is_some() {
                 return End::Failed(ResultOutcome::Breach);
             }
             if d.min_edge < self.cfg.threat_margin_m {
-                eprintln!("abort: {:.0} m from a threat edge (margin {} m)", d.min_edge, self.cfg.threat_margin_m);
+                eprintln!(
+                    "abort: {:.0} m from a threat edge (margin {} m)",
+                    d.min_edge, self.cfg.threat_margin_m
+                );
                 return End::Failed(ResultOutcome::Aborted);
             }
             let dn = (k.n - self.geom.area_centre[0]).abs();
@@ -385,7 +459,10 @@ impl Flight<'_> {
                 return End::Failed(ResultOutcome::OutOfArea);
             }
             if to_edge < self.cfg.area_margin_m {
-                eprintln!("abort: {to_edge:.0} m from the mission area's edge (margin {} m)", self.cfg.area_margin_m);
+                eprintln!(
+                    "abort: {to_edge:.0} m from the mission area's edge (margin {} m)",
+                    self.cfg.area_margin_m
+                );
                 return End::Failed(ResultOutcome::Aborted);
             }
             let decide = k.time_ms >= next_decision_ms;
@@ -403,7 +480,11 @@ impl Flight<'_> {
                 if steps >= self.cfg.preset.max_steps {
                     return End::Failed(ResultOutcome::Timeout);
                 }
-                let out = if task == Task::Guidance { guidance.command(&k, &self.geom, &d) } else { aiming.command(&k, &self.geom, &d) };
+                let out = if task == Task::Guidance {
+                    guidance.command(&k, &self.geom, &d)
+                } else {
+                    aiming.command(&k, &self.geom, &d)
+                };
                 if out.replaced {
                     eprintln!("warning: policy output non-finite or out of range: wings level");
                 }
@@ -418,18 +499,31 @@ impl Flight<'_> {
             let v = k.groundspeed();
             if self.lockstep {
                 // One decision period per step; a release inside it advances only to its substep.
-                let rel = if task == Task::Aiming { find_release(&k, &self.geom, nz, &af, timing::SUBSTEPS_PER_DECISION) } else { None };
+                let rel = if task == Task::Aiming {
+                    find_release(&k, &self.geom, nz, &af, timing::SUBSTEPS_PER_DECISION)
+                } else {
+                    None
+                };
                 let sp = setpoint_msg(&self.s, self.cfg.setpoint, nz, v, k.time_ms as u32);
                 if let Some((j, err)) = rel {
                     if j > 0 {
-                        let _ = self.s.command(cmd_id(MAV_CMD_USER_2), [j as f32, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]).await;
+                        let _ = self
+                            .s
+                            .command(
+                                cmd_id(MAV_CMD_USER_2),
+                                [j as f32, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                            )
+                            .await;
                         if !self.step(&sp).await {
                             return End::Failed(ResultOutcome::LinkLost);
                         }
                     }
                     self.release().await;
                     let k = self.kin().unwrap_or(k);
-                    return End::Released { k, predicted_err: err };
+                    return End::Released {
+                        k,
+                        predicted_err: err,
+                    };
                 }
                 if !self.step(&sp).await {
                     // The burst never came: wait for the vehicle to come back, then re-step.
@@ -450,7 +544,10 @@ impl Flight<'_> {
                         }
                     }
                 }
-                if !self.cfg.no_mode_change && self.s.tel.custom_mode.is_some() && !self.s.tel.guided() {
+                if !self.cfg.no_mode_change
+                    && self.s.tel.custom_mode.is_some()
+                    && !self.s.tel.guided()
+                {
                     return End::Failed(ResultOutcome::PilotOverride);
                 }
             } else {
@@ -466,11 +563,15 @@ impl Flight<'_> {
                         let vehicle_ms = (j as f64 * timing::PHYSICS_DT_MS as f64 - lead).max(0.0);
                         let rate = self.clock_rate(&k);
                         if vehicle_ms > 0.0 {
-                            tokio::time::sleep(Duration::from_secs_f64(vehicle_ms / 1000.0 / rate)).await;
+                            tokio::time::sleep(Duration::from_secs_f64(vehicle_ms / 1000.0 / rate))
+                                .await;
                         }
                         self.release().await;
                         let kr = self.kin().unwrap_or(k);
-                        return End::Released { k: kr, predicted_err: err };
+                        return End::Released {
+                            k: kr,
+                            predicted_err: err,
+                        };
                     }
                 }
                 if let Err(o) = self.next_fix(&mut lost).await {
@@ -482,25 +583,56 @@ impl Flight<'_> {
 }
 
 /// Flies one mission over an open session. `lockstep`: the vehicle is a lockstep SITL.
-pub async fn fly(mut s: Session, cfg: &FlyConfig, lockstep: Option<bool>, guidance: &mut dyn TaskPolicy, aiming: &mut dyn TaskPolicy) -> Result<FlightReport, FlyError> {
-    s.wait_heartbeat(Duration::from_secs(10), "the link").await?;
+pub async fn fly(
+    mut s: Session,
+    cfg: &FlyConfig,
+    lockstep: Option<bool>,
+    guidance: &mut dyn TaskPolicy,
+    aiming: &mut dyn TaskPolicy,
+) -> Result<FlightReport, FlyError> {
+    s.wait_heartbeat(Duration::from_secs(10), "the link")
+        .await?;
     let lockstep = match lockstep {
         Some(l) => l,
         None => s.param("SIM_LOCKSTEP").await.is_some_and(|v| v > 0.5),
     };
     // Streams: GLOBAL_POSITION_INT and ATTITUDE at 10 Hz, the rest at 2 Hz.
     let mut interval_ok = true;
-    for (id, us) in [(33u32, 100_000f32), (30, 100_000.0), (74, 500_000.0), (168, 500_000.0), (242, 1_000_000.0)] {
-        match s.command(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, [id as f32, us, 0.0, 0.0, 0.0, 0.0, 0.0]).await {
+    for (id, us) in [
+        (33u32, 100_000f32),
+        (30, 100_000.0),
+        (74, 500_000.0),
+        (168, 500_000.0),
+        (242, 1_000_000.0),
+    ] {
+        match s
+            .command(
+                MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                [id as f32, us, 0.0, 0.0, 0.0, 0.0, 0.0],
+            )
+            .await
+        {
             Ok(MavResult::MAV_RESULT_ACCEPTED) => {}
             _ => interval_ok = false,
         }
     }
     if !interval_ok {
         let t = s.target;
-        s.send(&MavMessage::REQUEST_DATA_STREAM(REQUEST_DATA_STREAM_DATA { req_message_rate: 10, target_system: t.0, target_component: t.1, req_stream_id: MavDataStream::MAV_DATA_STREAM_ALL, start_stop: 1 })).await;
+        s.send(&MavMessage::REQUEST_DATA_STREAM(REQUEST_DATA_STREAM_DATA {
+            req_message_rate: 10,
+            target_system: t.0,
+            target_component: t.1,
+            req_stream_id: MavDataStream::MAV_DATA_STREAM_ALL,
+            start_stop: 1,
+        }))
+        .await;
     }
-    let _ = s.command(MavCmd::MAV_CMD_REQUEST_MESSAGE, [242.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).await;
+    let _ = s
+        .command(
+            MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            [242.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )
+        .await;
 
     if let Some((target, threats)) = &cfg.upload {
         upload_mission(&mut s, target, threats).await?;
@@ -510,36 +642,77 @@ pub async fn fly(mut s: Session, cfg: &FlyConfig, lockstep: Option<bool>, guidan
     // Home: HOME_POSITION, else the mission's seq 0.
     if s.tel.home.is_none() {
         if let Some(h) = mission.first() {
-            s.tel.home = Some(Origin::new(Geodetic { lat_deg: units::e7_to_deg(h.x), lon_deg: units::e7_to_deg(h.y), alt_m: h.z as f64 }));
+            s.tel.home = Some(Origin::new(Geodetic {
+                lat_deg: units::e7_to_deg(h.x),
+                lon_deg: units::e7_to_deg(h.y),
+                alt_m: h.z as f64,
+            }));
         }
     }
-    let home = s.tel.home.ok_or_else(|| FlyError::Preflight("no home position (HOME_POSITION or mission seq 0)".into()))?;
+    let home = s.tel.home.ok_or_else(|| {
+        FlyError::Preflight("no home position (HOME_POSITION or mission seq 0)".into())
+    })?;
     let tgt = match cfg.target_seq {
         Some(n) => mission.iter().find(|i| i.seq == n),
-        None => mission.iter().find(|i| i.seq >= 1 && i.command == MavCmd::MAV_CMD_NAV_WAYPOINT),
+        None => mission
+            .iter()
+            .find(|i| i.seq >= 1 && i.command == MavCmd::MAV_CMD_NAV_WAYPOINT),
     }
-    .ok_or_else(|| FlyError::Preflight(match cfg.target_seq {
-        Some(n) => format!("no mission item seq {n} to use as the target"),
-        None => "no target: the mission has no NAV_WAYPOINT with seq >= 1".into(),
-    }))?;
-    let tn = home.to_ned(Geodetic { lat_deg: units::e7_to_deg(tgt.x), lon_deg: units::e7_to_deg(tgt.y), alt_m: home.geo.alt_m });
+    .ok_or_else(|| {
+        FlyError::Preflight(match cfg.target_seq {
+            Some(n) => format!("no mission item seq {n} to use as the target"),
+            None => "no target: the mission has no NAV_WAYPOINT with seq >= 1".into(),
+        })
+    })?;
+    let tn = home.to_ned(Geodetic {
+        lat_deg: units::e7_to_deg(tgt.x),
+        lon_deg: units::e7_to_deg(tgt.y),
+        alt_m: home.geo.alt_m,
+    });
     let threats: Vec<Threat> = fence
         .iter()
-        .filter(|i| i.command == MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION && i.param1.is_finite() && i.param1 > 0.0)
+        .filter(|i| {
+            i.command == MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION
+                && i.param1.is_finite()
+                && i.param1 > 0.0
+        })
         .map(|i| {
-            let p = home.to_ned(Geodetic { lat_deg: units::e7_to_deg(i.x), lon_deg: units::e7_to_deg(i.y), alt_m: home.geo.alt_m });
-            Threat { n: p.n, e: p.e, radius_m: i.param1 as f64 }
+            let p = home.to_ned(Geodetic {
+                lat_deg: units::e7_to_deg(i.x),
+                lon_deg: units::e7_to_deg(i.y),
+                alt_m: home.geo.alt_m,
+            });
+            Threat {
+                n: p.n,
+                e: p.e,
+                radius_m: i.param1 as f64,
+            }
         })
         .collect();
 
     // Pre-flight: a fresh fix, armed, airborne, telemetry rate.
     let want_fix = s.tel.fixes + 1;
     if lockstep {
-        let _ = s.command(MavCmd::MAV_CMD_REQUEST_MESSAGE, [33.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).await;
-        let _ = s.command(MavCmd::MAV_CMD_REQUEST_MESSAGE, [30.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).await;
-        s.wait_for(Duration::from_secs(2), |m| matches!(m, MavMessage::ATTITUDE(_))).await;
+        let _ = s
+            .command(
+                MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                [33.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            )
+            .await;
+        let _ = s
+            .command(
+                MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                [30.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            )
+            .await;
+        s.wait_for(Duration::from_secs(2), |m| {
+            matches!(m, MavMessage::ATTITUDE(_))
+        })
+        .await;
         if s.tel.fixes < want_fix {
-            return Err(FlyError::Preflight("the lockstep vehicle sent no telemetry when asked".into()));
+            return Err(FlyError::Preflight(
+                "the lockstep vehicle sent no telemetry when asked".into(),
+            ));
         }
     } else {
         // Count fixes over 2 s of vehicle time (at most 10 s of wall time).
@@ -550,7 +723,9 @@ pub async fn fly(mut s: Session, cfg: &FlyConfig, lockstep: Option<bool>, guidan
                 break (s.tel.fixes, t);
             }
             if wall.elapsed() > Duration::from_secs(10) {
-                return Err(FlyError::Preflight("no GLOBAL_POSITION_INT from the vehicle".into()));
+                return Err(FlyError::Preflight(
+                    "no GLOBAL_POSITION_INT from the vehicle".into(),
+                ));
             }
         };
         while s.tel.time_ms().unwrap_or(t0) < t0 + 2000 {
@@ -560,25 +735,49 @@ pub async fn fly(mut s: Session, cfg: &FlyConfig, lockstep: Option<bool>, guidan
             }
         }
         let dt = (s.tel.time_ms().unwrap_or(t0) - t0) as f64 / 1000.0;
-        let rate = if dt > 0.0 { (s.tel.fixes - f0) as f64 / dt } else { 0.0 };
+        let rate = if dt > 0.0 {
+            (s.tel.fixes - f0) as f64 / dt
+        } else {
+            0.0
+        };
         if rate < 8.0 {
-            return Err(FlyError::Preflight(format!("GLOBAL_POSITION_INT at {rate:.1} Hz, need >= 10 Hz (requested)")));
+            return Err(FlyError::Preflight(format!(
+                "GLOBAL_POSITION_INT at {rate:.1} Hz, need >= 10 Hz (requested)"
+            )));
         }
     }
     if !s.tel.armed {
         return Err(FlyError::Preflight("the vehicle is not armed".into()));
     }
-    let k = s.tel.kinematics().ok_or_else(|| FlyError::Preflight("no position".into()))?;
+    let k = s
+        .tel
+        .kinematics()
+        .ok_or_else(|| FlyError::Preflight("no position".into()))?;
     if k.h < 10.0 || k.groundspeed() < 5.0 {
-        return Err(FlyError::Preflight(format!("the vehicle is not airborne (h {:.1} m, groundspeed {:.1} m/s)", k.h, k.groundspeed())));
+        return Err(FlyError::Preflight(format!(
+            "the vehicle is not airborne (h {:.1} m, groundspeed {:.1} m/s)",
+            k.h,
+            k.groundspeed()
+        )));
     }
 
     // Episode constants: airspeed (VFR_HUD, else groundspeed less wind) and height.
     let wind = s.tel.wind_ne;
-    let air = s.tel.airspeed.unwrap_or_else(|| (k.vn - wind[0]).hypot(k.ve - wind[1]));
+    let air = s
+        .tel
+        .airspeed
+        .unwrap_or_else(|| (k.vn - wind[0]).hypot(k.ve - wind[1]));
     let fall = payload::still_air_fall(air, k.h, &cfg.preset.payload, home.geo.alt_m);
     // The mission area: the preset's square centred between home (the start) and target.
-    let geom = MissionGeom::new(&cfg.preset, [tn.n, tn.e], threats, [0.0, 0.0], cfg.preset.area_m / 2.0, fall, wind);
+    let geom = MissionGeom::new(
+        &cfg.preset,
+        [tn.n, tn.e],
+        threats,
+        [0.0, 0.0],
+        cfg.preset.area_m / 2.0,
+        fall,
+        wind,
+    );
     let mut geom = geom;
     // A vehicle already well inside the area but not at home: centre between it and the target.
     if (k.n.hypot(k.e)) > 1.0 && derive(&k, &geom).d_los > geom.r_tgt_m {
@@ -587,13 +786,30 @@ pub async fn fly(mut s: Session, cfg: &FlyConfig, lockstep: Option<bool>, guidan
     }
 
     if !cfg.no_mode_change {
-        let mut f = Flight { s, cfg, lockstep, home, geom: geom.clone(), track: vec![], min_edge: f64::INFINITY, start_ms: 0, last_status: Instant::now(), clock0: None };
+        let mut f = Flight {
+            s,
+            cfg,
+            lockstep,
+            home,
+            geom: geom.clone(),
+            track: vec![],
+            min_edge: f64::INFINITY,
+            start_ms: 0,
+            last_status: Instant::now(),
+            clock0: None,
+        };
         if !f.set_mode(mode::GUIDED).await {
             return Err(FlyError::Preflight("the vehicle refused GUIDED".into()));
         }
-        f.s.wait_for(Duration::from_secs(3), |m| matches!(m, MavMessage::HEARTBEAT(h) if h.custom_mode == mode::GUIDED)).await;
+        f.s.wait_for(
+            Duration::from_secs(3),
+            |m| matches!(m, MavMessage::HEARTBEAT(h) if h.custom_mode == mode::GUIDED),
+        )
+        .await;
         if !f.s.tel.guided() {
-            return Err(FlyError::Preflight("the vehicle did not enter GUIDED".into()));
+            return Err(FlyError::Preflight(
+                "the vehicle did not enter GUIDED".into(),
+            ));
         }
         return finish(f, guidance, aiming).await;
     }
@@ -601,11 +817,24 @@ pub async fn fly(mut s: Session, cfg: &FlyConfig, lockstep: Option<bool>, guidan
     let wall = Instant::now();
     while !s.tel.guided() {
         if wall.elapsed() > Duration::from_secs(60) {
-            return Err(FlyError::Preflight("--no-mode-change: the vehicle never entered GUIDED".into()));
+            return Err(FlyError::Preflight(
+                "--no-mode-change: the vehicle never entered GUIDED".into(),
+            ));
         }
         s.next(Duration::from_millis(500)).await;
     }
-    let f = Flight { s, cfg, lockstep, home, geom, track: vec![], min_edge: f64::INFINITY, start_ms: 0, last_status: Instant::now(), clock0: None };
+    let f = Flight {
+        s,
+        cfg,
+        lockstep,
+        home,
+        geom,
+        track: vec![],
+        min_edge: f64::INFINITY,
+        start_ms: 0,
+        last_status: Instant::now(),
+        clock0: None,
+    };
     finish(f, guidance, aiming).await
 }
 
@@ -616,8 +845,28 @@ async fn upload_mission(s: &mut Session, target: &Ned, threats: &[Threat]) -> Re
     let tg = home.to_geodetic(*target);
     let mi = MavMissionType::MAV_MISSION_TYPE_MISSION;
     let items = vec![
-        mission_item_int(0, MavCmd::MAV_CMD_NAV_WAYPOINT, MavFrame::MAV_FRAME_GLOBAL, units::deg_to_e7(hg.lat_deg), units::deg_to_e7(hg.lon_deg), hg.alt_m as f32, 0.0, mi, t),
-        mission_item_int(1, MavCmd::MAV_CMD_NAV_WAYPOINT, MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT, units::deg_to_e7(tg.lat_deg), units::deg_to_e7(tg.lon_deg), (-target.d) as f32, 0.0, mi, t),
+        mission_item_int(
+            0,
+            MavCmd::MAV_CMD_NAV_WAYPOINT,
+            MavFrame::MAV_FRAME_GLOBAL,
+            units::deg_to_e7(hg.lat_deg),
+            units::deg_to_e7(hg.lon_deg),
+            hg.alt_m as f32,
+            0.0,
+            mi,
+            t,
+        ),
+        mission_item_int(
+            1,
+            MavCmd::MAV_CMD_NAV_WAYPOINT,
+            MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            units::deg_to_e7(tg.lat_deg),
+            units::deg_to_e7(tg.lon_deg),
+            (-target.d) as f32,
+            0.0,
+            mi,
+            t,
+        ),
     ];
     upload(s, mi, &items).await?;
     let fe = MavMissionType::MAV_MISSION_TYPE_FENCE;
@@ -625,14 +874,32 @@ async fn upload_mission(s: &mut Session, target: &Ned, threats: &[Threat]) -> Re
         .iter()
         .enumerate()
         .map(|(i, th)| {
-            let g = home.to_geodetic(Ned { n: th.n, e: th.e, d: 0.0 });
-            mission_item_int(i as u16, MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION, MavFrame::MAV_FRAME_GLOBAL, units::deg_to_e7(g.lat_deg), units::deg_to_e7(g.lon_deg), 0.0, th.radius_m as f32, fe, t)
+            let g = home.to_geodetic(Ned {
+                n: th.n,
+                e: th.e,
+                d: 0.0,
+            });
+            mission_item_int(
+                i as u16,
+                MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION,
+                MavFrame::MAV_FRAME_GLOBAL,
+                units::deg_to_e7(g.lat_deg),
+                units::deg_to_e7(g.lon_deg),
+                0.0,
+                th.radius_m as f32,
+                fe,
+                t,
+            )
         })
         .collect();
     upload(s, fe, &items).await
 }
 
-async fn finish(mut f: Flight<'_>, guidance: &mut dyn TaskPolicy, aiming: &mut dyn TaskPolicy) -> Result<FlightReport, FlyError> {
+async fn finish(
+    mut f: Flight<'_>,
+    guidance: &mut dyn TaskPolicy,
+    aiming: &mut dyn TaskPolicy,
+) -> Result<FlightReport, FlyError> {
     let end = f.run(guidance, aiming).await;
     let cfg = f.cfg;
     let mut release = None;
@@ -645,10 +912,23 @@ async fn finish(mut f: Flight<'_>, guidance: &mut dyn TaskPolicy, aiming: &mut d
         End::Released { k, predicted_err } => {
             predicted = Some(predicted_err);
             release_ne = Some([k.n, k.e]);
-            let g = f.home.to_geodetic(Ned { n: k.n, e: k.e, d: -k.h });
-            release = Some(Release { lat: g.lat_deg, lon: g.lon_deg, alt_m: k.h, groundspeed_m_s: k.groundspeed(), time_s: (k.time_ms - f.start_ms) as f64 / 1000.0 });
+            let g = f.home.to_geodetic(Ned {
+                n: k.n,
+                e: k.e,
+                d: -k.h,
+            });
+            release = Some(Release {
+                lat: g.lat_deg,
+                lon: g.lon_deg,
+                alt_m: k.h,
+                groundspeed_m_s: k.groundspeed(),
+                time_s: (k.time_ms - f.start_ms) as f64 / 1000.0,
+            });
             let imp = payload::fall(
-                FallState { pos: [k.n, k.e, -k.h], vel: [k.vn, k.ve, 0.0] },
+                FallState {
+                    pos: [k.n, k.e, -k.h],
+                    vel: [k.vn, k.ve, 0.0],
+                },
                 f.geom.wind_ne,
                 &cfg.preset.payload,
                 f.home.geo.alt_m,
@@ -662,18 +942,22 @@ async fn finish(mut f: Flight<'_>, guidance: &mut dyn TaskPolicy, aiming: &mut d
                     break;
                 }
                 let now = f.s.tel.time_ms().unwrap_or(0) as u64;
-                if now >= limit || wall.elapsed() > Duration::from_secs(((imp.fall_time_s + 5.0) * 3.0 + 10.0) as u64) {
+                if now >= limit
+                    || wall.elapsed()
+                        > Duration::from_secs(((imp.fall_time_s + 5.0) * 3.0 + 10.0) as u64)
+                {
                     break;
                 }
                 if f.lockstep {
-                    if !f.step(&MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-                        param1: 25.0,
-                        command: cmd_id(MAV_CMD_USER_2),
-                        target_system: f.s.target.0,
-                        target_component: f.s.target.1,
-                        ..Default::default()
-                    }))
-                    .await
+                    if !f
+                        .step(&MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                            param1: 25.0,
+                            command: cmd_id(MAV_CMD_USER_2),
+                            target_system: f.s.target.0,
+                            target_component: f.s.target.1,
+                            ..Default::default()
+                        }))
+                        .await
                     {
                         break;
                     }
@@ -694,16 +978,28 @@ async fn finish(mut f: Flight<'_>, guidance: &mut dyn TaskPolicy, aiming: &mut d
         End::Failed(o) => outcome = o,
     }
     let reported = f.s.tel.impact.filter(|r| r.have[0]).map(|r| r.err_m);
-    let impact_ne = f.s.tel.impact.filter(|r| r.have[1] && r.have[2]).map(|r| [f.geom.target[0] + r.n_m, f.geom.target[1] + r.e_m]);
+    let impact_ne =
+        f.s.tel
+            .impact
+            .filter(|r| r.have[1] && r.have[2])
+            .map(|r| [f.geom.target[0] + r.n_m, f.geom.target[1] + r.e_m]);
     // Abort or finish: LOITER (after a release) / RTL (after an abort), unless told not to.
-    if !cfg.no_mode_change && outcome != ResultOutcome::PilotOverride && outcome != ResultOutcome::LinkLost {
-        let m = if release.is_some() { mode::LOITER } else { mode::RTL };
+    if !cfg.no_mode_change
+        && outcome != ResultOutcome::PilotOverride
+        && outcome != ResultOutcome::LinkLost
+    {
+        let m = if release.is_some() {
+            mode::LOITER
+        } else {
+            mode::RTL
+        };
         f.set_mode(m).await;
     }
     f.s.flush();
     let impact_error = reported.or(predicted);
     let breach = f.s.tel.breach;
-    let success = release.is_some() && !breach && impact_error.is_some_and(|e| e <= cfg.preset.r_fine_m);
+    let success =
+        release.is_some() && !breach && impact_error.is_some_and(|e| e <= cfg.preset.r_fine_m);
     let outcome = match outcome {
         ResultOutcome::Success if breach => ResultOutcome::Breach,
         ResultOutcome::Success if !success => ResultOutcome::Missed,
@@ -713,7 +1009,11 @@ async fn finish(mut f: Flight<'_>, guidance: &mut dyn TaskPolicy, aiming: &mut d
         outcome,
         success,
         impact_error_m: impact_error,
-        impact_error_source: if reported.is_some() { ImpactSource::Vehicle } else { ImpactSource::Predicted },
+        impact_error_source: if reported.is_some() {
+            ImpactSource::Vehicle
+        } else {
+            ImpactSource::Predicted
+        },
         predicted_impact_error_m: predicted,
         reported_impact_error_m: reported,
         preset: cfg.preset.preset,

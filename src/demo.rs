@@ -37,7 +37,12 @@ pub async fn start_sitl(preset: Preset, sim: SimParams, seed: u32) -> anyhow::Re
     cfg.out = vec![];
     cfg.udpin = vec!["127.0.0.1:0".parse()?];
     let server = Server::bind(cfg).await?;
-    let addr = server.addrs().udpin.first().copied().ok_or_else(|| anyhow::anyhow!("the SITL bound no UDP port"))?;
+    let addr = server
+        .addrs()
+        .udpin
+        .first()
+        .copied()
+        .ok_or_else(|| anyhow::anyhow!("the SITL bound no UDP port"))?;
     let (tx, rx) = oneshot::channel();
     let task = tokio::spawn(async move {
         let _ = server
@@ -46,5 +51,9 @@ pub async fn start_sitl(preset: Preset, sim: SimParams, seed: u32) -> anyhow::Re
             })
             .await;
     });
-    Ok(SitlHandle { conn: format!("udpout:{addr}"), stop: Some(tx), task })
+    Ok(SitlHandle {
+        conn: format!("udpout:{addr}"),
+        stop: Some(tx),
+        task,
+    })
 }

@@ -83,7 +83,10 @@ mod tests {
             threats,
             [0.0, 0.0],
             3000.0,
-            FallSummary { range_m: 100.0, fall_time_s: 5.0 },
+            FallSummary {
+                range_m: 100.0,
+                fall_time_s: 5.0,
+            },
             [0.0, 0.0],
         )
     }
@@ -92,13 +95,23 @@ mod tests {
     fn pursuit_turns_toward_the_target() {
         let m = geom(vec![]);
         // Flying east with the target due north: heading error -90 deg -> left turn, clamped.
-        let k = Kinematics { vn: 0.0, ve: 20.0, h: 100.0, ..Default::default() };
+        let k = Kinematics {
+            vn: 0.0,
+            ve: 20.0,
+            h: 100.0,
+            ..Default::default()
+        };
         let d = derive(&k, &m);
         let nz = command(Task::Guidance, &k, &m, &d, 1.0);
         // K_PSI * (-pi/2) * 20 / g = -1.92 -> clamped to -1.
         assert_eq!(nz, -1.0);
         // Small error: 0.6 * 0.1 * 20 / 9.80665 = 0.12237.
-        let k = Kinematics { vn: 20.0 * 0.1f64.cos(), ve: 20.0 * 0.1f64.sin(), h: 100.0, ..Default::default() };
+        let k = Kinematics {
+            vn: 20.0 * 0.1f64.cos(),
+            ve: 20.0 * 0.1f64.sin(),
+            h: 100.0,
+            ..Default::default()
+        };
         let d = derive(&k, &m);
         let nz = command(Task::Guidance, &k, &m, &d, 1.0);
         assert!((nz + 0.6 * 0.1 * 20.0 / G0).abs() < 1e-3, "{nz}");
@@ -106,10 +119,21 @@ mod tests {
 
     #[test]
     fn a_threat_on_the_line_deflects_the_course() {
-        let m = geom(vec![Threat { n: 500.0, e: 0.0, radius_m: 200.0 }]);
+        let m = geom(vec![Threat {
+            n: 500.0,
+            e: 0.0,
+            radius_m: 200.0,
+        }]);
         // 60 m from the edge (influence: 4 turn radii = 163 m at 20 m/s), flying straight at
         // it slightly right of the centre line.
-        let k = Kinematics { n: 240.0, e: 1.0, vn: 20.0, ve: 0.5, h: 100.0, ..Default::default() };
+        let k = Kinematics {
+            n: 240.0,
+            e: 1.0,
+            vn: 20.0,
+            ve: 0.5,
+            h: 100.0,
+            ..Default::default()
+        };
         let d = derive(&k, &m);
         let nz = command(Task::Guidance, &k, &m, &d, 1.0);
         assert!(nz > 0.3, "expected a firm right turn, got {nz}");
@@ -119,7 +143,14 @@ mod tests {
     fn aiming_steers_the_impact_point_onto_the_target() {
         let m = geom(vec![]);
         // Target 200 m ahead and 20 m to the right of the course: turn right.
-        let k = Kinematics { n: 2800.0, e: -20.0, vn: 20.0, ve: 0.0, h: 100.0, ..Default::default() };
+        let k = Kinematics {
+            n: 2800.0,
+            e: -20.0,
+            vn: 20.0,
+            ve: 0.0,
+            h: 100.0,
+            ..Default::default()
+        };
         let d = derive(&k, &m);
         assert!(command(Task::Aiming, &k, &m, &d, 1.0) > 0.0);
     }
@@ -141,13 +172,28 @@ mod monte_carlo {
         let sc = generate(cfg, &SimParams::default(), seed, StartKind::Guidance, 584.0);
         let m = MissionGeom::from_scenario(cfg, &sc);
         let it = Integrator::new(sc.airframe, 0.02);
-        let mut s = AircraftState { n: sc.start.n, e: sc.start.e, h: sc.alt_m, psi: sc.start.psi, nz: 0.0, airspeed: sc.airspeed_m_s };
+        let mut s = AircraftState {
+            n: sc.start.n,
+            e: sc.start.e,
+            h: sc.alt_m,
+            psi: sc.start.psi,
+            nz: 0.0,
+            airspeed: sc.airspeed_m_s,
+        };
         let mut task = Task::Guidance;
         let mut steps = 0;
         let af = model_airframe(cfg);
         loop {
             let gv = s.ground_velocity(sc.wind_ne_m_s);
-            let k = Kinematics { n: s.n, e: s.e, vn: gv[0], ve: gv[1], h: s.h, nz: s.nz, time_ms: 0 };
+            let k = Kinematics {
+                n: s.n,
+                e: s.e,
+                vn: gv[0],
+                ve: gv[1],
+                h: s.h,
+                nz: s.nz,
+                time_ms: 0,
+            };
             let d = derive(&k, &m);
             match terminal(task, &k, &m, &d) {
                 Some(Outcome::Success) if task == Task::Guidance => {
@@ -164,15 +210,31 @@ mod monte_carlo {
                 return (Outcome::Timeout, None);
             }
             let nz = command(task, &k, &m, &d, cfg.nz_max);
-            let rel = if task == Task::Aiming { find_release(&k, &m, nz, &af, 25) } else { None };
+            let rel = if task == Task::Aiming {
+                find_release(&k, &m, nz, &af, 25)
+            } else {
+                None
+            };
             let n_sub = rel.map(|r| r.0).unwrap_or(25);
             for _ in 0..n_sub {
                 it.step(&mut s, nz, sc.wind_ne_m_s);
             }
             if rel.is_some() {
                 let gv = s.ground_velocity(sc.wind_ne_m_s);
-                let imp = fall(FallState { pos: [s.n, s.e, -s.h], vel: [gv[0], gv[1], 0.0] }, sc.wind_ne_m_s, &cfg.payload, 584.0, None);
-                return (Outcome::Success, Some((imp.n - sc.target[0]).hypot(imp.e - sc.target[1])));
+                let imp = fall(
+                    FallState {
+                        pos: [s.n, s.e, -s.h],
+                        vel: [gv[0], gv[1], 0.0],
+                    },
+                    sc.wind_ne_m_s,
+                    &cfg.payload,
+                    584.0,
+                    None,
+                );
+                return (
+                    Outcome::Success,
+                    Some((imp.n - sc.target[0]).hypot(imp.e - sc.target[1])),
+                );
             }
             steps += 1;
         }
@@ -194,7 +256,10 @@ mod monte_carlo {
                 }
             }
             eprintln!("{p:?}: {ok}/{n} {fails:?}");
-            assert!(ok as f64 >= 0.9 * n as f64, "{p:?}: expert succeeded {ok}/{n}: {fails:?}");
+            assert!(
+                ok as f64 >= 0.9 * n as f64,
+                "{p:?}: expert succeeded {ok}/{n}: {fails:?}"
+            );
         }
     }
 }

@@ -57,12 +57,18 @@ fn host_port(orig: &str, rest: &str) -> Result<String, LinkError> {
     if host.is_empty() {
         return Err(LinkError::BadConn(orig.into(), "empty host".into()));
     }
-    let p: u16 = port
-        .parse()
-        .map_err(|_| LinkError::BadConn(orig.into(), format!("port `{port}` is not a number in 0..65535")))?;
+    let p: u16 = port.parse().map_err(|_| {
+        LinkError::BadConn(
+            orig.into(),
+            format!("port `{port}` is not a number in 0..65535"),
+        )
+    })?;
     let addr = format!("{host}:{p}");
     if addr.to_socket_addrs().is_err() {
-        return Err(LinkError::BadConn(orig.into(), format!("cannot resolve `{host}`")));
+        return Err(LinkError::BadConn(
+            orig.into(),
+            format!("cannot resolve `{host}`"),
+        ));
     }
     Ok(addr)
 }
@@ -70,27 +76,38 @@ fn host_port(orig: &str, rest: &str) -> Result<String, LinkError> {
 impl Conn {
     /// Parses a connection string.
     pub fn parse(s: &str) -> Result<Self, LinkError> {
-        let (proto, rest) = s
-            .split_once(':')
-            .ok_or_else(|| LinkError::BadConn(s.into(), "expected PROTOCOL:... (udpin:, udpout:, tcpin:, tcp:, serial:)".into()))?;
+        let (proto, rest) = s.split_once(':').ok_or_else(|| {
+            LinkError::BadConn(
+                s.into(),
+                "expected PROTOCOL:... (udpin:, udpout:, tcpin:, tcp:, serial:)".into(),
+            )
+        })?;
         Ok(match proto {
             "udpin" | "udp" => Conn::UdpIn(host_port(s, rest)?),
             "udpout" => Conn::UdpOut(host_port(s, rest)?),
             "tcpin" => Conn::TcpIn(host_port(s, rest)?),
             "tcp" | "tcpout" => Conn::TcpOut(host_port(s, rest)?),
             "serial" => {
-                let (path, baud) = rest
-                    .rsplit_once(':')
-                    .ok_or_else(|| LinkError::BadConn(s.into(), "expected serial:PATH:BAUD".into()))?;
-                let b: u32 = baud
-                    .parse()
-                    .map_err(|_| LinkError::BadConn(s.into(), format!("baud `{baud}` is not a number")))?;
+                let (path, baud) = rest.rsplit_once(':').ok_or_else(|| {
+                    LinkError::BadConn(s.into(), "expected serial:PATH:BAUD".into())
+                })?;
+                let b: u32 = baud.parse().map_err(|_| {
+                    LinkError::BadConn(s.into(), format!("baud `{baud}` is not a number"))
+                })?;
                 if path.is_empty() || b == 0 {
-                    return Err(LinkError::BadConn(s.into(), "expected serial:PATH:BAUD".into()));
+                    return Err(LinkError::BadConn(
+                        s.into(),
+                        "expected serial:PATH:BAUD".into(),
+                    ));
                 }
                 Conn::Serial(path.into(), b)
             }
-            other => return Err(LinkError::BadConn(s.into(), format!("unknown protocol `{other}`"))),
+            other => {
+                return Err(LinkError::BadConn(
+                    s.into(),
+                    format!("unknown protocol `{other}`"),
+                ))
+            }
         })
     }
 
@@ -110,11 +127,14 @@ impl Conn {
 pub fn parse_key(hex: &str) -> Result<[u8; 32], LinkError> {
     let h = hex.trim();
     if h.len() != 64 || !h.bytes().all(|b| b.is_ascii_hexdigit()) {
-        return Err(LinkError::BadKey("expected 64 hex digits (32 bytes)".into()));
+        return Err(LinkError::BadKey(
+            "expected 64 hex digits (32 bytes)".into(),
+        ));
     }
     let mut k = [0u8; 32];
     for (i, c) in k.iter_mut().enumerate() {
-        *c = u8::from_str_radix(&h[2 * i..2 * i + 2], 16).map_err(|e| LinkError::BadKey(e.to_string()))?;
+        *c = u8::from_str_radix(&h[2 * i..2 * i + 2], 16)
+            .map_err(|e| LinkError::BadKey(e.to_string()))?;
     }
     Ok(k)
 }
@@ -172,7 +192,13 @@ impl Drop for Session {
 
 impl Session {
     /// Opens the link, starts the receive and heartbeat tasks.
-    pub async fn open(conn: &Conn, sysid: u8, compid: u8, key: Option<[u8; 32]>, tlog: Option<TlogWriter>) -> Result<Self, LinkError> {
+    pub async fn open(
+        conn: &Conn,
+        sysid: u8,
+        compid: u8,
+        key: Option<[u8; 32]>,
+        tlog: Option<TlogWriter>,
+    ) -> Result<Self, LinkError> {
         let addr = conn.mavlink_address();
         let mut c = mavlink::connect_async::<MavMessage>(&addr)
             .await
@@ -192,7 +218,9 @@ impl Session {
                             break;
                         }
                     }
-                    Err(mavlink::error::MessageReadError::Io(e)) if e.kind() == std::io::ErrorKind::UnexpectedEof => {
+                    Err(mavlink::error::MessageReadError::Io(e))
+                        if e.kind() == std::io::ErrorKind::UnexpectedEof =>
+                    {
                         // TCP peer closed: keep the task alive but idle, the link-loss
                         // failsafe notices the silence.
                         tokio::time::sleep(Duration::from_millis(200)).await;
@@ -202,14 +230,21 @@ impl Session {
             }
         });
         let seq = Arc::new(AtomicU8::new(0));
-        let own = MavHeader { system_id: sysid as u32, component_id: compid, sequence: 0 };
+        let own = MavHeader {
+            system_id: sysid as u32,
+            component_id: compid,
+            sequence: 0,
+        };
         let hc = conn.clone();
         let hseq = seq.clone();
         let hb = tokio::spawn(async move {
             let mut iv = tokio::time::interval(Duration::from_secs(1));
             loop {
                 iv.tick().await;
-                let h = MavHeader { sequence: hseq.fetch_add(1, Ordering::Relaxed), ..own };
+                let h = MavHeader {
+                    sequence: hseq.fetch_add(1, Ordering::Relaxed),
+                    ..own
+                };
                 let _ = hc.send(&h, &heartbeat()).await;
             }
         });
@@ -229,7 +264,10 @@ impl Session {
 
     /// Sends a message to the vehicle (and logs it).
     pub async fn send(&mut self, m: &MavMessage) {
-        let h = MavHeader { sequence: self.seq.fetch_add(1, Ordering::Relaxed), ..self.own };
+        let h = MavHeader {
+            sequence: self.seq.fetch_add(1, Ordering::Relaxed),
+            ..self.own
+        };
         if let Some(t) = self.tlog.as_mut() {
             let _ = t.write_frame(unix_us(), &frame_bytes(&h, m));
         }
@@ -245,13 +283,17 @@ impl Session {
     pub async fn next(&mut self, wait: Duration) -> Option<MavMessage> {
         let deadline = tokio::time::Instant::now() + wait;
         loop {
-            let (h, m) = tokio::time::timeout_at(deadline, self.rx.recv()).await.ok()??;
+            let (h, m) = tokio::time::timeout_at(deadline, self.rx.recv())
+                .await
+                .ok()??;
             if let Some(t) = self.tlog.as_mut() {
                 let _ = t.write_frame(unix_us(), &frame_bytes(&h, &m));
             }
             // Only the autopilot we fly (the first one heard) counts; GCS heartbeats do not.
             if let MavMessage::HEARTBEAT(hb) = &m {
-                if hb.autopilot == MavAutopilot::MAV_AUTOPILOT_INVALID || hb.mavtype == MavType::MAV_TYPE_GCS {
+                if hb.autopilot == MavAutopilot::MAV_AUTOPILOT_INVALID
+                    || hb.mavtype == MavType::MAV_TYPE_GCS
+                {
                     continue;
                 }
                 if self.tel.heartbeats == 0 {
@@ -325,7 +367,11 @@ impl Session {
     }
 
     /// Waits up to `wait` for a message matching `pred`.
-    pub async fn wait_for(&mut self, wait: Duration, mut pred: impl FnMut(&MavMessage) -> bool) -> Option<MavMessage> {
+    pub async fn wait_for(
+        &mut self,
+        wait: Duration,
+        mut pred: impl FnMut(&MavMessage) -> bool,
+    ) -> Option<MavMessage> {
         let deadline = Instant::now() + wait;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
@@ -391,14 +437,47 @@ mod tests {
 
     #[test]
     fn connection_strings() {
-        assert_eq!(Conn::parse("udpin:0.0.0.0:14550").unwrap(), Conn::UdpIn("0.0.0.0:14550".into()));
-        assert_eq!(Conn::parse("udp:127.0.0.1:14550").unwrap(), Conn::UdpIn("127.0.0.1:14550".into()));
-        assert_eq!(Conn::parse("udpout:127.0.0.1:14551").unwrap(), Conn::UdpOut("127.0.0.1:14551".into()));
-        assert_eq!(Conn::parse("tcp:127.0.0.1:5760").unwrap(), Conn::TcpOut("127.0.0.1:5760".into()));
-        assert_eq!(Conn::parse("tcpout:localhost:5760").unwrap().mavlink_address(), "tcpout:localhost:5760");
-        assert_eq!(Conn::parse("tcpin:0.0.0.0:5762").unwrap(), Conn::TcpIn("0.0.0.0:5762".into()));
-        assert_eq!(Conn::parse("serial:/dev/ttyUSB0:57600").unwrap(), Conn::Serial("/dev/ttyUSB0".into(), 57600));
-        for bad in ["", "udpin", "udpin:", "udpin:0.0.0.0", "udpin:0.0.0.0:99999", "foo:1.2.3.4:5", "tcp::5760", "serial:/dev/ttyUSB0", "serial:/dev/ttyUSB0:fast"] {
+        assert_eq!(
+            Conn::parse("udpin:0.0.0.0:14550").unwrap(),
+            Conn::UdpIn("0.0.0.0:14550".into())
+        );
+        assert_eq!(
+            Conn::parse("udp:127.0.0.1:14550").unwrap(),
+            Conn::UdpIn("127.0.0.1:14550".into())
+        );
+        assert_eq!(
+            Conn::parse("udpout:127.0.0.1:14551").unwrap(),
+            Conn::UdpOut("127.0.0.1:14551".into())
+        );
+        assert_eq!(
+            Conn::parse("tcp:127.0.0.1:5760").unwrap(),
+            Conn::TcpOut("127.0.0.1:5760".into())
+        );
+        assert_eq!(
+            Conn::parse("tcpout:localhost:5760")
+                .unwrap()
+                .mavlink_address(),
+            "tcpout:localhost:5760"
+        );
+        assert_eq!(
+            Conn::parse("tcpin:0.0.0.0:5762").unwrap(),
+            Conn::TcpIn("0.0.0.0:5762".into())
+        );
+        assert_eq!(
+            Conn::parse("serial:/dev/ttyUSB0:57600").unwrap(),
+            Conn::Serial("/dev/ttyUSB0".into(), 57600)
+        );
+        for bad in [
+            "",
+            "udpin",
+            "udpin:",
+            "udpin:0.0.0.0",
+            "udpin:0.0.0.0:99999",
+            "foo:1.2.3.4:5",
+            "tcp::5760",
+            "serial:/dev/ttyUSB0",
+            "serial:/dev/ttyUSB0:fast",
+        ] {
             let e = Conn::parse(bad);
             assert!(e.is_err(), "{bad} should fail");
             assert!(e.unwrap_err().to_string().contains("bad connection string"));

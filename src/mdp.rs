@@ -76,11 +76,37 @@ impl ObsSpec {
     pub fn names(self) -> Vec<&'static str> {
         match self {
             ObsSpec::Eq10 => vec![
-                "v", "h", "n_z", "d_los", "phi_los", "d_front", "phi_front", "d_left", "phi_left", "d_right", "phi_right",
+                "v",
+                "h",
+                "n_z",
+                "d_los",
+                "phi_los",
+                "d_front",
+                "phi_front",
+                "d_left",
+                "phi_left",
+                "d_right",
+                "phi_right",
             ],
-            ObsSpec::Eq11 => vec!["v", "h", "n_z", "d_los", "phi_los", "theta_los", "a_payload"],
+            ObsSpec::Eq11 => vec![
+                "v",
+                "h",
+                "n_z",
+                "d_los",
+                "phi_los",
+                "theta_los",
+                "a_payload",
+            ],
             ObsSpec::Eq11Impact => vec![
-                "v", "h", "n_z", "d_los", "phi_los", "theta_los", "a_payload", "impact_along", "impact_cross",
+                "v",
+                "h",
+                "n_z",
+                "d_los",
+                "phi_los",
+                "theta_los",
+                "a_payload",
+                "impact_along",
+                "impact_cross",
             ],
         }
     }
@@ -94,7 +120,19 @@ impl ObsSpec {
         match self {
             ObsSpec::Eq10 => {
                 let ds = preset.d_sensor_m;
-                vec![v, h, nz, preset.start_dist_m[1], PI, ds, PI / 2.0, ds, PI / 2.0, ds, PI / 2.0]
+                vec![
+                    v,
+                    h,
+                    nz,
+                    preset.start_dist_m[1],
+                    PI,
+                    ds,
+                    PI / 2.0,
+                    ds,
+                    PI / 2.0,
+                    ds,
+                    PI / 2.0,
+                ]
             }
             ObsSpec::Eq11 => vec![v, h, nz, e, PI, PI / 2.0, a],
             ObsSpec::Eq11Impact => vec![v, h, nz, e, PI, PI / 2.0, a, e, e],
@@ -171,7 +209,15 @@ pub struct MissionGeom {
 impl MissionGeom {
     /// Builds the geometry from the pieces the companion knows.
     #[allow(clippy::too_many_arguments)]
-    pub fn new(cfg: &PresetConfig, target: [f64; 2], threats: Vec<Threat>, start: [f64; 2], area_half_m: f64, fall: FallSummary, wind_ne: [f64; 2]) -> Self {
+    pub fn new(
+        cfg: &PresetConfig,
+        target: [f64; 2],
+        threats: Vec<Threat>,
+        start: [f64; 2],
+        area_half_m: f64,
+        fall: FallSummary,
+        wind_ne: [f64; 2],
+    ) -> Self {
         Self {
             target,
             threats,
@@ -188,7 +234,15 @@ impl MissionGeom {
     }
     /// From a SITL scenario (offline env, tests): the same numbers a download would give.
     pub fn from_scenario(cfg: &PresetConfig, s: &skydrop_sitl::scenario::Scenario) -> Self {
-        let mut g = Self::new(cfg, s.target, s.threats.clone(), [s.start.n, s.start.e], s.area_half_m, s.fall, s.wind_ne_m_s);
+        let mut g = Self::new(
+            cfg,
+            s.target,
+            s.threats.clone(),
+            [s.start.n, s.start.e],
+            s.area_half_m,
+            s.fall,
+            s.wind_ne_m_s,
+        );
         g.area_centre = s.area_centre;
         g
     }
@@ -257,7 +311,14 @@ pub fn derive(k: &Kinematics, m: &MissionGeom) -> Derived {
 }
 
 /// The normalised observation of `spec` (f32, as the actor takes it).
-pub fn observation(spec: ObsSpec, scales: &[f64], k: &Kinematics, m: &MissionGeom, d: &Derived, out: &mut Vec<f32>) {
+pub fn observation(
+    spec: ObsSpec,
+    scales: &[f64],
+    k: &Kinematics,
+    m: &MissionGeom,
+    d: &Derived,
+    out: &mut Vec<f32>,
+) {
     out.clear();
     let v = k.groundspeed();
     match spec {
@@ -279,8 +340,23 @@ pub fn observation(spec: ObsSpec, scales: &[f64], k: &Kinematics, m: &MissionGeo
         }
         ObsSpec::Eq11 | ObsSpec::Eq11Impact => {
             let theta = (k.h / d.d_los.max(1e-6)).atan();
-            let raw = [v, k.h, k.nz, d.d_los, d.phi_los, theta, m.a_payload(), d.impact_along, d.impact_cross];
-            out.extend(raw[..spec.dim()].iter().zip(scales).map(|(x, s)| (x / s) as f32));
+            let raw = [
+                v,
+                k.h,
+                k.nz,
+                d.d_los,
+                d.phi_los,
+                theta,
+                m.a_payload(),
+                d.impact_along,
+                d.impact_cross,
+            ];
+            out.extend(
+                raw[..spec.dim()]
+                    .iter()
+                    .zip(scales)
+                    .map(|(x, s)| (x / s) as f32),
+            );
         }
     }
 }
@@ -323,7 +399,9 @@ pub fn terminal(task: Task, k: &Kinematics, m: &MissionGeom, d: &Derived) -> Opt
                 Some(Outcome::Breach)
             } else if d.d_los <= m.r_tgt_m {
                 Some(Outcome::Success)
-            } else if (k.n - m.area_centre[0]).abs() > m.area_half_m || (k.e - m.area_centre[1]).abs() > m.area_half_m {
+            } else if (k.n - m.area_centre[0]).abs() > m.area_half_m
+                || (k.e - m.area_centre[1]).abs() > m.area_half_m
+            {
                 Some(Outcome::OutOfArea)
             } else {
                 None
@@ -367,7 +445,12 @@ pub struct RewardParams {
 
 impl Default for RewardParams {
     fn default() -> Self {
-        Self { kind: RewardKind::Advice, gamma: 0.99, potential_scale: 1.0, lambda_adv: 0.01 }
+        Self {
+            kind: RewardKind::Advice,
+            gamma: 0.99,
+            potential_scale: 1.0,
+            lambda_adv: 0.01,
+        }
     }
 }
 
@@ -400,7 +483,11 @@ pub fn advice(task: Task, d: &Derived, d2: &Derived) -> f64 {
     match task {
         Task::Guidance => {
             let a = if d2.d_los <= d.d_los { 0.5 } else { 0.0 };
-            let b = if sensor::seen_count(&d2.sectors) <= sensor::seen_count(&d.sectors) { 0.5 } else { 0.0 };
+            let b = if sensor::seen_count(&d2.sectors) <= sensor::seen_count(&d.sectors) {
+                0.5
+            } else {
+                0.0
+            };
             a + b
         }
         Task::Aiming => {
@@ -415,7 +502,14 @@ pub fn advice(task: Task, d: &Derived, d2: &Derived) -> f64 {
 
 /// The reward of the transition d -> d2 that ended with `end` (None: not terminal; Some(Timeout)
 /// is a truncation: Phi(s') is kept, no sparse term).
-pub fn reward(p: &RewardParams, task: Task, m: &MissionGeom, d: &Derived, d2: &Derived, end: Option<Outcome>) -> f64 {
+pub fn reward(
+    p: &RewardParams,
+    task: Task,
+    m: &MissionGeom,
+    d: &Derived,
+    d2: &Derived,
+    end: Option<Outcome>,
+) -> f64 {
     let sparse = match end {
         Some(Outcome::Success) => 1.0,
         Some(Outcome::Timeout) | None => 0.0,
@@ -425,7 +519,11 @@ pub fn reward(p: &RewardParams, task: Task, m: &MissionGeom, d: &Derived, d2: &D
         return sparse;
     }
     let terminated = matches!(end, Some(o) if o != Outcome::Timeout);
-    let phi2 = if terminated { 0.0 } else { potential(task, m, d2) };
+    let phi2 = if terminated {
+        0.0
+    } else {
+        potential(task, m, d2)
+    };
     let f = p.potential_scale * (p.gamma * phi2 - potential(task, m, d));
     let mut r = sparse + f;
     if p.kind == RewardKind::Advice {
@@ -441,9 +539,22 @@ pub fn reward(p: &RewardParams, task: Task, m: &MissionGeom, d: &Derived, d2: &D
 /// `Some((substep, predicted_error))` when the release falls at substep `0..substeps`
 /// (0 = now), None when the error is still shrinking at the period's end or above R_fine.
 /// Once past the minimum with the error still <= R_fine, that is "now".
-pub fn find_release(k: &Kinematics, m: &MissionGeom, nz_cmd: f64, airframe: &Airframe, substeps: u32) -> Option<(u32, f64)> {
+pub fn find_release(
+    k: &Kinematics,
+    m: &MissionGeom,
+    nz_cmd: f64,
+    airframe: &Airframe,
+    substeps: u32,
+) -> Option<(u32, f64)> {
     let air = [k.vn - m.wind_ne[0], k.ve - m.wind_ne[1]];
-    let mut s = AircraftState { n: k.n, e: k.e, h: k.h, psi: air[1].atan2(air[0]), nz: k.nz, airspeed: air[0].hypot(air[1]) };
+    let mut s = AircraftState {
+        n: k.n,
+        e: k.e,
+        h: k.h,
+        psi: air[1].atan2(air[0]),
+        nz: k.nz,
+        airspeed: air[0].hypot(air[1]),
+    };
     let it = Integrator::new(*airframe, skydrop_sitl::preset::timing::PHYSICS_DT);
     let err_of = |s: &AircraftState| {
         let v = s.ground_velocity(m.wind_ne);
@@ -464,7 +575,11 @@ pub fn find_release(k: &Kinematics, m: &MissionGeom, nz_cmd: f64, airframe: &Air
 
 /// The companion's model of the airframe: ideal turn (eta 1) and the preset's lag.
 pub fn model_airframe(cfg: &PresetConfig) -> Airframe {
-    Airframe { eta_turn: 1.0, tau_s: cfg.tau_s, nz_limit: cfg.nz_max }
+    Airframe {
+        eta_turn: 1.0,
+        tau_s: cfg.tau_s,
+        nz_limit: cfg.nz_max,
+    }
 }
 
 #[cfg(test)]
@@ -477,16 +592,31 @@ mod tests {
         MissionGeom::new(
             &cfg,
             [3000.0, 0.0],
-            vec![Threat { n: 1400.0, e: 100.0, radius_m: 200.0 }],
+            vec![Threat {
+                n: 1400.0,
+                e: 100.0,
+                radius_m: 200.0,
+            }],
             [0.0, 0.0],
             3000.0,
-            FallSummary { range_m: 100.0, fall_time_s: 5.0 },
+            FallSummary {
+                range_m: 100.0,
+                fall_time_s: 5.0,
+            },
             [0.0, 0.0],
         )
     }
 
     fn north(n: f64, e: f64) -> Kinematics {
-        Kinematics { n, e, vn: 20.0, ve: 0.0, h: 150.0, nz: 0.0, time_ms: 0 }
+        Kinematics {
+            n,
+            e,
+            vn: 20.0,
+            ve: 0.0,
+            h: 150.0,
+            nz: 0.0,
+            time_ms: 0,
+        }
     }
 
     #[test]
@@ -531,13 +661,25 @@ mod tests {
     fn terminations() {
         let m = geom();
         let inside = north(1400.0, 100.0);
-        assert_eq!(terminal(Task::Guidance, &inside, &m, &derive(&inside, &m)), Some(Outcome::Breach));
+        assert_eq!(
+            terminal(Task::Guidance, &inside, &m, &derive(&inside, &m)),
+            Some(Outcome::Breach)
+        );
         let near = north(2850.0, 0.0); // 150 m from target < R_tgt = 200
-        assert_eq!(terminal(Task::Guidance, &near, &m, &derive(&near, &m)), Some(Outcome::Success));
+        assert_eq!(
+            terminal(Task::Guidance, &near, &m, &derive(&near, &m)),
+            Some(Outcome::Success)
+        );
         let out = north(-10.0, 3100.0);
-        assert_eq!(terminal(Task::Guidance, &out, &m, &derive(&out, &m)), Some(Outcome::OutOfArea));
+        assert_eq!(
+            terminal(Task::Guidance, &out, &m, &derive(&out, &m)),
+            Some(Outcome::OutOfArea)
+        );
         let far = north(2700.0, 0.0); // 300 m > e_max = 250
-        assert_eq!(terminal(Task::Aiming, &far, &m, &derive(&far, &m)), Some(Outcome::Missed));
+        assert_eq!(
+            terminal(Task::Aiming, &far, &m, &derive(&far, &m)),
+            Some(Outcome::Missed)
+        );
         let ok = north(2800.0, 0.0);
         assert_eq!(terminal(Task::Aiming, &ok, &m, &derive(&ok, &m)), None);
     }
@@ -548,11 +690,37 @@ mod tests {
         let k1 = north(0.0, 0.0);
         let k2 = north(10.0, 0.0);
         let (d1, d2) = (derive(&k1, &m), derive(&k2, &m));
-        let sparse = RewardParams { kind: RewardKind::Sparse, ..Default::default() };
+        let sparse = RewardParams {
+            kind: RewardKind::Sparse,
+            ..Default::default()
+        };
         assert_eq!(reward(&sparse, Task::Guidance, &m, &d1, &d2, None), 0.0);
-        assert_eq!(reward(&sparse, Task::Guidance, &m, &d1, &d2, Some(Outcome::Breach)), -1.0);
-        assert_eq!(reward(&sparse, Task::Guidance, &m, &d1, &d2, Some(Outcome::Success)), 1.0);
-        assert_eq!(reward(&sparse, Task::Guidance, &m, &d1, &d2, Some(Outcome::Timeout)), 0.0);
+        assert_eq!(
+            reward(&sparse, Task::Guidance, &m, &d1, &d2, Some(Outcome::Breach)),
+            -1.0
+        );
+        assert_eq!(
+            reward(
+                &sparse,
+                Task::Guidance,
+                &m,
+                &d1,
+                &d2,
+                Some(Outcome::Success)
+            ),
+            1.0
+        );
+        assert_eq!(
+            reward(
+                &sparse,
+                Task::Guidance,
+                &m,
+                &d1,
+                &d2,
+                Some(Outcome::Timeout)
+            ),
+            0.0
+        );
         // Phi at k1: Phi_d = 0, Phi_phi = 1, and the threat is seen (centre 1403.6 m away):
         // Phi_thr = -(1500 - 1403.57)/(1500 - 200).
         let dc1 = 1400f64.hypot(100.0);
@@ -562,7 +730,10 @@ mod tests {
         let dc = 1390f64.hypot(100.0);
         let phi2 = 10.0 / 2800.0 + 1.0 - (1500.0 - dc) / 1300.0;
         assert!((potential(Task::Guidance, &m, &d2) - phi2).abs() < 1e-12);
-        let base = RewardParams { kind: RewardKind::Base, ..Default::default() };
+        let base = RewardParams {
+            kind: RewardKind::Base,
+            ..Default::default()
+        };
         let r = reward(&base, Task::Guidance, &m, &d1, &d2, None);
         assert!((r - (0.99 * phi2 - phi1)).abs() < 1e-12);
         // Terminal: Phi(s') = 0.
@@ -581,8 +752,13 @@ mod tests {
     fn pbrs_telescopes_over_an_episode() {
         // Sum_t gamma^t F_t = gamma^T Phi(s_T) - Phi(s_0), with Phi(s_T) = 0 when terminated.
         let m = geom();
-        let p = RewardParams { kind: RewardKind::Base, ..Default::default() };
-        let states: Vec<Derived> = (0..30).map(|i| derive(&north(50.0 * i as f64, 3.0 * i as f64), &m)).collect();
+        let p = RewardParams {
+            kind: RewardKind::Base,
+            ..Default::default()
+        };
+        let states: Vec<Derived> = (0..30)
+            .map(|i| derive(&north(50.0 * i as f64, 3.0 * i as f64), &m))
+            .collect();
         for end in [Some(Outcome::Timeout), Some(Outcome::Breach)] {
             let t = states.len() - 1;
             let mut sum = 0.0;
@@ -595,7 +771,11 @@ mod tests {
                 };
                 sum += 0.99f64.powi(i as i32) * (r - sparse);
             }
-            let phi_t = if end == Some(Outcome::Timeout) { potential(Task::Guidance, &m, &states[t]) } else { 0.0 };
+            let phi_t = if end == Some(Outcome::Timeout) {
+                potential(Task::Guidance, &m, &states[t])
+            } else {
+                0.0
+            };
             let expect = 0.99f64.powi(t as i32) * phi_t - potential(Task::Guidance, &m, &states[0]);
             assert!((sum - expect).abs() < 1e-9, "{end:?}: {sum} vs {expect}");
         }

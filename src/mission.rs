@@ -21,14 +21,23 @@ pub struct Download {
 impl Download {
     /// A new download of `ty` from `target`.
     pub fn new(ty: MavMissionType, target: (u8, u8)) -> Self {
-        Self { ty, target, count: None, items: Vec::new() }
+        Self {
+            ty,
+            target,
+            count: None,
+            items: Vec::new(),
+        }
     }
 
     /// The request to send now (and to resend after a timeout).
     pub fn request(&self) -> MavMessage {
         let (s, c) = self.target;
         match self.count {
-            None => MavMessage::MISSION_REQUEST_LIST(MISSION_REQUEST_LIST_DATA { target_system: s, target_component: c, mission_type: self.ty }),
+            None => MavMessage::MISSION_REQUEST_LIST(MISSION_REQUEST_LIST_DATA {
+                target_system: s,
+                target_component: c,
+                mission_type: self.ty,
+            }),
             Some(_) => MavMessage::MISSION_REQUEST_INT(MISSION_REQUEST_INT_DATA {
                 seq: self.items.len() as u16,
                 target_system: s,
@@ -45,7 +54,11 @@ impl Download {
                 self.count = Some(c.count);
                 true
             }
-            MavMessage::MISSION_ITEM_INT(i) if i.mission_type == self.ty && self.count.is_some() && i.seq as usize == self.items.len() => {
+            MavMessage::MISSION_ITEM_INT(i)
+                if i.mission_type == self.ty
+                    && self.count.is_some()
+                    && i.seq as usize == self.items.len() =>
+            {
                 self.items.push(i.clone());
                 true
             }
@@ -87,9 +100,23 @@ mod tests {
         let ty = MavMissionType::MAV_MISSION_TYPE_FENCE;
         let mut d = Download::new(ty, (1, 1));
         assert!(matches!(d.request(), MavMessage::MISSION_REQUEST_LIST(_)));
-        assert!(!d.on(&MavMessage::MISSION_COUNT(MISSION_COUNT_DATA { count: 2, mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION, ..Default::default() })));
-        assert!(d.on(&MavMessage::MISSION_COUNT(MISSION_COUNT_DATA { count: 2, mission_type: ty, ..Default::default() })));
-        let item = |seq| MavMessage::MISSION_ITEM_INT(MISSION_ITEM_INT_DATA { seq, mission_type: ty, ..Default::default() });
+        assert!(!d.on(&MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
+            count: 2,
+            mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+            ..Default::default()
+        })));
+        assert!(d.on(&MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
+            count: 2,
+            mission_type: ty,
+            ..Default::default()
+        })));
+        let item = |seq| {
+            MavMessage::MISSION_ITEM_INT(MISSION_ITEM_INT_DATA {
+                seq,
+                mission_type: ty,
+                ..Default::default()
+            })
+        };
         assert!(!d.on(&item(1)), "out of order");
         assert!(d.on(&item(0)));
         assert!(matches!(d.request(), MavMessage::MISSION_REQUEST_INT(r) if r.seq == 1));

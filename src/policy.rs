@@ -97,41 +97,97 @@ impl ModelCard {
 
     /// Reads a card.
     pub fn load(path: &Path) -> Result<Self, PolicyError> {
-        let text = std::fs::read_to_string(path).map_err(|e| PolicyError::Card { path: path.into(), message: e.to_string() })?;
-        serde_json::from_str(&text).map_err(|e| PolicyError::Card { path: path.into(), message: e.to_string() })
+        let text = std::fs::read_to_string(path).map_err(|e| PolicyError::Card {
+            path: path.into(),
+            message: e.to_string(),
+        })?;
+        serde_json::from_str(&text).map_err(|e| PolicyError::Card {
+            path: path.into(),
+            message: e.to_string(),
+        })
     }
 
     /// Checks the card against the flight's preset and task.
     pub fn check(&self, path: &Path, preset: &PresetConfig, task: Task) -> Result<(), PolicyError> {
-        let bad = |m: String| Err(PolicyError::Mismatch { path: path.into(), message: m });
+        let bad = |m: String| {
+            Err(PolicyError::Mismatch {
+                path: path.into(),
+                message: m,
+            })
+        };
         if self.task != task {
-            return bad(format!("task is {} but this slot flies {}", self.task.name(), task.name()));
+            return bad(format!(
+                "task is {} but this slot flies {}",
+                self.task.name(),
+                task.name()
+            ));
         }
         if self.preset != preset.preset {
-            return bad(format!("preset is {} but the flight is {}", self.preset, preset.preset));
+            return bad(format!(
+                "preset is {} but the flight is {}",
+                self.preset, preset.preset
+            ));
         }
         if self.obs.spec.task() != task {
-            return bad(format!("obs.spec {} is not a {} observation", self.obs.spec.name(), task.name()));
+            return bad(format!(
+                "obs.spec {} is not a {} observation",
+                self.obs.spec.name(),
+                task.name()
+            ));
         }
         let dim = self.obs.spec.dim();
         if self.actor_layers.len() < 3 || self.actor_layers[0] != dim {
-            return bad(format!("actor_layers {:?} do not take the {dim} values of obs.spec {}", self.actor_layers, self.obs.spec.name()));
+            return bad(format!(
+                "actor_layers {:?} do not take the {dim} values of obs.spec {}",
+                self.actor_layers,
+                self.obs.spec.name()
+            ));
         }
         if self.actor_layers.last() != Some(&1) {
-            return bad(format!("actor_layers {:?} must end in 1 output (n_z)", self.actor_layers));
+            return bad(format!(
+                "actor_layers {:?} must end in 1 output (n_z)",
+                self.actor_layers
+            ));
         }
-        if self.obs.names.len() != dim || self.obs.names.iter().zip(self.obs.spec.names()).any(|(a, b)| a != b) {
-            return bad(format!("obs.names {:?} differ from {:?}", self.obs.names, self.obs.spec.names()));
+        if self.obs.names.len() != dim
+            || self
+                .obs
+                .names
+                .iter()
+                .zip(self.obs.spec.names())
+                .any(|(a, b)| a != b)
+        {
+            return bad(format!(
+                "obs.names {:?} differ from {:?}",
+                self.obs.names,
+                self.obs.spec.names()
+            ));
         }
         let want = self.obs.spec.scales(preset);
-        if self.obs.scales.len() != want.len() || self.obs.scales.iter().zip(&want).any(|(a, b)| (a - b).abs() > 1e-9 * b.abs().max(1.0)) {
-            return bad(format!("obs.scales {:?} differ from this build's {:?}", self.obs.scales, want));
+        if self.obs.scales.len() != want.len()
+            || self
+                .obs
+                .scales
+                .iter()
+                .zip(&want)
+                .any(|(a, b)| (a - b).abs() > 1e-9 * b.abs().max(1.0))
+        {
+            return bad(format!(
+                "obs.scales {:?} differ from this build's {:?}",
+                self.obs.scales, want
+            ));
         }
         if (self.action.scale - preset.nz_max).abs() > 1e-9 {
-            return bad(format!("action.scale {} differs from the preset's N_z max {}", self.action.scale, preset.nz_max));
+            return bad(format!(
+                "action.scale {} differs from the preset's N_z max {}",
+                self.action.scale, preset.nz_max
+            ));
         }
         if self.activation != "tanh" {
-            return bad(format!("activation `{}` is not supported (tanh)", self.activation));
+            return bad(format!(
+                "activation `{}` is not supported (tanh)",
+                self.activation
+            ));
         }
         Ok(())
     }
@@ -175,16 +231,25 @@ pub struct ExpertPolicy {
 
 impl TaskPolicy for ExpertPolicy {
     fn command(&mut self, k: &Kinematics, m: &MissionGeom, d: &Derived) -> PolicyOutput {
-        sanitize(expert::command(self.task, k, m, d, self.nz_max) / self.nz_max, self.nz_max)
+        sanitize(
+            expert::command(self.task, k, m, d, self.nz_max) / self.nz_max,
+            self.nz_max,
+        )
     }
 }
 
 /// Maps a normalised action to N_z; non-finite or out-of-range -> wings level.
 pub fn sanitize(a: f64, nz_max: f64) -> PolicyOutput {
     if a.is_finite() && a.abs() <= 1.0 + 1e-6 {
-        PolicyOutput { nz: a.clamp(-1.0, 1.0) * nz_max, replaced: false }
+        PolicyOutput {
+            nz: a.clamp(-1.0, 1.0) * nz_max,
+            replaced: false,
+        }
     } else {
-        PolicyOutput { nz: 0.0, replaced: true }
+        PolicyOutput {
+            nz: 0.0,
+            replaced: true,
+        }
     }
 }
 
@@ -204,14 +269,28 @@ impl ModelPolicy {
         let card_path = ModelCard::path_for(model);
         let card = ModelCard::load(&card_path)?;
         card.check(&card_path, preset, task)?;
-        let actor = Actor::load(model, &card.net_shape()).map_err(|e| PolicyError::Weights { path: model.into(), message: e.to_string() })?;
-        Ok(Self { card, actor, obs: Vec::with_capacity(16) })
+        let actor = Actor::load(model, &card.net_shape()).map_err(|e| PolicyError::Weights {
+            path: model.into(),
+            message: e.to_string(),
+        })?;
+        Ok(Self {
+            card,
+            actor,
+            obs: Vec::with_capacity(16),
+        })
     }
 }
 
 impl TaskPolicy for ModelPolicy {
     fn command(&mut self, k: &Kinematics, m: &MissionGeom, d: &Derived) -> PolicyOutput {
-        observation(self.card.obs.spec, &self.card.obs.scales, k, m, d, &mut self.obs);
+        observation(
+            self.card.obs.spec,
+            &self.card.obs.scales,
+            k,
+            m,
+            d,
+            &mut self.obs,
+        );
         let a = match self.actor.forward(&self.obs) {
             Ok(v) => v.first().copied().map(f64::from).unwrap_or(f64::NAN),
             Err(_) => f64::NAN,
@@ -222,7 +301,9 @@ impl TaskPolicy for ModelPolicy {
 
 /// The default model path of a preset and task: `models/<preset>-<task>.safetensors`.
 pub fn default_model_path(preset: Preset, task: Task) -> PathBuf {
-    let root = std::env::var_os("SKYDROP_MODELS").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("models"));
+    let root = std::env::var_os("SKYDROP_MODELS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("models"));
     root.join(format!("{}-{}.safetensors", preset.name(), task.name()))
 }
 
@@ -237,10 +318,17 @@ mod tests {
             preset: Preset::Small,
             obs: ObsCard {
                 spec: ObsSpec::Eq10,
-                names: ObsSpec::Eq10.names().iter().map(|s| s.to_string()).collect(),
+                names: ObsSpec::Eq10
+                    .names()
+                    .iter()
+                    .map(|s| s.to_string())
+                    .collect(),
                 scales: ObsSpec::Eq10.scales(&cfg),
             },
-            action: ActionCard { name: "n_z".into(), scale: cfg.nz_max },
+            action: ActionCard {
+                name: "n_z".into(),
+                scale: cfg.nz_max,
+            },
             actor_layers: vec![11, 8, 8, 1],
             activation: "tanh".into(),
             reward: Some("advice".into()),
@@ -255,7 +343,10 @@ mod tests {
         let cfg = PresetConfig::small();
         let p = Path::new("m.json");
         assert!(card().check(p, &cfg, Task::Guidance).is_ok());
-        let e = card().check(p, &PresetConfig::paper(), Task::Guidance).unwrap_err().to_string();
+        let e = card()
+            .check(p, &PresetConfig::paper(), Task::Guidance)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("preset"), "{e}");
         let e = card().check(p, &cfg, Task::Aiming).unwrap_err().to_string();
         assert!(e.contains("task"), "{e}");
@@ -277,25 +368,69 @@ mod tests {
         let actor = Actor::new(c.net_shape(), 1).expect("actor");
         let path = dir.path().join("small-guidance.safetensors");
         actor.save(&path).expect("save");
-        std::fs::write(ModelCard::path_for(&path), serde_json::to_string(&c).expect("json")).expect("write");
+        std::fs::write(
+            ModelCard::path_for(&path),
+            serde_json::to_string(&c).expect("json"),
+        )
+        .expect("write");
         let mut p = ModelPolicy::load(&path, &cfg, Task::Guidance).expect("loads");
-        let m = MissionGeom::new(&cfg, [3000.0, 0.0], vec![], [0.0, 0.0], 3000.0, skydrop_sitl::payload::FallSummary { range_m: 100.0, fall_time_s: 5.0 }, [0.0; 2]);
-        let k = Kinematics { vn: 20.0, h: 100.0, ..Default::default() };
+        let m = MissionGeom::new(
+            &cfg,
+            [3000.0, 0.0],
+            vec![],
+            [0.0, 0.0],
+            3000.0,
+            skydrop_sitl::payload::FallSummary {
+                range_m: 100.0,
+                fall_time_s: 5.0,
+            },
+            [0.0; 2],
+        );
+        let k = Kinematics {
+            vn: 20.0,
+            h: 100.0,
+            ..Default::default()
+        };
         let d = crate::mdp::derive(&k, &m);
         let out = p.command(&k, &m, &d);
         assert!(out.nz.is_finite() && out.nz.abs() <= 1.0 && !out.replaced);
         // A card claiming another hidden width than the weights: a clear error.
         let mut c2 = c.clone();
         c2.actor_layers = vec![11, 16, 8, 1];
-        std::fs::write(ModelCard::path_for(&path), serde_json::to_string(&c2).expect("json")).expect("write");
-        let e = ModelPolicy::load(&path, &cfg, Task::Guidance).err().expect("must fail").to_string();
+        std::fs::write(
+            ModelCard::path_for(&path),
+            serde_json::to_string(&c2).expect("json"),
+        )
+        .expect("write");
+        let e = ModelPolicy::load(&path, &cfg, Task::Guidance)
+            .err()
+            .expect("must fail")
+            .to_string();
         assert!(e.contains("shape") || e.contains("tensor"), "{e}");
     }
 
     #[test]
     fn nan_and_out_of_range_become_wings_level() {
-        assert_eq!(sanitize(f64::NAN, 2.0), PolicyOutput { nz: 0.0, replaced: true });
-        assert_eq!(sanitize(1.5, 2.0), PolicyOutput { nz: 0.0, replaced: true });
-        assert_eq!(sanitize(-0.5, 2.0), PolicyOutput { nz: -1.0, replaced: false });
+        assert_eq!(
+            sanitize(f64::NAN, 2.0),
+            PolicyOutput {
+                nz: 0.0,
+                replaced: true
+            }
+        );
+        assert_eq!(
+            sanitize(1.5, 2.0),
+            PolicyOutput {
+                nz: 0.0,
+                replaced: true
+            }
+        );
+        assert_eq!(
+            sanitize(-0.5, 2.0),
+            PolicyOutput {
+                nz: -1.0,
+                replaced: false
+            }
+        );
     }
 }

@@ -127,23 +127,17 @@ impl Telemetry {
                 });
                 self.fixes += 1;
             }
-            MavMessage::ATTITUDE(a) => {
-                if a.roll.is_finite() {
-                    self.roll = a.roll as f64;
-                    self.roll_time_ms = Some(a.time_boot_ms);
-                }
+            MavMessage::ATTITUDE(a) if a.roll.is_finite() => {
+                self.roll = a.roll as f64;
+                self.roll_time_ms = Some(a.time_boot_ms);
             }
-            MavMessage::VFR_HUD(v) => {
-                if v.airspeed.is_finite() {
-                    self.airspeed = Some(v.airspeed as f64);
-                }
+            MavMessage::VFR_HUD(v) if v.airspeed.is_finite() => {
+                self.airspeed = Some(v.airspeed as f64);
             }
-            MavMessage::WIND(w) => {
-                if w.direction.is_finite() && w.speed.is_finite() {
-                    let from = (w.direction as f64).to_radians();
-                    let sp = w.speed as f64;
-                    self.wind_ne = [-sp * from.cos(), -sp * from.sin()];
-                }
+            MavMessage::WIND(w) if w.direction.is_finite() && w.speed.is_finite() => {
+                let from = (w.direction as f64).to_radians();
+                let sp = w.speed as f64;
+                self.wind_ne = [-sp * from.cos(), -sp * from.sin()];
             }
             MavMessage::HOME_POSITION(h) => {
                 self.home = Some(Origin::new(Geodetic {
@@ -152,13 +146,16 @@ impl Telemetry {
                     alt_m: units::mm_to_m(h.altitude),
                 }));
             }
-            MavMessage::FENCE_STATUS(f) => {
-                if f.breach_status != 0 {
-                    self.breach = true;
-                }
+            MavMessage::FENCE_STATUS(f) if f.breach_status != 0 => {
+                self.breach = true;
             }
             MavMessage::NAMED_VALUE_FLOAT(n) => {
-                let name: String = n.name.iter().take_while(|c| **c != 0).map(|c| *c as char).collect();
+                let name: String = n
+                    .name
+                    .iter()
+                    .take_while(|c| **c != 0)
+                    .map(|c| *c as char)
+                    .collect();
                 let idx = match name.as_str() {
                     "IMPACT_ERR" => 0,
                     "IMPACT_N" => 1,
@@ -177,7 +174,12 @@ impl Telemetry {
                 r.have[idx] = true;
             }
             MavMessage::STATUSTEXT(s) => {
-                let t: String = s.text.iter().take_while(|c| **c != 0).map(|c| *c as char).collect();
+                let t: String = s
+                    .text
+                    .iter()
+                    .take_while(|c| **c != 0)
+                    .map(|c| *c as char)
+                    .collect();
                 self.texts.push(t);
             }
             _ => {}
@@ -223,7 +225,11 @@ mod tests {
     #[test]
     fn wind_from_north_blows_south() {
         let mut t = Telemetry::default();
-        t.update(&MavMessage::WIND(WIND_DATA { direction: 0.0, speed: 5.0, speed_z: 0.0 }));
+        t.update(&MavMessage::WIND(WIND_DATA {
+            direction: 0.0,
+            speed: 5.0,
+            speed_z: 0.0,
+        }));
         assert!((t.wind_ne[0] + 5.0).abs() < 1e-9 && t.wind_ne[1].abs() < 1e-6);
     }
 
@@ -232,7 +238,11 @@ mod tests {
         let mut t = Telemetry::default();
         let o = Origin::default();
         t.home = Some(o);
-        let g = o.to_geodetic(skydrop_sitl::geo::Ned { n: 1000.0, e: -500.0, d: -150.0 });
+        let g = o.to_geodetic(skydrop_sitl::geo::Ned {
+            n: 1000.0,
+            e: -500.0,
+            d: -150.0,
+        });
         t.update(&MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
             time_boot_ms: 1234,
             lat: units::deg_to_e7(g.lat_deg),
@@ -244,7 +254,10 @@ mod tests {
             vz: 0,
             hdg: 0,
         }));
-        t.update(&MavMessage::ATTITUDE(ATTITUDE_DATA { roll: 0.5, ..Default::default() }));
+        t.update(&MavMessage::ATTITUDE(ATTITUDE_DATA {
+            roll: 0.5,
+            ..Default::default()
+        }));
         let k = t.kinematics().expect("kinematics");
         assert!((k.n - 1000.0).abs() < 0.01 && (k.e + 500.0).abs() < 0.01);
         assert!((k.vn - 20.0).abs() < 1e-9 && (k.ve + 10.0).abs() < 1e-9);
@@ -259,7 +272,11 @@ mod tests {
         let mk = |name: &str, v: f32| {
             let mut n = [0u8; 10];
             n[..name.len()].copy_from_slice(name.as_bytes());
-            MavMessage::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA { time_boot_ms: 0, value: v, name: n.into() })
+            MavMessage::NAMED_VALUE_FLOAT(NAMED_VALUE_FLOAT_DATA {
+                time_boot_ms: 0,
+                value: v,
+                name: n.into(),
+            })
         };
         t.update(&mk("IMPACT_ERR", 3.5));
         t.update(&mk("IMPACT_N", f32::NAN));

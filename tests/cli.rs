@@ -8,25 +8,62 @@ fn skydrop() -> Command {
 
 #[test]
 fn bad_connection_strings_are_usage_errors() {
-    for bad in ["bogus", "udpin:0.0.0.0:99999", "tcp:", "serial:/dev/ttyUSB0"] {
-        let o = skydrop().args(["fly", "--connect", bad]).output().expect("runs");
-        assert_eq!(o.status.code(), Some(2), "{bad}: {}", String::from_utf8_lossy(&o.stderr));
+    for bad in [
+        "bogus",
+        "udpin:0.0.0.0:99999",
+        "tcp:",
+        "serial:/dev/ttyUSB0",
+    ] {
+        let o = skydrop()
+            .args(["fly", "--connect", bad])
+            .output()
+            .expect("runs");
+        assert_eq!(
+            o.status.code(),
+            Some(2),
+            "{bad}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
         assert!(String::from_utf8_lossy(&o.stderr).contains("bad connection string"));
     }
 }
 
 #[test]
 fn unknown_flags_and_bad_values_exit_2_and_help_exits_0() {
-    let o = skydrop().args(["demo", "--frobnicate"]).output().expect("runs");
+    let o = skydrop()
+        .args(["demo", "--frobnicate"])
+        .output()
+        .expect("runs");
     assert_eq!(o.status.code(), Some(2));
-    let o = skydrop().args(["demo", "--preset", "huge"]).output().expect("runs");
+    let o = skydrop()
+        .args(["demo", "--preset", "huge"])
+        .output()
+        .expect("runs");
     assert_eq!(o.status.code(), Some(2));
-    let o = skydrop().args(["fly", "--connect", "udpin:127.0.0.1:0", "--release", "hook"]).output().expect("runs");
+    let o = skydrop()
+        .args(["fly", "--connect", "udpin:127.0.0.1:0", "--release", "hook"])
+        .output()
+        .expect("runs");
     assert_eq!(o.status.code(), Some(2));
     let o = skydrop().args(["fly", "--help"]).output().expect("runs");
     assert_eq!(o.status.code(), Some(0));
     let help = String::from_utf8_lossy(&o.stdout);
-    for flag in ["--connect", "--preset", "--policy", "--model", "--out", "--target-seq", "--mission", "--no-mode-change", "--setpoint", "--release", "--release-lead-ms", "--sysid", "--compid", "--signing-key"] {
+    for flag in [
+        "--connect",
+        "--preset",
+        "--policy",
+        "--model",
+        "--out",
+        "--target-seq",
+        "--mission",
+        "--no-mode-change",
+        "--setpoint",
+        "--release",
+        "--release-lead-ms",
+        "--sysid",
+        "--compid",
+        "--signing-key",
+    ] {
         assert!(help.contains(flag), "fly --help lacks {flag}");
     }
 }
@@ -35,13 +72,37 @@ fn unknown_flags_and_bad_values_exit_2_and_help_exits_0() {
 fn demo_ends_by_itself_with_the_outputs() {
     let dir = tempfile::tempdir().expect("tmp");
     let o = skydrop()
-        .args(["demo", "--preset", "small", "--seed", "4", "--policy", "expert", "--out"])
+        .args([
+            "demo", "--preset", "small", "--seed", "4", "--policy", "expert", "--out",
+        ])
         .arg(dir.path())
         .output()
         .expect("runs");
-    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
-    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("result.json")).expect("result.json")).expect("json");
-    for k in ["outcome", "success", "impact_error_m", "impact_error_source", "predicted_impact_error_m", "reported_impact_error_m", "preset", "policy", "model", "seed", "flight_time_s", "release", "min_threat_edge_m"] {
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("result.json")).expect("result.json"),
+    )
+    .expect("json");
+    for k in [
+        "outcome",
+        "success",
+        "impact_error_m",
+        "impact_error_source",
+        "predicted_impact_error_m",
+        "reported_impact_error_m",
+        "preset",
+        "policy",
+        "model",
+        "seed",
+        "flight_time_s",
+        "release",
+        "min_threat_edge_m",
+    ] {
         assert!(r.get(k).is_some(), "result.json lacks {k}");
     }
     assert_eq!(r["outcome"], "success");
@@ -59,13 +120,20 @@ fn demo_ends_by_itself_with_the_outputs() {
         if let Ok((_, m)) = rd.read_any_message::<mavlink::dialects::ardupilotmega::MavMessage>() {
             use mavlink::dialects::ardupilotmega::*;
             match m {
-                MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_DO_GRIPPER => saw_gripper = true,
-                MavMessage::NAMED_VALUE_FLOAT(n) if n.name.starts_with(b"IMPACT_ERR") => saw_impact = true,
+                MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_DO_GRIPPER => {
+                    saw_gripper = true
+                }
+                MavMessage::NAMED_VALUE_FLOAT(n) if n.name.starts_with(b"IMPACT_ERR") => {
+                    saw_impact = true
+                }
                 _ => {}
             }
         }
     }
-    assert!(saw_gripper && saw_impact, "gripper {saw_gripper} impact {saw_impact}");
+    assert!(
+        saw_gripper && saw_impact,
+        "gripper {saw_gripper} impact {saw_impact}"
+    );
 }
 
 #[test]
@@ -73,7 +141,14 @@ fn a_model_card_of_the_wrong_dimension_is_a_clear_error_exit_3() {
     let dir = tempfile::tempdir().expect("tmp");
     let cfg = skydrop_sitl::preset::PresetConfig::small();
     let spec = skydrop::mdp::ObsSpec::Eq10;
-    let shape = skydrop::td3::NetShape { obs_dim: 11, action_dim: 1, actor_input: 8, actor_hidden: vec![8], critic_input: 8, critic_hidden: vec![8] };
+    let shape = skydrop::td3::NetShape {
+        obs_dim: 11,
+        action_dim: 1,
+        actor_input: 8,
+        actor_hidden: vec![8],
+        critic_input: 8,
+        critic_hidden: vec![8],
+    };
     let actor = skydrop::td3::Actor::new(shape, 1).expect("actor");
     let m = dir.path().join("small-guidance.safetensors");
     actor.save(&m).expect("save");
@@ -84,8 +159,20 @@ fn a_model_card_of_the_wrong_dimension_is_a_clear_error_exit_3() {
         "actor_layers": [9, 8, 8, 1], "activation": "tanh"
     });
     std::fs::write(dir.path().join("small-guidance.json"), card.to_string()).expect("card");
-    let o = skydrop().args(["demo", "--preset", "small", "--policy", "model", "--model"]).arg(&m).output().expect("runs");
-    assert_eq!(o.status.code(), Some(3), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = skydrop()
+        .args(["demo", "--preset", "small", "--policy", "model", "--model"])
+        .arg(&m)
+        .output()
+        .expect("runs");
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("actor_layers") && err.contains("does not match"), "{err}");
+    assert!(
+        err.contains("actor_layers") && err.contains("does not match"),
+        "{err}"
+    );
 }

@@ -29,13 +29,25 @@ fn cfg(preset: PresetConfig, seed: u64) -> FlyConfig {
 }
 
 async fn demo_flight(preset: Preset, seed: u32) -> skydrop::companion::FlightReport {
-    let sitl = skydrop::demo::start_sitl(preset, SimParams::default(), seed).await.expect("sitl");
+    let sitl = skydrop::demo::start_sitl(preset, SimParams::default(), seed)
+        .await
+        .expect("sitl");
     let conn = Conn::parse(&sitl.conn).expect("conn");
-    let s = Session::open(&conn, 255, 191, None, None).await.expect("open");
+    let s = Session::open(&conn, 255, 191, None, None)
+        .await
+        .expect("open");
     let pc = preset.config();
-    let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
-    let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
-    let r = fly(s, &cfg(pc, seed as u64), Some(true), &mut g, &mut a).await.expect("flown");
+    let mut g = ExpertPolicy {
+        task: Task::Guidance,
+        nz_max: pc.nz_max,
+    };
+    let mut a = ExpertPolicy {
+        task: Task::Aiming,
+        nz_max: pc.nz_max,
+    };
+    let r = fly(s, &cfg(pc, seed as u64), Some(true), &mut g, &mut a)
+        .await
+        .expect("flown");
     sitl.stop().await;
     r
 }
@@ -46,7 +58,10 @@ async fn expert_missions_succeed_on_both_presets_judged_by_the_sitl_impact() {
         for seed in [1u32, 2, 3] {
             let r = demo_flight(preset, seed).await;
             let res = &r.result;
-            assert!(res.reported_impact_error_m.is_some(), "{preset:?} seed {seed}: no impact report: {res:?}");
+            assert!(
+                res.reported_impact_error_m.is_some(),
+                "{preset:?} seed {seed}: no impact report: {res:?}"
+            );
             assert!(res.success, "{preset:?} seed {seed}: {res:?}");
             assert!(res.reported_impact_error_m.unwrap_or(1e9) <= preset.config().r_fine_m);
         }
@@ -63,13 +78,19 @@ impl TaskPolicy for NanPolicy {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_nan_policy_flies_wings_level_until_the_step_limit() {
-    let sitl = skydrop::demo::start_sitl(Preset::Small, SimParams::default(), 5).await.expect("sitl");
-    let s = Session::open(&Conn::parse(&sitl.conn).unwrap(), 255, 191, None, None).await.expect("open");
+    let sitl = skydrop::demo::start_sitl(Preset::Small, SimParams::default(), 5)
+        .await
+        .expect("sitl");
+    let s = Session::open(&Conn::parse(&sitl.conn).unwrap(), 255, 191, None, None)
+        .await
+        .expect("open");
     let mut pc = Preset::Small.config();
     pc.max_steps = 40;
     let mut g = NanPolicy;
     let mut a = NanPolicy;
-    let r = fly(s, &cfg(pc, 5), Some(true), &mut g, &mut a).await.expect("flown");
+    let r = fly(s, &cfg(pc, 5), Some(true), &mut g, &mut a)
+        .await
+        .expect("flown");
     sitl.stop().await;
     assert!(!r.result.success);
     assert_eq!(r.result.outcome, Outcome::Timeout, "{:?}", r.result);
@@ -77,7 +98,8 @@ async fn a_nan_policy_flies_wings_level_until_the_step_limit() {
     let t = &r.track;
     let (a0, b0) = (t[0], t[t.len() - 1]);
     let mid = t[t.len() / 2];
-    let cross = ((b0.n - a0.n) * (mid.e - a0.e) - (b0.e - a0.e) * (mid.n - a0.n)).abs() / (b0.n - a0.n).hypot(b0.e - a0.e);
+    let cross = ((b0.n - a0.n) * (mid.e - a0.e) - (b0.e - a0.e) * (mid.n - a0.n)).abs()
+        / (b0.n - a0.n).hypot(b0.e - a0.e);
     assert!(cross < 1.0, "track not straight: {cross} m off");
 }
 
@@ -90,7 +112,10 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 
 /// A real-time SITL (sped up) with a UDP port and a TCP port on loopback.
-async fn realtime_sitl(seed: u64, speedup: f64) -> (Server, std::net::SocketAddr, std::net::SocketAddr) {
+async fn realtime_sitl(
+    seed: u64,
+    speedup: f64,
+) -> (Server, std::net::SocketAddr, std::net::SocketAddr) {
     let mut fc = FcConfig::new(Preset::Small);
     fc.speedup = speedup;
     let sc = fc.generate(seed, StartKind::Guidance);
@@ -106,7 +131,11 @@ async fn realtime_sitl(seed: u64, speedup: f64) -> (Server, std::net::SocketAddr
 
 /// A UDP relay between the companion and the SITL that counts SET_ATTITUDE_TARGET frames
 /// crossing it and can cut the vehicle side (the SITL "killed").
-async fn relay(to: std::net::SocketAddr, count: Arc<AtomicU64>, cut: Arc<AtomicBool>) -> std::net::SocketAddr {
+async fn relay(
+    to: std::net::SocketAddr,
+    count: Arc<AtomicU64>,
+    cut: Arc<AtomicBool>,
+) -> std::net::SocketAddr {
     let front = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let back = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
     back.connect(to).await.unwrap();
@@ -154,18 +183,35 @@ async fn sitl_killed_mid_flight_stops_commanding_and_ends_link_lost() {
     let count = Arc::new(AtomicU64::new(0));
     let cut = Arc::new(AtomicBool::new(false));
     let front = relay(udp, count.clone(), cut.clone()).await;
-    let s = Session::open(&Conn::parse(&format!("udpout:{front}")).unwrap(), 255, 191, None, None).await.expect("open");
+    let s = Session::open(
+        &Conn::parse(&format!("udpout:{front}")).unwrap(),
+        255,
+        191,
+        None,
+        None,
+    )
+    .await
+    .expect("open");
     let pc = Preset::Small.config();
     let flight = tokio::spawn(async move {
-        let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
-        let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
+        let mut g = ExpertPolicy {
+            task: Task::Guidance,
+            nz_max: pc.nz_max,
+        };
+        let mut a = ExpertPolicy {
+            task: Task::Aiming,
+            nz_max: pc.nz_max,
+        };
         let c = cfg(pc.clone(), 11);
         fly(s, &c, Some(false), &mut g, &mut a).await
     });
     // Let it fly: wait until setpoints flow.
     let t0 = std::time::Instant::now();
     while count.load(Ordering::SeqCst) < 20 {
-        assert!(t0.elapsed() < Duration::from_secs(30), "no setpoints after 30 s");
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "no setpoints after 30 s"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     // Kill the vehicle: stop the SITL and cut the relay.
@@ -175,8 +221,16 @@ async fn sitl_killed_mid_flight_stops_commanding_and_ends_link_lost() {
     tokio::time::sleep(Duration::from_millis(500)).await;
     let after_kill = count.load(Ordering::SeqCst);
     tokio::time::sleep(Duration::from_secs(4)).await;
-    assert_eq!(count.load(Ordering::SeqCst), after_kill, "setpoints kept flowing to a dead vehicle");
-    let r = tokio::time::timeout(Duration::from_secs(20), flight).await.expect("the flight must end").expect("join").expect("flown");
+    assert_eq!(
+        count.load(Ordering::SeqCst),
+        after_kill,
+        "setpoints kept flowing to a dead vehicle"
+    );
+    let r = tokio::time::timeout(Duration::from_secs(20), flight)
+        .await
+        .expect("the flight must end")
+        .expect("join")
+        .expect("flown");
     assert_eq!(r.result.outcome, Outcome::LinkLost, "{:?}", r.result);
     assert!(!r.result.success);
 }
@@ -190,24 +244,58 @@ async fn a_second_client_switching_to_loiter_is_a_pilot_override() {
     }));
     let count = Arc::new(AtomicU64::new(0));
     let front = relay(udp, count.clone(), Arc::new(AtomicBool::new(false))).await;
-    let s = Session::open(&Conn::parse(&format!("udpout:{front}")).unwrap(), 255, 191, None, None).await.expect("open");
+    let s = Session::open(
+        &Conn::parse(&format!("udpout:{front}")).unwrap(),
+        255,
+        191,
+        None,
+        None,
+    )
+    .await
+    .expect("open");
     let pc = Preset::Small.config();
     let flight = tokio::spawn(async move {
-        let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
-        let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
+        let mut g = ExpertPolicy {
+            task: Task::Guidance,
+            nz_max: pc.nz_max,
+        };
+        let mut a = ExpertPolicy {
+            task: Task::Aiming,
+            nz_max: pc.nz_max,
+        };
         fly(s, &cfg(pc.clone(), 12), Some(false), &mut g, &mut a).await
     });
     let t0 = std::time::Instant::now();
     while count.load(Ordering::SeqCst) < 20 {
-        assert!(t0.elapsed() < Duration::from_secs(30), "no setpoints after 30 s");
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "no setpoints after 30 s"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     // The pilot (a GCS on TCP) selects LOITER.
-    let gcs = mavlink::connect_async::<MavMessage>(&format!("tcpout:{tcp}")).await.expect("gcs");
-    let h = MavHeader { system_id: 250, component_id: 190, sequence: 0 };
-    let cmd = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA { param1: 1.0, param2: 12.0, command: MavCmd::MAV_CMD_DO_SET_MODE, target_system: 1, target_component: 1, ..Default::default() });
+    let gcs = mavlink::connect_async::<MavMessage>(&format!("tcpout:{tcp}"))
+        .await
+        .expect("gcs");
+    let h = MavHeader {
+        system_id: 250,
+        component_id: 190,
+        sequence: 0,
+    };
+    let cmd = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+        param1: 1.0,
+        param2: 12.0,
+        command: MavCmd::MAV_CMD_DO_SET_MODE,
+        target_system: 1,
+        target_component: 1,
+        ..Default::default()
+    });
     gcs.send(&h, &cmd).await.expect("send");
-    let r = tokio::time::timeout(Duration::from_secs(20), flight).await.expect("ends").expect("join").expect("flown");
+    let r = tokio::time::timeout(Duration::from_secs(20), flight)
+        .await
+        .expect("ends")
+        .expect("join")
+        .expect("flown");
     assert_eq!(r.result.outcome, Outcome::PilotOverride, "{:?}", r.result);
     // The companion stopped commanding and never switched back: the vehicle stays in LOITER.
     let n = count.load(Ordering::SeqCst);
@@ -216,7 +304,9 @@ async fn a_second_client_switching_to_loiter_is_a_pilot_override() {
     let mut loiter = false;
     let t1 = std::time::Instant::now();
     while t1.elapsed() < Duration::from_secs(5) {
-        if let Ok(Ok((_, MavMessage::HEARTBEAT(hb)))) = tokio::time::timeout(Duration::from_secs(2), gcs.recv()).await {
+        if let Ok(Ok((_, MavMessage::HEARTBEAT(hb)))) =
+            tokio::time::timeout(Duration::from_secs(2), gcs.recv()).await
+        {
             if hb.autopilot == MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA {
                 loiter = hb.custom_mode == 12;
                 break;
@@ -230,17 +320,40 @@ async fn a_second_client_switching_to_loiter_is_a_pilot_override() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_real_time_sped_up_mission_releases_on_the_vehicle_clock() {
-    let sp: f64 = std::env::var("SPD").ok().and_then(|s| s.parse().ok()).unwrap_or(10.0);
+    let sp: f64 = std::env::var("SPD")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(10.0);
     let (server, udp, _tcp) = realtime_sitl(2, sp).await;
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let srv = tokio::spawn(server.run(async {
         let _ = stop_rx.await;
     }));
-    let s = Session::open(&Conn::parse(&format!("udpout:{udp}")).unwrap(), 255, 191, None, None).await.expect("open");
+    let s = Session::open(
+        &Conn::parse(&format!("udpout:{udp}")).unwrap(),
+        255,
+        191,
+        None,
+        None,
+    )
+    .await
+    .expect("open");
     let pc = Preset::Small.config();
-    let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
-    let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
-    let r = tokio::time::timeout(Duration::from_secs(90), fly(s, &cfg(pc.clone(), 2), None, &mut g, &mut a)).await.expect("in time").expect("flown");
+    let mut g = ExpertPolicy {
+        task: Task::Guidance,
+        nz_max: pc.nz_max,
+    };
+    let mut a = ExpertPolicy {
+        task: Task::Aiming,
+        nz_max: pc.nz_max,
+    };
+    let r = tokio::time::timeout(
+        Duration::from_secs(90),
+        fly(s, &cfg(pc.clone(), 2), None, &mut g, &mut a),
+    )
+    .await
+    .expect("in time")
+    .expect("flown");
     let _ = stop_tx.send(());
     let _ = srv.await;
     assert!(r.result.reported_impact_error_m.is_some(), "{:?}", r.result);
