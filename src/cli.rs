@@ -5,7 +5,9 @@
 
 use crate::companion::{self, FlyConfig, FlightReport, ReleaseMethod, SetpointForm};
 use crate::link::{parse_key, Conn, Session};
-use crate::mdp::Task;
+use crate::eval::{EvalConfig, EvalTask, PolicySource};
+use crate::mdp::{RewardKind, Task};
+use crate::train::{HpSet, TrainFlags};
 use crate::output::{plot_trajectory, FlightResult, PolicyKind, TlogWriter, TrajectoryPlot};
 use crate::policy::{default_model_path, ExpertPolicy, ModelPolicy, TaskPolicy};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -56,6 +58,158 @@ pub enum Command {
     Demo(DemoArgs),
     /// Fly the mission over a MAVLink link (built-in SITL, ArduPlane SITL, a telemetry radio).
     Fly(FlyArgs),
+    /// Train a PER-TD3 policy for one task (offline or over a lockstep SITL link).
+    Train(TrainArgs),
+    /// Monte Carlo evaluation of a policy on one task or on full missions.
+    Eval(EvalArgs),
+    /// Draw the figures of a run directory (training curves) or an eval directory (Monte Carlo).
+    Plot(PlotArgs),
+}
+
+/// Task names of `train`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum TaskArg {
+    /// Long-distance guidance past the threats into R_tgt.
+    Guidance,
+    /// Near-end aiming and release.
+    Aiming,
+}
+
+impl From<TaskArg> for Task {
+    fn from(t: TaskArg) -> Self {
+        match t {
+            TaskArg::Guidance => Task::Guidance,
+            TaskArg::Aiming => Task::Aiming,
+        }
+    }
+}
+
+/// Reward names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RewardArg {
+    /// Eq. 13 only: +1 success, -1 failure.
+    Sparse,
+    /// Sparse + potential-based shaping (Eq. 18).
+    Base,
+    /// Base + the advice penalty.
+    Advice,
+}
+
+impl From<RewardArg> for RewardKind {
+    fn from(r: RewardArg) -> Self {
+        match r {
+            RewardArg::Sparse => RewardKind::Sparse,
+            RewardArg::Base => RewardKind::Base,
+            RewardArg::Advice => RewardKind::Advice,
+        }
+    }
+}
+
+/// `skydrop train`. Without --config or --resume, --task, --preset, --reward, --env, --hp and
+/// --seed are required; flags override the config file's values.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TrainArgs {
+    /// Task to train.
+    #[arg(long, value_enum)]
+    pub task: Option<TaskArg>,
+    /// Scenario preset.
+    #[arg(long, value_enum)]
+    pub preset: Option<PresetArg>,
+    /// Reward: sparse, base (sparse + PBRS) or advice (base + advice penalty).
+    #[arg(long, value_enum)]
+    pub reward: Option<RewardArg>,
+    /// Environment: offline (in-process) or link:CONN (a skydrop-sitl --lockstep), e.g. link:udpout:127.0.0.1:14550.
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Hyperparameters: paper (Table 1) or fast (docs/hp-fast.md).
+    #[arg(long, value_enum)]
+    pub hp: Option<HpSet>,
+    /// Seed of the run's RNG (scenario seeds, noise, sampling, network init).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Planned episodes (the run's total; with --resume, the new total).
+    #[arg(long)]
+    pub episodes: Option<u64>,
+    /// Also stop after the episode in which this many env steps are reached.
+    #[arg(long)]
+    pub total_steps: Option<u64>,
+    /// TOML configuration (train::TrainConfig; unknown fields are errors).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run directory (default runs/{preset}-{task}__{reward}__{seed}__{unix_time}/).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Start from another run's networks (a run directory, its checkpoints/ or one checkpoint).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Continue a run from its latest checkpoint (needs no other flag).
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Checkpoint every this many episodes (0: only at the end and on Ctrl-C).
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    /// Environments stepped together (offline only).
+    #[arg(long)]
+    pub num_envs: Option<usize>,
+}
+
+/// Which policy `eval` flies when no model is given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum EvalPolicyArg {
+    /// The models given, or the shipped models/<preset>-<task>.safetensors.
+    Model,
+    /// The hand-written expert baseline.
+    Expert,
+}
+
+/// `skydrop eval`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// What to evaluate: one task from its own start, or full missions.
+    #[arg(long, value_enum)]
+    pub task: EvalTask,
+    /// Scenario preset.
+    #[arg(long, value_enum, default_value = "paper")]
+    pub preset: PresetArg,
+    /// The model (guidance/aiming; for mission, the guidance model, the aiming one named with
+    /// `guidance` replaced by `aiming`).
+    #[arg(long, conflicts_with_all = ["guidance_model", "aiming_model"])]
+    pub model: Option<PathBuf>,
+    /// Guidance model of a mission.
+    #[arg(long, requires = "aiming_model")]
+    pub guidance_model: Option<PathBuf>,
+    /// Aiming model of a mission.
+    #[arg(long, requires = "guidance_model")]
+    pub aiming_model: Option<PathBuf>,
+    /// expert: the baseline; model (default): the models given or the shipped ones.
+    #[arg(long, value_enum)]
+    pub policy: Option<EvalPolicyArg>,
+    /// Episodes (episode i flies scenario seed seed-base + i).
+    #[arg(long)]
+    pub episodes: u64,
+    /// Scenario seed of episode 0 (7,000,000 and up are never used by training).
+    #[arg(long)]
+    pub seed_base: u64,
+    /// Environment: offline, or link:CONN (a skydrop-sitl --lockstep).
+    #[arg(long, default_value = "offline")]
+    pub env: String,
+    /// Write the eval JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Output directory: episodes.csv, eval.json, tracks.json, monte_carlo.png.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Worker threads of the offline env (default: the cores, at most 2 used well here).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// `skydrop plot`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PlotArgs {
+    /// A run directory (metrics.csv -> training_curves.png) or an eval directory
+    /// (tracks.json -> monte_carlo.png).
+    pub dir: PathBuf,
 }
 
 /// Policy selection shared by demo and fly.
@@ -421,4 +575,152 @@ pub async fn run_demo(a: DemoArgs) -> i32 {
     let rep = companion::fly(s, &fc, Some(true), pol.guidance.as_mut(), pol.aiming.as_mut()).await;
     sitl.stop().await;
     finish(rep, &a.p.out)
+}
+
+/// `skydrop train` (blocking; `stop` is set by Ctrl-C).
+pub fn run_train(a: TrainArgs, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> i32 {
+    let flags = TrainFlags {
+        task: a.task.map(Into::into),
+        preset: a.preset.map(Into::into),
+        reward: a.reward.map(Into::into),
+        env: a.env,
+        hp: a.hp,
+        seed: a.seed,
+        episodes: a.episodes,
+        total_steps: a.total_steps,
+        config: a.config,
+        out: a.out,
+        init: a.init,
+        resume: a.resume,
+        checkpoint_every: a.checkpoint_every,
+        num_envs: a.num_envs,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+    };
+    match crate::train::run(&flags, stop) {
+        Ok(_) => 0,
+        Err(e) => {
+            eprintln!("error: {e}");
+            e.exit_code()
+        }
+    }
+}
+
+fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, (i32, String)> {
+    let usage = |m: &str| Err((EXIT_USAGE, m.to_string()));
+    let have_model = a.model.is_some() || a.guidance_model.is_some();
+    if a.policy == Some(EvalPolicyArg::Expert) {
+        if have_model {
+            return usage("--policy expert takes no model");
+        }
+        return Ok(PolicySource::Expert);
+    }
+    match (a.task, &a.model, &a.guidance_model, &a.aiming_model) {
+        (EvalTask::Mission, None, Some(g), Some(m)) => Ok(PolicySource::Pair(g.clone(), m.clone())),
+        (_, None, Some(_), _) => usage("--guidance-model/--aiming-model are for --task mission; one task takes --model"),
+        (EvalTask::Mission, Some(m), _, _) => {
+            let name = m.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+            if !name.contains("guidance") {
+                return usage("--task mission with --model needs a file named *guidance* (the aiming model is the same name with aiming); or give --guidance-model and --aiming-model");
+            }
+            Ok(PolicySource::Pair(m.clone(), m.with_file_name(name.replace("guidance", "aiming"))))
+        }
+        (_, Some(m), _, _) => Ok(PolicySource::Model(m.clone())),
+        (t, None, None, _) => {
+            let (g, am) = (default_model_path(preset, Task::Guidance), default_model_path(preset, Task::Aiming));
+            let need: Vec<&PathBuf> = match t {
+                EvalTask::Mission => vec![&g, &am],
+                EvalTask::Guidance => vec![&g],
+                EvalTask::Aiming => vec![&am],
+            };
+            let missing: Vec<String> = need.iter().filter(|p| !p.exists() || !crate::eval::card_exists(p)).map(|p| p.display().to_string()).collect();
+            if !missing.is_empty() {
+                return Err((EXIT_CANNOT_FLY, format!("no model given and the shipped model(s) {} are absent (give --model / --guidance-model --aiming-model, or --policy expert)", missing.join(", "))));
+            }
+            Ok(match t {
+                EvalTask::Mission => PolicySource::Pair(g, am),
+                EvalTask::Guidance => PolicySource::Model(g),
+                EvalTask::Aiming => PolicySource::Model(am),
+            })
+        }
+    }
+}
+
+/// `skydrop eval` (blocking).
+pub fn run_eval(a: EvalArgs) -> i32 {
+    let preset: Preset = a.preset.into();
+    let policy = match eval_source(&a, preset) {
+        Ok(p) => p,
+        Err((code, m)) => {
+            eprintln!("error: {m}");
+            return code;
+        }
+    };
+    let link = match crate::train::EnvKind::parse(&a.env) {
+        Ok(crate::train::EnvKind::Offline) => None,
+        Ok(crate::train::EnvKind::Link(c)) => Some(c),
+        Err(e) => {
+            eprintln!("error: {e}");
+            return EXIT_USAGE;
+        }
+    };
+    let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(2));
+    let c = EvalConfig { task: a.task, preset, policy, episodes: a.episodes, seed_base: a.seed_base, link, threads, tracks: 50 };
+    let r = match crate::eval::evaluate(&c) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return e.exit_code();
+        }
+    };
+    print!("{}", crate::eval::table(&r.summary, r.wall_s));
+    if let Some(j) = &a.json {
+        if let Err(e) = r.summary.write_json(j) {
+            eprintln!("error: {e}");
+            return EXIT_CANNOT_FLY;
+        }
+    }
+    if let Some(d) = &a.out {
+        if let Err(e) = crate::eval::write_outputs(d, &r) {
+            eprintln!("error: {e}");
+            return EXIT_CANNOT_FLY;
+        }
+    }
+    0
+}
+
+/// `skydrop plot RUN_DIR|EVAL_DIR`.
+pub fn run_plot(a: PlotArgs) -> i32 {
+    let metrics = a.dir.join("metrics.csv");
+    let tracks = a.dir.join("tracks.json");
+    let mut drew = false;
+    if metrics.is_file() {
+        let png = a.dir.join("training_curves.png");
+        if let Err(e) = crate::output::plot_training_curves(&png, &metrics) {
+            eprintln!("error: {e}");
+            return EXIT_CANNOT_FLY;
+        }
+        eprintln!("wrote {}", png.display());
+        drew = true;
+    }
+    if tracks.is_file() {
+        let t: crate::eval::TracksFile = match std::fs::read_to_string(&tracks).map_err(|e| e.to_string()).and_then(|s| serde_json::from_str(&s).map_err(|e| e.to_string())) {
+            Ok(t) => t,
+            Err(e) => {
+                eprintln!("error: {}: {e}", tracks.display());
+                return EXIT_CANNOT_FLY;
+            }
+        };
+        let png = a.dir.join("monte_carlo.png");
+        if let Err(e) = crate::output::plot_monte_carlo(&png, &t.plot()) {
+            eprintln!("error: {e}");
+            return EXIT_CANNOT_FLY;
+        }
+        eprintln!("wrote {}", png.display());
+        drew = true;
+    }
+    if !drew {
+        eprintln!("error: {} is neither a run directory (metrics.csv) nor an eval directory (tracks.json)", a.dir.display());
+        return EXIT_USAGE;
+    }
+    0
 }

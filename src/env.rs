@@ -499,11 +499,21 @@ impl<P: Port> Env<P> {
     }
 
     fn set_state(&mut self, k: Kinematics) {
-        if let Some(g) = &self.geom {
-            let d = derive(&k, g);
-            mdp::observation(self.cfg.obs_spec, &self.scales, &k, g, &d, &mut self.obs);
-            self.d = Some(d);
+        if let Some(g) = self.geom.take() {
+            self.set_state_in(k, &g);
+            self.geom = Some(g);
         }
+        self.k = k;
+    }
+
+    fn set_state_in(&mut self, k: Kinematics, g: &MissionGeom) {
+        let d = derive(&k, g);
+        self.set_derived(k, g, d);
+    }
+
+    fn set_derived(&mut self, k: Kinematics, g: &MissionGeom, d: Derived) {
+        mdp::observation(self.cfg.obs_spec, &self.scales, &k, g, &d, &mut self.obs);
+        self.d = Some(d);
         self.k = k;
     }
 
@@ -514,15 +524,25 @@ impl<P: Port> Env<P> {
         self.cfg.obs_spec = spec;
         self.scales = spec.scales(&self.cfg.preset);
         self.steps = 0;
+        // The hand-over continues the episode in the new task.
+        self.done = false;
         let k = self.k;
         self.set_state(k);
     }
 
     /// One decision: the normalised action in [-1, 1] (N_z = N_z max * action).
     pub fn step(&mut self, action: f32) -> Result<StepOut, EnvError> {
-        let (Some(geom), Some(d)) = (self.geom.clone(), self.d) else {
+        // The geometry is moved out for the step (not cloned: it holds the threat list) and
+        // always put back, also when the vehicle fails.
+        let (Some(geom), Some(d)) = (self.geom.take(), self.d) else {
             return Err(EnvError::Vehicle("step before reset".into()));
         };
+        let r = self.step_in(action, &geom, d);
+        self.geom = Some(geom);
+        r
+    }
+
+    fn step_in(&mut self, action: f32, geom: &MissionGeom, d: Derived) -> Result<StepOut, EnvError> {
         if self.done {
             return Err(EnvError::Vehicle("step after the episode ended".into()));
         }
@@ -531,7 +551,7 @@ impl<P: Port> Env<P> {
         let k = self.k;
         let sp = setpoint(self.target, SetpointForm::Bank, nz, k.groundspeed(), k.time_ms as u32);
         let before = self.tel.time_ms();
-        let rel = if self.task == Task::Aiming { find_release(&k, &geom, nz, &self.af, 25) } else { None };
+        let rel = if self.task == Task::Aiming { find_release(&k, geom, nz, &self.af, 25) } else { None };
         let mut end = None;
         let mut release_err = None;
         match rel {
@@ -550,15 +570,15 @@ impl<P: Port> Env<P> {
             }
         }
         let k2 = self.tel.kinematics().ok_or_else(|| EnvError::Vehicle("no position".into()))?;
-        let d2 = derive(&k2, &geom);
+        let d2 = derive(&k2, geom);
         if end.is_none() {
-            end = mdp::terminal(self.task, &k2, &geom, &d2);
+            end = mdp::terminal(self.task, &k2, geom, &d2);
         }
         self.steps += 1;
         let truncated = end.is_none() && self.steps >= self.cfg.preset.max_steps;
         let reward_end = if truncated { Some(Outcome::Timeout) } else { end };
-        let reward = mdp::reward(&self.cfg.reward, self.task, &geom, &d, &d2, reward_end);
-        self.set_state(k2);
+        let reward = mdp::reward(&self.cfg.reward, self.task, geom, &d, &d2, reward_end);
+        self.set_derived(k2, geom, d2);
         let terminated = end.is_some();
         self.done = terminated || truncated;
         Ok(StepOut { reward, terminated, truncated, outcome: reward_end, release_err })

@@ -1,6 +1,8 @@
 //! The `skydrop` binary: see [`skydrop::cli`].
 use clap::Parser;
-use skydrop::cli::{run_demo, run_fly, Cli, Command};
+use skydrop::cli::{run_demo, run_eval, run_fly, run_plot, run_train, Cli, Command};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 fn main() {
     tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into())).with_writer(std::io::stderr).init();
@@ -16,6 +18,20 @@ fn main() {
         match cli.cmd {
             Command::Demo(a) => run_demo(a).await,
             Command::Fly(a) => run_fly(a).await,
+            Command::Train(a) => {
+                // Ctrl-C asks the loop to checkpoint and stop.
+                let stop = Arc::new(AtomicBool::new(false));
+                let s2 = stop.clone();
+                tokio::spawn(async move {
+                    if tokio::signal::ctrl_c().await.is_ok() {
+                        eprintln!("\ninterrupt: checkpointing...");
+                        s2.store(true, Ordering::Relaxed);
+                    }
+                });
+                tokio::task::spawn_blocking(move || run_train(a, stop)).await.unwrap_or(3)
+            }
+            Command::Eval(a) => tokio::task::spawn_blocking(move || run_eval(a)).await.unwrap_or(3),
+            Command::Plot(a) => run_plot(a),
         }
     });
     std::process::exit(code);

@@ -236,11 +236,18 @@ impl FlightController {
     }
 
     fn sys_status(&self) -> MavMessage {
-        let s = MavSysStatusSensor::from_bits_retain(0x0020_002F | 0x0000_1C00);
+        // As ArduPlane: the GEOFENCE bit (0x100000) is present and enabled with a fence, and
+        // healthy unless inside a zone (MAVProxy's fence module reads "fence breach" from it).
+        let s = MavSysStatusSensor::from_bits_retain(0x0020_002F | 0x0000_1C00 | 0x0010_0000);
+        let health = if self.inside.is_some() {
+            MavSysStatusSensor::from_bits_retain(s.bits() & !0x0010_0000)
+        } else {
+            s
+        };
         MavMessage::SYS_STATUS(SYS_STATUS_DATA {
             onboard_control_sensors_present: s,
             onboard_control_sensors_enabled: s,
-            onboard_control_sensors_health: s,
+            onboard_control_sensors_health: health,
             load: 100,
             voltage_battery: 12_600,
             current_battery: 1000,

@@ -1,0 +1,426 @@
+//! `skydrop eval`: Monte Carlo evaluation of a policy (a model or the expert) on one task or
+//! on full missions.
+//!
+//! Episode `i` flies scenario seed `seed_base + i`. `guidance` and `aiming` start from their
+//! own starts; success is the task's success termination, a truncated episode is a failure.
+//! `mission` flies guidance from the guidance start, hands over to aiming on entering R_tgt
+//! (the same episode: [`crate::env::Env::switch_task`]), releases for real (DO_GRIPPER) when
+//! the aiming policy's predicted error reaches its minimum within R_fine, steps the lockstep
+//! vehicle until it reports the impact, and succeeds iff released, no fence breach, and the
+//! reported impact error <= R_fine (as `fly`).
+//!
+//! The offline env splits the episodes over two std threads (each with its own env and
+//! policies), interleaved, so both cores work; a link env is one vehicle, one thread.
+//! Outputs: the eval JSON ([`EvalSummary`]), printed as a table too; under `--out`:
+//! `episodes.csv`, `eval.json`, `tracks.json` (the first episodes' tracks, so `skydrop plot`
+//! can redraw) and `monte_carlo.png`.
+
+use crate::env::{Env, EnvConfig, EnvError, LinkEnv, OfflineEnv, Port};
+use crate::mdp::{self, ObsSpec, RewardParams, Task};
+use crate::output::{self, plot_monte_carlo, EpisodeRow, EvalMeta, EvalSummary, MonteCarloEpisode, MonteCarloPlot, PolicyKind};
+use crate::policy::{ExpertPolicy, ModelCard, ModelPolicy, TaskPolicy};
+use serde::{Deserialize, Serialize};
+use skydrop_sitl::preset::{Preset, PresetConfig};
+use skydrop_sitl::sensor::Threat;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// What `eval` evaluates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EvalTask {
+    /// Guidance alone, from the guidance start.
+    Guidance,
+    /// Aiming alone, from the aiming start.
+    Aiming,
+    /// Guidance, hand-over, aiming, real release and the SITL's impact report.
+    Mission,
+}
+
+impl EvalTask {
+    /// Lower-case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            EvalTask::Guidance => "guidance",
+            EvalTask::Aiming => "aiming",
+            EvalTask::Mission => "mission",
+        }
+    }
+}
+
+/// Where the policies come from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum PolicySource {
+    /// The expert baseline.
+    Expert,
+    /// One model (guidance/aiming tasks).
+    Model(PathBuf),
+    /// A guidance and an aiming model (missions).
+    Pair(PathBuf, PathBuf),
+}
+
+/// An evaluation's settings.
+#[derive(Debug, Clone)]
+pub struct EvalConfig {
+    /// What is evaluated.
+    pub task: EvalTask,
+    /// Preset.
+    pub preset: Preset,
+    /// Policies.
+    pub policy: PolicySource,
+    /// Episodes.
+    pub episodes: u64,
+    /// Seed of episode 0.
+    pub seed_base: u64,
+    /// `None` offline, else the link connection string.
+    pub link: Option<String>,
+    /// Worker threads for the offline env.
+    pub threads: usize,
+    /// Episodes whose tracks are kept for the figure.
+    pub tracks: usize,
+}
+
+/// Errors of an evaluation (all exit 3 but [`EvalError::Usage`]).
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// Bad flags (exit 2).
+    #[error("{0}")]
+    Usage(String),
+    /// A model could not be loaded or is missing (exit 3).
+    #[error("{0}")]
+    Model(String),
+    /// The environment failed (exit 3).
+    #[error("{0}")]
+    Env(String),
+    /// Writing the outputs failed (exit 3).
+    #[error("{0}")]
+    Output(String),
+}
+
+impl EvalError {
+    /// Process exit code.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            EvalError::Usage(_) => 2,
+            _ => 3,
+        }
+    }
+}
+
+/// One episode's track for the Monte Carlo figure (`tracks.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrackRecord {
+    /// Episode index.
+    pub episode: u64,
+    /// Threats of the scenario.
+    pub threats: Vec<Threat>,
+    /// Target (N, E).
+    pub target: [f64; 2],
+    /// R_tgt, m.
+    pub r_tgt_m: f64,
+    /// Track points (N, E).
+    pub track: Vec<[f64; 2]>,
+    /// Success.
+    pub success: bool,
+    /// Impact point (N, E): reported (mission) or predicted at release (aiming).
+    pub impact: Option<[f64; 2]>,
+}
+
+/// `tracks.json`: what `skydrop plot EVAL_DIR` redraws.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TracksFile {
+    /// Figure title.
+    pub title: String,
+    /// Episodes.
+    pub episodes: Vec<TrackRecord>,
+}
+
+impl TracksFile {
+    /// The figure.
+    pub fn plot(&self) -> MonteCarloPlot {
+        MonteCarloPlot {
+            title: self.title.clone(),
+            episodes: self
+                .episodes
+                .iter()
+                .map(|e| MonteCarloEpisode { threats: e.threats.clone(), target: e.target, r_tgt_m: e.r_tgt_m, track: e.track.clone(), success: e.success, impact: e.impact })
+                .collect(),
+        }
+    }
+}
+
+/// An evaluation's results.
+#[derive(Debug, Clone)]
+pub struct EvalResult {
+    /// The summary (the eval JSON).
+    pub summary: EvalSummary,
+    /// Per-episode rows, in episode order.
+    pub rows: Vec<EpisodeRow>,
+    /// The kept tracks.
+    pub tracks: TracksFile,
+    /// Wall time, s.
+    pub wall_s: f64,
+}
+
+fn map_outcome(o: mdp::Outcome) -> output::Outcome {
+    match o {
+        mdp::Outcome::Success => output::Outcome::Success,
+        mdp::Outcome::Breach => output::Outcome::Breach,
+        mdp::Outcome::OutOfArea => output::Outcome::OutOfArea,
+        mdp::Outcome::Missed => output::Outcome::Missed,
+        mdp::Outcome::Timeout => output::Outcome::Timeout,
+    }
+}
+
+/// The two slots' policies of one worker.
+struct Policies {
+    guidance: Option<Box<dyn TaskPolicy>>,
+    aiming: Option<Box<dyn TaskPolicy>>,
+    /// Observation spec of the aiming slot (the hand-over's).
+    aiming_spec: ObsSpec,
+}
+
+fn load_model(path: &Path, cfg: &PresetConfig, task: Task) -> Result<(Box<dyn TaskPolicy>, ObsSpec), EvalError> {
+    if !path.exists() {
+        return Err(EvalError::Model(format!("model {} does not exist", path.display())));
+    }
+    let m = ModelPolicy::load(path, cfg, task).map_err(|e| EvalError::Model(e.to_string()))?;
+    let spec = m.card.obs.spec;
+    Ok((Box::new(m), spec))
+}
+
+fn policies(c: &EvalConfig, cfg: &PresetConfig) -> Result<Policies, EvalError> {
+    let expert = |task| -> Box<dyn TaskPolicy> { Box::new(ExpertPolicy { task, nz_max: cfg.nz_max }) };
+    Ok(match (&c.policy, c.task) {
+        (PolicySource::Expert, t) => Policies {
+            guidance: (t != EvalTask::Aiming).then(|| expert(Task::Guidance)),
+            aiming: (t != EvalTask::Guidance).then(|| expert(Task::Aiming)),
+            aiming_spec: ObsSpec::Eq11,
+        },
+        (PolicySource::Model(p), EvalTask::Guidance) => Policies { guidance: Some(load_model(p, cfg, Task::Guidance)?.0), aiming: None, aiming_spec: ObsSpec::Eq11 },
+        (PolicySource::Model(p), EvalTask::Aiming) => {
+            let (a, spec) = load_model(p, cfg, Task::Aiming)?;
+            Policies { guidance: None, aiming: Some(a), aiming_spec: spec }
+        }
+        (PolicySource::Pair(g, a), EvalTask::Mission) => {
+            let (g, _) = load_model(g, cfg, Task::Guidance)?;
+            let (a, spec) = load_model(a, cfg, Task::Aiming)?;
+            Policies { guidance: Some(g), aiming: Some(a), aiming_spec: spec }
+        }
+        (PolicySource::Model(_), EvalTask::Mission) | (PolicySource::Pair(..), _) => {
+            return Err(EvalError::Usage("a mission takes --guidance-model and --aiming-model; one task takes --model".into()));
+        }
+    })
+}
+
+/// The result of one episode.
+struct Episode {
+    row: EpisodeRow,
+    track: Option<TrackRecord>,
+}
+
+fn fly_episode<P: Port>(env: &mut Env<P>, c: &EvalConfig, pol: &mut Policies, i: u64, keep_track: bool) -> Result<Episode, EnvError> {
+    let seed = c.seed_base + i;
+    let first = if c.task == EvalTask::Aiming { Task::Aiming } else { Task::Guidance };
+    env.cfg.task = first;
+    env.switch_task(first, if first == Task::Guidance { ObsSpec::Eq10 } else { pol.aiming_spec });
+    env.reset(seed as u32)?;
+    let nz_max = env.cfg.preset.nz_max;
+    let t0 = env.kinematics().time_ms;
+    let mut track = Vec::new();
+    let mut min_edge = f64::INFINITY;
+    let mut steps = 0u64;
+    let (outcome, predicted, real, impact) = loop {
+        let (k, d) = (*env.kinematics(), *env.derived().ok_or_else(|| EnvError::Vehicle("no state".into()))?);
+        min_edge = min_edge.min(d.min_edge);
+        if keep_track {
+            track.push([k.n, k.e]);
+        }
+        let g = env.geom.as_ref().ok_or_else(|| EnvError::Vehicle("no geometry".into()))?;
+        let slot = if env.task == Task::Guidance { pol.guidance.as_mut() } else { pol.aiming.as_mut() };
+        let p = slot.ok_or_else(|| EnvError::Vehicle("no policy for the task".into()))?;
+        let cmd = p.command(&k, g, &d);
+        let s = env.step((cmd.nz / nz_max) as f32)?;
+        steps += 1;
+        if !(s.terminated || s.truncated) {
+            continue;
+        }
+        let out = s.outcome.unwrap_or(mdp::Outcome::Timeout);
+        if let Some(d2) = env.derived() {
+            min_edge = min_edge.min(d2.min_edge);
+        }
+        match (c.task, env.task, out) {
+            (EvalTask::Mission, Task::Guidance, mdp::Outcome::Success) => {
+                env.switch_task(Task::Aiming, pol.aiming_spec);
+                continue;
+            }
+            (EvalTask::Mission, Task::Aiming, mdp::Outcome::Success) => {
+                let rep = env.release_and_wait()?;
+                let g = env.geom.as_ref().ok_or_else(|| EnvError::Vehicle("no geometry".into()))?;
+                let real = rep.map(|r| r.err_m);
+                let impact = rep.map(|r| [g.target[0] + r.n_m, g.target[1] + r.e_m]);
+                let o = if env.breached() {
+                    output::Outcome::Breach
+                } else if real.is_some_and(|e| e <= g.r_fine_m) {
+                    output::Outcome::Success
+                } else {
+                    output::Outcome::Missed
+                };
+                break (o, s.release_err, real, impact);
+            }
+            (_, Task::Aiming, mdp::Outcome::Success) => {
+                let impact = env.derived().map(|d| d.impact);
+                break (output::Outcome::Success, s.release_err, None, impact);
+            }
+            _ => break (map_outcome(out), None, None, None),
+        }
+    };
+    let k = *env.kinematics();
+    if keep_track {
+        track.push([k.n, k.e]);
+    }
+    let success = outcome == output::Outcome::Success;
+    let flight_time_s = k.time_ms.saturating_sub(t0) as f64 / 1000.0;
+    let row = EpisodeRow { episode: i, seed, outcome, success, steps, flight_time_s, predicted_impact_error_m: predicted, real_impact_error_m: real, min_threat_edge_m: min_edge };
+    let track = keep_track.then(|| {
+        let g = env.geom.as_ref();
+        TrackRecord {
+            episode: i,
+            threats: g.map(|g| g.threats.clone()).unwrap_or_default(),
+            target: g.map(|g| g.target).unwrap_or_default(),
+            r_tgt_m: g.map(|g| g.r_tgt_m).unwrap_or_default(),
+            track,
+            success,
+            impact,
+        }
+    });
+    Ok(Episode { row, track })
+}
+
+fn env_config(c: &EvalConfig) -> EnvConfig {
+    let task = if c.task == EvalTask::Aiming { Task::Aiming } else { Task::Guidance };
+    EnvConfig::new(c.preset, task, RewardParams::default())
+}
+
+/// Runs episodes `i = start, start + stride, ...` on one env.
+fn worker<P: Port>(env: &mut Env<P>, c: &EvalConfig, start: u64, stride: u64) -> Result<Vec<Episode>, EvalError> {
+    let cfg = c.preset.config();
+    let mut pol = policies(c, &cfg)?;
+    let mut out = Vec::new();
+    let mut i = start;
+    while i < c.episodes {
+        let ep = fly_episode(env, c, &mut pol, i, (i as usize) < c.tracks).map_err(|e| EvalError::Env(format!("episode {i} (seed {}): {e}", c.seed_base + i)))?;
+        out.push(ep);
+        i += stride;
+    }
+    Ok(out)
+}
+
+/// Describes the policy for the summary: kind, model path(s), sha256.
+fn describe(p: &PolicySource) -> (PolicyKind, Option<String>, Option<String>) {
+    let sha = |p: &Path| output::sha256_file(p).ok();
+    match p {
+        PolicySource::Expert => (PolicyKind::Expert, None, None),
+        PolicySource::Model(m) => (PolicyKind::Model, Some(m.display().to_string()), sha(m)),
+        PolicySource::Pair(g, a) => {
+            let s = match (sha(g), sha(a)) {
+                (Some(x), Some(y)) => Some(format!("{x},{y}")),
+                _ => None,
+            };
+            (PolicyKind::Model, Some(format!("{},{}", g.display(), a.display())), s)
+        }
+    }
+}
+
+/// Runs the evaluation.
+pub fn evaluate(c: &EvalConfig) -> Result<EvalResult, EvalError> {
+    if c.episodes == 0 {
+        return Err(EvalError::Usage("--episodes must be at least 1".into()));
+    }
+    if c.seed_base + c.episodes > u32::MAX as u64 {
+        return Err(EvalError::Usage("--seed-base + --episodes must stay below 2^32 (scenario seeds are 32-bit)".into()));
+    }
+    // Load once up front so a bad model is one clear error, not one per thread.
+    policies(c, &c.preset.config())?;
+    let t0 = Instant::now();
+    let mut eps: Vec<Episode> = match &c.link {
+        None => {
+            let n = c.threads.clamp(1, 16).min(c.episodes as usize) as u64;
+            let results: Vec<Result<Vec<Episode>, EvalError>> = std::thread::scope(|s| {
+                let hs: Vec<_> = (0..n)
+                    .map(|t| {
+                        s.spawn(move || {
+                            let mut env = OfflineEnv::offline(env_config(c));
+                            worker(&mut env, c, t, n)
+                        })
+                    })
+                    .collect();
+                hs.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(EvalError::Env("an evaluation thread panicked".into())))).collect()
+            });
+            let mut all = Vec::new();
+            for r in results {
+                all.extend(r?);
+            }
+            all
+        }
+        Some(conn) => {
+            let mut env = LinkEnv::link(conn, env_config(c)).map_err(|e| EvalError::Env(format!("{conn}: {e}")))?;
+            worker(&mut env, c, 0, 1)?
+        }
+    };
+    eps.sort_by_key(|e| e.row.episode);
+    let wall_s = t0.elapsed().as_secs_f64();
+    let (kind, model, model_sha256) = describe(&c.policy);
+    let meta = EvalMeta { task: c.task.name().into(), preset: c.preset, policy: kind, model, model_sha256, seed_base: c.seed_base };
+    let rows: Vec<EpisodeRow> = eps.iter().map(|e| e.row).collect();
+    let summary = EvalSummary::from_episodes(meta, &rows);
+    let title = format!(
+        "{} {} — {} — {} episodes, success {:.1}%",
+        c.preset,
+        c.task.name(),
+        if kind == PolicyKind::Expert { "expert" } else { "model" },
+        c.episodes,
+        100.0 * summary.success_rate
+    );
+    let tracks = TracksFile { title, episodes: eps.into_iter().filter_map(|e| e.track).collect() };
+    Ok(EvalResult { summary, rows, tracks, wall_s })
+}
+
+/// Writes `episodes.csv`, `eval.json`, `tracks.json` and `monte_carlo.png` into `dir`.
+pub fn write_outputs(dir: &Path, r: &EvalResult) -> Result<(), EvalError> {
+    let e = |m: String| EvalError::Output(m);
+    std::fs::create_dir_all(dir).map_err(|x| e(format!("{}: {x}", dir.display())))?;
+    output::write_episodes_csv(&dir.join("episodes.csv"), &r.rows).map_err(|x| e(x.to_string()))?;
+    r.summary.write_json(&dir.join("eval.json")).map_err(|x| e(x.to_string()))?;
+    output::write_json_atomic(&dir.join("tracks.json"), &r.tracks).map_err(|x| e(x.to_string()))?;
+    plot_monte_carlo(&dir.join("monte_carlo.png"), &r.tracks.plot()).map_err(|x| e(x.to_string()))
+}
+
+/// The summary as a table.
+pub fn table(s: &EvalSummary, wall_s: f64) -> String {
+    let p = |x: Option<f64>| x.map(|v| format!("{v:.2}")).unwrap_or_else(|| "-".into());
+    let mut t = String::new();
+    t.push_str(&format!("{:<26} {}\n", "task", s.task));
+    t.push_str(&format!("{:<26} {}\n", "preset", s.preset));
+    t.push_str(&format!("{:<26} {}\n", "policy", if s.policy == PolicyKind::Expert { "expert" } else { "model" }));
+    if let Some(m) = &s.model {
+        t.push_str(&format!("{:<26} {}\n", "model", m));
+    }
+    t.push_str(&format!("{:<26} {} (seeds {}..{})\n", "episodes", s.episodes, s.seed_base, s.seed_base + s.episodes.saturating_sub(1)));
+    t.push_str(&format!("{:<26} {:.4} [{:.4}, {:.4}] (95% Wilson)\n", "success_rate", s.success_rate, s.success_ci95[0], s.success_ci95[1]));
+    for (k, v) in &s.failures {
+        t.push_str(&format!("{:<26} {}\n", format!("failures.{k}"), v));
+    }
+    t.push_str(&format!("{:<26} median {}  p90 {}\n", "flight_time_s", p(s.flight_time_s.median), p(s.flight_time_s.p90)));
+    t.push_str(&format!("{:<26} median {}  p90 {}\n", "predicted_impact_error_m", p(s.predicted_impact_error_m.median), p(s.predicted_impact_error_m.p90)));
+    if let Some(r) = &s.real_impact_error_m {
+        t.push_str(&format!("{:<26} median {}  p90 {}\n", "real_impact_error_m", p(r.median), p(r.p90)));
+    }
+    t.push_str(&format!("{:<26} {:.1} s\n", "wall time", wall_s));
+    t
+}
+
+/// The card of a model path exists (for `mission` without models: the shipped pair).
+pub fn card_exists(p: &Path) -> bool {
+    ModelCard::path_for(p).exists()
+}
