@@ -359,3 +359,90 @@ async fn a_real_time_sped_up_mission_releases_on_the_vehicle_clock() {
     assert!(r.result.reported_impact_error_m.is_some(), "{:?}", r.result);
     assert!(r.result.success, "{:?}", r.result);
 }
+
+/// A lockstep SITL on a UDP port, optionally signing.
+async fn lockstep_sitl(preset: Preset, seed: u64, key: Option<[u8; 32]>) -> (Server, std::net::SocketAddr) {
+    let mut fc = FcConfig::new(preset);
+    fc.lockstep = true;
+    let sc = fc.generate(seed, StartKind::Guidance);
+    let mut c = ServerConfig::new(fc, sc);
+    c.tcp = vec![];
+    c.out = vec![];
+    c.udpin = vec!["127.0.0.1:0".parse().unwrap()];
+    c.signing_key = key;
+    let s = Server::bind(c).await.expect("bind");
+    let a = s.addrs().udpin[0];
+    (s, a)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn yaw_rate_setpoints_and_servo_release_fly_a_mission() {
+    let (server, udp) = lockstep_sitl(Preset::Small, 6, None).await;
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let srv = tokio::spawn(server.run(async {
+        let _ = stop_rx.await;
+    }));
+    let s = Session::open(&Conn::parse(&format!("udpout:{udp}")).unwrap(), 255, 191, None, None).await.expect("open");
+    let pc = Preset::Small.config();
+    let mut c = cfg(pc.clone(), 6);
+    c.setpoint = SetpointForm::YawRate;
+    c.release = ReleaseMethod::Servo(9, 1100);
+    let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
+    let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
+    let r = fly(s, &c, None, &mut g, &mut a).await.expect("flown");
+    let _ = stop_tx.send(());
+    let _ = srv.await;
+    assert!(r.result.success, "{:?}", r.result);
+    assert!(r.result.reported_impact_error_m.is_some());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn signing_flies_with_the_key_and_not_without() {
+    let key = [7u8; 32];
+    let (server, udp) = lockstep_sitl(Preset::Small, 8, Some(key)).await;
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let srv = tokio::spawn(server.run(async {
+        let _ = stop_rx.await;
+    }));
+    let pc = Preset::Small.config();
+    let mut c = cfg(pc.clone(), 8);
+    c.preset.max_steps = 20;
+    // Without the key the vehicle's signed frames are refused: no heartbeat, not flown.
+    let s = Session::open(&Conn::parse(&format!("udpout:{udp}")).unwrap(), 255, 191, Some([9u8; 32]), None).await.expect("open");
+    let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
+    let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
+    let e = fly(s, &c, Some(true), &mut g, &mut a).await;
+    assert!(e.is_err(), "flew with the wrong key");
+    // With the key: flown (20 steps, then the step limit).
+    let s = Session::open(&Conn::parse(&format!("udpout:{udp}")).unwrap(), 255, 191, Some(key), None).await.expect("open");
+    let r = fly(s, &c, Some(true), &mut g, &mut a).await.expect("flown with the key");
+    assert_eq!(r.result.outcome, Outcome::Timeout, "{:?}", r.result);
+    assert!(r.setpoints_sent >= 20);
+    let _ = stop_tx.send(());
+    let _ = srv.await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_uploaded_mission_replaces_the_vehicles_target_and_threats() {
+    let (server, udp) = lockstep_sitl(Preset::Small, 9, None).await;
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let srv = tokio::spawn(server.run(async {
+        let _ = stop_rx.await;
+    }));
+    let pc = Preset::Small.config();
+    let mut c = cfg(pc.clone(), 9);
+    let target = skydrop_sitl::geo::Ned { n: -2500.0, e: 1500.0, d: -150.0 };
+    let threats = vec![skydrop_sitl::sensor::Threat { n: -1250.0, e: 750.0, radius_m: 150.0 }];
+    c.upload = Some((target, threats.clone()));
+    let s = Session::open(&Conn::parse(&format!("udpout:{udp}")).unwrap(), 255, 191, None, None).await.expect("open");
+    let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
+    let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
+    let r = fly(s, &c, Some(true), &mut g, &mut a).await.expect("flown");
+    let _ = stop_tx.send(());
+    let _ = srv.await;
+    let geom = r.geom.expect("geom");
+    assert!((geom.target[0] - target.n).abs() < 0.05 && (geom.target[1] - target.e).abs() < 0.05, "{:?}", geom.target);
+    assert_eq!(geom.threats.len(), 1);
+    assert!((geom.threats[0].n - threats[0].n).abs() < 0.05 && geom.threats[0].radius_m == 150.0);
+    assert!(r.result.success, "{:?}", r.result);
+}

@@ -27,6 +27,8 @@ kind = "advice"
 batch_size = 16
 buffer_size = 5000
 learning_starts = 40
+# beta constant: runs planned for different totals then sample alike (exact-resume checks)
+per_beta0 = 1.0
 train_every = 1
 actor_input = 8
 actor_hidden_width = 16
