@@ -801,6 +801,10 @@ pub async fn fly(
         if !f.set_mode(mode::GUIDED).await {
             return Err(FlyError::Preflight("the vehicle refused GUIDED".into()));
         }
+        if lockstep {
+            // A lockstep vehicle's HEARTBEAT comes once a wall second: ask for one now.
+            let _ = f.s.command(MavCmd::MAV_CMD_REQUEST_MESSAGE, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).await;
+        }
         f.s.wait_for(
             Duration::from_secs(3),
             |m| matches!(m, MavMessage::HEARTBEAT(h) if h.custom_mode == mode::GUIDED),

@@ -7,6 +7,15 @@ use std::sync::Arc;
 fn main() {
     tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into())).with_writer(std::io::stderr).init();
     let cli = Cli::parse();
+    if matches!(cli.cmd, Command::Train(_) | Command::Eval(_)) {
+        // At these network sizes candle's matmul is about 2x faster on one thread than on
+        // two (measured: docs/hp-fast.md); eval runs its own worker per core instead.
+        for var in ["RAYON_NUM_THREADS", "CANDLE_NUM_THREADS"] {
+            if std::env::var_os(var).is_none() {
+                std::env::set_var(var, "1");
+            }
+        }
+    }
     let rt = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
         Ok(rt) => rt,
         Err(e) => {

@@ -948,7 +948,8 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
     let mut last_ckpt_episode = p.episode;
     let mut interrupted = false;
 
-    'outer: while !done(&p) {
+    // total_steps is checked when an episode ends (it stops after that episode).
+    'outer: while p.episode < cfg.episodes {
         for i in 0..envs.len() {
             if stop.load(Ordering::Relaxed) {
                 interrupted = true;
