@@ -30,10 +30,25 @@ fn pure(preset: Preset, n: u64) -> f64 {
     let geom = MissionGeom::from_scenario(&cfg, &sc);
     let it = Integrator::new(mdp::model_airframe(&cfg), timing::PHYSICS_DT);
     let reward = RewardParams::default();
-    let fresh = || AircraftState { n: sc.start.n, e: sc.start.e, h: sc.alt_m, psi: sc.start.psi, nz: 0.0, airspeed: sc.airspeed_m_s };
+    let fresh = || AircraftState {
+        n: sc.start.n,
+        e: sc.start.e,
+        h: sc.alt_m,
+        psi: sc.start.psi,
+        nz: 0.0,
+        airspeed: sc.airspeed_m_s,
+    };
     let kin = |s: &AircraftState| {
         let v = s.ground_velocity(geom.wind_ne);
-        Kinematics { n: s.n, e: s.e, vn: v[0], ve: v[1], h: s.h, nz: s.nz, time_ms: 0 }
+        Kinematics {
+            n: s.n,
+            e: s.e,
+            vn: v[0],
+            ve: v[1],
+            h: s.h,
+            nz: s.nz,
+            time_ms: 0,
+        }
     };
     let mut s = fresh();
     let mut d = mdp::derive(&kin(&s), &geom);
@@ -84,7 +99,10 @@ fn env_rate(mut step: impl FnMut(u32, f32) -> bool, mut reset: impl FnMut(u32), 
 fn main() {
     for preset in [Preset::Small, Preset::Paper] {
         let r: Vec<f64> = (0..5).map(|_| pure(preset, 1_000_000)).collect();
-        println!("pure path ({preset}):        {:>12.0} steps/s (bar 1,000,000)", median(r));
+        println!(
+            "pure path ({preset}):        {:>12.0} steps/s (bar 1,000,000)",
+            median(r)
+        );
     }
     for preset in [Preset::Small, Preset::Paper] {
         for task in [Task::Guidance, Task::Aiming] {
@@ -93,7 +111,12 @@ fn main() {
                 .map(|_| {
                     let env = std::cell::RefCell::new(OfflineEnv::offline(cfg.clone()));
                     env_rate(
-                        |_, a| env.borrow_mut().step(a).map(|s| s.terminated || s.truncated).unwrap_or(true),
+                        |_, a| {
+                            env.borrow_mut()
+                                .step(a)
+                                .map(|s| s.terminated || s.truncated)
+                                .unwrap_or(true)
+                        },
                         |s| {
                             let _ = env.borrow_mut().reset(s);
                         },
@@ -101,17 +124,29 @@ fn main() {
                     )
                 })
                 .collect();
-            println!("offline env ({preset} {}): {:>12.0} steps/s (bar 100,000)", task.name(), median(r));
+            println!(
+                "offline env ({preset} {}): {:>12.0} steps/s (bar 100,000)",
+                task.name(),
+                median(r)
+            );
         }
     }
-    let rt = match tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build() {
+    let rt = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+    {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("no runtime: {e}");
             return;
         }
     };
-    let sitl = match rt.block_on(skydrop::demo::start_sitl(Preset::Small, SimParams::default(), 0)) {
+    let sitl = match rt.block_on(skydrop::demo::start_sitl(
+        Preset::Small,
+        SimParams::default(),
+        0,
+    )) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("no SITL: {e}");
@@ -125,7 +160,12 @@ fn main() {
             let r: Vec<f64> = (0..5)
                 .map(|_| {
                     env_rate(
-                        |_, a| env.borrow_mut().step(a).map(|s| s.terminated || s.truncated).unwrap_or(true),
+                        |_, a| {
+                            env.borrow_mut()
+                                .step(a)
+                                .map(|s| s.terminated || s.truncated)
+                                .unwrap_or(true)
+                        },
                         |s| {
                             let _ = env.borrow_mut().reset(s);
                         },
@@ -133,7 +173,10 @@ fn main() {
                     )
                 })
                 .collect();
-            println!("link env (small guidance, loopback UDP, lockstep SITL): {:>8.0} steps/s", median(r));
+            println!(
+                "link env (small guidance, loopback UDP, lockstep SITL): {:>8.0} steps/s",
+                median(r)
+            );
         }
         Err(e) => eprintln!("link env: {e}"),
     }

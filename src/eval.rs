@@ -17,7 +17,10 @@
 
 use crate::env::{Env, EnvConfig, EnvError, LinkEnv, OfflineEnv, Port};
 use crate::mdp::{self, ObsSpec, RewardParams, Task};
-use crate::output::{self, plot_monte_carlo, EpisodeRow, EvalMeta, EvalSummary, MonteCarloEpisode, MonteCarloPlot, PolicyKind};
+use crate::output::{
+    self, plot_monte_carlo, EpisodeRow, EvalMeta, EvalSummary, MonteCarloEpisode, MonteCarloPlot,
+    PolicyKind,
+};
 use crate::policy::{ExpertPolicy, ModelCard, ModelPolicy, TaskPolicy};
 use serde::{Deserialize, Serialize};
 use skydrop_sitl::preset::{Preset, PresetConfig};
@@ -143,7 +146,14 @@ impl TracksFile {
             episodes: self
                 .episodes
                 .iter()
-                .map(|e| MonteCarloEpisode { threats: e.threats.clone(), target: e.target, r_tgt_m: e.r_tgt_m, track: e.track.clone(), success: e.success, impact: e.impact })
+                .map(|e| MonteCarloEpisode {
+                    threats: e.threats.clone(),
+                    target: e.target,
+                    r_tgt_m: e.r_tgt_m,
+                    track: e.track.clone(),
+                    success: e.success,
+                    impact: e.impact,
+                })
                 .collect(),
         }
     }
@@ -180,9 +190,16 @@ struct Policies {
     aiming_spec: ObsSpec,
 }
 
-fn load_model(path: &Path, cfg: &PresetConfig, task: Task) -> Result<(Box<dyn TaskPolicy>, ObsSpec), EvalError> {
+fn load_model(
+    path: &Path,
+    cfg: &PresetConfig,
+    task: Task,
+) -> Result<(Box<dyn TaskPolicy>, ObsSpec), EvalError> {
     if !path.exists() {
-        return Err(EvalError::Model(format!("model {} does not exist", path.display())));
+        return Err(EvalError::Model(format!(
+            "model {} does not exist",
+            path.display()
+        )));
     }
     let m = ModelPolicy::load(path, cfg, task).map_err(|e| EvalError::Model(e.to_string()))?;
     let spec = m.card.obs.spec;
@@ -190,25 +207,45 @@ fn load_model(path: &Path, cfg: &PresetConfig, task: Task) -> Result<(Box<dyn Ta
 }
 
 fn policies(c: &EvalConfig, cfg: &PresetConfig) -> Result<Policies, EvalError> {
-    let expert = |task| -> Box<dyn TaskPolicy> { Box::new(ExpertPolicy { task, nz_max: cfg.nz_max }) };
+    let expert = |task| -> Box<dyn TaskPolicy> {
+        Box::new(ExpertPolicy {
+            task,
+            nz_max: cfg.nz_max,
+        })
+    };
     Ok(match (&c.policy, c.task) {
         (PolicySource::Expert, t) => Policies {
             guidance: (t != EvalTask::Aiming).then(|| expert(Task::Guidance)),
             aiming: (t != EvalTask::Guidance).then(|| expert(Task::Aiming)),
             aiming_spec: ObsSpec::Eq11,
         },
-        (PolicySource::Model(p), EvalTask::Guidance) => Policies { guidance: Some(load_model(p, cfg, Task::Guidance)?.0), aiming: None, aiming_spec: ObsSpec::Eq11 },
+        (PolicySource::Model(p), EvalTask::Guidance) => Policies {
+            guidance: Some(load_model(p, cfg, Task::Guidance)?.0),
+            aiming: None,
+            aiming_spec: ObsSpec::Eq11,
+        },
         (PolicySource::Model(p), EvalTask::Aiming) => {
             let (a, spec) = load_model(p, cfg, Task::Aiming)?;
-            Policies { guidance: None, aiming: Some(a), aiming_spec: spec }
+            Policies {
+                guidance: None,
+                aiming: Some(a),
+                aiming_spec: spec,
+            }
         }
         (PolicySource::Pair(g, a), EvalTask::Mission) => {
             let (g, _) = load_model(g, cfg, Task::Guidance)?;
             let (a, spec) = load_model(a, cfg, Task::Aiming)?;
-            Policies { guidance: Some(g), aiming: Some(a), aiming_spec: spec }
+            Policies {
+                guidance: Some(g),
+                aiming: Some(a),
+                aiming_spec: spec,
+            }
         }
         (PolicySource::Model(_), EvalTask::Mission) | (PolicySource::Pair(..), _) => {
-            return Err(EvalError::Usage("a mission takes --guidance-model and --aiming-model; one task takes --model".into()));
+            return Err(EvalError::Usage(
+                "a mission takes --guidance-model and --aiming-model; one task takes --model"
+                    .into(),
+            ));
         }
     })
 }
@@ -219,11 +256,28 @@ struct Episode {
     track: Option<TrackRecord>,
 }
 
-fn fly_episode<P: Port>(env: &mut Env<P>, c: &EvalConfig, pol: &mut Policies, i: u64, keep_track: bool) -> Result<Episode, EnvError> {
+fn fly_episode<P: Port>(
+    env: &mut Env<P>,
+    c: &EvalConfig,
+    pol: &mut Policies,
+    i: u64,
+    keep_track: bool,
+) -> Result<Episode, EnvError> {
     let seed = c.seed_base + i;
-    let first = if c.task == EvalTask::Aiming { Task::Aiming } else { Task::Guidance };
+    let first = if c.task == EvalTask::Aiming {
+        Task::Aiming
+    } else {
+        Task::Guidance
+    };
     env.cfg.task = first;
-    env.switch_task(first, if first == Task::Guidance { ObsSpec::Eq10 } else { pol.aiming_spec });
+    env.switch_task(
+        first,
+        if first == Task::Guidance {
+            ObsSpec::Eq10
+        } else {
+            pol.aiming_spec
+        },
+    );
     env.reset(seed as u32)?;
     let nz_max = env.cfg.preset.nz_max;
     let t0 = env.kinematics().time_ms;
@@ -231,13 +285,24 @@ fn fly_episode<P: Port>(env: &mut Env<P>, c: &EvalConfig, pol: &mut Policies, i:
     let mut min_edge = f64::INFINITY;
     let mut steps = 0u64;
     let (outcome, predicted, real, impact) = loop {
-        let (k, d) = (*env.kinematics(), *env.derived().ok_or_else(|| EnvError::Vehicle("no state".into()))?);
+        let (k, d) = (
+            *env.kinematics(),
+            *env.derived()
+                .ok_or_else(|| EnvError::Vehicle("no state".into()))?,
+        );
         min_edge = min_edge.min(d.min_edge);
         if keep_track {
             track.push([k.n, k.e]);
         }
-        let g = env.geom.as_ref().ok_or_else(|| EnvError::Vehicle("no geometry".into()))?;
-        let slot = if env.task == Task::Guidance { pol.guidance.as_mut() } else { pol.aiming.as_mut() };
+        let g = env
+            .geom
+            .as_ref()
+            .ok_or_else(|| EnvError::Vehicle("no geometry".into()))?;
+        let slot = if env.task == Task::Guidance {
+            pol.guidance.as_mut()
+        } else {
+            pol.aiming.as_mut()
+        };
         let p = slot.ok_or_else(|| EnvError::Vehicle("no policy for the task".into()))?;
         let cmd = p.command(&k, g, &d);
         let s = env.step((cmd.nz / nz_max) as f32)?;
@@ -256,7 +321,10 @@ fn fly_episode<P: Port>(env: &mut Env<P>, c: &EvalConfig, pol: &mut Policies, i:
             }
             (EvalTask::Mission, Task::Aiming, mdp::Outcome::Success) => {
                 let rep = env.release_and_wait()?;
-                let g = env.geom.as_ref().ok_or_else(|| EnvError::Vehicle("no geometry".into()))?;
+                let g = env
+                    .geom
+                    .as_ref()
+                    .ok_or_else(|| EnvError::Vehicle("no geometry".into()))?;
                 let real = rep.map(|r| r.err_m);
                 let impact = rep.map(|r| [g.target[0] + r.n_m, g.target[1] + r.e_m]);
                 let o = if env.breached() {
@@ -281,7 +349,17 @@ fn fly_episode<P: Port>(env: &mut Env<P>, c: &EvalConfig, pol: &mut Policies, i:
     }
     let success = outcome == output::Outcome::Success;
     let flight_time_s = k.time_ms.saturating_sub(t0) as f64 / 1000.0;
-    let row = EpisodeRow { episode: i, seed, outcome, success, steps, flight_time_s, predicted_impact_error_m: predicted, real_impact_error_m: real, min_threat_edge_m: min_edge };
+    let row = EpisodeRow {
+        episode: i,
+        seed,
+        outcome,
+        success,
+        steps,
+        flight_time_s,
+        predicted_impact_error_m: predicted,
+        real_impact_error_m: real,
+        min_threat_edge_m: min_edge,
+    };
     let track = keep_track.then(|| {
         let g = env.geom.as_ref();
         TrackRecord {
@@ -298,18 +376,28 @@ fn fly_episode<P: Port>(env: &mut Env<P>, c: &EvalConfig, pol: &mut Policies, i:
 }
 
 fn env_config(c: &EvalConfig) -> EnvConfig {
-    let task = if c.task == EvalTask::Aiming { Task::Aiming } else { Task::Guidance };
+    let task = if c.task == EvalTask::Aiming {
+        Task::Aiming
+    } else {
+        Task::Guidance
+    };
     EnvConfig::new(c.preset, task, RewardParams::default())
 }
 
 /// Runs episodes `i = start, start + stride, ...` on one env.
-fn worker<P: Port>(env: &mut Env<P>, c: &EvalConfig, start: u64, stride: u64) -> Result<Vec<Episode>, EvalError> {
+fn worker<P: Port>(
+    env: &mut Env<P>,
+    c: &EvalConfig,
+    start: u64,
+    stride: u64,
+) -> Result<Vec<Episode>, EvalError> {
     let cfg = c.preset.config();
     let mut pol = policies(c, &cfg)?;
     let mut out = Vec::new();
     let mut i = start;
     while i < c.episodes {
-        let ep = fly_episode(env, c, &mut pol, i, (i as usize) < c.tracks).map_err(|e| EvalError::Env(format!("episode {i} (seed {}): {e}", c.seed_base + i)))?;
+        let ep = fly_episode(env, c, &mut pol, i, (i as usize) < c.tracks)
+            .map_err(|e| EvalError::Env(format!("episode {i} (seed {}): {e}", c.seed_base + i)))?;
         out.push(ep);
         i += stride;
     }
@@ -327,7 +415,11 @@ fn describe(p: &PolicySource) -> (PolicyKind, Option<String>, Option<String>) {
                 (Some(x), Some(y)) => Some(format!("{x},{y}")),
                 _ => None,
             };
-            (PolicyKind::Model, Some(format!("{},{}", g.display(), a.display())), s)
+            (
+                PolicyKind::Model,
+                Some(format!("{},{}", g.display(), a.display())),
+                s,
+            )
         }
     }
 }
@@ -338,7 +430,9 @@ pub fn evaluate(c: &EvalConfig) -> Result<EvalResult, EvalError> {
         return Err(EvalError::Usage("--episodes must be at least 1".into()));
     }
     if c.seed_base + c.episodes > u32::MAX as u64 {
-        return Err(EvalError::Usage("--seed-base + --episodes must stay below 2^32 (scenario seeds are 32-bit)".into()));
+        return Err(EvalError::Usage(
+            "--seed-base + --episodes must stay below 2^32 (scenario seeds are 32-bit)".into(),
+        ));
     }
     // Load once up front so a bad model is one clear error, not one per thread.
     policies(c, &c.preset.config())?;
@@ -355,7 +449,13 @@ pub fn evaluate(c: &EvalConfig) -> Result<EvalResult, EvalError> {
                         })
                     })
                     .collect();
-                hs.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(EvalError::Env("an evaluation thread panicked".into())))).collect()
+                hs.into_iter()
+                    .map(|h| {
+                        h.join().unwrap_or_else(|_| {
+                            Err(EvalError::Env("an evaluation thread panicked".into()))
+                        })
+                    })
+                    .collect()
             });
             let mut all = Vec::new();
             for r in results {
@@ -364,26 +464,46 @@ pub fn evaluate(c: &EvalConfig) -> Result<EvalResult, EvalError> {
             all
         }
         Some(conn) => {
-            let mut env = LinkEnv::link(conn, env_config(c)).map_err(|e| EvalError::Env(format!("{conn}: {e}")))?;
+            let mut env = LinkEnv::link(conn, env_config(c))
+                .map_err(|e| EvalError::Env(format!("{conn}: {e}")))?;
             worker(&mut env, c, 0, 1)?
         }
     };
     eps.sort_by_key(|e| e.row.episode);
     let wall_s = t0.elapsed().as_secs_f64();
     let (kind, model, model_sha256) = describe(&c.policy);
-    let meta = EvalMeta { task: c.task.name().into(), preset: c.preset, policy: kind, model, model_sha256, seed_base: c.seed_base };
+    let meta = EvalMeta {
+        task: c.task.name().into(),
+        preset: c.preset,
+        policy: kind,
+        model,
+        model_sha256,
+        seed_base: c.seed_base,
+    };
     let rows: Vec<EpisodeRow> = eps.iter().map(|e| e.row).collect();
     let summary = EvalSummary::from_episodes(meta, &rows);
     let title = format!(
         "{} {} — {} — {} episodes, success {:.1}%",
         c.preset,
         c.task.name(),
-        if kind == PolicyKind::Expert { "expert" } else { "model" },
+        if kind == PolicyKind::Expert {
+            "expert"
+        } else {
+            "model"
+        },
         c.episodes,
         100.0 * summary.success_rate
     );
-    let tracks = TracksFile { title, episodes: eps.into_iter().filter_map(|e| e.track).collect() };
-    Ok(EvalResult { summary, rows, tracks, wall_s })
+    let tracks = TracksFile {
+        title,
+        episodes: eps.into_iter().filter_map(|e| e.track).collect(),
+    };
+    Ok(EvalResult {
+        summary,
+        rows,
+        tracks,
+        wall_s,
+    })
 }
 
 /// Writes `episodes.csv`, `eval.json`, `tracks.json` and `monte_carlo.png` into `dir`.
@@ -391,7 +511,9 @@ pub fn write_outputs(dir: &Path, r: &EvalResult) -> Result<(), EvalError> {
     let e = |m: String| EvalError::Output(m);
     std::fs::create_dir_all(dir).map_err(|x| e(format!("{}: {x}", dir.display())))?;
     output::write_episodes_csv(&dir.join("episodes.csv"), &r.rows).map_err(|x| e(x.to_string()))?;
-    r.summary.write_json(&dir.join("eval.json")).map_err(|x| e(x.to_string()))?;
+    r.summary
+        .write_json(&dir.join("eval.json"))
+        .map_err(|x| e(x.to_string()))?;
     output::write_json_atomic(&dir.join("tracks.json"), &r.tracks).map_err(|x| e(x.to_string()))?;
     plot_monte_carlo(&dir.join("monte_carlo.png"), &r.tracks.plot()).map_err(|x| e(x.to_string()))
 }
@@ -402,19 +524,51 @@ pub fn table(s: &EvalSummary, wall_s: f64) -> String {
     let mut t = String::new();
     t.push_str(&format!("{:<26} {}\n", "task", s.task));
     t.push_str(&format!("{:<26} {}\n", "preset", s.preset));
-    t.push_str(&format!("{:<26} {}\n", "policy", if s.policy == PolicyKind::Expert { "expert" } else { "model" }));
+    t.push_str(&format!(
+        "{:<26} {}\n",
+        "policy",
+        if s.policy == PolicyKind::Expert {
+            "expert"
+        } else {
+            "model"
+        }
+    ));
     if let Some(m) = &s.model {
         t.push_str(&format!("{:<26} {}\n", "model", m));
     }
-    t.push_str(&format!("{:<26} {} (seeds {}..{})\n", "episodes", s.episodes, s.seed_base, s.seed_base + s.episodes.saturating_sub(1)));
-    t.push_str(&format!("{:<26} {:.4} [{:.4}, {:.4}] (95% Wilson)\n", "success_rate", s.success_rate, s.success_ci95[0], s.success_ci95[1]));
+    t.push_str(&format!(
+        "{:<26} {} (seeds {}..{})\n",
+        "episodes",
+        s.episodes,
+        s.seed_base,
+        s.seed_base + s.episodes.saturating_sub(1)
+    ));
+    t.push_str(&format!(
+        "{:<26} {:.4} [{:.4}, {:.4}] (95% Wilson)\n",
+        "success_rate", s.success_rate, s.success_ci95[0], s.success_ci95[1]
+    ));
     for (k, v) in &s.failures {
         t.push_str(&format!("{:<26} {}\n", format!("failures.{k}"), v));
     }
-    t.push_str(&format!("{:<26} median {}  p90 {}\n", "flight_time_s", p(s.flight_time_s.median), p(s.flight_time_s.p90)));
-    t.push_str(&format!("{:<26} median {}  p90 {}\n", "predicted_impact_error_m", p(s.predicted_impact_error_m.median), p(s.predicted_impact_error_m.p90)));
+    t.push_str(&format!(
+        "{:<26} median {}  p90 {}\n",
+        "flight_time_s",
+        p(s.flight_time_s.median),
+        p(s.flight_time_s.p90)
+    ));
+    t.push_str(&format!(
+        "{:<26} median {}  p90 {}\n",
+        "predicted_impact_error_m",
+        p(s.predicted_impact_error_m.median),
+        p(s.predicted_impact_error_m.p90)
+    ));
     if let Some(r) = &s.real_impact_error_m {
-        t.push_str(&format!("{:<26} median {}  p90 {}\n", "real_impact_error_m", p(r.median), p(r.p90)));
+        t.push_str(&format!(
+            "{:<26} median {}  p90 {}\n",
+            "real_impact_error_m",
+            p(r.median),
+            p(r.p90)
+        ));
     }
     t.push_str(&format!("{:<26} {:.1} s\n", "wall time", wall_s));
     t

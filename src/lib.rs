@@ -1,12 +1,26 @@
 //! # skydrop — policy autopilot companion for fixed-wing air delivery
 //!
 //! # Layout
+//! Companion (flies a mission over any MAVLink link):
+//! - [`link`]: connection strings (udpin/udpout/tcp/tcpin/serial), the session (receive and
+//!   heartbeat tasks, tlog, command/ack helpers).
+//! - [`telemetry`]: vehicle state in local NED from what the autopilot sends.
+//! - [`mission`]: the mission-protocol download as a state machine (shared with the envs).
+//! - [`mdp`]: observations (Eq. 10-11), rewards (Eq. 13, 18-28), terminations, the release instant.
+//! - [`policy`]: model cards, the learned actor, the expert behind one trait.
+//! - [`expert`]: the hand-written baseline (pursuit + potential field, analytic aiming).
+//! - [`companion`]: the fly loop (pre-flight, GUIDED, decisions, release, failsafes).
+//! - [`demo`]: the in-process lockstep SITL of `skydrop demo`.
+//! - [`output`]: flight.tlog, result.json / eval JSON / episodes.csv, and the PNG figures.
+//! - [`cli`]: the `skydrop` command line.
+//!
+//! Trainer:
 //! - [`env`]: gym-like training environments (offline flight controller, lockstep link).
 //! - [`train`]: `skydrop train`, the PER-TD3 loop, run directory, checkpoints, hp sets.
 //! - [`eval`]: `skydrop eval`, Monte Carlo evaluation on tasks and full missions.
-//! - [`output`]: flight.tlog, result.json / eval JSON / episodes.csv, and the PNG figures.
 //! - [`per`]: proportional prioritized replay (sum tree + min tree).
-//! - [`td3`]: PER-TD3 networks (Tables 2-5), Adam, the update step.
+//! - [`td3`]: PER-TD3 networks (Tables 2-5), the hand-written backward, checkpoints.
+//! - [`adam`]: Adam with weight decay 0 and checkpointable moments.
 pub mod adam;
 pub mod cli;
 pub mod companion;

@@ -151,8 +151,8 @@ pub fn hp_paper(task: Task) -> Td3Config {
 ///   learn in fewer episodes (Table 1's K = 100 does ~5 updates in a small-preset episode);
 /// - `policy_delay` 2 instead of 10 (TD3's original value): the actor moves 5x more often;
 /// - `tau` 0.005 (TD3's) instead of 0.01: steadier targets at 50x the update rate;
-/// - `learning_rate` 3e-4 instead of 1e-3: the shallow nets at this update rate diverged
-///   less;
+/// - `learning_rate` 3e-4 instead of 1e-3: the usual TD3 / CleanRL rate, steadier at this update
+///   rate;
 /// - `buffer_size` 200,000 instead of 100,000: room for more episodes at the same memory;
 /// - `learning_starts` 2,000 instead of 128, with the expert as the warm-up policy (set in
 ///   [`TrainConfig`]'s resolution): the buffer starts with successful approaches, so the sparse
@@ -195,7 +195,9 @@ impl EnvKind {
             crate::link::Conn::parse(c).map_err(|e| format!("env `{s}`: {e}"))?;
             Ok(EnvKind::Link(c.to_string()))
         } else {
-            Err(format!("env `{s}`: expected offline or link:CONN (e.g. link:udpout:127.0.0.1:14550)"))
+            Err(format!(
+                "env `{s}`: expected offline or link:CONN (e.g. link:udpout:127.0.0.1:14550)"
+            ))
         }
     }
 }
@@ -283,8 +285,10 @@ impl TrainConfig {
     /// Parses a TOML text, naming any unknown or mistyped field, and resolves the `td3`
     /// table over the base of `hp` (after `flags`) and the task.
     pub fn resolve(text: &str, origin: &str, flags: &TrainFlags) -> Result<Self, TrainError> {
-        let table: toml::Table = toml::from_str(text).map_err(|e| TrainError::Usage(format!("{origin}: {e}")))?;
-        let mut cfg: TrainConfig = toml::from_str(text).map_err(|e| TrainError::Usage(format!("{origin}: {e}")))?;
+        let table: toml::Table =
+            toml::from_str(text).map_err(|e| TrainError::Usage(format!("{origin}: {e}")))?;
+        let mut cfg: TrainConfig =
+            toml::from_str(text).map_err(|e| TrainError::Usage(format!("{origin}: {e}")))?;
         if let Some(v) = flags.task {
             cfg.task = v;
         }
@@ -323,27 +327,41 @@ impl TrainConfig {
             HpSet::Paper => hp_paper(cfg.task),
             HpSet::Fast => hp_fast(cfg.task),
         };
-        let mut td3 = toml::Table::try_from(&base).map_err(|e| TrainError::Usage(format!("td3: {e}")))?;
+        let mut td3 =
+            toml::Table::try_from(&base).map_err(|e| TrainError::Usage(format!("td3: {e}")))?;
         if let Some(toml::Value::Table(t)) = table.get("td3") {
             for (k, v) in t {
                 td3.insert(k.clone(), v.clone());
             }
         }
-        cfg.td3 = toml::Value::Table(td3).try_into().map_err(|e| TrainError::Usage(format!("{origin}: td3: {e}")))?;
+        cfg.td3 = toml::Value::Table(td3)
+            .try_into()
+            .map_err(|e| TrainError::Usage(format!("{origin}: td3: {e}")))?;
         // The warm-up of hp fast is the expert unless the file chose one.
         if cfg.hp == HpSet::Fast && !table.contains_key("warmup") {
             cfg.warmup = WarmupPolicy::Expert;
         }
-        let reward_gamma = table.get("reward").and_then(|r| r.get("gamma")).and_then(|g| g.as_float());
+        let reward_gamma = table
+            .get("reward")
+            .and_then(|r| r.get("gamma"))
+            .and_then(|g| g.as_float());
         if let Some(g) = reward_gamma {
             if (g - cfg.td3.gamma).abs() > 1e-12 {
                 return Err(TrainError::Usage(format!("{origin}: reward.gamma {g} differs from td3.gamma {} (PBRS needs the learner's gamma)", cfg.td3.gamma)));
             }
         }
         cfg.reward.gamma = cfg.td3.gamma;
-        let spec = cfg.obs_spec.unwrap_or(if cfg.task == Task::Guidance { ObsSpec::Eq10 } else { ObsSpec::Eq11 });
+        let spec = cfg.obs_spec.unwrap_or(if cfg.task == Task::Guidance {
+            ObsSpec::Eq10
+        } else {
+            ObsSpec::Eq11
+        });
         if spec.task() != cfg.task {
-            return Err(TrainError::Usage(format!("obs_spec {} is not a {} observation", spec.name(), cfg.task.name())));
+            return Err(TrainError::Usage(format!(
+                "obs_spec {} is not a {} observation",
+                spec.name(),
+                cfg.task.name()
+            )));
         }
         cfg.obs_spec = Some(spec);
         cfg.validate()?;
@@ -363,9 +381,15 @@ impl TrainConfig {
             return bad("td3.train_every must be positive".into());
         }
         if self.td3.buffer_size < self.td3.batch_size {
-            return bad(format!("td3.buffer_size {} is smaller than td3.batch_size {}", self.td3.buffer_size, self.td3.batch_size));
+            return bad(format!(
+                "td3.buffer_size {} is smaller than td3.batch_size {}",
+                self.td3.buffer_size, self.td3.batch_size
+            ));
         }
-        for (name, r) in [("sim.eta_turn_range", self.sim.eta_turn_range), ("sim.tau_range", self.sim.tau_range)] {
+        for (name, r) in [
+            ("sim.eta_turn_range", self.sim.eta_turn_range),
+            ("sim.tau_range", self.sim.tau_range),
+        ] {
             if let Some([lo, hi]) = r {
                 if !(lo > 0.0 && lo <= hi && hi.is_finite()) {
                     return bad(format!("{name} [{lo}, {hi}] must be 0 < lo <= hi"));
@@ -377,7 +401,11 @@ impl TrainConfig {
 
     /// The observation spec (resolved).
     pub fn spec(&self) -> ObsSpec {
-        self.obs_spec.unwrap_or(if self.task == Task::Guidance { ObsSpec::Eq10 } else { ObsSpec::Eq11 })
+        self.obs_spec.unwrap_or(if self.task == Task::Guidance {
+            ObsSpec::Eq10
+        } else {
+            ObsSpec::Eq11
+        })
     }
 
     /// The networks' shape.
@@ -488,7 +516,12 @@ fn cut_metrics(path: &Path, episode: u64) -> Result<(), TrainError> {
     match lines.next() {
         Some(h) if h == metrics_header() => {}
         None => {}
-        Some(h) => return Err(TrainError::Io(format!("{}: unexpected header `{h}`", path.display()))),
+        Some(h) => {
+            return Err(TrainError::Io(format!(
+                "{}: unexpected header `{h}`",
+                path.display()
+            )))
+        }
     }
     out.push_str(&metrics_header());
     out.push('\n');
@@ -517,7 +550,11 @@ struct MetricsWriter {
 impl MetricsWriter {
     fn open(path: &Path) -> Result<Self, TrainError> {
         let new = !path.exists();
-        let mut file = fs::OpenOptions::new().create(true).append(true).open(path).map_err(io(path.display()))?;
+        let mut file = fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(io(path.display()))?;
         if new {
             writeln!(file, "{}", metrics_header()).map_err(io(path.display()))?;
         }
@@ -525,21 +562,48 @@ impl MetricsWriter {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn row(&mut self, global_step: u64, episode: u64, ret: f64, len: u64, sr: f64, sps: u64, l: &LastLosses, wall_s: f64) -> Result<(), TrainError> {
+    fn row(
+        &mut self,
+        global_step: u64,
+        episode: u64,
+        ret: f64,
+        len: u64,
+        sr: f64,
+        sps: u64,
+        l: &LastLosses,
+        wall_s: f64,
+    ) -> Result<(), TrainError> {
         let o = |v: Option<f32>| v.map(|x| x.to_string()).unwrap_or_default();
-        writeln!(self.file, "{global_step},{episode},{ret},{len},{sr},{sps},{},{},{},{},{wall_s:.3}", o(l.qf1), o(l.qf2), o(l.actor), o(l.qf1_values))
-            .and_then(|_| self.file.flush())
-            .map_err(io("metrics.csv"))
+        writeln!(
+            self.file,
+            "{global_step},{episode},{ret},{len},{sr},{sps},{},{},{},{},{wall_s:.3}",
+            o(l.qf1),
+            o(l.qf2),
+            o(l.actor),
+            o(l.qf1_values)
+        )
+        .and_then(|_| self.file.flush())
+        .map_err(io("metrics.csv"))
     }
 }
 
 /// The newest complete checkpoint directory of a run (`checkpoints/epNNNNNNNN`).
 pub fn latest_checkpoint(run_or_ckpts: &Path) -> Option<PathBuf> {
-    let dir = if run_or_ckpts.join("checkpoints").is_dir() { run_or_ckpts.join("checkpoints") } else { run_or_ckpts.to_path_buf() };
+    let dir = if run_or_ckpts.join("checkpoints").is_dir() {
+        run_or_ckpts.join("checkpoints")
+    } else {
+        run_or_ckpts.to_path_buf()
+    };
     let mut best: Option<(u64, PathBuf)> = None;
     for e in fs::read_dir(&dir).ok()?.flatten() {
         let name = e.file_name();
-        let Some(n) = name.to_str().and_then(|s| s.strip_prefix("ep")).and_then(|s| s.parse::<u64>().ok()) else { continue };
+        let Some(n) = name
+            .to_str()
+            .and_then(|s| s.strip_prefix("ep"))
+            .and_then(|s| s.parse::<u64>().ok())
+        else {
+            continue;
+        };
         if best.as_ref().is_none_or(|(b, _)| n > *b) {
             best = Some((n, e.path()));
         }
@@ -555,16 +619,26 @@ pub fn init_dir(p: &Path) -> Result<PathBuf, TrainError> {
     latest_checkpoint(p).ok_or_else(|| TrainError::Checkpoint { path: p.into(), message: "no checkpoint there (expected a run directory, its checkpoints/ or a checkpoint directory)".into() })
 }
 
-fn save_checkpoint(run: &Path, td3: &Td3, replay: &PrioritizedReplay, progress: &Progress) -> Result<PathBuf, TrainError> {
+fn save_checkpoint(
+    run: &Path,
+    td3: &Td3,
+    replay: &PrioritizedReplay,
+    progress: &Progress,
+) -> Result<PathBuf, TrainError> {
     let ckpts = run.join("checkpoints");
     fs::create_dir_all(&ckpts).map_err(io(ckpts.display()))?;
-    let tmp = ckpts.join(format!(".tmp-ep{:08}-{}", progress.episode, std::process::id()));
+    let tmp = ckpts.join(format!(
+        ".tmp-ep{:08}-{}",
+        progress.episode,
+        std::process::id()
+    ));
     if tmp.exists() {
         fs::remove_dir_all(&tmp).map_err(io(tmp.display()))?;
     }
     td3.save_checkpoint(&tmp).map_err(td3_err)?;
     replay.save(tmp.join("replay.bin")).map_err(per_err)?;
-    let state = serde_json::to_string_pretty(progress).map_err(|e| TrainError::Io(format!("state.json: {e}")))?;
+    let state = serde_json::to_string_pretty(progress)
+        .map_err(|e| TrainError::Io(format!("state.json: {e}")))?;
     let sp = tmp.join("state.json");
     (|| -> std::io::Result<()> {
         let mut f = fs::File::create(&sp)?;
@@ -574,7 +648,11 @@ fn save_checkpoint(run: &Path, td3: &Td3, replay: &PrioritizedReplay, progress: 
     .map_err(io(sp.display()))?;
     let dst = ckpts.join(format!("ep{:08}", progress.episode));
     if dst.exists() {
-        let old = ckpts.join(format!(".old-ep{:08}-{}", progress.episode, std::process::id()));
+        let old = ckpts.join(format!(
+            ".old-ep{:08}-{}",
+            progress.episode,
+            std::process::id()
+        ));
         fs::rename(&dst, &old).map_err(io(dst.display()))?;
         let _ = fs::remove_dir_all(&old);
     }
@@ -583,7 +661,13 @@ fn save_checkpoint(run: &Path, td3: &Td3, replay: &PrioritizedReplay, progress: 
     let mut eps: Vec<(u64, PathBuf)> = fs::read_dir(&ckpts)
         .map_err(io(ckpts.display()))?
         .flatten()
-        .filter_map(|e| e.file_name().to_str().and_then(|s| s.strip_prefix("ep")).and_then(|s| s.parse::<u64>().ok()).map(|n| (n, e.path())))
+        .filter_map(|e| {
+            e.file_name()
+                .to_str()
+                .and_then(|s| s.strip_prefix("ep"))
+                .and_then(|s| s.parse::<u64>().ok())
+                .map(|n| (n, e.path()))
+        })
         .collect();
     eps.sort();
     if eps.len() > 2 {
@@ -594,12 +678,23 @@ fn save_checkpoint(run: &Path, td3: &Td3, replay: &PrioritizedReplay, progress: 
     Ok(dst)
 }
 
-fn load_checkpoint(dir: &Path, cfg: &TrainConfig) -> Result<(Td3, PrioritizedReplay, Progress), TrainError> {
-    let bad = |m: String| TrainError::Checkpoint { path: dir.into(), message: m };
-    let text = fs::read_to_string(dir.join("state.json")).map_err(|e| bad(format!("state.json: {e}")))?;
-    let p: Progress = serde_json::from_str(&text).map_err(|e| bad(format!("state.json is corrupt: {e}")))?;
+fn load_checkpoint(
+    dir: &Path,
+    cfg: &TrainConfig,
+) -> Result<(Td3, PrioritizedReplay, Progress), TrainError> {
+    let bad = |m: String| TrainError::Checkpoint {
+        path: dir.into(),
+        message: m,
+    };
+    let text =
+        fs::read_to_string(dir.join("state.json")).map_err(|e| bad(format!("state.json: {e}")))?;
+    let p: Progress =
+        serde_json::from_str(&text).map_err(|e| bad(format!("state.json is corrupt: {e}")))?;
     if p.version != PROGRESS_VERSION {
-        return Err(bad(format!("state.json version {} (this build reads {PROGRESS_VERSION})", p.version)));
+        return Err(bad(format!(
+            "state.json version {} (this build reads {PROGRESS_VERSION})",
+            p.version
+        )));
     }
     let shape = cfg.shape();
     if p.task != cfg.task || p.preset != cfg.preset || p.obs_spec != cfg.spec() {
@@ -614,30 +709,57 @@ fn load_checkpoint(dir: &Path, cfg: &TrainConfig) -> Result<(Td3, PrioritizedRep
         )));
     }
     if p.shape != shape {
-        return Err(bad(format!("network shape {:?} differs from the configuration's {:?}", p.shape, shape)));
+        return Err(bad(format!(
+            "network shape {:?} differs from the configuration's {:?}",
+            p.shape, shape
+        )));
     }
     let td3 = Td3::load_checkpoint(dir, cfg.td3.clone(), shape).map_err(|e| bad(e.to_string()))?;
-    let replay = PrioritizedReplay::load(dir.join("replay.bin")).map_err(|e| bad(format!("replay.bin: {e}")))?;
+    let replay = PrioritizedReplay::load(dir.join("replay.bin"))
+        .map_err(|e| bad(format!("replay.bin: {e}")))?;
     if replay.obs_dim() != cfg.spec().dim() || replay.action_dim() != 1 {
-        return Err(bad(format!("replay.bin holds obs {} / action {}, the run needs {} / 1", replay.obs_dim(), replay.action_dim(), cfg.spec().dim())));
+        return Err(bad(format!(
+            "replay.bin holds obs {} / action {}, the run needs {} / 1",
+            replay.obs_dim(),
+            replay.action_dim(),
+            cfg.spec().dim()
+        )));
     }
     Ok((td3, replay, p))
 }
 
 fn machine() -> serde_json::Value {
-    let cpu = fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|s| s.trim().to_string()));
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let cpu = fs::read_to_string("/proc/cpuinfo").ok().and_then(|t| {
+        t.lines()
+            .find(|l| l.starts_with("model name"))
+            .and_then(|l| l.split(':').nth(1))
+            .map(|s| s.trim().to_string())
+    });
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     serde_json::json!({ "cpu": cpu, "cores": cores })
 }
 
 fn git_commit() -> Option<String> {
-    let o = std::process::Command::new("git").args(["rev-parse", "HEAD"]).stderr(std::process::Stdio::null()).output().ok()?;
-    o.status.success().then(|| String::from_utf8_lossy(&o.stdout).trim().to_string()).filter(|s| !s.is_empty())
+    let o = std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .stderr(std::process::Stdio::null())
+        .output()
+        .ok()?;
+    o.status
+        .success()
+        .then(|| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .filter(|s| !s.is_empty())
 }
 
-fn write_model(run: &Path, cfg: &TrainConfig, td3: &Td3, p: &Progress, command: &str) -> Result<(), TrainError> {
+fn write_model(
+    run: &Path,
+    cfg: &TrainConfig,
+    td3: &Td3,
+    p: &Progress,
+    command: &str,
+) -> Result<(), TrainError> {
     let path = run.join("actor.safetensors");
     td3.save_actor(&path).map_err(td3_err)?;
     let spec = cfg.spec();
@@ -656,13 +778,21 @@ fn write_model(run: &Path, cfg: &TrainConfig, td3: &Td3, p: &Progress, command: 
     if let Some(c) = git_commit() {
         training["commit"] = serde_json::Value::String(c);
     }
-    let mut hp = serde_json::to_value(&cfg.td3).map_err(|e| TrainError::Io(format!("actor.json: {e}")))?;
+    let mut hp =
+        serde_json::to_value(&cfg.td3).map_err(|e| TrainError::Io(format!("actor.json: {e}")))?;
     hp["name"] = serde_json::Value::String(cfg.hp.name().into());
     let card = ModelCard {
         task: cfg.task,
         preset: cfg.preset,
-        obs: ObsCard { spec, names: spec.names().iter().map(|s| s.to_string()).collect(), scales: spec.scales(&preset) },
-        action: ActionCard { name: "n_z".into(), scale: preset.nz_max },
+        obs: ObsCard {
+            spec,
+            names: spec.names().iter().map(|s| s.to_string()).collect(),
+            scales: spec.scales(&preset),
+        },
+        action: ActionCard {
+            name: "n_z".into(),
+            scale: preset.nz_max,
+        },
         actor_layers: td3.shape().actor_layers(),
         activation: "tanh".into(),
         reward: Some(reward_name(cfg.reward.kind).into()),
@@ -670,7 +800,8 @@ fn write_model(run: &Path, cfg: &TrainConfig, td3: &Td3, p: &Progress, command: 
         training,
         evaluation: None,
     };
-    crate::output::write_json_atomic(&ModelCard::path_for(&path), &card).map_err(|e| TrainError::Io(e.to_string()))
+    crate::output::write_json_atomic(&ModelCard::path_for(&path), &card)
+        .map_err(|e| TrainError::Io(e.to_string()))
 }
 
 /// Lower-case reward name.
@@ -720,8 +851,20 @@ impl TrainEnv {
     /// The expert's normalised action for the current state.
     fn expert(&self) -> f32 {
         let (task, nz_max, k, g, d) = match self {
-            TrainEnv::Offline(e) => (e.task, e.cfg.preset.nz_max, *e.kinematics(), e.geom.as_ref(), e.derived()),
-            TrainEnv::Link(e, _) => (e.task, e.cfg.preset.nz_max, *e.kinematics(), e.geom.as_ref(), e.derived()),
+            TrainEnv::Offline(e) => (
+                e.task,
+                e.cfg.preset.nz_max,
+                *e.kinematics(),
+                e.geom.as_ref(),
+                e.derived(),
+            ),
+            TrainEnv::Link(e, _) => (
+                e.task,
+                e.cfg.preset.nz_max,
+                *e.kinematics(),
+                e.geom.as_ref(),
+                e.derived(),
+            ),
         };
         match (g, d) {
             (Some(g), Some(d)) => (expert::command(task, &k, g, d, nz_max) / nz_max) as f32,
@@ -764,7 +907,13 @@ impl EpisodeBuf {
     fn store(&self, replay: &mut PrioritizedReplay) -> Result<(), PerError> {
         let o = replay.obs_dim();
         for j in 0..self.len() {
-            replay.push(&self.obs[j * o..(j + 1) * o], &self.actions[j..j + 1], self.rewards[j], &self.next_obs[j * o..(j + 1) * o], self.terminated[j])?;
+            replay.push(
+                &self.obs[j * o..(j + 1) * o],
+                &self.actions[j..j + 1],
+                self.rewards[j],
+                &self.next_obs[j * o..(j + 1) * o],
+                self.terminated[j],
+            )?;
         }
         Ok(())
     }
@@ -796,22 +945,36 @@ pub struct TrainSummary {
 }
 
 fn unix_time() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0)
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
 }
 
 /// Resolves flags + file into the run's configuration and directory.
 pub fn prepare(flags: &TrainFlags) -> Result<(TrainConfig, PathBuf, bool), TrainError> {
     if let Some(run) = &flags.resume {
         if flags.out.is_some() {
-            return Err(TrainError::Usage("--resume RUN_DIR is the run directory: drop --out".into()));
+            return Err(TrainError::Usage(
+                "--resume RUN_DIR is the run directory: drop --out".into(),
+            ));
         }
         let p = run.join("config.toml");
-        let text = fs::read_to_string(&p).map_err(|e| TrainError::Usage(format!("--resume {}: cannot read config.toml: {e}", run.display())))?;
+        let text = fs::read_to_string(&p).map_err(|e| {
+            TrainError::Usage(format!(
+                "--resume {}: cannot read config.toml: {e}",
+                run.display()
+            ))
+        })?;
         let cfg = TrainConfig::resolve(&text, &p.display().to_string(), flags)?;
         return Ok((cfg, run.clone(), true));
     }
     let (text, origin) = match &flags.config {
-        Some(p) => (fs::read_to_string(p).map_err(|e| TrainError::Usage(format!("--config {}: {e}", p.display())))?, p.display().to_string()),
+        Some(p) => (
+            fs::read_to_string(p)
+                .map_err(|e| TrainError::Usage(format!("--config {}: {e}", p.display())))?,
+            p.display().to_string(),
+        ),
         None => {
             let missing: Vec<&str> = [
                 ("--task", flags.task.is_none()),
@@ -826,7 +989,10 @@ pub fn prepare(flags: &TrainFlags) -> Result<(TrainConfig, PathBuf, bool), Train
             .map(|(f, _)| *f)
             .collect();
             if !missing.is_empty() {
-                return Err(TrainError::Usage(format!("missing {} (give them, or --config FILE.toml, or --resume RUN_DIR)", missing.join(", "))));
+                return Err(TrainError::Usage(format!(
+                    "missing {} (give them, or --config FILE.toml, or --resume RUN_DIR)",
+                    missing.join(", ")
+                )));
             }
             (String::new(), "flags".to_string())
         }
@@ -834,10 +1000,20 @@ pub fn prepare(flags: &TrainFlags) -> Result<(TrainConfig, PathBuf, bool), Train
     let cfg = TrainConfig::resolve(&text, &origin, flags)?;
     let dir = match &flags.out {
         Some(d) => d.clone(),
-        None => PathBuf::from("runs").join(format!("{}-{}__{}__{}__{}", cfg.preset, cfg.task.name(), reward_name(cfg.reward.kind), cfg.seed, unix_time())),
+        None => PathBuf::from("runs").join(format!(
+            "{}-{}__{}__{}__{}",
+            cfg.preset,
+            cfg.task.name(),
+            reward_name(cfg.reward.kind),
+            cfg.seed,
+            unix_time()
+        )),
     };
     if dir.join("metrics.csv").exists() || dir.join("checkpoints").exists() {
-        return Err(TrainError::Usage(format!("{} already holds a run: continue it with --resume {0}, or choose another --out", dir.display())));
+        return Err(TrainError::Usage(format!(
+            "{} already holds a run: continue it with --resume {0}, or choose another --out",
+            dir.display()
+        )));
     }
     Ok((cfg, dir, false))
 }
@@ -851,28 +1027,43 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
     let shape = cfg.shape();
     let spec = cfg.spec();
     let o = spec.dim();
-    let command = if flags.command.is_empty() { "skydrop train".to_string() } else { flags.command.clone() };
+    let command = if flags.command.is_empty() {
+        "skydrop train".to_string()
+    } else {
+        flags.command.clone()
+    };
 
     // Learner, replay buffer and counters: from the checkpoint, or fresh.
     let (mut td3, mut replay, mut p) = if resuming {
         let ck = latest_checkpoint(&run_dir).ok_or_else(|| TrainError::Checkpoint {
             path: run_dir.join("checkpoints"),
-            message: "no checkpoint to resume from (the run stopped before its first checkpoint)".into(),
+            message: "no checkpoint to resume from (the run stopped before its first checkpoint)"
+                .into(),
         })?;
         let (t, r, p) = load_checkpoint(&ck, &cfg)?;
         cut_metrics(&run_dir.join("metrics.csv"), p.episode)?;
-        eprintln!("resume: {} at episode {}, step {}", ck.display(), p.episode, p.global_step);
+        eprintln!(
+            "resume: {} at episode {}, step {}",
+            ck.display(),
+            p.episode,
+            p.global_step
+        );
         (t, r, p)
     } else {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let net_seed: u64 = rng.random();
-        let mut t = Td3::new(cfg.td3.clone(), shape.clone(), net_seed).map_err(|e| TrainError::Usage(format!("td3: {e}")))?;
+        let mut t = Td3::new(cfg.td3.clone(), shape.clone(), net_seed)
+            .map_err(|e| TrainError::Usage(format!("td3: {e}")))?;
         if let Some(init) = &cfg.init {
             let d = init_dir(init)?;
-            t.load_networks(&d).map_err(|e| TrainError::Checkpoint { path: d.clone(), message: format!("--init: {e}") })?;
+            t.load_networks(&d).map_err(|e| TrainError::Checkpoint {
+                path: d.clone(),
+                message: format!("--init: {e}"),
+            })?;
             eprintln!("init: networks from {}", d.display());
         }
-        let r = PrioritizedReplay::new(cfg.td3.buffer_size, o, 1, cfg.td3.per_alpha).map_err(per_err)?;
+        let r = PrioritizedReplay::new(cfg.td3.buffer_size, o, 1, cfg.td3.per_alpha)
+            .map_err(per_err)?;
         let p = Progress {
             version: PROGRESS_VERSION,
             task: cfg.task,
@@ -893,7 +1084,9 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
     fs::write(&cfg_tmp, &cfg_text).map_err(io(cfg_tmp.display()))?;
     fs::rename(&cfg_tmp, run_dir.join("config.toml")).map_err(io("config.toml"))?;
 
-    let done = |p: &Progress| p.episode >= cfg.episodes || (cfg.total_steps > 0 && p.global_step >= cfg.total_steps);
+    let done = |p: &Progress| {
+        p.episode >= cfg.episodes || (cfg.total_steps > 0 && p.global_step >= cfg.total_steps)
+    };
     let summary = |p: &Progress, td3: &Td3, interrupted: bool| TrainSummary {
         run_dir: run_dir.clone(),
         episodes: p.episode,
@@ -903,7 +1096,12 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
         interrupted,
     };
     if done(&p) {
-        eprintln!("train: {} already has {} episodes ({} steps): nothing to do", run_dir.display(), p.episode, p.global_step);
+        eprintln!(
+            "train: {} already has {} episodes ({} steps): nothing to do",
+            run_dir.display(),
+            p.episode,
+            p.global_step
+        );
         if !run_dir.join("actor.safetensors").exists() {
             write_model(&run_dir, &cfg, &td3, &p, &command)?;
         }
@@ -926,18 +1124,22 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
     let env_cfg = cfg.env_config();
     let mut envs = Vec::with_capacity(cfg.num_envs);
     for _ in 0..cfg.num_envs {
-        let mut e = TrainEnv::new(&env_kind, env_cfg.clone()).map_err(|e| TrainError::Env(format!("{}: {e}", cfg.env)))?;
+        let mut e = TrainEnv::new(&env_kind, env_cfg.clone())
+            .map_err(|e| TrainError::Env(format!("{}: {e}", cfg.env)))?;
         let s = scenario_seed(&mut p.rng);
-        e.reset(s).map_err(|e| TrainError::Env(format!("{}: reset: {e}", cfg.env)))?;
+        e.reset(s)
+            .map_err(|e| TrainError::Env(format!("{}: reset: {e}", cfg.env)))?;
         envs.push(e);
     }
     let mut bufs: Vec<EpisodeBuf> = (0..cfg.num_envs).map(|_| EpisodeBuf::default()).collect();
 
     let bar = indicatif::ProgressBar::new(cfg.episodes);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} episodes  {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
     );
     bar.set_position(p.episode);
     let t_start = Instant::now();
@@ -961,7 +1163,8 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
                 match cfg.warmup {
                     WarmupPolicy::Random => p.rng.random_range(-1.0f32..=1.0),
                     WarmupPolicy::Expert => {
-                        let a = f64::from(envs[i].expert()) + cfg.td3.exploration_noise * crate::td3::gaussian(&mut p.rng);
+                        let a = f64::from(envs[i].expert())
+                            + cfg.td3.exploration_noise * crate::td3::gaussian(&mut p.rng);
                         a.clamp(-1.0, 1.0) as f32
                     }
                     WarmupPolicy::Actor => td3.explore(obs, &mut p.rng).map_err(td3_err)?[0],
@@ -1000,11 +1203,21 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
             b.ret += out.reward;
 
             // Algorithm 1: one critic update every K env steps (the actor every N_delayed-th).
-            if p.global_step as usize >= cfg.td3.learning_starts && replay.len() >= cfg.td3.batch_size && p.global_step.is_multiple_of(cfg.td3.train_every as u64) {
-                let beta = annealed_beta(cfg.td3.per_beta0, p.episode as f64 / cfg.episodes.max(1) as f64);
-                replay.sample_into(cfg.td3.batch_size, beta, &mut p.rng, &mut batch).map_err(per_err)?;
+            if p.global_step as usize >= cfg.td3.learning_starts
+                && replay.len() >= cfg.td3.batch_size
+                && p.global_step.is_multiple_of(cfg.td3.train_every as u64)
+            {
+                let beta = annealed_beta(
+                    cfg.td3.per_beta0,
+                    p.episode as f64 / cfg.episodes.max(1) as f64,
+                );
+                replay
+                    .sample_into(cfg.td3.batch_size, beta, &mut p.rng, &mut batch)
+                    .map_err(per_err)?;
                 let st = td3.update(&batch, &mut p.rng).map_err(td3_err)?;
-                replay.update_priorities(&batch.indices, &st.td_abs).map_err(per_err)?;
+                replay
+                    .update_priorities(&batch.indices, &st.td_abs)
+                    .map_err(per_err)?;
                 p.losses.record(&st);
             }
 
@@ -1022,10 +1235,25 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
                 let sps = ((p.global_step - step0) as f64 / el.max(1e-9)) as u64;
                 let ups = (td3.critic_updates() - upd0) as f64 / el.max(1e-9);
                 let sr = success_rate(&p.recent);
-                metrics.row(p.global_step, p.episode, ret, len, sr, sps, &p.losses, p.wall_s)?;
+                metrics.row(
+                    p.global_step,
+                    p.episode,
+                    ret,
+                    len,
+                    sr,
+                    sps,
+                    &p.losses,
+                    p.wall_s,
+                )?;
                 bar.set_position(p.episode);
-                bar.set_message(format!("{sps} steps/s  {ups:.1} updates/s  success(100) {:.0}%", 100.0 * sr));
-                if cfg.checkpoint_every > 0 && p.episode.is_multiple_of(cfg.checkpoint_every) && !done(&p) {
+                bar.set_message(format!(
+                    "{sps} steps/s  {ups:.1} updates/s  success(100) {:.0}%",
+                    100.0 * sr
+                ));
+                if cfg.checkpoint_every > 0
+                    && p.episode.is_multiple_of(cfg.checkpoint_every)
+                    && !done(&p)
+                {
                     save_checkpoint(&run_dir, &td3, &replay, &p)?;
                     last_ckpt_episode = p.episode;
                     if bar.is_hidden() {
@@ -1106,25 +1334,41 @@ mod tests {
 
     #[test]
     fn unknown_fields_are_named() {
-        let e = TrainConfig::resolve("episodez = 3\n", "f.toml", &TrainFlags::default()).unwrap_err().to_string();
+        let e = TrainConfig::resolve("episodez = 3\n", "f.toml", &TrainFlags::default())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("episodez"), "{e}");
-        let e = TrainConfig::resolve("[td3]\nbatchsize = 3\n", "f.toml", &TrainFlags::default()).unwrap_err().to_string();
+        let e = TrainConfig::resolve("[td3]\nbatchsize = 3\n", "f.toml", &TrainFlags::default())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("batchsize"), "{e}");
-        let e = TrainConfig::resolve("[reward]\nkind = \"dense\"\n", "f.toml", &TrainFlags::default()).unwrap_err().to_string();
+        let e = TrainConfig::resolve(
+            "[reward]\nkind = \"dense\"\n",
+            "f.toml",
+            &TrainFlags::default(),
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("dense"), "{e}");
     }
 
     #[test]
     fn hp_resolution_and_round_trip() {
-        let flags = TrainFlags { hp: Some(HpSet::Fast), task: Some(Task::Aiming), ..Default::default() };
+        let flags = TrainFlags {
+            hp: Some(HpSet::Fast),
+            task: Some(Task::Aiming),
+            ..Default::default()
+        };
         let c = TrainConfig::resolve("[td3]\nbatch_size = 16\n", "f", &flags).expect("resolves");
         assert_eq!(c.td3.batch_size, 16);
         assert_eq!(c.td3.train_every, hp_fast(Task::Aiming).train_every);
         assert_eq!(c.warmup, WarmupPolicy::Expert);
         assert_eq!(c.obs_spec, Some(ObsSpec::Eq11));
-        let back = TrainConfig::resolve(&c.to_toml().expect("toml"), "c", &TrainFlags::default()).expect("re-reads");
+        let back = TrainConfig::resolve(&c.to_toml().expect("toml"), "c", &TrainFlags::default())
+            .expect("re-reads");
         assert_eq!(back, c);
-        let p = TrainConfig::resolve("task = \"aiming\"\n", "f", &TrainFlags::default()).expect("resolves");
+        let p = TrainConfig::resolve("task = \"aiming\"\n", "f", &TrainFlags::default())
+            .expect("resolves");
         assert_eq!(p.td3, Td3Config::paper_aiming());
     }
 
@@ -1132,7 +1376,14 @@ mod tests {
     fn metrics_cut_keeps_rows_up_to_the_checkpoint() {
         let d = tempfile::tempdir().expect("tmp");
         let m = d.path().join("metrics.csv");
-        fs::write(&m, format!("{}\n10,1,0,10,0,1,,,,,0.1\n20,2,0,10,0,1,,,,,0.2\n30,3,0,1", metrics_header())).expect("write");
+        fs::write(
+            &m,
+            format!(
+                "{}\n10,1,0,10,0,1,,,,,0.1\n20,2,0,10,0,1,,,,,0.2\n30,3,0,1",
+                metrics_header()
+            ),
+        )
+        .expect("write");
         cut_metrics(&m, 1).expect("cut");
         let t = fs::read_to_string(&m).expect("read");
         assert_eq!(t.lines().count(), 2, "{t}");

@@ -26,7 +26,8 @@ struct Relay {
 impl Relay {
     fn start(sitl: SocketAddr) -> Relay {
         let sock = UdpSocket::bind("127.0.0.1:0").expect("bind relay");
-        sock.set_read_timeout(Some(Duration::from_millis(20))).expect("timeout");
+        sock.set_read_timeout(Some(Duration::from_millis(20)))
+            .expect("timeout");
         let addr = sock.local_addr().expect("addr");
         let setpoints = Arc::new(AtomicU64::new(0));
         let stop = Arc::new(AtomicBool::new(false));
@@ -35,19 +36,29 @@ impl Relay {
             let mut buf = [0u8; 65536];
             let mut client: Option<SocketAddr> = None;
             while !st.load(Ordering::Relaxed) {
-                let Ok((n, from)) = sock.recv_from(&mut buf) else { continue };
+                let Ok((n, from)) = sock.recv_from(&mut buf) else {
+                    continue;
+                };
                 if from == sitl {
                     if let Some(c) = client {
                         let _ = sock.send_to(&buf[..n], c);
                     }
                 } else {
                     client = Some(from);
-                    sp.fetch_add(count_frames(&buf[..n], SET_ATTITUDE_TARGET), Ordering::Relaxed);
+                    sp.fetch_add(
+                        count_frames(&buf[..n], SET_ATTITUDE_TARGET),
+                        Ordering::Relaxed,
+                    );
                     let _ = sock.send_to(&buf[..n], sitl);
                 }
             }
         });
-        Relay { addr, setpoints, stop, thread: Some(thread) }
+        Relay {
+            addr,
+            setpoints,
+            stop,
+            thread: Some(thread),
+        }
     }
 }
 
@@ -82,9 +93,24 @@ fn count_frames(mut b: &[u8], id: u32) -> u64 {
 
 #[test]
 fn offline_and_link_are_bit_identical_and_the_link_is_real() {
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().expect("runtime");
-    let sitl = rt.block_on(skydrop::demo::start_sitl(Preset::Small, SimParams::default(), 0)).expect("sitl");
-    let sitl_addr: SocketAddr = sitl.conn.strip_prefix("udpout:").expect("udpout").parse().expect("addr");
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let sitl = rt
+        .block_on(skydrop::demo::start_sitl(
+            Preset::Small,
+            SimParams::default(),
+            0,
+        ))
+        .expect("sitl");
+    let sitl_addr: SocketAddr = sitl
+        .conn
+        .strip_prefix("udpout:")
+        .expect("udpout")
+        .parse()
+        .expect("addr");
     let relay = Relay::start(sitl_addr);
     let mut steps_total = 0u64;
     let mut sent = 0u64;
@@ -124,6 +150,9 @@ fn offline_and_link_are_bit_identical_and_the_link_is_real() {
     link.reset(5).expect("reset");
     link.step(0.1).expect("step while the SITL runs");
     rt.block_on(sitl.stop());
-    assert!(link.step(0.1).is_err(), "stepping after the SITL stopped must fail");
+    assert!(
+        link.step(0.1).is_err(),
+        "stepping after the SITL stopped must fail"
+    );
     drop(relay);
 }

@@ -45,7 +45,13 @@ fn write_cfg(dir: &Path, text: &str) -> PathBuf {
 }
 
 fn ok(o: &Output) {
-    assert_eq!(o.status.code(), Some(0), "stdout:\n{}\nstderr:\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "stdout:\n{}\nstderr:\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
 }
 
 fn train(args: &[&str]) -> Output {
@@ -68,7 +74,11 @@ fn rows(run: &Path) -> Vec<Vec<String>> {
         .map(|l| {
             let c: Vec<String> = l.split(',').map(String::from).collect();
             assert_eq!(c.len(), 11, "{l}");
-            c.iter().enumerate().filter(|(i, _)| *i != 5 && *i != 10).map(|(_, s)| s.clone()).collect()
+            c.iter()
+                .enumerate()
+                .filter(|(i, _)| *i != 5 && *i != 10)
+                .map(|(_, s)| s.clone())
+                .collect()
         })
         .collect()
 }
@@ -76,7 +86,11 @@ fn rows(run: &Path) -> Vec<Vec<String>> {
 fn check_continuity(r: &[Vec<String>]) {
     let mut last_step = 0u64;
     for (i, row) in r.iter().enumerate() {
-        assert_eq!(row[1].parse::<u64>().expect("episode"), i as u64 + 1, "episodes must be 1, 2, ... without duplicates");
+        assert_eq!(
+            row[1].parse::<u64>().expect("episode"),
+            i as u64 + 1,
+            "episodes must be 1, 2, ... without duplicates"
+        );
         let step: u64 = row[0].parse().expect("global_step");
         let len: u64 = row[3].parse().expect("length");
         assert_eq!(step, last_step + len, "global_step continues: row {row:?}");
@@ -90,30 +104,73 @@ fn smoke_train_checkpoint_resume_exactly_then_eval_and_plot() {
     let cfg = write_cfg(d.path(), TINY);
     let (a, b) = (d.path().join("a"), d.path().join("b"));
     // Uninterrupted 8 episodes, and 4 + resume to 8: the same run.
-    ok(&train(&["--config", p(&cfg), "--episodes", "8", "--out", p(&a)]));
-    ok(&train(&["--config", p(&cfg), "--episodes", "4", "--out", p(&b)]));
+    ok(&train(&[
+        "--config",
+        p(&cfg),
+        "--episodes",
+        "8",
+        "--out",
+        p(&a),
+    ]));
+    ok(&train(&[
+        "--config",
+        p(&cfg),
+        "--episodes",
+        "4",
+        "--out",
+        p(&b),
+    ]));
     assert_eq!(rows(&b).len(), 4);
     ok(&train(&["--resume", p(&b), "--episodes", "8"]));
     let (ra, rb) = (rows(&a), rows(&b));
     assert_eq!(ra.len(), 8);
     check_continuity(&rb);
-    assert_eq!(ra, rb, "a resumed run continues exactly as the uninterrupted one");
+    assert_eq!(
+        ra, rb,
+        "a resumed run continues exactly as the uninterrupted one"
+    );
     let steps: u64 = ra[7][0].parse().expect("steps");
     assert!(steps >= 100, "the run really stepped: {steps}");
-    assert!(!ra[7][5].is_empty() && !ra[7][7].is_empty(), "learning started: {:?}", ra[7]);
+    assert!(
+        !ra[7][5].is_empty() && !ra[7][7].is_empty(),
+        "learning started: {:?}",
+        ra[7]
+    );
     // Resuming to a total already reached appends nothing and exits 0.
     ok(&train(&["--resume", p(&b), "--episodes", "8"]));
     assert_eq!(rows(&b), rb);
     // Files of a finished run.
     let cfg_text = std::fs::read_to_string(b.join("config.toml")).expect("config.toml");
-    assert!(cfg_text.contains("episodes = 8") && cfg_text.contains("batch_size = 16"), "{cfg_text}");
-    let card: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(b.join("actor.json")).expect("card")).expect("json");
-    for k in ["task", "preset", "obs", "action", "actor_layers", "activation", "reward", "hp", "training"] {
+    assert!(
+        cfg_text.contains("episodes = 8") && cfg_text.contains("batch_size = 16"),
+        "{cfg_text}"
+    );
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(b.join("actor.json")).expect("card"))
+            .expect("json");
+    for k in [
+        "task",
+        "preset",
+        "obs",
+        "action",
+        "actor_layers",
+        "activation",
+        "reward",
+        "hp",
+        "training",
+    ] {
         assert!(card.get(k).is_some(), "card lacks {k}");
     }
     assert_eq!(card["actor_layers"], serde_json::json!([7, 8, 16, 1]));
     assert_eq!(card["action"]["name"], "n_z");
-    for k in ["command", "seed", "env_steps", "updates", "wall_time_s", "machine"] {
+    for k in [
+        "command",
+        "seed",
+        "env_steps",
+        "updates",
+        "wall_time_s",
+        "machine",
+    ] {
         assert!(card["training"].get(k).is_some(), "card.training lacks {k}");
     }
     assert_eq!(card["training"]["env_steps"].as_u64(), Some(steps));
@@ -121,20 +178,61 @@ fn smoke_train_checkpoint_resume_exactly_then_eval_and_plot() {
     // Evaluate the trained actor.
     let (json, out) = (d.path().join("eval.json"), d.path().join("ev"));
     let o = skydrop()
-        .args(["eval", "--task", "aiming", "--preset", "small", "--model", p(&b.join("actor.safetensors")), "--episodes", "6", "--seed-base", "7000000", "--json", p(&json), "--out", p(&out)])
+        .args([
+            "eval",
+            "--task",
+            "aiming",
+            "--preset",
+            "small",
+            "--model",
+            p(&b.join("actor.safetensors")),
+            "--episodes",
+            "6",
+            "--seed-base",
+            "7000000",
+            "--json",
+            p(&json),
+            "--out",
+            p(&out),
+        ])
         .output()
         .expect("runs");
     ok(&o);
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("json");
-    for k in ["task", "preset", "policy", "model", "model_sha256", "episodes", "seed_base", "success_rate", "success_ci95", "failures", "flight_time_s", "predicted_impact_error_m"] {
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("json");
+    for k in [
+        "task",
+        "preset",
+        "policy",
+        "model",
+        "model_sha256",
+        "episodes",
+        "seed_base",
+        "success_rate",
+        "success_ci95",
+        "failures",
+        "flight_time_s",
+        "predicted_impact_error_m",
+    ] {
         assert!(s.get(k).is_some(), "eval json lacks {k}");
     }
     assert_eq!(s["episodes"], 6);
     assert_eq!(s["policy"], "model");
-    let fails: u64 = s["failures"].as_object().expect("failures").values().map(|v| v.as_u64().expect("count")).sum();
+    let fails: u64 = s["failures"]
+        .as_object()
+        .expect("failures")
+        .values()
+        .map(|v| v.as_u64().expect("count"))
+        .sum();
     let succ = (s["success_rate"].as_f64().expect("rate") * 6.0).round() as u64;
     assert_eq!(fails + succ, 6);
-    assert_eq!(std::fs::read_to_string(out.join("episodes.csv")).expect("csv").lines().count(), 7);
+    assert_eq!(
+        std::fs::read_to_string(out.join("episodes.csv"))
+            .expect("csv")
+            .lines()
+            .count(),
+        7
+    );
     assert!(out.join("monte_carlo.png").is_file());
 
     // plot: a run directory and an eval directory.
@@ -143,30 +241,75 @@ fn smoke_train_checkpoint_resume_exactly_then_eval_and_plot() {
     assert!(b.join("training_curves.png").is_file());
     ok(&skydrop().args(["plot", p(&out)]).output().expect("runs"));
     assert!(out.join("monte_carlo.png").is_file());
-    let o = skydrop().args(["plot", p(d.path())]).output().expect("runs");
+    let o = skydrop()
+        .args(["plot", p(d.path())])
+        .output()
+        .expect("runs");
     assert_eq!(o.status.code(), Some(2));
 }
 
 #[test]
 fn guidance_fast_short_run_and_init_transfer() {
     let d = tempfile::tempdir().expect("tmp");
-    let cfg = write_cfg(d.path(), &TINY.replace("task = \"aiming\"", "task = \"guidance\""));
+    let cfg = write_cfg(
+        d.path(),
+        &TINY.replace("task = \"aiming\"", "task = \"guidance\""),
+    );
     let a = d.path().join("a");
     let t = Instant::now();
-    ok(&train(&["--config", p(&cfg), "--episodes", "2", "--total-steps", "300", "--out", p(&a)]));
+    ok(&train(&[
+        "--config",
+        p(&cfg),
+        "--episodes",
+        "2",
+        "--total-steps",
+        "300",
+        "--out",
+        p(&a),
+    ]));
     assert!(t.elapsed() < Duration::from_secs(30));
     let r = rows(&a);
     assert!(!r.is_empty() && r.len() <= 2);
     check_continuity(&r);
     // --init from the run directory: the same shape starts from its networks.
     let b = d.path().join("b");
-    let o = train(&["--config", p(&cfg), "--episodes", "1", "--total-steps", "50", "--out", p(&b), "--init", p(&a)]);
+    let o = train(&[
+        "--config",
+        p(&cfg),
+        "--episodes",
+        "1",
+        "--total-steps",
+        "50",
+        "--out",
+        p(&b),
+        "--init",
+        p(&a),
+    ]);
     ok(&o);
     assert!(String::from_utf8_lossy(&o.stderr).contains("init: networks from"));
     // --init of another shape is a clear error.
-    let cfg2 = write_cfg(d.path(), &TINY.replace("task = \"aiming\"", "task = \"guidance\"").replace("actor_hidden_width = 16", "actor_hidden_width = 12"));
-    let o = train(&["--config", p(&cfg2), "--episodes", "1", "--out", p(&d.path().join("c")), "--init", p(&a)]);
-    assert_eq!(o.status.code(), Some(3), "{}", String::from_utf8_lossy(&o.stderr));
+    let cfg2 = write_cfg(
+        d.path(),
+        &TINY
+            .replace("task = \"aiming\"", "task = \"guidance\"")
+            .replace("actor_hidden_width = 16", "actor_hidden_width = 12"),
+    );
+    let o = train(&[
+        "--config",
+        p(&cfg2),
+        "--episodes",
+        "1",
+        "--out",
+        p(&d.path().join("c")),
+        "--init",
+        p(&a),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     assert!(String::from_utf8_lossy(&o.stderr).contains("--init"));
 }
 
@@ -174,7 +317,24 @@ fn guidance_fast_short_run_and_init_transfer() {
 fn four_episode_hp_fast_small_guidance_is_quick() {
     let d = tempfile::tempdir().expect("tmp");
     let t = Instant::now();
-    let o = train(&["--task", "guidance", "--preset", "small", "--reward", "advice", "--env", "offline", "--hp", "fast", "--seed", "3", "--episodes", "4", "--out", p(&d.path().join("r"))]);
+    let o = train(&[
+        "--task",
+        "guidance",
+        "--preset",
+        "small",
+        "--reward",
+        "advice",
+        "--env",
+        "offline",
+        "--hp",
+        "fast",
+        "--seed",
+        "3",
+        "--episodes",
+        "4",
+        "--out",
+        p(&d.path().join("r")),
+    ]);
     ok(&o);
     assert!(t.elapsed() < Duration::from_secs(60));
     assert_eq!(rows(&d.path().join("r")).len(), 4);
@@ -183,18 +343,39 @@ fn four_episode_hp_fast_small_guidance_is_quick() {
 #[test]
 fn kill_9_then_resume_loses_only_the_steps_since_the_checkpoint() {
     let d = tempfile::tempdir().expect("tmp");
-    let cfg = write_cfg(d.path(), &TINY.replace("checkpoint_every = 2", "checkpoint_every = 5"));
+    let cfg = write_cfg(
+        d.path(),
+        &TINY.replace("checkpoint_every = 2", "checkpoint_every = 5"),
+    );
     let run = d.path().join("k");
     let mut child = skydrop()
-        .args(["train", "--config", p(&cfg), "--episodes", "1000000", "--out", p(&run)])
+        .args([
+            "train",
+            "--config",
+            p(&cfg),
+            "--episodes",
+            "1000000",
+            "--out",
+            p(&run),
+        ])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
         .expect("spawns");
     let t = Instant::now();
-    let has_ckpt = |r: &Path| std::fs::read_dir(r.join("checkpoints")).map(|d| d.flatten().any(|e| e.file_name().to_string_lossy().starts_with("ep"))).unwrap_or(false);
+    let has_ckpt = |r: &Path| {
+        std::fs::read_dir(r.join("checkpoints"))
+            .map(|d| {
+                d.flatten()
+                    .any(|e| e.file_name().to_string_lossy().starts_with("ep"))
+            })
+            .unwrap_or(false)
+    };
     while !has_ckpt(&run) {
-        assert!(t.elapsed() < Duration::from_secs(60), "no checkpoint appeared");
+        assert!(
+            t.elapsed() < Duration::from_secs(60),
+            "no checkpoint appeared"
+        );
         std::thread::sleep(Duration::from_millis(5));
     }
     std::thread::sleep(Duration::from_millis(30));
@@ -205,26 +386,52 @@ fn kill_9_then_resume_loses_only_the_steps_since_the_checkpoint() {
     let ck: u64 = std::fs::read_dir(run.join("checkpoints"))
         .expect("ckpts")
         .flatten()
-        .filter_map(|e| e.file_name().to_str().and_then(|s| s.strip_prefix("ep")).and_then(|s| s.parse().ok()))
+        .filter_map(|e| {
+            e.file_name()
+                .to_str()
+                .and_then(|s| s.strip_prefix("ep"))
+                .and_then(|s| s.parse().ok())
+        })
         .max()
         .expect("a checkpoint");
     assert!(before.len() as u64 >= ck);
     let total = ck + 4;
-    ok(&train(&["--resume", p(&run), "--episodes", &total.to_string()]));
+    ok(&train(&[
+        "--resume",
+        p(&run),
+        "--episodes",
+        &total.to_string(),
+    ]));
     let after = rows(&run);
     check_continuity(&after);
     assert_eq!(after.len() as u64, total);
-    assert_eq!(&after[..ck as usize], &before[..ck as usize], "rows up to the checkpoint are kept");
+    assert_eq!(
+        &after[..ck as usize],
+        &before[..ck as usize],
+        "rows up to the checkpoint are kept"
+    );
     // And the continuation is what an uninterrupted run does.
     let reference = d.path().join("ref");
-    ok(&train(&["--config", p(&cfg), "--episodes", &total.to_string(), "--out", p(&reference)]));
+    ok(&train(&[
+        "--config",
+        p(&cfg),
+        "--episodes",
+        &total.to_string(),
+        "--out",
+        p(&reference),
+    ]));
     assert_eq!(rows(&reference), after);
 }
 
 #[test]
 fn bad_config_fields_and_flags_exit_2_naming_them() {
     let d = tempfile::tempdir().expect("tmp");
-    for (text, name) in [("episodez = 3\n", "episodez"), ("[td3]\nbatchsize = 4\n", "batchsize"), ("[sim]\neta_turn_rang = [0.7, 1.0]\n", "eta_turn_rang"), ("seed = \"x\"\n", "seed")] {
+    for (text, name) in [
+        ("episodez = 3\n", "episodez"),
+        ("[td3]\nbatchsize = 4\n", "batchsize"),
+        ("[sim]\neta_turn_rang = [0.7, 1.0]\n", "eta_turn_rang"),
+        ("seed = \"x\"\n", "seed"),
+    ] {
         let cfg = write_cfg(d.path(), text);
         let o = train(&["--config", p(&cfg), "--out", p(&d.path().join("x"))]);
         assert_eq!(o.status.code(), Some(2), "{text}");
@@ -239,7 +446,10 @@ fn bad_config_fields_and_flags_exit_2_naming_them() {
     let o = train(&["--task", "guidance"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--preset"));
-    let o = train(&["--task", "guidance", "--preset", "small", "--reward", "base", "--env", "serial", "--hp", "fast", "--seed", "1"]);
+    let o = train(&[
+        "--task", "guidance", "--preset", "small", "--reward", "base", "--env", "serial", "--hp",
+        "fast", "--seed", "1",
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("env"));
 }
@@ -249,7 +459,14 @@ fn corrupt_or_mismatched_checkpoints_are_clear_errors() {
     let d = tempfile::tempdir().expect("tmp");
     let cfg = write_cfg(d.path(), TINY);
     let run = d.path().join("r");
-    ok(&train(&["--config", p(&cfg), "--episodes", "2", "--out", p(&run)]));
+    ok(&train(&[
+        "--config",
+        p(&cfg),
+        "--episodes",
+        "2",
+        "--out",
+        p(&run),
+    ]));
     let ck = run.join("checkpoints").join("ep00000002");
     assert!(ck.is_dir());
     let before = rows(&run);
@@ -277,7 +494,11 @@ fn corrupt_or_mismatched_checkpoints_are_clear_errors() {
     // A config of another network shape than the checkpoint.
     let c = run.join("config.toml");
     let text = std::fs::read_to_string(&c).expect("config");
-    std::fs::write(&c, text.replace("actor_hidden_width = 16", "actor_hidden_width = 32")).expect("edit");
+    std::fs::write(
+        &c,
+        text.replace("actor_hidden_width = 16", "actor_hidden_width = 32"),
+    )
+    .expect("edit");
     let o = train(&["--resume", p(&run), "--episodes", "4"]);
     assert_eq!(o.status.code(), Some(3));
     assert!(String::from_utf8_lossy(&o.stderr).contains("shape"));

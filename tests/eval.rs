@@ -1,0 +1,229 @@
+//! `skydrop eval` on full missions with the expert (the SITL's real impact report), the
+//! shipped-model default, and usage errors.
+
+use std::process::Command;
+
+fn skydrop() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_skydrop"))
+}
+
+#[test]
+fn mission_eval_with_the_expert_reports_the_real_impact() {
+    let d = tempfile::tempdir().expect("tmp");
+    let json = d.path().join("m.json");
+    let out = d.path().join("ev");
+    let o = skydrop()
+        .args([
+            "eval",
+            "--task",
+            "mission",
+            "--preset",
+            "small",
+            "--policy",
+            "expert",
+            "--episodes",
+            "8",
+            "--seed-base",
+            "7000000",
+            "--json",
+        ])
+        .arg(&json)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("runs");
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        table.contains("success_rate") && table.contains("real_impact_error_m"),
+        "{table}"
+    );
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("json");
+    assert_eq!(s["task"], "mission");
+    assert_eq!(s["policy"], "expert");
+    assert_eq!(s["seed_base"], 7000000);
+    assert!(s["model"].is_null());
+    let real = &s["real_impact_error_m"];
+    assert!(
+        real["median"]
+            .as_f64()
+            .is_some_and(|m| (0.0..50.0).contains(&m)),
+        "{real}"
+    );
+    let rate = s["success_rate"].as_f64().expect("rate");
+    assert!(rate >= 0.5, "the expert flies most small missions: {rate}");
+    let ci = s["success_ci95"].as_array().expect("ci");
+    assert!(ci[0].as_f64().expect("lo") <= rate && rate <= ci[1].as_f64().expect("hi"));
+    let fails: u64 = s["failures"]
+        .as_object()
+        .expect("failures")
+        .values()
+        .map(|v| v.as_u64().expect("n"))
+        .sum();
+    assert_eq!(fails + (rate * 8.0).round() as u64, 8);
+    let csv = std::fs::read_to_string(out.join("episodes.csv")).expect("episodes.csv");
+    let rows: Vec<&str> = csv.lines().collect();
+    assert_eq!(rows.len(), 9);
+    assert!(rows[0].starts_with("episode,seed,outcome,success"));
+    for (i, r) in rows[1..].iter().enumerate() {
+        assert!(
+            r.starts_with(&format!("{i},{},", 7000000 + i)),
+            "episode order: {r}"
+        );
+    }
+    assert!(out.join("monte_carlo.png").is_file() && out.join("tracks.json").is_file());
+
+    // Deterministic: the same seeds give the same rows (threads split the episodes).
+    let out2 = d.path().join("ev2");
+    let o = skydrop()
+        .args([
+            "eval",
+            "--task",
+            "mission",
+            "--preset",
+            "small",
+            "--policy",
+            "expert",
+            "--episodes",
+            "8",
+            "--seed-base",
+            "7000000",
+            "--threads",
+            "1",
+            "--out",
+        ])
+        .arg(&out2)
+        .output()
+        .expect("runs");
+    assert_eq!(o.status.code(), Some(0));
+    assert_eq!(
+        std::fs::read_to_string(out2.join("episodes.csv")).expect("csv"),
+        csv
+    );
+}
+
+#[test]
+fn guidance_and_aiming_eval_with_the_expert() {
+    for task in ["guidance", "aiming"] {
+        let o = skydrop()
+            .args([
+                "eval",
+                "--task",
+                task,
+                "--preset",
+                "small",
+                "--policy",
+                "expert",
+                "--episodes",
+                "6",
+                "--seed-base",
+                "7000100",
+            ])
+            .output()
+            .expect("runs");
+        assert_eq!(
+            o.status.code(),
+            Some(0),
+            "{task}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let t = String::from_utf8_lossy(&o.stdout);
+        assert!(!t.contains("real_impact_error_m"), "{t}");
+    }
+}
+
+#[test]
+fn missing_models_and_bad_flags() {
+    let d = tempfile::tempdir().expect("tmp");
+    // No shipped models there: exit 3, saying so.
+    let o = skydrop()
+        .env("SKYDROP_MODELS", d.path())
+        .args([
+            "eval",
+            "--task",
+            "mission",
+            "--preset",
+            "small",
+            "--episodes",
+            "2",
+            "--seed-base",
+            "7000000",
+        ])
+        .output()
+        .expect("runs");
+    assert_eq!(o.status.code(), Some(3));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("small-guidance.safetensors") && e.contains("absent"),
+        "{e}"
+    );
+    let o = skydrop()
+        .args(["eval", "--task", "guidance", "--preset", "small", "--model"])
+        .arg(d.path().join("nope.safetensors"))
+        .args(["--episodes", "2", "--seed-base", "7000000"])
+        .output()
+        .expect("runs");
+    assert_eq!(o.status.code(), Some(3));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("nope.safetensors"));
+    // Usage errors: exit 2.
+    for args in [
+        vec![
+            "eval",
+            "--task",
+            "landing",
+            "--episodes",
+            "2",
+            "--seed-base",
+            "0",
+        ],
+        vec![
+            "eval",
+            "--task",
+            "guidance",
+            "--seed-base",
+            "0",
+            "--policy",
+            "expert",
+        ],
+        vec![
+            "eval",
+            "--task",
+            "guidance",
+            "--episodes",
+            "2",
+            "--seed-base",
+            "0",
+            "--policy",
+            "expert",
+            "--env",
+            "bogus",
+        ],
+        vec![
+            "eval",
+            "--task",
+            "guidance",
+            "--episodes",
+            "2",
+            "--seed-base",
+            "0",
+            "--guidance-model",
+            "a",
+            "--aiming-model",
+            "b",
+        ],
+    ] {
+        let o = skydrop().args(&args).output().expect("runs");
+        assert_eq!(
+            o.status.code(),
+            Some(2),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+}
