@@ -48,7 +48,7 @@ use std::time::Instant;
 pub enum HpSet {
     /// Table 1 exactly, Tables 2-3 (guidance) or 4-5 (aiming) networks.
     Paper,
-    /// Tuned for wall-clock on a 2-core machine: see [`hp_fast`] and docs/hp-fast.md.
+    /// Tuned for wall-clock on a 2-core machine: see docs/hp-fast.md.
     Fast,
 }
 
