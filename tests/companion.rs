@@ -28,6 +28,42 @@ fn cfg(preset: PresetConfig, seed: u64) -> FlyConfig {
     }
 }
 
+/// The expert pair of a preset.
+fn experts(pc: &PresetConfig) -> (ExpertPolicy, ExpertPolicy) {
+    (
+        ExpertPolicy {
+            task: Task::Guidance,
+            nz_max: pc.nz_max,
+        },
+        ExpertPolicy {
+            task: Task::Aiming,
+            nz_max: pc.nz_max,
+        },
+    )
+}
+
+/// A companion session speaking first to `addr` over UDP.
+async fn open(addr: impl std::fmt::Display) -> Session {
+    let conn = Conn::parse(&format!("udpout:{addr}")).expect("conn");
+    Session::open(&conn, 255, 191, None, None)
+        .await
+        .expect("open")
+}
+
+/// Runs a bound server until the returned sender fires.
+fn spawn(
+    server: skydrop_sitl::server::Server,
+) -> (
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<(), skydrop_sitl::server::ServerError>>,
+) {
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    let h = tokio::spawn(server.run(async {
+        let _ = rx.await;
+    }));
+    (tx, h)
+}
+
 async fn demo_flight(preset: Preset, seed: u32) -> skydrop::companion::FlightReport {
     let sitl = skydrop::demo::start_sitl(preset, SimParams::default(), seed)
         .await
@@ -37,14 +73,7 @@ async fn demo_flight(preset: Preset, seed: u32) -> skydrop::companion::FlightRep
         .await
         .expect("open");
     let pc = preset.config();
-    let mut g = ExpertPolicy {
-        task: Task::Guidance,
-        nz_max: pc.nz_max,
-    };
-    let mut a = ExpertPolicy {
-        task: Task::Aiming,
-        nz_max: pc.nz_max,
-    };
+    let (mut g, mut a) = experts(&pc);
     let r = fly(s, &cfg(pc, seed as u64), Some(true), &mut g, &mut a)
         .await
         .expect("flown");
@@ -176,32 +205,14 @@ async fn relay(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sitl_killed_mid_flight_stops_commanding_and_ends_link_lost() {
     let (server, udp, _tcp) = realtime_sitl(11, 10.0).await;
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let srv = tokio::spawn(server.run(async {
-        let _ = stop_rx.await;
-    }));
+    let (stop_tx, srv) = spawn(server);
     let count = Arc::new(AtomicU64::new(0));
     let cut = Arc::new(AtomicBool::new(false));
     let front = relay(udp, count.clone(), cut.clone()).await;
-    let s = Session::open(
-        &Conn::parse(&format!("udpout:{front}")).unwrap(),
-        255,
-        191,
-        None,
-        None,
-    )
-    .await
-    .expect("open");
+    let s = open(front).await;
     let pc = Preset::Small.config();
     let flight = tokio::spawn(async move {
-        let mut g = ExpertPolicy {
-            task: Task::Guidance,
-            nz_max: pc.nz_max,
-        };
-        let mut a = ExpertPolicy {
-            task: Task::Aiming,
-            nz_max: pc.nz_max,
-        };
+        let (mut g, mut a) = experts(&pc);
         let c = cfg(pc.clone(), 11);
         fly(s, &c, Some(false), &mut g, &mut a).await
     });
@@ -238,31 +249,13 @@ async fn sitl_killed_mid_flight_stops_commanding_and_ends_link_lost() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_second_client_switching_to_loiter_is_a_pilot_override() {
     let (server, udp, tcp) = realtime_sitl(12, 10.0).await;
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let srv = tokio::spawn(server.run(async {
-        let _ = stop_rx.await;
-    }));
+    let (stop_tx, srv) = spawn(server);
     let count = Arc::new(AtomicU64::new(0));
     let front = relay(udp, count.clone(), Arc::new(AtomicBool::new(false))).await;
-    let s = Session::open(
-        &Conn::parse(&format!("udpout:{front}")).unwrap(),
-        255,
-        191,
-        None,
-        None,
-    )
-    .await
-    .expect("open");
+    let s = open(front).await;
     let pc = Preset::Small.config();
     let flight = tokio::spawn(async move {
-        let mut g = ExpertPolicy {
-            task: Task::Guidance,
-            nz_max: pc.nz_max,
-        };
-        let mut a = ExpertPolicy {
-            task: Task::Aiming,
-            nz_max: pc.nz_max,
-        };
+        let (mut g, mut a) = experts(&pc);
         fly(s, &cfg(pc.clone(), 12), Some(false), &mut g, &mut a).await
     });
     let t0 = std::time::Instant::now();
@@ -325,28 +318,10 @@ async fn a_real_time_sped_up_mission_releases_on_the_vehicle_clock() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(10.0);
     let (server, udp, _tcp) = realtime_sitl(2, sp).await;
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let srv = tokio::spawn(server.run(async {
-        let _ = stop_rx.await;
-    }));
-    let s = Session::open(
-        &Conn::parse(&format!("udpout:{udp}")).unwrap(),
-        255,
-        191,
-        None,
-        None,
-    )
-    .await
-    .expect("open");
+    let (stop_tx, srv) = spawn(server);
+    let s = open(udp).await;
     let pc = Preset::Small.config();
-    let mut g = ExpertPolicy {
-        task: Task::Guidance,
-        nz_max: pc.nz_max,
-    };
-    let mut a = ExpertPolicy {
-        task: Task::Aiming,
-        nz_max: pc.nz_max,
-    };
+    let (mut g, mut a) = experts(&pc);
     let r = tokio::time::timeout(
         Duration::from_secs(90),
         fly(s, &cfg(pc.clone(), 2), None, &mut g, &mut a),
@@ -361,7 +336,11 @@ async fn a_real_time_sped_up_mission_releases_on_the_vehicle_clock() {
 }
 
 /// A lockstep SITL on a UDP port, optionally signing.
-async fn lockstep_sitl(preset: Preset, seed: u64, key: Option<[u8; 32]>) -> (Server, std::net::SocketAddr) {
+async fn lockstep_sitl(
+    preset: Preset,
+    seed: u64,
+    key: Option<[u8; 32]>,
+) -> (Server, std::net::SocketAddr) {
     let mut fc = FcConfig::new(preset);
     fc.lockstep = true;
     let sc = fc.generate(seed, StartKind::Guidance);
@@ -378,17 +357,13 @@ async fn lockstep_sitl(preset: Preset, seed: u64, key: Option<[u8; 32]>) -> (Ser
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn yaw_rate_setpoints_and_servo_release_fly_a_mission() {
     let (server, udp) = lockstep_sitl(Preset::Small, 6, None).await;
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let srv = tokio::spawn(server.run(async {
-        let _ = stop_rx.await;
-    }));
-    let s = Session::open(&Conn::parse(&format!("udpout:{udp}")).unwrap(), 255, 191, None, None).await.expect("open");
+    let (stop_tx, srv) = spawn(server);
+    let s = open(udp).await;
     let pc = Preset::Small.config();
     let mut c = cfg(pc.clone(), 6);
     c.setpoint = SetpointForm::YawRate;
     c.release = ReleaseMethod::Servo(9, 1100);
-    let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
-    let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
+    let (mut g, mut a) = experts(&pc);
     let r = fly(s, &c, None, &mut g, &mut a).await.expect("flown");
     let _ = stop_tx.send(());
     let _ = srv.await;
@@ -400,22 +375,36 @@ async fn yaw_rate_setpoints_and_servo_release_fly_a_mission() {
 async fn signing_flies_with_the_key_and_not_without() {
     let key = [7u8; 32];
     let (server, udp) = lockstep_sitl(Preset::Small, 8, Some(key)).await;
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let srv = tokio::spawn(server.run(async {
-        let _ = stop_rx.await;
-    }));
+    let (stop_tx, srv) = spawn(server);
     let pc = Preset::Small.config();
     let mut c = cfg(pc.clone(), 8);
     c.preset.max_steps = 20;
     // Without the key the vehicle's signed frames are refused: no heartbeat, not flown.
-    let s = Session::open(&Conn::parse(&format!("udpout:{udp}")).unwrap(), 255, 191, Some([9u8; 32]), None).await.expect("open");
-    let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
-    let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
+    let s = Session::open(
+        &Conn::parse(&format!("udpout:{udp}")).unwrap(),
+        255,
+        191,
+        Some([9u8; 32]),
+        None,
+    )
+    .await
+    .expect("open");
+    let (mut g, mut a) = experts(&pc);
     let e = fly(s, &c, Some(true), &mut g, &mut a).await;
     assert!(e.is_err(), "flew with the wrong key");
     // With the key: flown (20 steps, then the step limit).
-    let s = Session::open(&Conn::parse(&format!("udpout:{udp}")).unwrap(), 255, 191, Some(key), None).await.expect("open");
-    let r = fly(s, &c, Some(true), &mut g, &mut a).await.expect("flown with the key");
+    let s = Session::open(
+        &Conn::parse(&format!("udpout:{udp}")).unwrap(),
+        255,
+        191,
+        Some(key),
+        None,
+    )
+    .await
+    .expect("open");
+    let r = fly(s, &c, Some(true), &mut g, &mut a)
+        .await
+        .expect("flown with the key");
     assert_eq!(r.result.outcome, Outcome::Timeout, "{:?}", r.result);
     assert!(r.setpoints_sent >= 20);
     let _ = stop_tx.send(());
@@ -425,23 +414,31 @@ async fn signing_flies_with_the_key_and_not_without() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_uploaded_mission_replaces_the_vehicles_target_and_threats() {
     let (server, udp) = lockstep_sitl(Preset::Small, 9, None).await;
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let srv = tokio::spawn(server.run(async {
-        let _ = stop_rx.await;
-    }));
+    let (stop_tx, srv) = spawn(server);
     let pc = Preset::Small.config();
     let mut c = cfg(pc.clone(), 9);
-    let target = skydrop_sitl::geo::Ned { n: -2500.0, e: 1500.0, d: -150.0 };
-    let threats = vec![skydrop_sitl::sensor::Threat { n: -1250.0, e: 750.0, radius_m: 150.0 }];
+    let target = skydrop_sitl::geo::Ned {
+        n: -2500.0,
+        e: 1500.0,
+        d: -150.0,
+    };
+    let threats = vec![skydrop_sitl::sensor::Threat {
+        n: -1250.0,
+        e: 750.0,
+        radius_m: 150.0,
+    }];
     c.upload = Some((target, threats.clone()));
-    let s = Session::open(&Conn::parse(&format!("udpout:{udp}")).unwrap(), 255, 191, None, None).await.expect("open");
-    let mut g = ExpertPolicy { task: Task::Guidance, nz_max: pc.nz_max };
-    let mut a = ExpertPolicy { task: Task::Aiming, nz_max: pc.nz_max };
+    let s = open(udp).await;
+    let (mut g, mut a) = experts(&pc);
     let r = fly(s, &c, Some(true), &mut g, &mut a).await.expect("flown");
     let _ = stop_tx.send(());
     let _ = srv.await;
     let geom = r.geom.expect("geom");
-    assert!((geom.target[0] - target.n).abs() < 0.05 && (geom.target[1] - target.e).abs() < 0.05, "{:?}", geom.target);
+    assert!(
+        (geom.target[0] - target.n).abs() < 0.05 && (geom.target[1] - target.e).abs() < 0.05,
+        "{:?}",
+        geom.target
+    );
     assert_eq!(geom.threats.len(), 1);
     assert!((geom.threats[0].n - threats[0].n).abs() < 0.05 && geom.threats[0].radius_m == 150.0);
     assert!(r.result.success, "{:?}", r.result);
