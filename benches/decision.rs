@@ -28,13 +28,23 @@ fn main() {
     let dir = std::env::temp_dir().join(format!("skydrop-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("tmp dir");
     let model = dir.join("paper-guidance.safetensors");
-    Actor::new(shape.clone(), 7).expect("actor").save(&model).expect("save");
+    Actor::new(shape.clone(), 7)
+        .expect("actor")
+        .save(&model)
+        .expect("save");
     let spec = ObsSpec::Eq10;
     let card = ModelCard {
         task: Task::Guidance,
         preset: Preset::Paper,
-        obs: ObsCard { spec, names: spec.names().iter().map(|s| s.to_string()).collect(), scales: spec.scales(&cfg) },
-        action: ActionCard { name: "n_z".into(), scale: cfg.nz_max },
+        obs: ObsCard {
+            spec,
+            names: spec.names().iter().map(|s| s.to_string()).collect(),
+            scales: spec.scales(&cfg),
+        },
+        action: ActionCard {
+            name: "n_z".into(),
+            scale: cfg.nz_max,
+        },
         actor_layers: shape.actor_layers(),
         activation: "tanh".into(),
         reward: None,
@@ -42,13 +52,26 @@ fn main() {
         training: serde_json::Value::Null,
         evaluation: None,
     };
-    std::fs::write(ModelCard::path_for(&model), serde_json::to_string(&card).expect("json")).expect("card");
+    std::fs::write(
+        ModelCard::path_for(&model),
+        serde_json::to_string(&card).expect("json"),
+    )
+    .expect("card");
     let mut policy = ModelPolicy::load(&model, &cfg, Task::Guidance).expect("load");
 
-    let sc = generate(&cfg, &SimParams::default(), 7_000_000, StartKind::Guidance, 584.0);
+    let sc = generate(
+        &cfg,
+        &SimParams::default(),
+        7_000_000,
+        StartKind::Guidance,
+        584.0,
+    );
     let geom = MissionGeom::from_scenario(&cfg, &sc);
     let origin = Origin::default();
-    let mut tel = Telemetry { home: Some(origin), ..Default::default() };
+    let mut tel = Telemetry {
+        home: Some(origin),
+        ..Default::default()
+    };
     let rx = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
     let tx = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
     tx.connect(rx.local_addr().expect("addr")).expect("connect");
@@ -56,7 +79,11 @@ fn main() {
     // Frames of a vehicle flying east at 100 m/s, 30 km out.
     let frames: Vec<Vec<u8>> = (0..1000)
         .map(|i| {
-            let g = origin.to_geodetic(Ned { n: 1000.0, e: 100.0 * i as f64 * 0.1, d: -3000.0 });
+            let g = origin.to_geodetic(Ned {
+                n: 1000.0,
+                e: 100.0 * i as f64 * 0.1,
+                d: -3000.0,
+            });
             let m = MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
                 time_boot_ms: i * 100,
                 lat: units::deg_to_e7(g.lat_deg),
@@ -69,7 +96,16 @@ fn main() {
                 hdg: 9000,
             });
             let mut v = Vec::new();
-            mavlink::write_v2_msg(&mut v, MavHeader { system_id: 1, component_id: 1, sequence: 0 }, &m).expect("ser");
+            mavlink::write_v2_msg(
+                &mut v,
+                MavHeader {
+                    system_id: 1,
+                    component_id: 1,
+                    sequence: 0,
+                },
+                &m,
+            )
+            .expect("ser");
             v
         })
         .collect();
@@ -87,9 +123,24 @@ fn main() {
             let k = tel.kinematics().expect("kinematics");
             let d = derive(&k, &geom);
             let cmd = policy.command(&k, &geom, &d);
-            let sp = setpoint((1, 1), SetpointForm::Bank, cmd.nz, k.groundspeed(), k.time_ms as u32);
+            let sp = setpoint(
+                (1, 1),
+                SetpointForm::Bank,
+                cmd.nz,
+                k.groundspeed(),
+                k.time_ms as u32,
+            );
             out.clear();
-            mavlink::write_v2_msg(&mut out, MavHeader { system_id: 255, component_id: 191, sequence: 0 }, &sp).expect("ser");
+            mavlink::write_v2_msg(
+                &mut out,
+                MavHeader {
+                    system_id: 255,
+                    component_id: 191,
+                    sequence: 0,
+                },
+                &sp,
+            )
+            .expect("ser");
             tx.send(&out).expect("send");
             let dt = t0.elapsed().as_secs_f64() * 1e6;
             if rep > 0 {
@@ -113,6 +164,10 @@ fn main() {
         fwd.push(t0.elapsed().as_secs_f64() * 1e6);
         std::hint::black_box(a);
     }
-    println!("actor forward (batch 1, f32 path): median {:.1} us, p99 {:.1} us", pct(&mut fwd, 0.5), pct(&mut fwd, 0.99));
+    println!(
+        "actor forward (batch 1, f32 path): median {:.1} us, p99 {:.1} us",
+        pct(&mut fwd, 0.5),
+        pct(&mut fwd, 0.99)
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

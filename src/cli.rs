@@ -3,13 +3,13 @@
 //! Exit codes of `fly` and `demo`: 0 success, 1 flown but failed, 2 usage error, 3 could not be
 //! flown (no link, no target, bad model).
 
-use crate::companion::{self, FlyConfig, FlightReport, ReleaseMethod, SetpointForm};
-use crate::link::{parse_key, Conn, Session};
+use crate::companion::{self, FlightReport, FlyConfig, ReleaseMethod, SetpointForm};
 use crate::eval::{EvalConfig, EvalTask, PolicySource};
+use crate::link::{parse_key, Conn, Session};
 use crate::mdp::{RewardKind, Task};
-use crate::train::{HpSet, TrainFlags};
 use crate::output::{plot_trajectory, FlightResult, PolicyKind, TlogWriter, TrajectoryPlot};
 use crate::policy::{default_model_path, ExpertPolicy, ModelPolicy, TaskPolicy};
+use crate::train::{HpSet, TrainFlags};
 use clap::{Parser, Subcommand, ValueEnum};
 use skydrop_sitl::geo::Ned;
 use skydrop_sitl::preset::{Preset, PresetConfig};
@@ -312,8 +312,12 @@ fn parse_release(s: &str) -> Result<ReleaseMethod, String> {
     }
     let parts: Vec<&str> = s.split(':').collect();
     if parts.len() == 3 && parts[0] == "servo" {
-        let ch = parts[1].parse::<u16>().map_err(|_| format!("servo channel `{}` is not a number", parts[1]))?;
-        let pwm = parts[2].parse::<u16>().map_err(|_| format!("PWM `{}` is not a number", parts[2]))?;
+        let ch = parts[1]
+            .parse::<u16>()
+            .map_err(|_| format!("servo channel `{}` is not a number", parts[1]))?;
+        let pwm = parts[2]
+            .parse::<u16>()
+            .map_err(|_| format!("PWM `{}` is not a number", parts[2]))?;
         return Ok(ReleaseMethod::Servo(ch, pwm));
     }
     Err(format!("`{s}`: expected gripper or servo:N:PWM"))
@@ -341,10 +345,17 @@ pub fn load_policies(p: &PolicyArgs, cfg: &PresetConfig) -> Result<Policies, Str
     let (g_path, a_path) = match &p.model {
         Some(m) => {
             let name = m.file_name().and_then(|n| n.to_str()).unwrap_or_default();
-            let a = if name.contains("guidance") { m.with_file_name(name.replace("guidance", "aiming")) } else { default_model_path(preset, Task::Aiming) };
+            let a = if name.contains("guidance") {
+                m.with_file_name(name.replace("guidance", "aiming"))
+            } else {
+                default_model_path(preset, Task::Aiming)
+            };
             (m.clone(), a)
         }
-        None => (default_model_path(preset, Task::Guidance), default_model_path(preset, Task::Aiming)),
+        None => (
+            default_model_path(preset, Task::Guidance),
+            default_model_path(preset, Task::Aiming),
+        ),
     };
     let want_model = match p.policy {
         Some(PolicyArg::Model) => true,
@@ -355,16 +366,33 @@ pub fn load_policies(p: &PolicyArgs, cfg: &PresetConfig) -> Result<Policies, Str
         let g = ModelPolicy::load(&g_path, cfg, Task::Guidance).map_err(|e| e.to_string())?;
         let a = ModelPolicy::load(&a_path, cfg, Task::Aiming).map_err(|e| e.to_string())?;
         eprintln!("policy: model {} + {}", g_path.display(), a_path.display());
-        Ok(Policies { guidance: Box::new(g), aiming: Box::new(a), kind: PolicyKind::Model, desc: Some(format!("{},{}", g_path.display(), a_path.display())) })
+        Ok(Policies {
+            guidance: Box::new(g),
+            aiming: Box::new(a),
+            kind: PolicyKind::Model,
+            desc: Some(format!("{},{}", g_path.display(), a_path.display())),
+        })
     } else {
         if p.policy.is_none() {
-            eprintln!("policy: expert (no trained model for preset {preset} in {})", g_path.parent().map(|d| d.display().to_string()).unwrap_or_default());
+            eprintln!(
+                "policy: expert (no trained model for preset {preset} in {})",
+                g_path
+                    .parent()
+                    .map(|d| d.display().to_string())
+                    .unwrap_or_default()
+            );
         } else {
             eprintln!("policy: expert");
         }
         Ok(Policies {
-            guidance: Box::new(ExpertPolicy { task: Task::Guidance, nz_max: cfg.nz_max }),
-            aiming: Box::new(ExpertPolicy { task: Task::Aiming, nz_max: cfg.nz_max }),
+            guidance: Box::new(ExpertPolicy {
+                task: Task::Guidance,
+                nz_max: cfg.nz_max,
+            }),
+            aiming: Box::new(ExpertPolicy {
+                task: Task::Aiming,
+                nz_max: cfg.nz_max,
+            }),
             kind: PolicyKind::Expert,
             desc: None,
         })
@@ -374,14 +402,28 @@ pub fn load_policies(p: &PolicyArgs, cfg: &PresetConfig) -> Result<Policies, Str
 /// Writes result.json and trajectory.png into `dir`.
 pub fn write_outputs(dir: &Path, r: &FlightReport) -> anyhow::Result<()> {
     use anyhow::Context;
-    r.result.write_json(&dir.join("result.json")).context("writing result.json")?;
+    r.result
+        .write_json(&dir.join("result.json"))
+        .context("writing result.json")?;
     if let Some(g) = &r.geom {
         let plot = TrajectoryPlot {
-            title: format!("skydrop {} — {} ({})", r.result.preset, r.result.outcome, if r.result.policy == PolicyKind::Model { "model" } else { "expert" }),
+            title: format!(
+                "skydrop {} — {} ({})",
+                r.result.preset,
+                r.result.outcome,
+                if r.result.policy == PolicyKind::Model {
+                    "model"
+                } else {
+                    "expert"
+                }
+            ),
             info: vec![
                 format!("flight time {:.1} s", r.result.flight_time_s),
                 match r.result.impact_error_m {
-                    Some(e) => format!("impact error {e:.1} m ({:?})", r.result.impact_error_source).to_lowercase(),
+                    Some(e) => {
+                        format!("impact error {e:.1} m ({:?})", r.result.impact_error_source)
+                            .to_lowercase()
+                    }
                     None => "not released".into(),
                 },
             ],
@@ -446,8 +488,11 @@ fn fly_config(p: &PolicyArgs, pol: &Policies, cfg: PresetConfig) -> FlyConfig {
 fn prepare_out(dir: &Option<PathBuf>) -> Result<Option<TlogWriter>, String> {
     match dir {
         Some(d) => {
-            std::fs::create_dir_all(d).map_err(|e| format!("cannot create {}: {e}", d.display()))?;
-            TlogWriter::create(d.join("flight.tlog")).map(Some).map_err(|e| format!("cannot create flight.tlog: {e}"))
+            std::fs::create_dir_all(d)
+                .map_err(|e| format!("cannot create {}: {e}", d.display()))?;
+            TlogWriter::create(d.join("flight.tlog"))
+                .map(Some)
+                .map_err(|e| format!("cannot create flight.tlog: {e}"))
         }
         None => Ok(None),
     }
@@ -466,7 +511,14 @@ pub async fn run_fly(a: FlyArgs) -> i32 {
     let cfg = preset.config();
     let upload = match &a.mission {
         Some(path) => match ScenarioFile::load(path) {
-            Ok(f) => Some((Ned { n: f.target.n, e: f.target.e, d: -f.alt_m }, f.threats.clone())),
+            Ok(f) => Some((
+                Ned {
+                    n: f.target.n,
+                    e: f.target.e,
+                    d: -f.alt_m,
+                },
+                f.threats.clone(),
+            )),
             Err(e) => {
                 eprintln!("error: {e}");
                 return EXIT_USAGE;
@@ -492,7 +544,11 @@ pub async fn run_fly(a: FlyArgs) -> i32 {
     fc.target_seq = a.target_seq;
     fc.upload = upload;
     fc.no_mode_change = a.no_mode_change;
-    fc.setpoint = if a.setpoint == SetpointArg::Bank { SetpointForm::Bank } else { SetpointForm::YawRate };
+    fc.setpoint = if a.setpoint == SetpointArg::Bank {
+        SetpointForm::Bank
+    } else {
+        SetpointForm::YawRate
+    };
     fc.release = a.release;
     fc.release_lead_ms = a.release_lead_ms;
     fc.threat_margin_m = a.threat_margin;
@@ -555,7 +611,10 @@ pub async fn run_demo(a: DemoArgs) -> i32 {
             return EXIT_CANNOT_FLY;
         }
     };
-    eprintln!("demo: preset {preset}, seed {}, SITL in lockstep at {}", a.seed, sitl.conn);
+    eprintln!(
+        "demo: preset {preset}, seed {}, SITL in lockstep at {}",
+        a.seed, sitl.conn
+    );
     let mut fc = fly_config(&a.p, &pol, cfg);
     fc.seed = Some(a.seed as u64);
     let conn = match Conn::parse(&sitl.conn) {
@@ -572,7 +631,14 @@ pub async fn run_demo(a: DemoArgs) -> i32 {
             return EXIT_CANNOT_FLY;
         }
     };
-    let rep = companion::fly(s, &fc, Some(true), pol.guidance.as_mut(), pol.aiming.as_mut()).await;
+    let rep = companion::fly(
+        s,
+        &fc,
+        Some(true),
+        pol.guidance.as_mut(),
+        pol.aiming.as_mut(),
+    )
+    .await;
     sitl.stop().await;
     finish(rep, &a.p.out)
 }
@@ -616,23 +682,35 @@ fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, (i32, Strin
     }
     match (a.task, &a.model, &a.guidance_model, &a.aiming_model) {
         (EvalTask::Mission, None, Some(g), Some(m)) => Ok(PolicySource::Pair(g.clone(), m.clone())),
-        (_, None, Some(_), _) => usage("--guidance-model/--aiming-model are for --task mission; one task takes --model"),
+        (_, None, Some(_), _) => {
+            usage("--guidance-model/--aiming-model are for --task mission; one task takes --model")
+        }
         (EvalTask::Mission, Some(m), _, _) => {
             let name = m.file_name().and_then(|n| n.to_str()).unwrap_or_default();
             if !name.contains("guidance") {
                 return usage("--task mission with --model needs a file named *guidance* (the aiming model is the same name with aiming); or give --guidance-model and --aiming-model");
             }
-            Ok(PolicySource::Pair(m.clone(), m.with_file_name(name.replace("guidance", "aiming"))))
+            Ok(PolicySource::Pair(
+                m.clone(),
+                m.with_file_name(name.replace("guidance", "aiming")),
+            ))
         }
         (_, Some(m), _, _) => Ok(PolicySource::Model(m.clone())),
         (t, None, None, _) => {
-            let (g, am) = (default_model_path(preset, Task::Guidance), default_model_path(preset, Task::Aiming));
+            let (g, am) = (
+                default_model_path(preset, Task::Guidance),
+                default_model_path(preset, Task::Aiming),
+            );
             let need: Vec<&PathBuf> = match t {
                 EvalTask::Mission => vec![&g, &am],
                 EvalTask::Guidance => vec![&g],
                 EvalTask::Aiming => vec![&am],
             };
-            let missing: Vec<String> = need.iter().filter(|p| !p.exists() || !crate::eval::card_exists(p)).map(|p| p.display().to_string()).collect();
+            let missing: Vec<String> = need
+                .iter()
+                .filter(|p| !p.exists() || !crate::eval::card_exists(p))
+                .map(|p| p.display().to_string())
+                .collect();
             if !missing.is_empty() {
                 return Err((EXIT_CANNOT_FLY, format!("no model given and the shipped model(s) {} are absent (give --model / --guidance-model --aiming-model, or --policy expert)", missing.join(", "))));
             }
@@ -663,8 +741,22 @@ pub fn run_eval(a: EvalArgs) -> i32 {
             return EXIT_USAGE;
         }
     };
-    let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(2));
-    let c = EvalConfig { task: a.task, preset, policy, episodes: a.episodes, seed_base: a.seed_base, link, threads, tracks: 50 };
+    let threads = a.threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+            .min(2)
+    });
+    let c = EvalConfig {
+        task: a.task,
+        preset,
+        policy,
+        episodes: a.episodes,
+        seed_base: a.seed_base,
+        link,
+        threads,
+        tracks: 50,
+    };
     let r = match crate::eval::evaluate(&c) {
         Ok(r) => r,
         Err(e) => {
@@ -703,7 +795,10 @@ pub fn run_plot(a: PlotArgs) -> i32 {
         drew = true;
     }
     if tracks.is_file() {
-        let t: crate::eval::TracksFile = match std::fs::read_to_string(&tracks).map_err(|e| e.to_string()).and_then(|s| serde_json::from_str(&s).map_err(|e| e.to_string())) {
+        let t: crate::eval::TracksFile = match std::fs::read_to_string(&tracks)
+            .map_err(|e| e.to_string())
+            .and_then(|s| serde_json::from_str(&s).map_err(|e| e.to_string()))
+        {
             Ok(t) => t,
             Err(e) => {
                 eprintln!("error: {}: {e}", tracks.display());

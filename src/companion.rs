@@ -803,7 +803,12 @@ pub async fn fly(
         }
         if lockstep {
             // A lockstep vehicle's HEARTBEAT comes once a wall second: ask for one now.
-            let _ = f.s.command(MavCmd::MAV_CMD_REQUEST_MESSAGE, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).await;
+            let _ =
+                f.s.command(
+                    MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                    [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                )
+                .await;
         }
         f.s.wait_for(
             Duration::from_secs(3),

@@ -13,7 +13,10 @@
 
 use crate::companion::{cmd_id, setpoint, SetpointForm, MAV_CMD_USER_1, MAV_CMD_USER_2};
 use crate::link::Conn;
-use crate::mdp::{self, derive, find_release, model_airframe, Derived, Kinematics, MissionGeom, ObsSpec, Outcome, RewardParams, Task};
+use crate::mdp::{
+    self, derive, find_release, model_airframe, Derived, Kinematics, MissionGeom, ObsSpec, Outcome,
+    RewardParams, Task,
+};
 use crate::mission::Download;
 use crate::telemetry::{ImpactReport, Telemetry};
 use mavlink::dialects::ardupilotmega::*;
@@ -22,7 +25,7 @@ use skydrop_sitl::dynamics::Airframe;
 use skydrop_sitl::fc::{FcConfig, FlightController, Outgoing};
 use skydrop_sitl::geo::{units, Geodetic};
 use skydrop_sitl::payload;
-use skydrop_sitl::preset::{PresetConfig, Preset};
+use skydrop_sitl::preset::{Preset, PresetConfig};
 use skydrop_sitl::scenario::{SimParams, StartKind};
 use skydrop_sitl::sensor::Threat;
 use std::collections::VecDeque;
@@ -57,7 +60,11 @@ pub trait Port {
     fn try_recv(&mut self) -> Option<MavMessage>;
 }
 
-const OWN: MavHeader = MavHeader { system_id: 255, component_id: 190, sequence: 0 };
+const OWN: MavHeader = MavHeader {
+    system_id: 255,
+    component_id: 190,
+    sequence: 0,
+};
 
 /// The flight controller behind an in-memory queue.
 pub struct MemPort {
@@ -77,7 +84,11 @@ impl MemPort {
         cfg.sim = sim.clone();
         cfg.lockstep = true;
         let sc = cfg.generate(0, StartKind::Guidance);
-        Self { fc: FlightController::new(cfg, sc), out: Vec::with_capacity(32), queue: VecDeque::with_capacity(64) }
+        Self {
+            fc: FlightController::new(cfg, sc),
+            out: Vec::with_capacity(32),
+            queue: VecDeque::with_capacity(64),
+        }
     }
 }
 
@@ -133,9 +144,20 @@ impl SocketPort {
                 s.set_nodelay(true)?;
                 Sock::Tcp(s)
             }
-            other => return Err(EnvError::Conn(format!("{other:?}: use udpout:, udpin: or tcp:"))),
+            other => {
+                return Err(EnvError::Conn(format!(
+                    "{other:?}: use udpout:, udpin: or tcp:"
+                )))
+            }
         };
-        Ok(Self { sock, pending: Vec::new(), queue: VecDeque::new(), seq: 0, buf: vec![0u8; 65536], setpoints_sent: 0 })
+        Ok(Self {
+            sock,
+            pending: Vec::new(),
+            queue: VecDeque::new(),
+            seq: 0,
+            buf: vec![0u8; 65536],
+            setpoints_sent: 0,
+        })
     }
 
     fn parse_pending(&mut self) {
@@ -156,7 +178,11 @@ impl SocketPort {
             // Re-parse the tail next time only if it did not parse now (cheap heuristic: keep
             // it when the last byte read was not the end of a frame).
             consumed_all = false;
-            self.pending = if self.queue.is_empty() { keep } else { Vec::new() };
+            self.pending = if self.queue.is_empty() {
+                keep
+            } else {
+                Vec::new()
+            };
         }
         if consumed_all {
             self.pending.clear();
@@ -166,7 +192,10 @@ impl SocketPort {
 
 impl Port for SocketPort {
     fn send(&mut self, m: &MavMessage) -> Result<(), EnvError> {
-        let h = MavHeader { sequence: self.seq, ..OWN };
+        let h = MavHeader {
+            sequence: self.seq,
+            ..OWN
+        };
         self.seq = self.seq.wrapping_add(1);
         let mut v = Vec::with_capacity(64);
         let _ = mavlink::write_v2_msg(&mut v, h, m);
@@ -202,7 +231,14 @@ impl Port for SocketPort {
                             }
                             n
                         }
-                        Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => return Ok(None),
+                        Err(e)
+                            if matches!(
+                                e.kind(),
+                                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                            ) =>
+                        {
+                            return Ok(None)
+                        }
                         // ECONNREFUSED on loopback while the SITL is down: keep waiting.
                         Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => {
                             std::thread::sleep(left.min(Duration::from_millis(50)));
@@ -216,7 +252,14 @@ impl Port for SocketPort {
                     match s.read(&mut self.buf) {
                         Ok(0) => return Err(EnvError::Timeout("the TCP connection closed".into())),
                         Ok(n) => n,
-                        Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => return Ok(None),
+                        Err(e)
+                            if matches!(
+                                e.kind(),
+                                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                            ) =>
+                        {
+                            return Ok(None)
+                        }
                         Err(e) => return Err(e.into()),
                     }
                 }
@@ -255,7 +298,11 @@ impl EnvConfig {
             sim: SimParams::default(),
             task,
             reward,
-            obs_spec: if task == Task::Guidance { ObsSpec::Eq10 } else { ObsSpec::Eq11 },
+            obs_spec: if task == Task::Guidance {
+                ObsSpec::Eq10
+            } else {
+                ObsSpec::Eq11
+            },
         }
     }
 }
@@ -346,7 +393,21 @@ impl<P: Port> Env<P> {
         let af = model_airframe(&cfg.preset);
         let scales = cfg.obs_spec.scales(&cfg.preset);
         let task = cfg.task;
-        Self { port, cfg, tel: Telemetry::default(), geom: None, task, k: Kinematics::default(), d: None, steps: 0, af, scales, obs: Vec::with_capacity(16), target: (1, 1), done: true }
+        Self {
+            port,
+            cfg,
+            tel: Telemetry::default(),
+            geom: None,
+            task,
+            k: Kinematics::default(),
+            d: None,
+            steps: 0,
+            af,
+            scales,
+            obs: Vec::with_capacity(16),
+            target: (1, 1),
+            done: true,
+        }
     }
 
     /// The observation dimension.
@@ -449,10 +510,18 @@ impl<P: Port> Env<P> {
         let kind = if self.task == Task::Aiming { 1.0 } else { 0.0 };
         // Keep home across episodes (it never moves); start the rest afresh.
         let home = self.tel.home;
-        self.tel = Telemetry { home, ..Telemetry::default() };
-        let r = self.command(cmd_id(MAV_CMD_USER_1), [(seed & 0xffff) as f32, (seed >> 16) as f32, kind])?;
+        self.tel = Telemetry {
+            home,
+            ..Telemetry::default()
+        };
+        let r = self.command(
+            cmd_id(MAV_CMD_USER_1),
+            [(seed & 0xffff) as f32, (seed >> 16) as f32, kind],
+        )?;
         if r != MavResult::MAV_RESULT_ACCEPTED {
-            return Err(EnvError::Vehicle(format!("reset refused: {r:?} (is it a skydrop-sitl --lockstep?)")));
+            return Err(EnvError::Vehicle(format!(
+                "reset refused: {r:?} (is it a skydrop-sitl --lockstep?)"
+            )));
         }
         // The burst after the ack: forget any fix read before it.
         self.tel.fix = None;
@@ -470,27 +539,58 @@ impl<P: Port> Env<P> {
         if r != MavResult::MAV_RESULT_ACCEPTED {
             return Err(EnvError::Vehicle(format!("GUIDED refused: {r:?}")));
         }
-        let home = self.tel.home.ok_or_else(|| EnvError::Vehicle("no HOME_POSITION".into()))?;
+        let home = self
+            .tel
+            .home
+            .ok_or_else(|| EnvError::Vehicle("no HOME_POSITION".into()))?;
         let tgt = mission
             .iter()
             .find(|i| i.seq >= 1 && i.command == MavCmd::MAV_CMD_NAV_WAYPOINT)
             .ok_or_else(|| EnvError::Vehicle("the mission has no target".into()))?;
-        let at = |lat: i32, lon: i32| home.to_ned(Geodetic { lat_deg: units::e7_to_deg(lat), lon_deg: units::e7_to_deg(lon), alt_m: home.geo.alt_m });
+        let at = |lat: i32, lon: i32| {
+            home.to_ned(Geodetic {
+                lat_deg: units::e7_to_deg(lat),
+                lon_deg: units::e7_to_deg(lon),
+                alt_m: home.geo.alt_m,
+            })
+        };
         let t = at(tgt.x, tgt.y);
         let threats: Vec<Threat> = fence
             .iter()
             .filter(|i| i.command == MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION && i.param1 > 0.0)
             .map(|i| {
                 let p = at(i.x, i.y);
-                Threat { n: p.n, e: p.e, radius_m: i.param1 as f64 }
+                Threat {
+                    n: p.n,
+                    e: p.e,
+                    radius_m: i.param1 as f64,
+                }
             })
             .collect();
-        let k = self.tel.kinematics().ok_or_else(|| EnvError::Vehicle("no position".into()))?;
+        let k = self
+            .tel
+            .kinematics()
+            .ok_or_else(|| EnvError::Vehicle("no position".into()))?;
         let wind = self.tel.wind_ne;
-        let air = self.tel.airspeed.unwrap_or_else(|| (k.vn - wind[0]).hypot(k.ve - wind[1]));
+        let air = self
+            .tel
+            .airspeed
+            .unwrap_or_else(|| (k.vn - wind[0]).hypot(k.ve - wind[1]));
         let fall = payload::still_air_fall(air, k.h, &self.cfg.preset.payload, home.geo.alt_m);
-        let start = if self.task == Task::Guidance { [k.n, k.e] } else { [0.0, 0.0] };
-        let geom = MissionGeom::new(&self.cfg.preset, [t.n, t.e], threats, start, self.cfg.preset.area_m / 2.0, fall, wind);
+        let start = if self.task == Task::Guidance {
+            [k.n, k.e]
+        } else {
+            [0.0, 0.0]
+        };
+        let geom = MissionGeom::new(
+            &self.cfg.preset,
+            [t.n, t.e],
+            threats,
+            start,
+            self.cfg.preset.area_m / 2.0,
+            fall,
+            wind,
+        );
         self.geom = Some(geom);
         self.steps = 0;
         self.done = false;
@@ -542,16 +642,35 @@ impl<P: Port> Env<P> {
         r
     }
 
-    fn step_in(&mut self, action: f32, geom: &MissionGeom, d: Derived) -> Result<StepOut, EnvError> {
+    fn step_in(
+        &mut self,
+        action: f32,
+        geom: &MissionGeom,
+        d: Derived,
+    ) -> Result<StepOut, EnvError> {
         if self.done {
             return Err(EnvError::Vehicle("step after the episode ended".into()));
         }
-        let a = if action.is_finite() { action.clamp(-1.0, 1.0) as f64 } else { 0.0 };
+        let a = if action.is_finite() {
+            action.clamp(-1.0, 1.0) as f64
+        } else {
+            0.0
+        };
         let nz = a * self.cfg.preset.nz_max;
         let k = self.k;
-        let sp = setpoint(self.target, SetpointForm::Bank, nz, k.groundspeed(), k.time_ms as u32);
+        let sp = setpoint(
+            self.target,
+            SetpointForm::Bank,
+            nz,
+            k.groundspeed(),
+            k.time_ms as u32,
+        );
         let before = self.tel.time_ms();
-        let rel = if self.task == Task::Aiming { find_release(&k, geom, nz, &self.af, 25) } else { None };
+        let rel = if self.task == Task::Aiming {
+            find_release(&k, geom, nz, &self.af, 25)
+        } else {
+            None
+        };
         let mut end = None;
         let mut release_err = None;
         match rel {
@@ -569,19 +688,32 @@ impl<P: Port> Env<P> {
                 self.wait_burst(before)?;
             }
         }
-        let k2 = self.tel.kinematics().ok_or_else(|| EnvError::Vehicle("no position".into()))?;
+        let k2 = self
+            .tel
+            .kinematics()
+            .ok_or_else(|| EnvError::Vehicle("no position".into()))?;
         let d2 = derive(&k2, geom);
         if end.is_none() {
             end = mdp::terminal(self.task, &k2, geom, &d2);
         }
         self.steps += 1;
         let truncated = end.is_none() && self.steps >= self.cfg.preset.max_steps;
-        let reward_end = if truncated { Some(Outcome::Timeout) } else { end };
+        let reward_end = if truncated {
+            Some(Outcome::Timeout)
+        } else {
+            end
+        };
         let reward = mdp::reward(&self.cfg.reward, self.task, geom, &d, &d2, reward_end);
         self.set_derived(k2, geom, d2);
         let terminated = end.is_some();
         self.done = terminated || truncated;
-        Ok(StepOut { reward, terminated, truncated, outcome: reward_end, release_err })
+        Ok(StepOut {
+            reward,
+            terminated,
+            truncated,
+            outcome: reward_end,
+            release_err,
+        })
     }
 
     /// Full missions: releases the payload now (DO_GRIPPER) and steps the lockstep vehicle
@@ -591,7 +723,11 @@ impl<P: Port> Env<P> {
         if r != MavResult::MAV_RESULT_ACCEPTED {
             return Err(EnvError::Vehicle(format!("DO_GRIPPER refused: {r:?}")));
         }
-        let fall_ms = self.geom.as_ref().map(|g| g.fall.fall_time_s * 1000.0).unwrap_or(60_000.0) as u64;
+        let fall_ms = self
+            .geom
+            .as_ref()
+            .map(|g| g.fall.fall_time_s * 1000.0)
+            .unwrap_or(60_000.0) as u64;
         let limit = self.k.time_ms + fall_ms + 5000;
         self.tel.impact = None;
         loop {
@@ -647,11 +783,17 @@ mod tests {
         for seed in 0..20u32 {
             env.reset(seed).expect("reset");
             loop {
-                let (k, g, d) = (*env.kinematics(), env.geom.clone().expect("geom"), *env.derived().expect("d"));
+                let (k, g, d) = (
+                    *env.kinematics(),
+                    env.geom.clone().expect("geom"),
+                    *env.derived().expect("d"),
+                );
                 let nz = crate::expert::command(Task::Aiming, &k, &g, &d, 1.0);
                 let s = env.step(nz as f32).expect("step");
                 if s.terminated || s.truncated {
-                    if s.outcome == Some(Outcome::Success) && s.release_err.is_some_and(|e| e <= 10.0) {
+                    if s.outcome == Some(Outcome::Success)
+                        && s.release_err.is_some_and(|e| e <= 10.0)
+                    {
                         ok += 1;
                     }
                     break;

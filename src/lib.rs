@@ -34,6 +34,6 @@ pub mod mission;
 pub mod output;
 pub mod per;
 pub mod policy;
-pub mod telemetry;
 pub mod td3;
+pub mod telemetry;
 pub mod train;

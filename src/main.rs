@@ -5,7 +5,12 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 fn main() {
-    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into())).with_writer(std::io::stderr).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
     let cli = Cli::parse();
     if matches!(cli.cmd, Command::Train(_) | Command::Eval(_)) {
         // At these network sizes candle's matmul is about 2x faster on one thread than on
@@ -16,7 +21,11 @@ fn main() {
             }
         }
     }
-    let rt = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
+    let rt = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+    {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("error: cannot start the async runtime: {e}");
@@ -37,9 +46,13 @@ fn main() {
                         s2.store(true, Ordering::Relaxed);
                     }
                 });
-                tokio::task::spawn_blocking(move || run_train(a, stop)).await.unwrap_or(3)
+                tokio::task::spawn_blocking(move || run_train(a, stop))
+                    .await
+                    .unwrap_or(3)
             }
-            Command::Eval(a) => tokio::task::spawn_blocking(move || run_eval(a)).await.unwrap_or(3),
+            Command::Eval(a) => tokio::task::spawn_blocking(move || run_eval(a))
+                .await
+                .unwrap_or(3),
             Command::Plot(a) => run_plot(a),
         }
     });

@@ -157,9 +157,24 @@ pub fn hp_paper(task: Task) -> Td3Config {
 /// - `learning_starts` 2,000 instead of 128, with the expert as the warm-up policy (set in
 ///   [`TrainConfig`]'s resolution): the buffer starts with successful approaches, so the sparse
 ///   terminal reward is seen from the first update, and a 4-episode run stays short.
+///
+/// Guidance only (small-preset measurements in docs/hp-fast.md, "Guidance: gamma"):
+/// - `gamma` 0.998 instead of 0.99: a small guidance episode is ~300 decisions (paper ~1600),
+///   and at 0.99 the +1 of reaching R_tgt is worth 0.99^300 = 0.05 from the start; seed 11 never
+///   learned at 0.99 (400 episodes of 1000-step circling) and reached 0.96 at 0.998.
+///
+/// Aiming only (small-preset measurements in docs/hp-fast.md, "Aiming"):
+/// - `gamma` 0.95 instead of 0.99: a flown aiming episode is ~11 decisions, so a horizon of ~20
+///   is enough, and the critic's values (about -Phi(s) under PBRS, the +-1 of a release or a
+///   miss on top) settle faster through the 1000-step circling timeouts of the first learned
+///   actors;
+/// - `learning_starts` 10,000 instead of 2,000: 2,000 steps are only ~13 expert episodes, two
+///   of them the expert's own 1000-step timeouts; 10,000 holds ~100 expert approaches.
+///
+/// Together they shorten the post-warm-up dip: success(100) >= 0.8 by episode 250-300 instead
+/// of 350-400, 400 episodes in 65-84 s instead of 105-131 s (the old set does recover by 400).
 pub fn hp_fast(task: Task) -> Td3Config {
-    let _ = task;
-    Td3Config {
+    let common = Td3Config {
         tau: 0.005,
         learning_rate: 3e-4,
         batch_size: 128,
@@ -174,6 +189,17 @@ pub fn hp_fast(task: Task) -> Td3Config {
         critic_hidden_width: 128,
         critic_hidden_layers: 2,
         ..Td3Config::paper()
+    };
+    match task {
+        Task::Guidance => Td3Config {
+            gamma: 0.998,
+            ..common
+        },
+        Task::Aiming => Td3Config {
+            gamma: 0.95,
+            learning_starts: 10_000,
+            ..common
+        },
     }
 }
 
@@ -1364,6 +1390,20 @@ mod tests {
         assert_eq!(c.td3.train_every, hp_fast(Task::Aiming).train_every);
         assert_eq!(c.warmup, WarmupPolicy::Expert);
         assert_eq!(c.obs_spec, Some(ObsSpec::Eq11));
+        // Aiming's own gamma and warm-up (docs/hp-fast.md); PBRS follows the learner's gamma.
+        assert_eq!(c.td3.gamma, 0.95);
+        assert_eq!(c.td3.learning_starts, 10_000);
+        assert_eq!(c.reward.gamma, 0.95);
+        let g = hp_fast(Task::Guidance);
+        assert_eq!((g.gamma, g.learning_starts), (0.998, 2_000));
+        assert_eq!(
+            Td3Config {
+                gamma: 0.998,
+                learning_starts: 2_000,
+                ..hp_fast(Task::Aiming)
+            },
+            g
+        );
         let back = TrainConfig::resolve(&c.to_toml().expect("toml"), "c", &TrainFlags::default())
             .expect("re-reads");
         assert_eq!(back, c);
