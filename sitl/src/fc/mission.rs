@@ -252,6 +252,38 @@ impl MissionProtocol {
         self.upload = Some(u);
     }
 
+    /// Answers a download request for item `seq` of `ty`: MISSION_ITEM_INT, or the legacy
+    /// MISSION_ITEM when the GCS asked with MISSION_REQUEST; INVALID_SEQUENCE past the end.
+    fn serve_item(
+        &self,
+        gcs: (u32, u8),
+        ty: MavMissionType,
+        seq: u16,
+        legacy: bool,
+        out: &mut Vec<Outgoing>,
+    ) {
+        match self.items(ty).get(seq as usize) {
+            Some(it) => {
+                let mut it = it.clone();
+                it.target_system = gcs.0 as u8;
+                it.target_component = gcs.1;
+                let msg = if legacy {
+                    MavMessage::MISSION_ITEM(int_to_item(&it))
+                } else {
+                    MavMessage::MISSION_ITEM_INT(it)
+                };
+                out.push(Outgoing {
+                    msg,
+                    to: Dest::Reply,
+                });
+            }
+            None => out.push(Outgoing {
+                msg: ack(gcs, ty, MavMissionResult::MAV_MISSION_INVALID_SEQUENCE),
+                to: Dest::Reply,
+            }),
+        }
+    }
+
     /// Handles a mission-protocol message; returns what changed. Other messages are ignored.
     pub fn handle(
         &mut self,
@@ -293,41 +325,11 @@ impl MissionProtocol {
                 Change::None
             }
             MavMessage::MISSION_REQUEST_INT(m) => {
-                match self.items(m.mission_type).get(m.seq as usize) {
-                    Some(it) => {
-                        let mut it = it.clone();
-                        it.target_system = gcs.0 as u8;
-                        it.target_component = gcs.1;
-                        reply(out, MavMessage::MISSION_ITEM_INT(it));
-                    }
-                    None => reply(
-                        out,
-                        ack(
-                            gcs,
-                            m.mission_type,
-                            MavMissionResult::MAV_MISSION_INVALID_SEQUENCE,
-                        ),
-                    ),
-                }
+                self.serve_item(gcs, m.mission_type, m.seq, false, out);
                 Change::None
             }
             MavMessage::MISSION_REQUEST(m) => {
-                match self.items(m.mission_type).get(m.seq as usize) {
-                    Some(it) => {
-                        let mut it = int_to_item(it);
-                        it.target_system = gcs.0 as u8;
-                        it.target_component = gcs.1;
-                        reply(out, MavMessage::MISSION_ITEM(it));
-                    }
-                    None => reply(
-                        out,
-                        ack(
-                            gcs,
-                            m.mission_type,
-                            MavMissionResult::MAV_MISSION_INVALID_SEQUENCE,
-                        ),
-                    ),
-                }
+                self.serve_item(gcs, m.mission_type, m.seq, true, out);
                 Change::None
             }
             MavMessage::MISSION_COUNT(m) => {
