@@ -202,6 +202,13 @@ pub struct EvalArgs {
     /// Worker threads of the offline env (default: the cores, at most 2 used well here).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Offline env: the airframe's turn efficiency (1 = the ideal coordinated turn;
+    /// ArduPlane's measures 0.74).
+    #[arg(long)]
+    pub eta_turn: Option<f64>,
+    /// Offline env: constant wind N,E in m/s (the air's velocity, where it blows to).
+    #[arg(long, value_parser = parse_wind_arg, allow_hyphen_values = true)]
+    pub wind: Option<[f64; 2]>,
 }
 
 /// `skydrop plot`.
@@ -321,6 +328,17 @@ fn parse_release(s: &str) -> Result<ReleaseMethod, String> {
         return Ok(ReleaseMethod::Servo(ch, pwm));
     }
     Err(format!("`{s}`: expected gripper or servo:N:PWM"))
+}
+
+fn parse_wind_arg(s: &str) -> Result<[f64; 2], String> {
+    let v: Vec<&str> = s.split(',').collect();
+    match v.as_slice() {
+        [n, e] => match (n.trim().parse::<f64>(), e.trim().parse::<f64>()) {
+            (Ok(n), Ok(e)) if n.is_finite() && e.is_finite() => Ok([n, e]),
+            _ => Err(format!("`{s}`: expected N,E in m/s, e.g. 0,5")),
+        },
+        _ => Err(format!("`{s}`: expected N,E in m/s, e.g. 0,5")),
+    }
 }
 
 fn parse_key_arg(s: &str) -> Result<[u8; 32], String> {
@@ -741,6 +759,14 @@ pub fn run_eval(a: EvalArgs) -> i32 {
             return EXIT_USAGE;
         }
     };
+    if link.is_some() && (a.eta_turn.is_some() || a.wind.is_some()) {
+        eprintln!("error: --eta-turn and --wind set the offline env; a link SITL has its own (SIM_ETA_TURN, SIM_WIND_N/E)");
+        return EXIT_USAGE;
+    }
+    if a.eta_turn.is_some_and(|e| !(e.is_finite() && e > 0.0)) {
+        eprintln!("error: --eta-turn must be a positive number");
+        return EXIT_USAGE;
+    }
     let threads = a.threads.unwrap_or_else(|| {
         std::thread::available_parallelism()
             .map(|n| n.get())
@@ -756,6 +782,11 @@ pub fn run_eval(a: EvalArgs) -> i32 {
         link,
         threads,
         tracks: 50,
+        sim: skydrop_sitl::scenario::SimParams {
+            eta_turn: a.eta_turn.unwrap_or(1.0),
+            wind_ne_m_s: a.wind.unwrap_or([0.0, 0.0]),
+            ..Default::default()
+        },
     };
     let r = match crate::eval::evaluate(&c) {
         Ok(r) => r,

@@ -81,6 +81,9 @@ pub struct EvalConfig {
     pub threads: usize,
     /// Episodes whose tracks are kept for the figure.
     pub tracks: usize,
+    /// Simulator parameters of the offline env (e.g. eta_turn 0.74 for ArduPlane's airframe,
+    /// a wind); a link SITL has its own.
+    pub sim: skydrop_sitl::scenario::SimParams,
 }
 
 /// Errors of an evaluation (all exit 3 but [`EvalError::Usage`]).
@@ -381,7 +384,9 @@ fn env_config(c: &EvalConfig) -> EnvConfig {
     } else {
         Task::Guidance
     };
-    EnvConfig::new(c.preset, task, RewardParams::default())
+    let mut e = EnvConfig::new(c.preset, task, RewardParams::default());
+    e.sim = c.sim.clone();
+    e
 }
 
 /// Runs episodes `i = start, start + stride, ...` on one env.

@@ -176,3 +176,78 @@ fn a_model_card_of_the_wrong_dimension_is_a_clear_error_exit_3() {
         "{err}"
     );
 }
+
+#[test]
+fn eval_simulator_flags_are_checked() {
+    let o = skydrop()
+        .args([
+            "eval",
+            "--task",
+            "guidance",
+            "--preset",
+            "small",
+            "--policy",
+            "expert",
+            "--episodes",
+            "2",
+            "--seed-base",
+            "7000000",
+            "--wind",
+            "1,x",
+        ])
+        .output()
+        .expect("runs");
+    assert_eq!(o.status.code(), Some(2));
+    let o = skydrop()
+        .args([
+            "eval",
+            "--task",
+            "guidance",
+            "--preset",
+            "small",
+            "--policy",
+            "expert",
+            "--episodes",
+            "2",
+            "--seed-base",
+            "7000000",
+            "--eta-turn",
+            "0.74",
+            "--env",
+            "link:udpout:127.0.0.1:9",
+        ])
+        .output()
+        .expect("runs");
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = skydrop()
+        .args([
+            "eval",
+            "--task",
+            "guidance",
+            "--preset",
+            "small",
+            "--policy",
+            "expert",
+            "--episodes",
+            "4",
+            "--seed-base",
+            "7000000",
+            "--eta-turn",
+            "0.74",
+            "--wind",
+            "0,-3",
+        ])
+        .output()
+        .expect("runs");
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
