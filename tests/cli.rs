@@ -177,73 +177,33 @@ fn a_model_card_of_the_wrong_dimension_is_a_clear_error_exit_3() {
     );
 }
 
+/// `skydrop eval` of the small-preset expert on a few guidance episodes, plus `extra` flags.
+fn eval_expert(episodes: &str, extra: &[&str]) -> std::process::Output {
+    skydrop()
+        .args([
+            "eval", "--task", "guidance", "--preset", "small", "--policy", "expert",
+        ])
+        .args(["--episodes", episodes, "--seed-base", "7000000"])
+        .args(extra)
+        .output()
+        .expect("runs")
+}
+
 #[test]
 fn eval_simulator_flags_are_checked() {
-    let o = skydrop()
-        .args([
-            "eval",
-            "--task",
-            "guidance",
-            "--preset",
-            "small",
-            "--policy",
-            "expert",
-            "--episodes",
-            "2",
-            "--seed-base",
-            "7000000",
-            "--wind",
-            "1,x",
-        ])
-        .output()
-        .expect("runs");
+    let o = eval_expert("2", &["--wind", "1,x"]);
     assert_eq!(o.status.code(), Some(2));
-    let o = skydrop()
-        .args([
-            "eval",
-            "--task",
-            "guidance",
-            "--preset",
-            "small",
-            "--policy",
-            "expert",
-            "--episodes",
-            "2",
-            "--seed-base",
-            "7000000",
-            "--eta-turn",
-            "0.74",
-            "--env",
-            "link:udpout:127.0.0.1:9",
-        ])
-        .output()
-        .expect("runs");
+    let o = eval_expert(
+        "2",
+        &["--eta-turn", "0.74", "--env", "link:udpout:127.0.0.1:9"],
+    );
     assert_eq!(
         o.status.code(),
         Some(2),
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let o = skydrop()
-        .args([
-            "eval",
-            "--task",
-            "guidance",
-            "--preset",
-            "small",
-            "--policy",
-            "expert",
-            "--episodes",
-            "4",
-            "--seed-base",
-            "7000000",
-            "--eta-turn",
-            "0.74",
-            "--wind",
-            "0,-3",
-        ])
-        .output()
-        .expect("runs");
+    let o = eval_expert("4", &["--eta-turn", "0.74", "--wind", "0,-3"]);
     assert_eq!(
         o.status.code(),
         Some(0),
