@@ -133,6 +133,10 @@ pub struct TrainArgs {
     /// Also stop after the episode in which this many env steps are reached.
     #[arg(long)]
     pub total_steps: Option<u64>,
+    /// Also stop after the episode in which the run's training wall time (over all
+    /// resumes) reaches this many seconds (a wall-clock cap; 0: none).
+    #[arg(long)]
+    pub max_wall_s: Option<f64>,
     /// TOML configuration (train::TrainConfig; unknown fields are errors).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -672,6 +676,7 @@ pub fn run_train(a: TrainArgs, stop: std::sync::Arc<std::sync::atomic::AtomicBoo
         seed: a.seed,
         episodes: a.episodes,
         total_steps: a.total_steps,
+        max_wall_s: a.max_wall_s,
         config: a.config,
         out: a.out,
         init: a.init,

@@ -138,6 +138,9 @@ pub struct Td3Config {
     pub learning_starts: usize,
     /// Critic updates per actor + actor-target update, N_delayed (Table 1).
     pub policy_delay: u64,
+    /// Critic updates before the first actor update (0: Algorithm 1, from the first): the
+    /// critics first learn the values of a behaviour-cloned actor before it follows them.
+    pub actor_starts: u64,
     /// Std of the target policy smoothing noise sigma~ (Eq. 17), in [-1, 1] action units.
     pub policy_noise: f64,
     /// Clip c of the target policy smoothing noise (Eq. 17).
@@ -177,6 +180,7 @@ impl Td3Config {
             train_every: 100,
             learning_starts: 128,
             policy_delay: 10,
+            actor_starts: 0,
             policy_noise: 0.2,
             noise_clip: 0.5,
             exploration_noise: 0.1,
@@ -1400,7 +1404,9 @@ impl Td3 {
 
         // Delayed actor: maximise Q1(s, pi(s)), then the actor target.
         let critic_updates = self.critic_opt.steps();
-        let actor_loss = if critic_updates.is_multiple_of(self.cfg.policy_delay) {
+        let actor_loss = if critic_updates > self.cfg.actor_starts
+            && critic_updates.is_multiple_of(self.cfg.policy_delay)
+        {
             Some(self.update_actor(&s.narrow(0, 0, 1)?, b)?)
         } else {
             None
@@ -1431,6 +1437,47 @@ impl Td3 {
             .soft_update_from(&self.actor.net, self.cfg.tau)?;
         self.actor.fast.refresh(&self.actor.net)?;
         Ok(loss as f32)
+    }
+
+    /// One behaviour-cloning step of the actor: Adam on `mean_j |pi(s_j) - a_j|^2` (summed
+    /// over action dimensions) for `obs` `[B, obs]` and `target` `[B, A]` row-major; returns
+    /// the loss before the step. The actor target is left alone ([`Self::sync_actor_target`]).
+    pub fn bc_step(&mut self, obs: &[f32], target: &[f32]) -> Result<f32> {
+        let (o, a) = (self.shape.obs_dim, self.shape.action_dim);
+        let b = target.len() / a;
+        if b == 0 || target.len() != b * a || obs.len() != b * o {
+            return Err(Td3Error::Dim {
+                what: "behaviour-cloning batch",
+                expected: b.max(1) * o,
+                got: obs.len(),
+            });
+        }
+        let net = &self.actor.net;
+        let s = Tensor::from_vec(obs.to_vec(), (1, b, o), &Device::Cpu)?;
+        let (pi, acts) = net.forward_seq(&s, 1, true)?;
+        let pi = host(&pi)?;
+        let inv_b = 1.0 / b as f64;
+        let mut loss = 0.0f64;
+        let g: Vec<f32> = pi
+            .iter()
+            .zip(target)
+            .map(|(&p, &t)| {
+                let d = f64::from(p) - f64::from(t);
+                loss += d * d * inv_b;
+                (2.0 * d * inv_b) as f32
+            })
+            .collect();
+        let g = Tensor::from_vec(g, (1, b, a), &Device::Cpu)?;
+        let grads = net.actor_backward(&acts, g)?;
+        drop(acts);
+        self.actor_opt.step(&net.params(), &grads)?;
+        self.actor.fast.refresh(&self.actor.net)?;
+        Ok(loss as f32)
+    }
+
+    /// Copies the online actor into the actor target (after behaviour cloning).
+    pub fn sync_actor_target(&mut self) -> Result<()> {
+        self.actor_target.soft_update_from(&self.actor.net, 1.0)
     }
 
     /// Writes the online actor (`actor.l<i>.weight` `[out, in]`, `.bias` `[out]`).
@@ -1989,5 +2036,56 @@ mod tests {
             "{first:?} -> {last:?}"
         );
         assert!(last.qf2_loss < 0.01 * first.qf2_loss);
+    }
+
+    #[test]
+    fn behaviour_cloning_fits_a_mapping_and_actor_starts_holds_the_actor() {
+        let shape = tiny_shape();
+        let mut td3 = Td3::new(Td3Config::paper(), shape.clone(), 5).unwrap();
+        let batch = random_batch(&shape, 32, 1);
+        let (o, a) = (shape.obs_dim, shape.action_dim);
+        // Target a_k = 0.5 sin(obs_k): the loss must fall well below its start.
+        let target: Vec<f32> = (0..32 * a)
+            .map(|i| 0.5 * batch.obs[(i / a) * o + i % a].sin())
+            .collect();
+        let first = td3.bc_step(&batch.obs, &target).unwrap();
+        let mut last = first;
+        for _ in 0..400 {
+            last = td3.bc_step(&batch.obs, &target).unwrap();
+        }
+        assert!(last < 0.1 * first, "{first} -> {last}");
+        // The loss is the mean squared error of the actor as it is.
+        let pi = td3.act_batch(&batch.obs, 32).unwrap();
+        let mse: f32 = pi
+            .iter()
+            .zip(&target)
+            .map(|(p, t)| (p - t).powi(2))
+            .sum::<f32>()
+            / 32.0;
+        let again = td3.bc_step(&batch.obs, &target).unwrap();
+        assert!((again - mse).abs() < 1e-5, "{again} vs {mse}");
+        // The target actor moves only when synchronised.
+        assert_ne!(values(&td3.actor_target), values(&td3.actor.net));
+        td3.sync_actor_target().unwrap();
+        assert_eq!(values(&td3.actor_target), values(&td3.actor.net));
+        // Mismatched lengths are errors, not panics.
+        assert!(td3.bc_step(&batch.obs[1..], &target).is_err());
+        assert!(td3.bc_step(&[], &[]).is_err());
+
+        // actor_starts: no actor update during the first N critic updates, then every delay.
+        let cfg = Td3Config {
+            policy_delay: 2,
+            actor_starts: 6,
+            ..Td3Config::paper()
+        };
+        let mut td3 = Td3::new(cfg, shape.clone(), 2).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let ran: Vec<u64> = (1..=10u64)
+            .filter_map(|u| {
+                let st = td3.update(&random_batch(&shape, 8, u), &mut rng).unwrap();
+                st.actor_loss.map(|_| st.critic_updates)
+            })
+            .collect();
+        assert_eq!(ran, vec![8, 10]);
     }
 }

@@ -93,12 +93,19 @@ pub struct TrainConfig {
     pub episodes: u64,
     /// Also stop after the episode in which this many env steps are reached (0: no limit).
     pub total_steps: u64,
+    /// Also stop after the episode in which the training wall time (over all resumes)
+    /// reaches this many seconds: the wall-clock cap of a benchmark run (0: none).
+    pub max_wall_s: f64,
     /// Checkpoint every this many finished episodes (0: only at the end and on Ctrl-C).
     pub checkpoint_every: u64,
     /// Environments stepped together (offline only; 1 = the paper's single env).
     pub num_envs: usize,
     /// Policy of the warm-up steps before `td3.learning_starts`.
     pub warmup: WarmupPolicy,
+    /// Behaviour-cloning minibatch steps of the actor on the warm-up's (expert + noise)
+    /// actions, run once when learning starts, before the first TD3 update; the actor target
+    /// is then set to the cloned actor (0: none, Algorithm 1). Needs `warmup = "expert"`.
+    pub bc_updates: u64,
     /// Observation spec (`eq10` guidance; `eq11` or `eq11+impact` aiming); default by task.
     pub obs_spec: Option<ObsSpec>,
     /// Start from this run's (or checkpoint directory's) networks: the paper's transfer.
@@ -123,9 +130,11 @@ impl Default for TrainConfig {
             seed: 0,
             episodes: 1000,
             total_steps: 0,
+            max_wall_s: 0.0,
             checkpoint_every: 50,
             num_envs: 1,
             warmup: WarmupPolicy::Random,
+            bc_updates: 0,
             obs_spec: None,
             init: None,
             reward: RewardParams::default(),
@@ -247,6 +256,8 @@ pub struct TrainFlags {
     pub episodes: Option<u64>,
     /// `--total-steps`.
     pub total_steps: Option<u64>,
+    /// `--max-wall-s`.
+    pub max_wall_s: Option<f64>,
     /// `--config FILE.toml`.
     pub config: Option<PathBuf>,
     /// `--out DIR` (the run directory itself).
@@ -339,6 +350,9 @@ impl TrainConfig {
         if let Some(v) = flags.total_steps {
             cfg.total_steps = v;
         }
+        if let Some(v) = flags.max_wall_s {
+            cfg.max_wall_s = v;
+        }
         if let Some(v) = flags.checkpoint_every {
             cfg.checkpoint_every = v;
         }
@@ -402,6 +416,15 @@ impl TrainConfig {
         }
         if matches!(kind, EnvKind::Link(_)) && self.num_envs != 1 {
             return bad("num_envs > 1 needs the offline env (one link is one vehicle)".into());
+        }
+        if self.bc_updates > 0 && self.warmup != WarmupPolicy::Expert {
+            return bad(format!(
+                "bc_updates {} needs warmup = \"expert\" (behaviour cloning imitates the warm-up's actions)",
+                self.bc_updates
+            ));
+        }
+        if !(self.max_wall_s >= 0.0 && self.max_wall_s.is_finite()) {
+            return bad(format!("max_wall_s {} must be >= 0", self.max_wall_s));
         }
         if self.td3.train_every == 0 {
             return bad("td3.train_every must be positive".into());
@@ -520,6 +543,9 @@ pub struct Progress {
     pub recent: VecDeque<bool>,
     /// Last logged losses.
     pub losses: LastLosses,
+    /// Whether the behaviour-cloning start (`bc_updates`) has run.
+    #[serde(default)]
+    pub bc_done: bool,
     /// The run RNG.
     pub rng: ChaCha8Rng,
 }
@@ -801,6 +827,11 @@ fn write_model(
         "wall_time_s": p.wall_s,
         "machine": machine(),
     });
+    if cfg.max_wall_s > 0.0 {
+        training["max_wall_s"] = serde_json::json!(cfg.max_wall_s);
+        training["hit_wall_cap"] =
+            serde_json::json!(p.wall_s >= cfg.max_wall_s && p.episode < cfg.episodes);
+    }
     if let Some(c) = git_commit() {
         training["commit"] = serde_json::Value::String(c);
     }
@@ -1101,6 +1132,7 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
             wall_s: 0.0,
             recent: VecDeque::new(),
             losses: LastLosses::default(),
+            bc_done: false,
             rng,
         };
         (t, r, p)
@@ -1110,8 +1142,11 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
     fs::write(&cfg_tmp, &cfg_text).map_err(io(cfg_tmp.display()))?;
     fs::rename(&cfg_tmp, run_dir.join("config.toml")).map_err(io("config.toml"))?;
 
+    let capped = |p: &Progress| cfg.max_wall_s > 0.0 && p.wall_s >= cfg.max_wall_s;
     let done = |p: &Progress| {
-        p.episode >= cfg.episodes || (cfg.total_steps > 0 && p.global_step >= cfg.total_steps)
+        p.episode >= cfg.episodes
+            || (cfg.total_steps > 0 && p.global_step >= cfg.total_steps)
+            || capped(p)
     };
     let summary = |p: &Progress, td3: &Td3, interrupted: bool| TrainSummary {
         run_dir: run_dir.clone(),
@@ -1237,6 +1272,32 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
                     cfg.td3.per_beta0,
                     p.episode as f64 / cfg.episodes.max(1) as f64,
                 );
+                if cfg.bc_updates > 0 && !p.bc_done {
+                    // Behaviour cloning on the warm-up's transitions (all of them expert +
+                    // noise: the mean of the noisy actions is the expert's).
+                    let mut first = None;
+                    let mut last = 0.0;
+                    for _ in 0..cfg.bc_updates {
+                        replay
+                            .sample_into(cfg.td3.batch_size, beta, &mut p.rng, &mut batch)
+                            .map_err(per_err)?;
+                        last = td3.bc_step(&batch.obs, &batch.actions).map_err(td3_err)?;
+                        first.get_or_insert(last);
+                    }
+                    td3.sync_actor_target().map_err(td3_err)?;
+                    p.bc_done = true;
+                    let msg = format!(
+                        "behaviour cloning: {} steps on {} warm-up transitions, loss {:.4} -> {last:.4}",
+                        cfg.bc_updates,
+                        replay.len(),
+                        first.unwrap_or(last)
+                    );
+                    if bar.is_hidden() {
+                        eprintln!("{msg}");
+                    } else {
+                        bar.println(msg);
+                    }
+                }
                 replay
                     .sample_into(cfg.td3.batch_size, beta, &mut p.rng, &mut batch)
                     .map_err(per_err)?;
@@ -1320,7 +1381,12 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
     }
     write_model(&run_dir, &cfg, &td3, &p, &command)?;
     eprintln!(
-        "train: done: {} episodes, {} steps, {} updates, {:.1} s, success(100) {:.0}%; model {}",
+        "train: done{}: {} episodes, {} steps, {} updates, {:.1} s, success(100) {:.0}%; model {}",
+        if capped(&p) && p.episode < cfg.episodes {
+            " (wall-clock cap reached)"
+        } else {
+            ""
+        },
         p.episode,
         p.global_step,
         td3.critic_updates(),

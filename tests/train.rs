@@ -514,3 +514,97 @@ fn corrupt_or_mismatched_checkpoints_are_clear_errors() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--resume"));
 }
+
+#[test]
+fn behaviour_cloning_start_and_wall_clock_cap() {
+    let d = tempfile::tempdir().expect("tmp");
+    let bc = TINY
+        .replace("task = \"aiming\"", "task = \"guidance\"")
+        .replace(
+            "warmup = \"random\"",
+            "warmup = \"expert\"\nbc_updates = 150",
+        )
+        .replace(
+            "learning_starts = 40",
+            "learning_starts = 400\nactor_starts = 20",
+        );
+    let cfg = write_cfg(d.path(), &bc);
+    let a = d.path().join("a");
+    let o = train(&[
+        "--config",
+        p(&cfg),
+        "--episodes",
+        "4",
+        "--total-steps",
+        "700",
+        "--out",
+        p(&a),
+    ]);
+    ok(&o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    let line = err
+        .lines()
+        .find(|l| l.contains("behaviour cloning: 150 steps"))
+        .unwrap_or_else(|| panic!("no behaviour-cloning line:\n{err}"));
+    // "... loss A -> B": cloning the expert's (noisy) actions lowers the loss.
+    let nums: Vec<f64> = line
+        .rsplit("loss ")
+        .next()
+        .expect("loss")
+        .split(" -> ")
+        .map(|s| s.trim().parse().expect("number"))
+        .collect();
+    assert!(nums[1] < nums[0], "{line}");
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("actor.json")).expect("card"))
+            .expect("json");
+    assert!(
+        card["training"]["actor_updates"]
+            .as_u64()
+            .expect("actor_updates")
+            >= 150
+    );
+    assert_eq!(card["hp"]["actor_starts"], 20);
+    assert!(card["training"].get("hit_wall_cap").is_none());
+
+    // Behaviour cloning of a random warm-up is refused, naming the fields.
+    let cfg2 = write_cfg(
+        d.path(),
+        &bc.replace("warmup = \"expert\"", "warmup = \"random\""),
+    );
+    let o = train(&["--config", p(&cfg2), "--out", p(&d.path().join("b"))]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("bc_updates") && err.contains("warmup"),
+        "{err}"
+    );
+
+    // A wall-clock cap stops the run after the episode that reached it, and says so.
+    let c = d.path().join("c");
+    let o = train(&[
+        "--config",
+        p(&write_cfg(d.path(), TINY)),
+        "--episodes",
+        "500",
+        "--max-wall-s",
+        "0.000001",
+        "--out",
+        p(&c),
+    ]);
+    ok(&o);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("wall-clock cap reached"));
+    assert_eq!(rows(&c).len(), 1);
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(c.join("actor.json")).expect("card"))
+            .expect("json");
+    assert_eq!(card["training"]["hit_wall_cap"], true);
+    let o = train(&[
+        "--config",
+        p(&cfg),
+        "--max-wall-s=-1",
+        "--out",
+        p(&d.path().join("e")),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+}
