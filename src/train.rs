@@ -98,6 +98,10 @@ pub struct TrainConfig {
     pub max_wall_s: f64,
     /// Checkpoint every this many finished episodes (0: only at the end and on Ctrl-C).
     pub checkpoint_every: u64,
+    /// At every checkpoint also keep the actor and its card as
+    /// `actors/epNNNNNNNN.safetensors` (checkpoints keep only the two newest), for choosing
+    /// a model by a validation evaluation.
+    pub keep_actors: bool,
     /// Environments stepped together (offline only; 1 = the paper's single env).
     pub num_envs: usize,
     /// Policy of the warm-up steps before `td3.learning_starts`.
@@ -132,6 +136,7 @@ impl Default for TrainConfig {
             total_steps: 0,
             max_wall_s: 0.0,
             checkpoint_every: 50,
+            keep_actors: false,
             num_envs: 1,
             warmup: WarmupPolicy::Random,
             bc_updates: 0,
@@ -812,7 +817,18 @@ fn write_model(
     p: &Progress,
     command: &str,
 ) -> Result<(), TrainError> {
-    let path = run.join("actor.safetensors");
+    write_model_at(&run.join("actor.safetensors"), cfg, td3, p, command)
+}
+
+/// The online actor and its card at `path` (`.json` beside it).
+fn write_model_at(
+    path: &Path,
+    cfg: &TrainConfig,
+    td3: &Td3,
+    p: &Progress,
+    command: &str,
+) -> Result<(), TrainError> {
+    let path = path.to_path_buf();
     td3.save_actor(&path).map_err(td3_err)?;
     let spec = cfg.spec();
     let preset = cfg.preset.config();
@@ -1343,6 +1359,12 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
                 {
                     save_checkpoint(&run_dir, &td3, &replay, &p)?;
                     last_ckpt_episode = p.episode;
+                    if cfg.keep_actors {
+                        let dir = run_dir.join("actors");
+                        fs::create_dir_all(&dir).map_err(io(dir.display()))?;
+                        let f = dir.join(format!("ep{:08}.safetensors", p.episode));
+                        write_model_at(&f, &cfg, &td3, &p, &command)?;
+                    }
                     if bar.is_hidden() {
                         eprintln!("episode {}/{}  step {}  {sps} steps/s  {ups:.1} updates/s  success(100) {:.0}%", p.episode, cfg.episodes, p.global_step, 100.0 * sr);
                     }

@@ -522,7 +522,7 @@ fn behaviour_cloning_start_and_wall_clock_cap() {
         .replace("task = \"aiming\"", "task = \"guidance\"")
         .replace(
             "warmup = \"random\"",
-            "warmup = \"expert\"\nbc_updates = 150",
+            "warmup = \"expert\"\nbc_updates = 150\nkeep_actors = true",
         )
         .replace(
             "learning_starts = 40",
@@ -566,6 +566,16 @@ fn behaviour_cloning_start_and_wall_clock_cap() {
     );
     assert_eq!(card["hp"]["actor_starts"], 20);
     assert!(card["training"].get("hit_wall_cap").is_none());
+    // keep_actors: every checkpoint's actor and card under actors/.
+    let kept: Vec<String> = std::fs::read_dir(a.join("actors"))
+        .expect("actors/")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        kept.contains(&"ep00000002.safetensors".to_string()),
+        "{kept:?}"
+    );
+    assert!(kept.contains(&"ep00000002.json".to_string()), "{kept:?}");
 
     // Behaviour cloning of a random warm-up is refused, naming the fields.
     let cfg2 = write_cfg(
