@@ -219,8 +219,34 @@ pub struct EvalArgs {
 #[derive(Debug, Clone, clap::Args)]
 pub struct PlotArgs {
     /// A run directory (metrics.csv -> training_curves.png) or an eval directory
-    /// (tracks.json -> monte_carlo.png).
-    pub dir: PathBuf,
+    /// (tracks.json -> monte_carlo.png); several run directories: one comparison figure
+    /// (--out) with a curve per run, runs that differ only in a trailing `-sN` (seed) sharing
+    /// a colour.
+    #[arg(required = true, num_args = 1..)]
+    pub dirs: Vec<PathBuf>,
+    /// The comparison figure of several run directories.
+    #[arg(long, default_value = "training_comparison.png")]
+    pub out: PathBuf,
+    /// Title of the comparison figure.
+    #[arg(long)]
+    pub title: Option<String>,
+}
+
+/// The group of a run directory in a comparison: its name without a trailing `-sN`/`__N`.
+pub fn run_group(dir: &std::path::Path) -> String {
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| dir.display().to_string());
+    for sep in ["-s", "__"] {
+        if let Some(i) = name.rfind(sep) {
+            let tail = &name[i + sep.len()..];
+            if !tail.is_empty() && tail.bytes().all(|b| b.is_ascii_digit()) {
+                return name[..i].to_string();
+            }
+        }
+    }
+    name
 }
 
 /// Policy selection shared by demo and fly.
@@ -818,11 +844,35 @@ pub fn run_eval(a: EvalArgs) -> i32 {
 
 /// `skydrop plot RUN_DIR|EVAL_DIR`.
 pub fn run_plot(a: PlotArgs) -> i32 {
-    let metrics = a.dir.join("metrics.csv");
-    let tracks = a.dir.join("tracks.json");
+    if a.dirs.len() > 1 {
+        let mut runs = Vec::with_capacity(a.dirs.len());
+        for d in &a.dirs {
+            let m = d.join("metrics.csv");
+            match crate::output::read_metrics_csv(&m) {
+                Ok(rows) => runs.push(crate::output::ComparedRun {
+                    group: run_group(d),
+                    rows,
+                }),
+                Err(e) => {
+                    eprintln!("error: {e}");
+                    return EXIT_CANNOT_FLY;
+                }
+            }
+        }
+        let title = a.title.clone().unwrap_or_else(|| "training".into());
+        if let Err(e) = crate::output::plot_training_comparison(&a.out, &title, &runs) {
+            eprintln!("error: {e}");
+            return EXIT_CANNOT_FLY;
+        }
+        eprintln!("wrote {} ({} runs)", a.out.display(), runs.len());
+        return 0;
+    }
+    let dir = &a.dirs[0];
+    let metrics = dir.join("metrics.csv");
+    let tracks = dir.join("tracks.json");
     let mut drew = false;
     if metrics.is_file() {
-        let png = a.dir.join("training_curves.png");
+        let png = dir.join("training_curves.png");
         if let Err(e) = crate::output::plot_training_curves(&png, &metrics) {
             eprintln!("error: {e}");
             return EXIT_CANNOT_FLY;
@@ -841,7 +891,7 @@ pub fn run_plot(a: PlotArgs) -> i32 {
                 return EXIT_CANNOT_FLY;
             }
         };
-        let png = a.dir.join("monte_carlo.png");
+        let png = dir.join("monte_carlo.png");
         if let Err(e) = crate::output::plot_monte_carlo(&png, &t.plot()) {
             eprintln!("error: {e}");
             return EXIT_CANNOT_FLY;
@@ -850,8 +900,28 @@ pub fn run_plot(a: PlotArgs) -> i32 {
         drew = true;
     }
     if !drew {
-        eprintln!("error: {} is neither a run directory (metrics.csv) nor an eval directory (tracks.json)", a.dir.display());
+        eprintln!("error: {} is neither a run directory (metrics.csv) nor an eval directory (tracks.json)", dir.display());
         return EXIT_USAGE;
     }
     0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_groups_drop_the_seed() {
+        let g = |s: &str| run_group(std::path::Path::new(s));
+        assert_eq!(
+            g("runs/ablation/small-aiming-base-fast-s12"),
+            "small-aiming-base-fast"
+        );
+        assert_eq!(
+            g("runs/small-guidance__advice__3"),
+            "small-guidance__advice"
+        );
+        assert_eq!(g("runs/x-s"), "x-s");
+        assert_eq!(g("runs/plain"), "plain");
+    }
 }

@@ -13,8 +13,9 @@ pub mod result;
 pub mod tlog;
 
 pub use plot::{
-    plot_monte_carlo, plot_training_curves, plot_trajectory, read_metrics_csv, MetricsRow,
-    MonteCarloEpisode, MonteCarloPlot, PlotError, TrackPoint, TrajectoryPlot,
+    plot_monte_carlo, plot_training_comparison, plot_training_curves, plot_trajectory,
+    read_metrics_csv, ComparedRun, MetricsRow, MonteCarloEpisode, MonteCarloPlot, PlotError,
+    TrackPoint, TrajectoryPlot,
 };
 pub use result::{
     percentiles, sha256_file, wilson_ci95, write_episodes_csv, write_json_atomic, EpisodeCsvWriter,

@@ -839,8 +839,8 @@ pub fn read_metrics_csv(path: &Path) -> Result<Vec<MetricsRow>, PlotError> {
 
 /// One curve of a panel.
 struct Curve {
-    /// Legend text (shown when a panel has several curves).
-    label: &'static str,
+    /// Legend text (shown when a panel has several curves; empty: no legend entry).
+    label: String,
     /// Line colour.
     color: RGBColor,
     /// (episode, value), finite values only.
@@ -908,10 +908,12 @@ fn draw_panel<DB: DrawingBackend>(
     }
     for c in curves.iter().filter(|c| !c.points.is_empty()) {
         let style = c.color.stroke_width(1);
-        chart
-            .draw_series(LineSeries::new(c.points.iter().copied(), style))?
-            .label(c.label)
-            .legend(legend_line(c.color, 2));
+        let series = chart.draw_series(LineSeries::new(c.points.iter().copied(), style))?;
+        if !c.label.is_empty() {
+            series
+                .label(c.label.as_str())
+                .legend(legend_line(c.color, 2));
+        }
         // A line needs two points; early in a run mark each value so it is visible.
         if c.points.len() < 60 {
             chart.draw_series(
@@ -921,7 +923,7 @@ fn draw_panel<DB: DrawingBackend>(
             )?;
         }
     }
-    if curves.len() > 1 {
+    if curves.iter().filter(|c| !c.label.is_empty()).count() > 1 {
         draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
     }
     Ok(())
@@ -941,24 +943,24 @@ fn draw_training<DB: DrawingBackend>(
             .collect()
     };
     let actor = [Curve {
-        label: "actor",
+        label: "actor".into(),
         color: GUIDANCE,
         points: pts(|r| r.actor_loss),
     }];
     let critic = [
         Curve {
-            label: "qf1",
+            label: "qf1".into(),
             color: PAYLOAD,
             points: pts(|r| r.qf1_loss),
         },
         Curve {
-            label: "qf2",
+            label: "qf2".into(),
             color: QF2,
             points: pts(|r| r.qf2_loss),
         },
     ];
     let success = [Curve {
-        label: "success rate",
+        label: "success rate".into(),
         color: SUCCESS,
         points: pts(|r| r.success_rate_100),
     }];
@@ -1040,6 +1042,118 @@ pub fn plot_training_curves(path: &Path, metrics_csv: &Path) -> Result<(), PlotE
     draw_training(&root, &title, &rows)
         .and_then(|()| root.present())
         .map_err(|e| draw_error(path, e))
+}
+
+/// Colours of the groups of a comparison, in order.
+const PALETTE: [RGBColor; 8] = [
+    GUIDANCE,
+    PAYLOAD,
+    AIMING,
+    FAILURE,
+    QF2,
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(23, 190, 207),
+];
+
+/// One run of a comparison: its group (runs of one group share a colour and one legend
+/// entry, e.g. the seeds of one configuration) and its `metrics.csv` rows.
+#[derive(Debug, Clone)]
+pub struct ComparedRun {
+    /// Legend text of the run's group.
+    pub group: String,
+    /// The run's metrics.
+    pub rows: Vec<MetricsRow>,
+}
+
+/// Draws the training curves of several runs (actor loss, critic 1 loss, success rate over
+/// the last 100 episodes) into one 1000 x 1100 PNG at `path`.
+pub fn plot_training_comparison(
+    path: &Path,
+    title: &str,
+    runs: &[ComparedRun],
+) -> Result<(), PlotError> {
+    ensure_font()?;
+    let root = BitMapBackend::new(path, (1000, 1100)).into_drawing_area();
+    draw_comparison(&root, title, runs)
+        .and_then(|()| root.present())
+        .map_err(|e| draw_error(path, e))
+}
+
+fn draw_comparison<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    title: &str,
+    runs: &[ComparedRun],
+) -> DrawResult<(), DB> {
+    root.fill(&WHITE)?;
+    let body = root.margin(6, 0, 0, 0).titled(title, (FAMILY, 24))?;
+    let panels = body.split_evenly((3, 1));
+    let mut groups: Vec<&str> = Vec::new();
+    let mut curves: [Vec<Curve>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for run in runs {
+        let (gi, first) = match groups.iter().position(|g| *g == run.group) {
+            Some(i) => (i, false),
+            None => {
+                groups.push(&run.group);
+                (groups.len() - 1, true)
+            }
+        };
+        let color = PALETTE[gi % PALETTE.len()];
+        let fields: [fn(&MetricsRow) -> Option<f64>; 3] =
+            [|r| r.actor_loss, |r| r.qf1_loss, |r| r.success_rate_100];
+        for (k, f) in fields.iter().enumerate() {
+            let points: Vec<(f64, f64)> = run
+                .rows
+                .iter()
+                .filter_map(|r| f(r).filter(|v| v.is_finite()).map(|v| (r.episode, v)))
+                .collect();
+            curves[k].push(Curve {
+                label: if first {
+                    run.group.clone()
+                } else {
+                    String::new()
+                },
+                color,
+                points,
+            });
+        }
+        for r in &run.rows {
+            if r.episode.is_finite() {
+                lo = lo.min(r.episode);
+                hi = hi.max(r.episode);
+            }
+        }
+    }
+    let (lo, hi) = if lo <= hi { (lo, hi) } else { (0.0, 10.0) };
+    let hi = hi.max(lo + 10.0);
+    let m = (hi - lo) * 0.02;
+    let x = lo - m..hi + m;
+    let [actor, critic, success] = curves;
+    draw_panel(
+        &panels[0],
+        "actor loss",
+        "losses/actor_loss",
+        &actor,
+        x.clone(),
+        None,
+    )?;
+    draw_panel(
+        &panels[1],
+        "critic loss (Q1)",
+        "losses/qf1_loss",
+        &critic,
+        x.clone(),
+        None,
+    )?;
+    draw_panel(
+        &panels[2],
+        "success rate, last 100 episodes",
+        "charts/success_rate_100",
+        &success,
+        x,
+        Some(-0.02..1.02),
+    )
 }
 
 #[cfg(test)]
