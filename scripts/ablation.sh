@@ -11,6 +11,9 @@ BIN=${SKYDROP:-target/release/skydrop}
 ROOT=${ABLATION_DIR:-runs/ablation}
 WHICH=${1:-all}
 EPISODES_SMALL=${EPISODES_SMALL:-300}
+# hp paper's updates are ~50x fewer per env step: it gets the same wall-clock cap and as many
+# episodes as fit (Table 1's K = 100 makes 300 small episodes a matter of seconds).
+EPISODES_SMALL_HP_PAPER=${EPISODES_SMALL_HP_PAPER:-3000}
 CAP_SMALL=${CAP_SMALL:-120}
 EPISODES_PAPER=${EPISODES_PAPER:-300}
 CAP_PAPER=${CAP_PAPER:-240}
@@ -42,7 +45,9 @@ if [[ $WHICH == small || $WHICH == all ]]; then
     for hp in fast paper; do
       for seed in 1 2 3; do
         for reward in sparse base advice; do
-          one small "$task" "$reward" "$hp" "$seed" "$EPISODES_SMALL" "$CAP_SMALL"
+          eps=$EPISODES_SMALL
+          [[ $hp == paper ]] && eps=$EPISODES_SMALL_HP_PAPER
+          one small "$task" "$reward" "$hp" "$seed" "$eps" "$CAP_SMALL"
         done
       done
     done
