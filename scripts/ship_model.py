@@ -94,6 +94,9 @@ def main():
     card["training"]["source"] = a.actor
     if a.note:
         card["training"]["selection"] = a.note
+    for k in ("evaluation", "expert_evaluation", "evaluation_eta_turn", "mission_evaluation"):
+        card.pop(k, None)
+    write_card(dst, card)
     card["evaluation"] = evaluate(a.task, a.preset, model=dst)
     card["expert_evaluation"] = evaluate(a.task, a.preset, expert=True)
     print(f"{dst}: {summary(card['evaluation'])} | expert {summary(card['expert_evaluation'])}")
@@ -105,7 +108,11 @@ def main():
             card["expert_evaluation_eta_turn"][str(eta)] = evaluate(a.task, a.preset, expert=True, eta=eta)
             print(f"  eta {eta}: {summary(card['evaluation_eta_turn'][str(eta)])} | expert "
                   f"{summary(card['expert_evaluation_eta_turn'][str(eta)])}")
-    with open(dst[: -len(".safetensors")] + ".json", "w") as f:
+    write_card(dst, card)
+
+
+def write_card(model, card):
+    with open(model[: -len(".safetensors")] + ".json", "w") as f:
         json.dump(card, f, indent=2)
         f.write("\n")
 

@@ -1,0 +1,166 @@
+//! The shipped models in models/: their cards describe the files beside them, `demo` flies
+//! them by default, and a fresh Monte Carlo evaluation on a slice of the card's evaluation
+//! seeds agrees with the card's figures.
+
+use std::path::Path;
+use std::process::Command;
+
+fn skydrop() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_skydrop"))
+}
+
+fn card(name: &str) -> serde_json::Value {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("models/{name}.json"));
+    serde_json::from_str(&std::fs::read_to_string(&p).expect("card")).expect("card json")
+}
+
+fn sha256(path: &Path) -> String {
+    use sha2::{Digest, Sha256};
+    let bytes = std::fs::read(path).expect("model");
+    Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+fn eval_json(args: &[&str]) -> serde_json::Value {
+    let d = tempfile::tempdir().expect("tmp");
+    let json = d.path().join("e.json");
+    let o = skydrop()
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .arg("eval")
+        .args(args)
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .expect("runs");
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("json")
+}
+
+#[test]
+fn cards_describe_the_shipped_files() {
+    for task in ["guidance", "aiming"] {
+        let name = format!("small-{task}");
+        let c = card(&name);
+        assert_eq!(c["task"], task);
+        assert_eq!(c["preset"], "small");
+        let model =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("models/{name}.safetensors"));
+        let ev = &c["evaluation"];
+        assert_eq!(
+            ev["model_sha256"].as_str(),
+            Some(sha256(&model).as_str()),
+            "{name}"
+        );
+        assert_eq!(ev["episodes"], 1000);
+        assert_eq!(ev["seed_base"], 7_000_000);
+        for k in [
+            "command",
+            "seed",
+            "commit",
+            "env_steps",
+            "updates",
+            "wall_time_s",
+            "machine",
+        ] {
+            assert!(!c["training"][k].is_null(), "{name}: training.{k} missing");
+        }
+        // Its training configuration is in the repository.
+        let cfg = c["training"]["config"].as_str().expect("training.config");
+        assert!(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join(cfg).is_file(),
+            "{cfg}"
+        );
+        assert!(
+            ev["success_rate"].as_f64().expect("rate") >= 0.99,
+            "{name}: {ev}"
+        );
+    }
+}
+
+#[test]
+fn demo_flies_the_shipped_small_models_by_default() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let o = skydrop()
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["demo", "--preset", "small", "--seed", "3", "--out"])
+        .arg(dir.path())
+        .output()
+        .expect("runs");
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("result.json")).expect("result.json"),
+    )
+    .expect("json");
+    assert_eq!(r["policy"], "model");
+    let model = r["model"].as_str().expect("model");
+    assert!(
+        model.contains("small-guidance.safetensors") && model.contains("small-aiming.safetensors"),
+        "{model}"
+    );
+    assert_eq!(r["success"], true);
+    assert_eq!(r["impact_error_source"], "vehicle");
+    assert!(r["impact_error_m"].as_f64().expect("error") <= 10.0);
+}
+
+#[test]
+fn a_fresh_evaluation_agrees_with_the_cards() {
+    // The first 200 of the card's 1000 evaluation seeds: the same episodes, so the shipped
+    // figures cannot be far off (the card holds 1000; a slice of 200 differs by sampling).
+    let g = eval_json(&[
+        "--task",
+        "guidance",
+        "--preset",
+        "small",
+        "--model",
+        "models/small-guidance.safetensors",
+        "--episodes",
+        "200",
+        "--seed-base",
+        "7000000",
+    ]);
+    assert!(g["success_rate"].as_f64().expect("rate") >= 0.98, "{g}");
+    let m = eval_json(&[
+        "--task",
+        "mission",
+        "--preset",
+        "small",
+        "--episodes",
+        "100",
+        "--seed-base",
+        "7000000",
+    ]);
+    assert_eq!(m["policy"], "model");
+    assert!(m["success_rate"].as_f64().expect("rate") >= 0.97, "{m}");
+    // Median real impact error within R_fine / 2 (small: 10 m).
+    assert!(
+        m["real_impact_error_m"]["median"].as_f64().expect("median") <= 5.0,
+        "{m}"
+    );
+    let a = eval_json(&[
+        "--task",
+        "aiming",
+        "--preset",
+        "small",
+        "--model",
+        "models/small-aiming.safetensors",
+        "--episodes",
+        "200",
+        "--seed-base",
+        "7000000",
+        "--eta-turn",
+        "0.74",
+    ]);
+    assert!(a["success_rate"].as_f64().expect("rate") >= 0.97, "{a}");
+}
