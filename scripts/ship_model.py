@@ -8,8 +8,9 @@ evaluation into the card (standard library only; needs target/release/skydrop).
 
 The card's `evaluation` is `skydrop eval --episodes 1000 --seed-base 7000000 --json` of the
 shipped file (DESIGN.md); `evaluation_eta_turn` holds the same at other eta_turn values,
-`expert_evaluation` the expert on the same seeds, `mission_evaluation` full missions of the
-shipped pair (wind off)."""
+`expert_evaluation` the expert on the same seeds, `evaluation_wind` the same in a constant
+wind (--wind N,E), `mission_evaluation` full missions of the shipped pair (wind off, then each
+--wind)."""
 import argparse
 import json
 import os
@@ -59,7 +60,13 @@ def main():
     ap.add_argument("--task", choices=["guidance", "aiming"])
     ap.add_argument("--actor")
     ap.add_argument("--note", default="")
+    ap.add_argument("--config", help="the training configuration kept in the repository")
+    ap.add_argument("--reproduce", action="append", default=[],
+                    help="a command that reproduces the model (repeatable, in order)")
+    ap.add_argument("--reproduce-model", help="the file those commands produce")
     ap.add_argument("--eta", type=float, action="append", default=[])
+    ap.add_argument("--wind", action="append", default=[],
+                    help="also evaluate in this wind N,E m/s (at eta_turn 1.0 and each --eta)")
     ap.add_argument("--mission", action="store_true")
     a = ap.parse_args()
     if a.mission:
@@ -70,8 +77,13 @@ def main():
         for eta in a.eta:
             res[str(eta)] = evaluate("mission", a.preset, guidance=g, aiming=m, eta=eta)
             exp[str(eta)] = evaluate("mission", a.preset, expert=True, eta=eta)
+        for w in a.wind:
+            for eta in [None] + a.eta:
+                k = f"wind {w}" + ("" if eta is None else f", eta_turn {eta}")
+                res[k] = evaluate("mission", a.preset, guidance=g, aiming=m, eta=eta, wind=w)
+                exp[k] = evaluate("mission", a.preset, expert=True, eta=eta, wind=w)
         for k in res:
-            print(f"mission eta {k}: learned {summary(res[k])} | expert {summary(exp[k])}")
+            print(f"mission {k}: learned {summary(res[k])} | expert {summary(exp[k])}")
         for path in (g, m):
             card_path = path[: -len(".safetensors")] + ".json"
             with open(card_path) as f:
@@ -94,7 +106,12 @@ def main():
     card["training"]["source"] = a.actor
     if a.note:
         card["training"]["selection"] = a.note
-    for k in ("evaluation", "expert_evaluation", "evaluation_eta_turn", "mission_evaluation"):
+    if a.config:
+        card["training"]["config"] = a.config
+    if a.reproduce:
+        card["training"]["reproduce"] = {"commands": a.reproduce, "model": a.reproduce_model}
+    for k in ("evaluation", "expert_evaluation", "evaluation_eta_turn", "expert_evaluation_eta_turn",
+              "evaluation_wind", "expert_evaluation_wind", "mission_evaluation"):
         card.pop(k, None)
     write_card(dst, card)
     card["evaluation"] = evaluate(a.task, a.preset, model=dst)
@@ -108,6 +125,15 @@ def main():
             card["expert_evaluation_eta_turn"][str(eta)] = evaluate(a.task, a.preset, expert=True, eta=eta)
             print(f"  eta {eta}: {summary(card['evaluation_eta_turn'][str(eta)])} | expert "
                   f"{summary(card['expert_evaluation_eta_turn'][str(eta)])}")
+    for w in a.wind:
+        card.setdefault("evaluation_wind", {})
+        card.setdefault("expert_evaluation_wind", {})
+        for eta in [None] + a.eta:
+            k = f"wind {w}" + ("" if eta is None else f", eta_turn {eta}")
+            card["evaluation_wind"][k] = evaluate(a.task, a.preset, model=dst, eta=eta, wind=w)
+            card["expert_evaluation_wind"][k] = evaluate(a.task, a.preset, expert=True, eta=eta, wind=w)
+            print(f"  {k}: {summary(card['evaluation_wind'][k])} | expert "
+                  f"{summary(card['expert_evaluation_wind'][k])}")
     write_card(dst, card)
 
 
