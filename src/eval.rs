@@ -139,23 +139,42 @@ pub struct TracksFile {
     pub title: String,
     /// Episodes.
     pub episodes: Vec<TrackRecord>,
+    /// Draw every episode relative to its own target (aiming: the tracks are a few hundred
+    /// metres long, all targets on one point), without the threats.
+    #[serde(default)]
+    pub relative: bool,
 }
 
 impl TracksFile {
     /// The figure.
     pub fn plot(&self) -> MonteCarloPlot {
+        let rel = |e: &TrackRecord, q: [f64; 2]| {
+            if self.relative {
+                [q[0] - e.target[0], q[1] - e.target[1]]
+            } else {
+                q
+            }
+        };
         MonteCarloPlot {
-            title: self.title.clone(),
+            title: if self.relative {
+                format!("{} (target-relative)", self.title)
+            } else {
+                self.title.clone()
+            },
             episodes: self
                 .episodes
                 .iter()
                 .map(|e| MonteCarloEpisode {
-                    threats: e.threats.clone(),
-                    target: e.target,
+                    threats: if self.relative {
+                        Vec::new()
+                    } else {
+                        e.threats.clone()
+                    },
+                    target: rel(e, e.target),
                     r_tgt_m: e.r_tgt_m,
-                    track: e.track.clone(),
+                    track: e.track.iter().map(|&q| rel(e, q)).collect(),
                     success: e.success,
-                    impact: e.impact,
+                    impact: e.impact.map(|q| rel(e, q)),
                 })
                 .collect(),
         }
@@ -502,6 +521,7 @@ pub fn evaluate(c: &EvalConfig) -> Result<EvalResult, EvalError> {
     let tracks = TracksFile {
         title,
         episodes: eps.into_iter().filter_map(|e| e.track).collect(),
+        relative: c.task == EvalTask::Aiming,
     };
     Ok(EvalResult {
         summary,
@@ -582,4 +602,45 @@ pub fn table(s: &EvalSummary, wall_s: f64) -> String {
 /// The card of a model path exists (for `mission` without models: the shipped pair).
 pub fn card_exists(p: &Path) -> bool {
     ModelCard::path_for(p).exists()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn target_relative_tracks_shift_every_episode_to_its_target() {
+        let rec = TrackRecord {
+            episode: 0,
+            threats: vec![Threat {
+                n: 500.0,
+                e: 0.0,
+                radius_m: 100.0,
+            }],
+            target: [1000.0, -200.0],
+            r_tgt_m: 150.0,
+            track: vec![[850.0, -200.0], [990.0, -190.0]],
+            success: true,
+            impact: Some([1001.0, -201.0]),
+        };
+        let mut f = TracksFile {
+            title: "t".into(),
+            episodes: vec![rec],
+            relative: false,
+        };
+        let abs = f.plot();
+        assert_eq!(abs.episodes[0].target, [1000.0, -200.0]);
+        assert_eq!(abs.episodes[0].threats.len(), 1);
+        f.relative = true;
+        let rel = f.plot();
+        let e = &rel.episodes[0];
+        assert_eq!(e.target, [0.0, 0.0]);
+        assert_eq!(e.track, vec![[-150.0, 0.0], [-10.0, 10.0]]);
+        assert_eq!(e.impact, Some([1.0, -1.0]));
+        assert!(e.threats.is_empty());
+        assert!(rel.title.contains("target-relative"));
+        // Files written before the field existed read as absolute.
+        let old: TracksFile = serde_json::from_str(r#"{"title": "t", "episodes": []}"#).unwrap();
+        assert!(!old.relative);
+    }
 }
