@@ -12,6 +12,10 @@ if ! .venv/bin/python -c "import pymavlink" 2>/dev/null; then
 fi
 export SKYDROP_PYTHON="$PWD/.venv/bin/python"
 set +e
-cargo test --workspace
-status=$?
-exit $status
+log=$(mktemp)
+cargo test --workspace 2>&1 | tee "$log"
+status=${PIPESTATUS[0]}
+# One closing line for the whole suite (cargo prints one per test binary, the last for doc-tests).
+awk '/^test result:/ { p += $4; f += $6 } END { printf "tests: %d passed, %d failed\n", p, f }' "$log"
+rm -f "$log"
+exit "$status"
