@@ -422,12 +422,14 @@ pub fn load_policies(p: &PolicyArgs, cfg: &PresetConfig) -> Result<Policies, Str
         })
     } else {
         if p.policy.is_none() {
+            let missing: Vec<String> = [&g_path, &a_path]
+                .iter()
+                .filter(|p| !p.exists())
+                .map(|p| p.display().to_string())
+                .collect();
             eprintln!(
-                "policy: expert (no trained model for preset {preset} in {})",
-                g_path
-                    .parent()
-                    .map(|d| d.display().to_string())
-                    .unwrap_or_default()
+                "policy: expert (no trained pair for preset {preset}: {} absent)",
+                missing.join(" and ")
             );
         } else {
             eprintln!("policy: expert");

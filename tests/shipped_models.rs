@@ -45,11 +45,15 @@ fn eval_json(args: &[&str]) -> serde_json::Value {
 
 #[test]
 fn cards_describe_the_shipped_files() {
-    for task in ["guidance", "aiming"] {
-        let name = format!("small-{task}");
+    for (preset, task) in [
+        ("small", "guidance"),
+        ("small", "aiming"),
+        ("paper", "aiming"),
+    ] {
+        let name = format!("{preset}-{task}");
         let c = card(&name);
         assert_eq!(c["task"], task);
-        assert_eq!(c["preset"], "small");
+        assert_eq!(c["preset"], preset);
         let model =
             Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("models/{name}.safetensors"));
         let ev = &c["evaluation"];
@@ -163,4 +167,26 @@ fn a_fresh_evaluation_agrees_with_the_cards() {
         "0.74",
     ]);
     assert!(a["success_rate"].as_f64().expect("rate") >= 0.97, "{a}");
+}
+
+#[test]
+fn paper_without_a_guidance_model_flies_the_expert_and_says_why() {
+    // models/ has paper-aiming but no paper-guidance: the pair is incomplete.
+    let dir = tempfile::tempdir().expect("tmp");
+    let o = skydrop()
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["demo", "--seed", "0", "--out"])
+        .arg(dir.path())
+        .output()
+        .expect("runs");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(0), "{err}");
+    assert!(err.contains("paper-guidance.safetensors absent"), "{err}");
+    assert!(!err.contains("paper-aiming.safetensors absent"), "{err}");
+    let r: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("result.json")).expect("result.json"),
+    )
+    .expect("json");
+    assert_eq!(r["policy"], "expert");
+    assert_eq!(r["preset"], "paper");
 }
