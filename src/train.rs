@@ -828,8 +828,7 @@ fn write_model_at(
     p: &Progress,
     command: &str,
 ) -> Result<(), TrainError> {
-    let path = path.to_path_buf();
-    td3.save_actor(&path).map_err(td3_err)?;
+    td3.save_actor(path).map_err(td3_err)?;
     let spec = cfg.spec();
     let preset = cfg.preset.config();
     let mut training = serde_json::json!({
@@ -873,7 +872,7 @@ fn write_model_at(
         training,
         evaluation: None,
     };
-    crate::output::write_json_atomic(&ModelCard::path_for(&path), &card)
+    crate::output::write_json_atomic(&ModelCard::path_for(path), &card)
         .map_err(|e| TrainError::Io(e.to_string()))
 }
 

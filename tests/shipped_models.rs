@@ -14,15 +14,6 @@ fn card(name: &str) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(&p).expect("card")).expect("card json")
 }
 
-fn sha256(path: &Path) -> String {
-    use sha2::{Digest, Sha256};
-    let bytes = std::fs::read(path).expect("model");
-    Sha256::digest(&bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect()
-}
-
 fn eval_json(args: &[&str]) -> serde_json::Value {
     let d = tempfile::tempdir().expect("tmp");
     let json = d.path().join("e.json");
@@ -59,7 +50,11 @@ fn cards_describe_the_shipped_files() {
         let ev = &c["evaluation"];
         assert_eq!(
             ev["model_sha256"].as_str(),
-            Some(sha256(&model).as_str()),
+            Some(
+                skydrop::output::sha256_file(&model)
+                    .expect("model")
+                    .as_str()
+            ),
             "{name}"
         );
         assert_eq!(ev["episodes"], 1000);

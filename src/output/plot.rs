@@ -934,9 +934,6 @@ fn draw_training<DB: DrawingBackend>(
     title: &str,
     rows: &[MetricsRow],
 ) -> DrawResult<(), DB> {
-    root.fill(&WHITE)?;
-    let body = root.margin(6, 0, 0, 0).titled(title, (FAMILY, 24))?;
-    let panels = body.split_evenly((3, 1));
     let pts = |f: fn(&MetricsRow) -> Option<f64>| -> Vec<(f64, f64)> {
         rows.iter()
             .filter_map(|r| f(r).filter(|v| v.is_finite()).map(|v| (r.episode, v)))
@@ -964,10 +961,19 @@ fn draw_training<DB: DrawingBackend>(
         color: SUCCESS,
         points: pts(|r| r.success_rate_100),
     }];
-    // One episode axis for all panels, at least 10 wide so the tick labels are whole numbers.
-    let (lo, hi) = rows
-        .iter()
-        .map(|r| r.episode)
+    let x = episode_axis(rows.iter().map(|r| r.episode));
+    draw_curve_panels(
+        root,
+        title,
+        [&actor, &critic, &success],
+        ("critic loss", "MSE"),
+        x,
+    )
+}
+
+/// One episode axis for all panels, at least 10 wide so the tick labels are whole numbers.
+fn episode_axis(episodes: impl Iterator<Item = f64>) -> Range<f64> {
+    let (lo, hi) = episodes
         .filter(|e| e.is_finite())
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), e| {
             (lo.min(e), hi.max(e))
@@ -975,25 +981,45 @@ fn draw_training<DB: DrawingBackend>(
     let (lo, hi) = if lo <= hi { (lo, hi) } else { (0.0, 10.0) };
     let hi = hi.max(lo + 10.0);
     let m = (hi - lo) * 0.02;
-    let x = lo - m..hi + m;
+    lo - m..hi + m
+}
+
+/// The three panels of a training figure under `title`: actor loss, critic loss (its title
+/// and axis given), success rate over the last 100 episodes.
+fn draw_curve_panels<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    title: &str,
+    [actor, critic, success]: [&[Curve]; 3],
+    (critic_title, critic_desc): (&str, &str),
+    x: Range<f64>,
+) -> DrawResult<(), DB> {
+    root.fill(&WHITE)?;
+    let body = root.margin(6, 0, 0, 0).titled(title, (FAMILY, 24))?;
+    let panels = body.split_evenly((3, 1));
     draw_panel(
         &panels[0],
         "actor loss",
         "losses/actor_loss",
-        &actor,
+        actor,
         x.clone(),
         None,
     )?;
-    draw_panel(&panels[1], "critic loss", "MSE", &critic, x.clone(), None)?;
+    draw_panel(
+        &panels[1],
+        critic_title,
+        critic_desc,
+        critic,
+        x.clone(),
+        None,
+    )?;
     draw_panel(
         &panels[2],
         "success rate, last 100 episodes",
         "charts/success_rate_100",
-        &success,
+        success,
         x,
         Some(-0.02..1.02),
-    )?;
-    Ok(())
+    )
 }
 
 fn draw_error(path: &Path, e: impl std::fmt::Display) -> PlotError {
@@ -1085,12 +1111,10 @@ fn draw_comparison<DB: DrawingBackend>(
     title: &str,
     runs: &[ComparedRun],
 ) -> DrawResult<(), DB> {
-    root.fill(&WHITE)?;
-    let body = root.margin(6, 0, 0, 0).titled(title, (FAMILY, 24))?;
-    let panels = body.split_evenly((3, 1));
     let mut groups: Vec<&str> = Vec::new();
     let mut curves: [Vec<Curve>; 3] = [Vec::new(), Vec::new(), Vec::new()];
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    let fields: [fn(&MetricsRow) -> Option<f64>; 3] =
+        [|r| r.actor_loss, |r| r.qf1_loss, |r| r.success_rate_100];
     for run in runs {
         let (gi, first) = match groups.iter().position(|g| *g == run.group) {
             Some(i) => (i, false),
@@ -1099,60 +1123,33 @@ fn draw_comparison<DB: DrawingBackend>(
                 (groups.len() - 1, true)
             }
         };
-        let color = PALETTE[gi % PALETTE.len()];
-        let fields: [fn(&MetricsRow) -> Option<f64>; 3] =
-            [|r| r.actor_loss, |r| r.qf1_loss, |r| r.success_rate_100];
         for (k, f) in fields.iter().enumerate() {
-            let points: Vec<(f64, f64)> = run
-                .rows
-                .iter()
-                .filter_map(|r| f(r).filter(|v| v.is_finite()).map(|v| (r.episode, v)))
-                .collect();
             curves[k].push(Curve {
                 label: if first {
                     run.group.clone()
                 } else {
                     String::new()
                 },
-                color,
-                points,
+                color: PALETTE[gi % PALETTE.len()],
+                points: run
+                    .rows
+                    .iter()
+                    .filter_map(|r| f(r).filter(|v| v.is_finite()).map(|v| (r.episode, v)))
+                    .collect(),
             });
         }
-        for r in &run.rows {
-            if r.episode.is_finite() {
-                lo = lo.min(r.episode);
-                hi = hi.max(r.episode);
-            }
-        }
     }
-    let (lo, hi) = if lo <= hi { (lo, hi) } else { (0.0, 10.0) };
-    let hi = hi.max(lo + 10.0);
-    let m = (hi - lo) * 0.02;
-    let x = lo - m..hi + m;
-    let [actor, critic, success] = curves;
-    draw_panel(
-        &panels[0],
-        "actor loss",
-        "losses/actor_loss",
-        &actor,
-        x.clone(),
-        None,
-    )?;
-    draw_panel(
-        &panels[1],
-        "critic loss (Q1)",
-        "losses/qf1_loss",
-        &critic,
-        x.clone(),
-        None,
-    )?;
-    draw_panel(
-        &panels[2],
-        "success rate, last 100 episodes",
-        "charts/success_rate_100",
-        &success,
+    let x = episode_axis(
+        runs.iter()
+            .flat_map(|r| r.rows.iter().map(|row| row.episode)),
+    );
+    let [actor, critic, success] = &curves;
+    draw_curve_panels(
+        root,
+        title,
+        [actor, critic, success],
+        ("critic loss (Q1)", "losses/qf1_loss"),
         x,
-        Some(-0.02..1.02),
     )
 }
 
