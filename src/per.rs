@@ -25,7 +25,9 @@ pub const PRIORITY_EPS: f64 = 1e-6;
 pub const INITIAL_MAX_PRIORITY: f64 = 1.0;
 
 const MAGIC: &[u8; 8] = b"SKYPER\0\0";
-const VERSION: u32 = 1;
+const VERSION: u32 = 2;
+/// The previous format (no expert actions); still read, its expert actions read as 0.
+const VERSION_1: u32 = 1;
 
 /// Errors of the replay buffer (bad arguments and checkpoint decoding).
 #[derive(Debug, thiserror::Error)]
@@ -50,7 +52,9 @@ pub enum PerError {
     #[error("not a skydrop replay buffer (bad magic)")]
     BadMagic,
     /// Written by a newer (or unknown) format version.
-    #[error("unsupported replay buffer format version {0} (this build reads {VERSION})")]
+    #[error(
+        "unsupported replay buffer format version {0} (this build reads {VERSION_1} and {VERSION})"
+    )]
     Version(u32),
     /// The input ends before the data its header announces.
     #[error("replay buffer data truncated: needed {needed} bytes, have {got}")]
@@ -157,6 +161,9 @@ pub struct Batch {
     pub obs: Vec<f32>,
     /// `k x action_dim` actions, in the actor's normalised [-1, 1] space.
     pub actions: Vec<f32>,
+    /// `k x action_dim` expert actions for the same states (the anchor of
+    /// [`crate::td3::Td3Config::bc_anchor`]); 0 where none was stored.
+    pub expert_actions: Vec<f32>,
     /// `k` rewards.
     pub rewards: Vec<f32>,
     /// `k x obs_dim` next observations (the real final one for truncated episodes).
@@ -192,6 +199,8 @@ pub struct PrioritizedReplay {
     obs: Vec<f32>,
     /// `capacity x action_dim` actions.
     actions: Vec<f32>,
+    /// `capacity x action_dim` expert actions for the same states ([`Self::set_expert`]).
+    expert_actions: Vec<f32>,
     /// `capacity` rewards.
     rewards: Vec<f32>,
     /// `capacity x obs_dim` next observations.
@@ -231,6 +240,7 @@ impl PrioritizedReplay {
             alpha,
             obs: vec![0.0; capacity * obs_dim],
             actions: vec![0.0; capacity * action_dim],
+            expert_actions: vec![0.0; capacity * action_dim],
             rewards: vec![0.0; capacity],
             next_obs: vec![0.0; capacity * obs_dim],
             terminated: vec![false; capacity],
@@ -306,6 +316,7 @@ impl PrioritizedReplay {
         let (o, a) = (self.obs_dim, self.action_dim);
         self.obs[i * o..(i + 1) * o].copy_from_slice(obs);
         self.actions[i * a..(i + 1) * a].copy_from_slice(action);
+        self.expert_actions[i * a..(i + 1) * a].fill(0.0);
         self.rewards[i] = reward;
         self.next_obs[i * o..(i + 1) * o].copy_from_slice(next_obs);
         self.terminated[i] = terminated;
@@ -313,6 +324,22 @@ impl PrioritizedReplay {
         self.pos = (self.pos + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
         Ok(i)
+    }
+
+    /// Records the expert's action for the state of the transition in `slot` (as returned by
+    /// [`Self::push`]).
+    pub fn set_expert(&mut self, slot: usize, expert: &[f32]) -> Result<(), PerError> {
+        self.check_dim("expert action", expert.len(), self.action_dim)?;
+        if slot >= self.len {
+            return Err(PerError::Dim {
+                what: "slot",
+                expected: self.len,
+                got: slot,
+            });
+        }
+        let a = self.action_dim;
+        self.expert_actions[slot * a..(slot + 1) * a].copy_from_slice(expert);
+        Ok(())
     }
 
     fn check_dim(&self, what: &'static str, got: usize, expected: usize) -> Result<(), PerError> {
@@ -352,6 +379,7 @@ impl PrioritizedReplay {
         batch.weights.clear();
         batch.obs.clear();
         batch.actions.clear();
+        batch.expert_actions.clear();
         batch.rewards.clear();
         batch.next_obs.clear();
         batch.terminated.clear();
@@ -372,6 +400,9 @@ impl PrioritizedReplay {
             batch
                 .actions
                 .extend_from_slice(&self.actions[i * a..(i + 1) * a]);
+            batch
+                .expert_actions
+                .extend_from_slice(&self.expert_actions[i * a..(i + 1) * a]);
             batch.rewards.push(self.rewards[i]);
             batch
                 .next_obs
@@ -418,7 +449,7 @@ impl PrioritizedReplay {
     /// Serialises the whole buffer (contents, priorities, position, max priority).
     pub fn to_bytes(&self) -> Vec<u8> {
         let (o, a, n) = (self.obs_dim, self.action_dim, self.len);
-        let mut out = Vec::with_capacity(HEADER_LEN + n * (8 * o + 4 * a + 4 + 1 + 8) + 8);
+        let mut out = Vec::with_capacity(HEADER_LEN + n * (8 * o + 8 * a + 4 + 1 + 8) + 8);
         out.extend_from_slice(MAGIC);
         out.extend_from_slice(&VERSION.to_le_bytes());
         for v in [self.capacity, o, a, self.pos, n] {
@@ -430,6 +461,9 @@ impl PrioritizedReplay {
             out.extend_from_slice(&x.to_le_bytes());
         }
         for x in &self.actions[..n * a] {
+            out.extend_from_slice(&x.to_le_bytes());
+        }
+        for x in &self.expert_actions[..n * a] {
             out.extend_from_slice(&x.to_le_bytes());
         }
         for x in &self.rewards[..n] {
@@ -454,9 +488,11 @@ impl PrioritizedReplay {
         }
         let mut r = Reader { bytes, at: 8 };
         let version = u32::from_le_bytes(r.array::<4>()?);
-        if version != VERSION {
+        if version != VERSION && version != VERSION_1 {
             return Err(PerError::Version(version));
         }
+        // Bytes per action value: the action, and from version 2 its expert action.
+        let per_a = if version == VERSION_1 { 4 } else { 8 };
         let mut dims = [0usize; 5];
         for d in &mut dims {
             *d = usize::try_from(u64::from_le_bytes(r.array::<8>()?))
@@ -479,7 +515,7 @@ impl PrioritizedReplay {
             return Err(PerError::Corrupt(format!("max priority {max_priority}")));
         }
         let body = n
-            .checked_mul(8 * o + 4 * a + 4 + 1 + 8)
+            .checked_mul(8 * o + per_a * a + 4 + 1 + 8)
             .ok_or_else(|| PerError::Corrupt("sizes overflow".into()))?;
         let needed = HEADER_LEN + body + 8;
         if bytes.len() < needed {
@@ -504,13 +540,16 @@ impl PrioritizedReplay {
         }
         // The capacity check makes the allocation below bounded by the file's own size
         // only when full; refuse absurd capacities before allocating.
-        let slot = 8 * o + 4 * a + 4 + 1;
+        let slot = 8 * o + 8 * a + 4 + 1;
         if capacity.saturating_mul(slot) > (1usize << 40) {
             return Err(PerError::Corrupt(format!("capacity {capacity} too large")));
         }
         let mut buf = PrioritizedReplay::new(capacity, o, a, alpha)?;
         r.f32s(&mut buf.obs[..n * o])?;
         r.f32s(&mut buf.actions[..n * a])?;
+        if version != VERSION_1 {
+            r.f32s(&mut buf.expert_actions[..n * a])?;
+        }
         r.f32s(&mut buf.rewards[..n])?;
         r.f32s(&mut buf.next_obs[..n * o])?;
         for t in &mut buf.terminated[..n] {
@@ -809,5 +848,44 @@ mod tests {
             PrioritizedReplay::load(dir.path().join("missing")),
             Err(PerError::Io(_))
         ));
+    }
+
+    #[test]
+    fn expert_actions_are_stored_sampled_and_serialised_and_version_1_still_reads() {
+        let mut b = PrioritizedReplay::new(4, 1, 1, 0.0).unwrap();
+        for j in 0..3 {
+            let slot = b.push(&[j as f32], &[0.1], 0.0, &[0.0], false).unwrap();
+            b.set_expert(slot, &[-0.5 * j as f32]).unwrap();
+        }
+        assert!(b.set_expert(3, &[0.0]).is_err(), "slot not filled yet");
+        assert!(b.set_expert(0, &[0.0, 1.0]).is_err(), "wrong width");
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let batch = b.sample(3, 1.0, &mut rng).unwrap();
+        for (j, &i) in batch.indices.iter().enumerate() {
+            assert_eq!(batch.expert_actions[j], -0.5 * i as f32);
+        }
+        let bytes = b.to_bytes();
+        let c = PrioritizedReplay::from_bytes(&bytes).unwrap();
+        assert_eq!(c.to_bytes(), bytes);
+        // Overwriting a slot clears its expert action.
+        let mut d = c.clone();
+        d.push(&[9.0], &[0.0], 0.0, &[0.0], false).unwrap();
+        d.push(&[9.0], &[0.0], 0.0, &[0.0], false).unwrap();
+        assert_eq!(d.expert_actions[..4], [0.0, -0.5, -1.0, 0.0]);
+
+        // The same buffer in format 1: no expert section; it reads with expert actions 0.
+        let n = 3;
+        let start = HEADER_LEN + 4 * n;
+        let mut v1 = Vec::new();
+        v1.extend_from_slice(&bytes[..start]);
+        v1.extend_from_slice(&bytes[start + 4 * n..bytes.len() - 8]);
+        v1[8..12].copy_from_slice(&VERSION_1.to_le_bytes());
+        let sum = fnv1a(&v1);
+        v1.extend_from_slice(&sum.to_le_bytes());
+        let old = PrioritizedReplay::from_bytes(&v1).unwrap();
+        assert_eq!(old.len(), 3);
+        assert_eq!(old.obs, b.obs);
+        assert_eq!(old.rewards, b.rewards);
+        assert!(old.expert_actions.iter().all(|&x| x == 0.0));
     }
 }

@@ -141,6 +141,12 @@ pub struct Td3Config {
     /// Critic updates before the first actor update (0: Algorithm 1, from the first): the
     /// critics first learn the values of a behaviour-cloned actor before it follows them.
     pub actor_starts: u64,
+    /// Weight of the expert anchor in the actor loss (0: off, Algorithm 1). When positive the
+    /// actor minimises `-mean Q1(s, pi(s)) / mean |Q1| + bc_anchor * mean |pi(s) - a_E(s)|^2`
+    /// with `a_E` the expert's action stored with each transition: TD3+BC (Fujimoto and Gu
+    /// 2021) with the expert's labels in place of the dataset's actions (their alpha 2.5 is
+    /// `bc_anchor` 0.4). The Q term is scale-free, so the weight means the same on any reward.
+    pub bc_anchor: f64,
     /// Std of the target policy smoothing noise sigma~ (Eq. 17), in [-1, 1] action units.
     pub policy_noise: f64,
     /// Clip c of the target policy smoothing noise (Eq. 17).
@@ -181,6 +187,7 @@ impl Td3Config {
             learning_starts: 128,
             policy_delay: 10,
             actor_starts: 0,
+            bc_anchor: 0.0,
             policy_noise: 0.2,
             noise_clip: 0.5,
             exploration_noise: 0.1,
@@ -214,6 +221,9 @@ impl Td3Config {
         }
         if !(self.learning_rate > 0.0 && self.learning_rate.is_finite()) {
             return bad(format!("learning_rate {}", self.learning_rate));
+        }
+        if !(self.bc_anchor >= 0.0 && self.bc_anchor.is_finite()) {
+            return bad(format!("bc_anchor {} must be >= 0", self.bc_anchor));
         }
         if self.policy_delay == 0 || self.batch_size == 0 {
             return bad("policy_delay and batch_size must be positive".into());
@@ -1407,7 +1417,7 @@ impl Td3 {
         let actor_loss = if critic_updates > self.cfg.actor_starts
             && critic_updates.is_multiple_of(self.cfg.policy_delay)
         {
-            Some(self.update_actor(&s.narrow(0, 0, 1)?, b)?)
+            Some(self.update_actor(&s.narrow(0, 0, 1)?, b, &batch.expert_actions)?)
         } else {
             None
         };
@@ -1421,15 +1431,52 @@ impl Td3 {
         })
     }
 
-    /// Actor step on `-mean Q1(s, pi(s))` for `s: [1, B, obs]`; returns the loss.
-    fn update_actor(&mut self, s: &Tensor, b: usize) -> Result<f32> {
+    /// Actor step on `-mean Q1(s, pi(s))` for `s: [1, B, obs]` (plus the expert anchor when
+    /// `bc_anchor` > 0, `expert` then `[B, A]` row-major); returns the loss.
+    fn update_actor(&mut self, s: &Tensor, b: usize, expert: &[f32]) -> Result<f32> {
         let net = &self.actor.net;
         let (pi, acts) = net.forward_seq(s, 1, true)?;
         let (q1, hs) = self.critic.critic_forward(1, s, &pi, true)?;
-        let loss = -host(&q1)?.iter().map(|&x| f64::from(x)).sum::<f64>() / b as f64;
-        let gq = Tensor::from_vec(vec![-1.0f32 / b as f32; b], (1, b, 1), &Device::Cpu)?;
+        let q1 = host(&q1)?;
+        let q_mean = q1.iter().map(|&x| f64::from(x)).sum::<f64>() / b as f64;
+        let anchor = self.cfg.bc_anchor;
+        // Scale of the Q term: 1 (Algorithm 1), or 1 / mean |Q1| (TD3+BC, not differentiated).
+        let lambda = if anchor > 0.0 {
+            let mean_abs = q1.iter().map(|&x| f64::from(x).abs()).sum::<f64>() / b as f64;
+            1.0 / mean_abs.max(1e-6)
+        } else {
+            1.0
+        };
+        let gq = Tensor::from_vec(
+            vec![(-lambda / b as f64) as f32; b],
+            (1, b, 1),
+            &Device::Cpu,
+        )?;
         let (_, ga) = self.critic.critic_backward(1, &hs, gq, false, true)?;
-        let ga = ga.ok_or_else(|| Td3Error::Config("no action gradient".into()))?;
+        let mut ga = ga.ok_or_else(|| Td3Error::Config("no action gradient".into()))?;
+        let mut loss = -lambda * q_mean;
+        if anchor > 0.0 {
+            let a = self.shape.action_dim;
+            if expert.len() != b * a {
+                return Err(Td3Error::Dim {
+                    what: "expert actions of the anchor",
+                    expected: b * a,
+                    got: expert.len(),
+                });
+            }
+            let pi = host(&pi)?;
+            let inv_b = 1.0 / b as f64;
+            let g: Vec<f32> = pi
+                .iter()
+                .zip(expert)
+                .map(|(&p, &e)| {
+                    let d = f64::from(p) - f64::from(e);
+                    loss += anchor * d * d * inv_b;
+                    (2.0 * anchor * d * inv_b) as f32
+                })
+                .collect();
+            ga = (ga + Tensor::from_vec(g, (1, b, a), &Device::Cpu)?)?;
+        }
         let grads = net.actor_backward(&acts, ga)?;
         drop(acts);
         self.actor_opt.step(&net.params(), &grads)?;
@@ -1566,6 +1613,7 @@ mod tests {
             weights: v(b, 0.2, 1.0),
             obs: v(b * shape.obs_dim, -1.0, 1.0),
             actions: v(b * shape.action_dim, -1.0, 1.0),
+            expert_actions: v(b * shape.action_dim, -0.5, 0.5),
             rewards: v(b, -1.0, 1.0),
             next_obs: v(b * shape.obs_dim, -1.0, 1.0),
             terminated: (0..b).map(|j| if j % 3 == 0 { 1.0 } else { 0.0 }).collect(),
@@ -1626,6 +1674,7 @@ mod tests {
             weights: vec![1.0, 1.0],
             obs: vec![0.0, 0.0],
             actions: vec![0.0, 0.0],
+            expert_actions: vec![0.0, 0.0],
             rewards: vec![0.5, 0.5],
             next_obs: vec![1.0, 1.0],
             terminated: vec![0.0, 1.0],
@@ -2087,5 +2136,59 @@ mod tests {
             })
             .collect();
         assert_eq!(ran, vec![8, 10]);
+    }
+
+    #[test]
+    fn expert_anchor_pulls_the_actor_to_the_expert_and_reports_its_loss() {
+        let shape = tiny_shape();
+        let cfg = Td3Config {
+            policy_delay: 1,
+            bc_anchor: 20.0,
+            ..Td3Config::paper()
+        };
+        let mut td3 = Td3::new(cfg, shape.clone(), 4).unwrap();
+        let mut batch = random_batch(&shape, 32, 2);
+        let (o, a) = (shape.obs_dim, shape.action_dim);
+        batch.expert_actions = (0..32 * a)
+            .map(|i| 0.5 * batch.obs[(i / a) * o + i % a].sin())
+            .collect();
+        let mse = |td3: &Td3| -> f64 {
+            let pi = td3.act_batch(&batch.obs, 32).unwrap();
+            pi.iter()
+                .zip(&batch.expert_actions)
+                .map(|(&p, &e)| f64::from(p - e).powi(2))
+                .sum::<f64>()
+                / 32.0
+        };
+        // The actor step's loss is -mean Q1 / mean |Q1| + bc_anchor * mse, before the step.
+        let s = Tensor::from_vec(batch.obs.clone(), (1, 32, o), &Device::Cpu).unwrap();
+        let pi = td3.actor.net.forward_seq(&s, 1, false).unwrap().0;
+        let q1 = host(&td3.critic.critic_forward(1, &s, &pi, false).unwrap().0).unwrap();
+        let mean = q1.iter().map(|&x| f64::from(x)).sum::<f64>() / 32.0;
+        let mean_abs = q1.iter().map(|&x| f64::from(x).abs()).sum::<f64>() / 32.0;
+        let first = mse(&td3);
+        let expected = -mean / mean_abs + 20.0 * first;
+        let got = td3.update_actor(&s, 32, &batch.expert_actions).unwrap();
+        assert!(
+            (f64::from(got) - expected).abs() < 1e-4 * expected.abs().max(1.0),
+            "loss {got} vs {expected}"
+        );
+        // Updates (critic, then the anchored actor) bring the actor to the expert's labels.
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for _ in 0..400 {
+            td3.update(&batch, &mut rng).unwrap();
+        }
+        let last = mse(&td3);
+        assert!(last < 0.2 * first, "mse {first} -> {last}");
+        // An anchored update without expert actions is an error, not a panic.
+        let mut bare = batch.clone();
+        bare.expert_actions.clear();
+        assert!(td3.update(&bare, &mut rng).is_err());
+        // A negative weight is refused.
+        let bad = Td3Config {
+            bc_anchor: -1.0,
+            ..Td3Config::paper()
+        };
+        assert!(Td3::new(bad, shape, 0).is_err());
     }
 }

@@ -958,6 +958,8 @@ impl TrainEnv {
 struct EpisodeBuf {
     obs: Vec<f32>,
     actions: Vec<f32>,
+    /// The expert's action in each state (the anchor of `td3.bc_anchor`).
+    expert: Vec<f32>,
     rewards: Vec<f32>,
     next_obs: Vec<f32>,
     terminated: Vec<bool>,
@@ -968,6 +970,7 @@ impl EpisodeBuf {
     fn clear(&mut self) {
         self.obs.clear();
         self.actions.clear();
+        self.expert.clear();
         self.rewards.clear();
         self.next_obs.clear();
         self.terminated.clear();
@@ -979,13 +982,14 @@ impl EpisodeBuf {
     fn store(&self, replay: &mut PrioritizedReplay) -> Result<(), PerError> {
         let o = replay.obs_dim();
         for j in 0..self.len() {
-            replay.push(
+            let slot = replay.push(
                 &self.obs[j * o..(j + 1) * o],
                 &self.actions[j..j + 1],
                 self.rewards[j],
                 &self.next_obs[j * o..(j + 1) * o],
                 self.terminated[j],
             )?;
+            replay.set_expert(slot, &self.expert[j..j + 1])?;
         }
         Ok(())
     }
@@ -1235,11 +1239,12 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
             }
             // Action: warm-up policy, then the actor plus exploration noise (Eq. 36).
             let obs = envs[i].obs();
+            let expert_action = envs[i].expert();
             action[0] = if (p.global_step as usize) < cfg.td3.learning_starts {
                 match cfg.warmup {
                     WarmupPolicy::Random => p.rng.random_range(-1.0f32..=1.0),
                     WarmupPolicy::Expert => {
-                        let a = f64::from(envs[i].expert())
+                        let a = f64::from(expert_action)
                             + cfg.td3.exploration_noise * crate::td3::gaussian(&mut p.rng);
                         a.clamp(-1.0, 1.0) as f32
                     }
@@ -1273,6 +1278,7 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
             };
             p.global_step += 1;
             b.actions.push(action[0]);
+            b.expert.push(expert_action);
             b.rewards.push(out.reward as f32);
             b.next_obs.extend_from_slice(envs[i].obs());
             b.terminated.push(out.terminated);
