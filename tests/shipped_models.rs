@@ -39,6 +39,7 @@ fn cards_describe_the_shipped_files() {
     for (preset, task) in [
         ("small", "guidance"),
         ("small", "aiming"),
+        ("paper", "guidance"),
         ("paper", "aiming"),
     ] {
         let name = format!("{preset}-{task}");
@@ -165,8 +166,7 @@ fn a_fresh_evaluation_agrees_with_the_cards() {
 }
 
 #[test]
-fn paper_without_a_guidance_model_flies_the_expert_and_says_why() {
-    // models/ has paper-aiming but no paper-guidance: the pair is incomplete.
+fn demo_flies_the_shipped_paper_models_by_default() {
     let dir = tempfile::tempdir().expect("tmp");
     let o = skydrop()
         .current_dir(env!("CARGO_MANIFEST_DIR"))
@@ -176,10 +176,48 @@ fn paper_without_a_guidance_model_flies_the_expert_and_says_why() {
         .expect("runs");
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(0), "{err}");
+    let r: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("result.json")).expect("result.json"),
+    )
+    .expect("json");
+    assert_eq!(r["preset"], "paper");
+    assert_eq!(r["policy"], "model");
+    let model = r["model"].as_str().expect("model");
+    assert!(
+        model.contains("paper-guidance.safetensors") && model.contains("paper-aiming.safetensors"),
+        "{model}"
+    );
+    assert_eq!(r["success"], true);
+    // R_fine (paper) = 30 m.
+    assert!(r["impact_error_m"].as_f64().expect("error") <= 30.0, "{r}");
+}
+
+#[test]
+fn an_incomplete_model_pair_flies_the_expert_and_says_why() {
+    // A working directory whose models/ has paper-aiming but no paper-guidance.
+    let dir = tempfile::tempdir().expect("tmp");
+    let models = dir.path().join("models");
+    std::fs::create_dir(&models).expect("mkdir");
+    for f in ["paper-aiming.safetensors", "paper-aiming.json"] {
+        std::fs::copy(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join(f),
+            models.join(f),
+        )
+        .expect("copy");
+    }
+    let out = dir.path().join("out");
+    let o = skydrop()
+        .current_dir(dir.path())
+        .args(["demo", "--seed", "0", "--out"])
+        .arg(&out)
+        .output()
+        .expect("runs");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(0), "{err}");
     assert!(err.contains("paper-guidance.safetensors absent"), "{err}");
     assert!(!err.contains("paper-aiming.safetensors absent"), "{err}");
     let r: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.path().join("result.json")).expect("result.json"),
+        &std::fs::read_to_string(out.join("result.json")).expect("result.json"),
     )
     .expect("json");
     assert_eq!(r["policy"], "expert");

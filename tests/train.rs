@@ -618,3 +618,49 @@ fn behaviour_cloning_start_and_wall_clock_cap() {
     ]);
     assert_eq!(o.status.code(), Some(2));
 }
+
+#[test]
+fn expert_anchor_records_the_experts_actions_and_the_weight() {
+    let d = tempfile::tempdir().expect("tmp");
+    let text = TINY
+        .replace("task = \"aiming\"", "task = \"guidance\"")
+        .replace(
+            "per_beta0 = 1.0",
+            "per_beta0 = 1.0\nbc_anchor = 0.4\npolicy_delay = 1",
+        );
+    let cfg = write_cfg(d.path(), &text);
+    let a = d.path().join("a");
+    let o = train(&[
+        "--config",
+        p(&cfg),
+        "--episodes",
+        "3",
+        "--total-steps",
+        "1500",
+        "--out",
+        p(&a),
+    ]);
+    ok(&o);
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("actor.json")).expect("card"))
+            .expect("json");
+    assert_eq!(card["hp"]["bc_anchor"], 0.4);
+    assert!(
+        card["training"]["actor_updates"].as_u64().expect("updates") > 0,
+        "{card}"
+    );
+    // The checkpoint's replay buffer holds the expert's action of every stored state: with a
+    // random warm-up they differ from the actions taken, and they are not all zero.
+    let ck = std::fs::read_dir(a.join("checkpoints"))
+        .expect("checkpoints")
+        .map(|e| e.expect("entry").path())
+        .max()
+        .expect("a checkpoint");
+    let replay = skydrop::per::PrioritizedReplay::load(ck.join("replay.bin")).expect("replay");
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
+    let b = replay.sample(64, 1.0, &mut rng).expect("sample");
+    assert_eq!(b.expert_actions.len(), 64);
+    assert!(b.expert_actions.iter().any(|&x| x != 0.0));
+    assert!(b.expert_actions.iter().all(|x| (-1.0..=1.0).contains(x)));
+    assert_ne!(b.expert_actions, b.actions);
+}
