@@ -201,6 +201,8 @@ pub struct PrioritizedReplay {
     actions: Vec<f32>,
     /// `capacity x action_dim` expert actions for the same states ([`Self::set_expert`]).
     expert_actions: Vec<f32>,
+    /// False when loaded from a format-1 file, whose transitions carry no expert action.
+    expert_known: bool,
     /// `capacity` rewards.
     rewards: Vec<f32>,
     /// `capacity x obs_dim` next observations.
@@ -241,6 +243,7 @@ impl PrioritizedReplay {
             obs: vec![0.0; capacity * obs_dim],
             actions: vec![0.0; capacity * action_dim],
             expert_actions: vec![0.0; capacity * action_dim],
+            expert_known: true,
             rewards: vec![0.0; capacity],
             next_obs: vec![0.0; capacity * obs_dim],
             terminated: vec![false; capacity],
@@ -324,6 +327,12 @@ impl PrioritizedReplay {
         self.pos = (self.pos + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
         Ok(i)
+    }
+
+    /// False when the buffer was read from a format-1 file holding transitions: those carry no
+    /// expert action (they read as 0), so an expert anchor must not train on them.
+    pub fn has_expert_actions(&self) -> bool {
+        self.expert_known
     }
 
     /// Records the expert's action for the state of the transition in `slot` (as returned by
@@ -547,7 +556,9 @@ impl PrioritizedReplay {
         let mut buf = PrioritizedReplay::new(capacity, o, a, alpha)?;
         r.f32s(&mut buf.obs[..n * o])?;
         r.f32s(&mut buf.actions[..n * a])?;
-        if version != VERSION_1 {
+        if version == VERSION_1 {
+            buf.expert_known = n == 0;
+        } else {
             r.f32s(&mut buf.expert_actions[..n * a])?;
         }
         r.f32s(&mut buf.rewards[..n])?;
@@ -887,5 +898,7 @@ mod tests {
         assert_eq!(old.obs, b.obs);
         assert_eq!(old.rewards, b.rewards);
         assert!(old.expert_actions.iter().all(|&x| x == 0.0));
+        assert!(!old.has_expert_actions());
+        assert!(c.has_expert_actions());
     }
 }

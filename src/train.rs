@@ -782,6 +782,12 @@ fn load_checkpoint(
             cfg.spec().dim()
         )));
     }
+    if cfg.td3.bc_anchor > 0.0 && !replay.has_expert_actions() {
+        return Err(bad(format!(
+            "replay.bin was written before the buffer recorded the expert's actions (format 1); td3.bc_anchor = {} needs them: resume with bc_anchor = 0, or start a new run",
+            cfg.td3.bc_anchor
+        )));
+    }
     Ok((td3, replay, p))
 }
 
