@@ -523,10 +523,20 @@ impl PrioritizedReplay {
         if !(max_priority.is_finite() && max_priority > 0.0) {
             return Err(PerError::Corrupt(format!("max priority {max_priority}")));
         }
-        let body = n
-            .checked_mul(8 * o + per_a * a + 4 + 1 + 8)
+        // Bytes of one stored transition (obs and next obs, action(s), reward, flag,
+        // priority), checked: the dimensions come from the file.
+        let per_slot = |action_bytes: usize| {
+            o.checked_mul(8)
+                .zip(a.checked_mul(action_bytes))
+                .and_then(|(x, y)| x.checked_add(y))
+                .and_then(|x| x.checked_add(4 + 1 + 8))
+        };
+        let body = per_slot(per_a)
+            .and_then(|slot| n.checked_mul(slot))
             .ok_or_else(|| PerError::Corrupt("sizes overflow".into()))?;
-        let needed = HEADER_LEN + body + 8;
+        let needed = body
+            .checked_add(HEADER_LEN + 8)
+            .ok_or_else(|| PerError::Corrupt("sizes overflow".into()))?;
         if bytes.len() < needed {
             return Err(PerError::Truncated {
                 needed,
@@ -549,7 +559,7 @@ impl PrioritizedReplay {
         }
         // The capacity check makes the allocation below bounded by the file's own size
         // only when full; refuse absurd capacities before allocating.
-        let slot = 8 * o + 8 * a + 4 + 1;
+        let slot = per_slot(8).ok_or_else(|| PerError::Corrupt("sizes overflow".into()))?;
         if capacity.saturating_mul(slot) > (1usize << 40) {
             return Err(PerError::Corrupt(format!("capacity {capacity} too large")));
         }
@@ -850,6 +860,15 @@ mod tests {
         let mut huge = bytes.clone();
         huge[12..20].copy_from_slice(&u64::MAX.to_le_bytes());
         assert!(PrioritizedReplay::from_bytes(&huge).is_err());
+        // Dimensions whose byte counts overflow are errors, not panics.
+        for field in [20usize, 28, 44] {
+            let mut big = bytes.clone();
+            big[field..field + 8].copy_from_slice(&(u64::MAX / 4).to_le_bytes());
+            assert!(
+                PrioritizedReplay::from_bytes(&big).is_err(),
+                "field at {field}"
+            );
+        }
 
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("replay.bin");
