@@ -879,6 +879,23 @@ fn read_f32(t: &Tensor, out: &mut Vec<f32>) -> Result<()> {
     }
 }
 
+/// `w * mean_j |pi_j - t_j|^2` over `b` rows of `a` values (summed over a row) and its
+/// gradient with respect to `pi`, `[1, b, a]`: the behaviour-cloning term.
+fn weighted_mse(pi: &[f32], t: &[f32], b: usize, a: usize, w: f64) -> Result<(f64, Tensor)> {
+    let inv_b = 1.0 / b as f64;
+    let mut loss = 0.0f64;
+    let g: Vec<f32> = pi
+        .iter()
+        .zip(t)
+        .map(|(&p, &t)| {
+            let d = f64::from(p) - f64::from(t);
+            loss += w * d * d * inv_b;
+            (2.0 * w * d * inv_b) as f32
+        })
+        .collect();
+    Ok((loss, Tensor::from_vec(g, (1, b, a), &Device::Cpu)?))
+}
+
 fn host(t: &Tensor) -> Result<Vec<f32>> {
     let mut v = Vec::new();
     if t.is_contiguous() {
@@ -1464,18 +1481,9 @@ impl Td3 {
                     got: expert.len(),
                 });
             }
-            let pi = host(&pi)?;
-            let inv_b = 1.0 / b as f64;
-            let g: Vec<f32> = pi
-                .iter()
-                .zip(expert)
-                .map(|(&p, &e)| {
-                    let d = f64::from(p) - f64::from(e);
-                    loss += anchor * d * d * inv_b;
-                    (2.0 * anchor * d * inv_b) as f32
-                })
-                .collect();
-            ga = (ga + Tensor::from_vec(g, (1, b, a), &Device::Cpu)?)?;
+            let (bc_loss, g) = weighted_mse(&host(&pi)?, expert, b, a, anchor)?;
+            loss += bc_loss;
+            ga = (ga + g)?;
         }
         let grads = net.actor_backward(&acts, ga)?;
         drop(acts);
@@ -1502,19 +1510,7 @@ impl Td3 {
         let net = &self.actor.net;
         let s = Tensor::from_vec(obs.to_vec(), (1, b, o), &Device::Cpu)?;
         let (pi, acts) = net.forward_seq(&s, 1, true)?;
-        let pi = host(&pi)?;
-        let inv_b = 1.0 / b as f64;
-        let mut loss = 0.0f64;
-        let g: Vec<f32> = pi
-            .iter()
-            .zip(target)
-            .map(|(&p, &t)| {
-                let d = f64::from(p) - f64::from(t);
-                loss += d * d * inv_b;
-                (2.0 * d * inv_b) as f32
-            })
-            .collect();
-        let g = Tensor::from_vec(g, (1, b, a), &Device::Cpu)?;
+        let (loss, g) = weighted_mse(&host(&pi)?, target, b, a, 1.0)?;
         let grads = net.actor_backward(&acts, g)?;
         drop(acts);
         self.actor_opt.step(&net.params(), &grads)?;
