@@ -14,24 +14,38 @@ fn card(name: &str) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(&p).expect("card")).expect("card json")
 }
 
+/// Runs `cmd` (in the repository unless `cwd`), asserts exit 0, returns its stderr.
+fn run_ok(cmd: &mut Command, cwd: Option<&Path>) -> String {
+    let o = cmd
+        .current_dir(cwd.unwrap_or(Path::new(env!("CARGO_MANIFEST_DIR"))))
+        .output()
+        .expect("runs");
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert_eq!(o.status.code(), Some(0), "{err}");
+    err
+}
+
+fn read_json(p: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).expect("json file")).expect("json")
+}
+
 fn eval_json(args: &[&str]) -> serde_json::Value {
     let d = tempfile::tempdir().expect("tmp");
     let json = d.path().join("e.json");
-    let o = skydrop()
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .arg("eval")
-        .args(args)
-        .arg("--json")
-        .arg(&json)
-        .output()
-        .expect("runs");
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
+    run_ok(
+        skydrop().arg("eval").args(args).arg("--json").arg(&json),
+        None,
     );
-    serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("json")
+    read_json(&json)
+}
+
+/// `skydrop demo ARGS --out TMP` in `cwd` (default: the repository): its stderr and
+/// result.json.
+fn demo(args: &[&str], cwd: Option<&Path>) -> (String, serde_json::Value) {
+    let d = tempfile::tempdir().expect("tmp");
+    let out = d.path().join("out");
+    let err = run_ok(skydrop().arg("demo").args(args).arg("--out").arg(&out), cwd);
+    (err, read_json(&out.join("result.json")))
 }
 
 #[test]
@@ -86,23 +100,7 @@ fn cards_describe_the_shipped_files() {
 
 #[test]
 fn demo_flies_the_shipped_small_models_by_default() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let o = skydrop()
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .args(["demo", "--preset", "small", "--seed", "3", "--out"])
-        .arg(dir.path())
-        .output()
-        .expect("runs");
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    let r: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.path().join("result.json")).expect("result.json"),
-    )
-    .expect("json");
+    let (_, r) = demo(&["--preset", "small", "--seed", "3"], None);
     assert_eq!(r["policy"], "model");
     let model = r["model"].as_str().expect("model");
     assert!(
@@ -167,19 +165,7 @@ fn a_fresh_evaluation_agrees_with_the_cards() {
 
 #[test]
 fn demo_flies_the_shipped_paper_models_by_default() {
-    let dir = tempfile::tempdir().expect("tmp");
-    let o = skydrop()
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .args(["demo", "--seed", "0", "--out"])
-        .arg(dir.path())
-        .output()
-        .expect("runs");
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(0), "{err}");
-    let r: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.path().join("result.json")).expect("result.json"),
-    )
-    .expect("json");
+    let (_, r) = demo(&["--seed", "0"], None);
     assert_eq!(r["preset"], "paper");
     assert_eq!(r["policy"], "model");
     let model = r["model"].as_str().expect("model");
@@ -205,21 +191,9 @@ fn an_incomplete_model_pair_flies_the_expert_and_says_why() {
         )
         .expect("copy");
     }
-    let out = dir.path().join("out");
-    let o = skydrop()
-        .current_dir(dir.path())
-        .args(["demo", "--seed", "0", "--out"])
-        .arg(&out)
-        .output()
-        .expect("runs");
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert_eq!(o.status.code(), Some(0), "{err}");
+    let (err, r) = demo(&["--seed", "0"], Some(dir.path()));
     assert!(err.contains("paper-guidance.safetensors absent"), "{err}");
     assert!(!err.contains("paper-aiming.safetensors absent"), "{err}");
-    let r: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(out.join("result.json")).expect("result.json"),
-    )
-    .expect("json");
     assert_eq!(r["policy"], "expert");
     assert_eq!(r["preset"], "paper");
 }
