@@ -879,6 +879,19 @@ fn read_f32(t: &Tensor, out: &mut Vec<f32>) -> Result<()> {
     }
 }
 
+/// `Err(Td3Error::Dim)` unless a buffer holds the `expected` number of values.
+fn expect_len(what: &'static str, got: usize, expected: usize) -> Result<()> {
+    if got == expected {
+        Ok(())
+    } else {
+        Err(Td3Error::Dim {
+            what,
+            expected,
+            got,
+        })
+    }
+}
+
 /// `w * mean_j |pi_j - t_j|^2` over `b` rows of `a` values (summed over a row) and its
 /// gradient with respect to `pi`, `[1, b, a]`: the behaviour-cloning term.
 fn weighted_mse(pi: &[f32], t: &[f32], b: usize, a: usize, w: f64) -> Result<(f64, Tensor)> {
@@ -1085,13 +1098,7 @@ impl ActorF32 {
 
     /// `pi(obs)` in [-1, 1].
     pub fn forward(&self, obs: &[f32]) -> Result<Vec<f32>> {
-        if obs.len() != self.obs_dim() {
-            return Err(Td3Error::Dim {
-                what: "observation",
-                expected: self.obs_dim(),
-                got: obs.len(),
-            });
-        }
+        expect_len("observation", obs.len(), self.obs_dim())?;
         let mut a = vec![0.0f32; self.max_width];
         let mut b = vec![0.0f32; self.max_width];
         a[..obs.len()].copy_from_slice(obs);
@@ -1168,13 +1175,7 @@ impl Actor {
     /// `pi(obs)` for `n` row-major observations through candle; `n x action_dim` values.
     pub fn forward_batch(&self, obs: &[f32], n: usize) -> Result<Vec<f32>> {
         let d = self.shape.obs_dim;
-        if obs.len() != n * d {
-            return Err(Td3Error::Dim {
-                what: "observations",
-                expected: n * d,
-                got: obs.len(),
-            });
-        }
+        expect_len("observations", obs.len(), n * d)?;
         let x = Tensor::from_slice(obs, (1, n, d), &Device::Cpu)?;
         let (y, _) = self.net.forward_seq(&x, 1, false)?;
         host(&y)
@@ -1340,13 +1341,7 @@ impl Td3 {
             ("batch indices", batch.indices.len(), b),
         ];
         for (what, got, expected) in checks {
-            if got != expected {
-                return Err(Td3Error::Dim {
-                    what,
-                    expected,
-                    got,
-                });
-            }
+            expect_len(what, got, expected)?;
         }
         if b == 0 {
             return Err(Td3Error::Dim {
@@ -1474,13 +1469,7 @@ impl Td3 {
         let mut loss = -lambda * q_mean;
         if anchor > 0.0 {
             let a = self.shape.action_dim;
-            if expert.len() != b * a {
-                return Err(Td3Error::Dim {
-                    what: "expert actions of the anchor",
-                    expected: b * a,
-                    got: expert.len(),
-                });
-            }
+            expect_len("expert actions of the anchor", expert.len(), b * a)?;
             let (bc_loss, g) = weighted_mse(&host(&pi)?, expert, b, a, anchor)?;
             loss += bc_loss;
             ga = (ga + g)?;

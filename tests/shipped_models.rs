@@ -98,16 +98,22 @@ fn cards_describe_the_shipped_files() {
     }
 }
 
-#[test]
-fn demo_flies_the_shipped_small_models_by_default() {
-    let (_, r) = demo(&["--preset", "small", "--seed", "3"], None);
+/// The demo report `r` flew the preset's shipped pair, as models, to a success.
+fn assert_flew_the_pair(r: &serde_json::Value, preset: &str) {
     assert_eq!(r["policy"], "model");
     let model = r["model"].as_str().expect("model");
     assert!(
-        model.contains("small-guidance.safetensors") && model.contains("small-aiming.safetensors"),
+        model.contains(&format!("{preset}-guidance.safetensors"))
+            && model.contains(&format!("{preset}-aiming.safetensors")),
         "{model}"
     );
     assert_eq!(r["success"], true);
+}
+
+#[test]
+fn demo_flies_the_shipped_small_models_by_default() {
+    let (_, r) = demo(&["--preset", "small", "--seed", "3"], None);
+    assert_flew_the_pair(&r, "small");
     assert_eq!(r["impact_error_source"], "vehicle");
     assert!(r["impact_error_m"].as_f64().expect("error") <= 10.0);
 }
@@ -167,13 +173,7 @@ fn a_fresh_evaluation_agrees_with_the_cards() {
 fn demo_flies_the_shipped_paper_models_by_default() {
     let (_, r) = demo(&["--seed", "0"], None);
     assert_eq!(r["preset"], "paper");
-    assert_eq!(r["policy"], "model");
-    let model = r["model"].as_str().expect("model");
-    assert!(
-        model.contains("paper-guidance.safetensors") && model.contains("paper-aiming.safetensors"),
-        "{model}"
-    );
-    assert_eq!(r["success"], true);
+    assert_flew_the_pair(&r, "paper");
     // R_fine (paper) = 30 m.
     assert!(r["impact_error_m"].as_f64().expect("error") <= 30.0, "{r}");
 }
