@@ -1,6 +1,6 @@
 //! The `skydrop` binary: see [`skydrop::cli`].
 use clap::Parser;
-use skydrop::cli::{run_demo, run_eval, run_fly, run_plot, run_train, Cli, Command};
+use skydrop::cli::{run_average, run_demo, run_eval, run_fly, run_plot, run_train, Cli, Command};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
@@ -54,6 +54,7 @@ fn main() {
                 .await
                 .unwrap_or(3),
             Command::Plot(a) => run_plot(a),
+            Command::Average(a) => run_average(a),
         }
     });
     std::process::exit(code);

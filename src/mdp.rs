@@ -40,6 +40,11 @@ pub enum ObsSpec {
     /// Guidance, Eq. 10 (11 values).
     #[serde(rename = "eq10")]
     Eq10,
+    /// Guidance, Eq. 10 plus each reported threat's angular half-width seen from the
+    /// aircraft, `asin(R / d_centre)` (pi/2 inside, 0 for an empty sector): 14 values.
+    /// Eq. 10's edge distance and centre bearing alone do not say how wide a threat is.
+    #[serde(rename = "eq10+width")]
+    Eq10Width,
     /// Aiming, Eq. 11 (7 values).
     #[serde(rename = "eq11")]
     Eq11,
@@ -53,6 +58,7 @@ impl ObsSpec {
     pub fn dim(self) -> usize {
         match self {
             ObsSpec::Eq10 => 11,
+            ObsSpec::Eq10Width => 14,
             ObsSpec::Eq11 => 7,
             ObsSpec::Eq11Impact => 9,
         }
@@ -61,6 +67,7 @@ impl ObsSpec {
     pub fn name(self) -> &'static str {
         match self {
             ObsSpec::Eq10 => "eq10",
+            ObsSpec::Eq10Width => "eq10+width",
             ObsSpec::Eq11 => "eq11",
             ObsSpec::Eq11Impact => "eq11+impact",
         }
@@ -68,8 +75,8 @@ impl ObsSpec {
     /// The task the spec belongs to.
     pub fn task(self) -> Task {
         match self {
-            ObsSpec::Eq10 => Task::Guidance,
-            _ => Task::Aiming,
+            ObsSpec::Eq10 | ObsSpec::Eq10Width => Task::Guidance,
+            ObsSpec::Eq11 | ObsSpec::Eq11Impact => Task::Aiming,
         }
     }
     /// Value names in order.
@@ -88,6 +95,11 @@ impl ObsSpec {
                 "d_right",
                 "phi_right",
             ],
+            ObsSpec::Eq10Width => {
+                let mut n = ObsSpec::Eq10.names();
+                n.extend(["w_front", "w_left", "w_right"]);
+                n
+            }
             ObsSpec::Eq11 => vec![
                 "v",
                 "h",
@@ -133,6 +145,11 @@ impl ObsSpec {
                     ds,
                     PI / 2.0,
                 ]
+            }
+            ObsSpec::Eq10Width => {
+                let mut s = ObsSpec::Eq10.scales(preset);
+                s.extend([PI / 2.0; 3]);
+                s
             }
             ObsSpec::Eq11 => vec![v, h, nz, e, PI, PI / 2.0, a],
             ObsSpec::Eq11Impact => vec![v, h, nz, e, PI, PI / 2.0, a, e, e],
@@ -310,6 +327,16 @@ pub fn derive(k: &Kinematics, m: &MissionGeom) -> Derived {
     }
 }
 
+/// Angular half-width of a sector's threat seen from the aircraft, `asin(R / d_centre)`
+/// (rad): pi/2 on or inside its edge, 0 for an empty sector.
+pub fn half_width(s: &SectorReading, m: &MissionGeom) -> f64 {
+    match s.threat.and_then(|i| m.threats.get(i)) {
+        Some(t) if s.centre_dist_m > t.radius_m => (t.radius_m / s.centre_dist_m).asin(),
+        Some(_) => PI / 2.0,
+        None => 0.0,
+    }
+}
+
 /// The normalised observation of `spec` (f32, as the actor takes it).
 pub fn observation(
     spec: ObsSpec,
@@ -322,7 +349,7 @@ pub fn observation(
     out.clear();
     let v = k.groundspeed();
     match spec {
-        ObsSpec::Eq10 => {
+        ObsSpec::Eq10 | ObsSpec::Eq10Width => {
             let raw = [
                 v,
                 k.h,
@@ -335,8 +362,16 @@ pub fn observation(
                 d.sectors[1].bearing_rad,
                 d.sectors[2].edge_dist_m,
                 d.sectors[2].bearing_rad,
+                half_width(&d.sectors[0], m),
+                half_width(&d.sectors[1], m),
+                half_width(&d.sectors[2], m),
             ];
-            out.extend(raw.iter().zip(scales).map(|(x, s)| (x / s) as f32));
+            out.extend(
+                raw[..spec.dim()]
+                    .iter()
+                    .zip(scales)
+                    .map(|(x, s)| (x / s) as f32),
+            );
         }
         ObsSpec::Eq11 | ObsSpec::Eq11Impact => {
             let theta = (k.h / d.d_los.max(1e-6)).atan();
@@ -655,6 +690,40 @@ mod tests {
         assert_eq!(o.len(), 9);
         // theta_los = atan(150/3000) = 0.04996 rad, / (pi/2).
         assert!((o[5] as f64 - 0.049958 / (PI / 2.0)).abs() < 1e-5);
+    }
+
+    #[test]
+    fn eq10_width_appends_each_threats_half_width() {
+        let cfg = PresetConfig::small();
+        let m = geom();
+        let k = north(0.0, 0.0);
+        let d = derive(&k, &m);
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        observation(
+            ObsSpec::Eq10,
+            &ObsSpec::Eq10.scales(&cfg),
+            &k,
+            &m,
+            &d,
+            &mut a,
+        );
+        let sc = ObsSpec::Eq10Width.scales(&cfg);
+        observation(ObsSpec::Eq10Width, &sc, &k, &m, &d, &mut b);
+        assert_eq!(b.len(), 14);
+        assert_eq!(ObsSpec::Eq10Width.names().len(), 14);
+        assert_eq!(&b[..11], &a[..]);
+        // Front: radius 200 m seen from 1403.57 m: asin(0.142494) = 0.142983 rad, / (pi/2).
+        assert!(
+            (b[11] as f64 - 0.142983 / (PI / 2.0)).abs() < 1e-5,
+            "{}",
+            b[11]
+        );
+        // Left and right empty.
+        assert_eq!((b[12], b[13]), (0.0, 0.0));
+        // From inside the threat: pi/2, so 1.
+        let r = derive(&north(1350.0, 100.0), &m).sectors[0];
+        assert!(r.threat.is_some() && r.centre_dist_m < 200.0);
+        assert_eq!(half_width(&r, &m), PI / 2.0);
     }
 
     #[test]

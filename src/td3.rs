@@ -616,9 +616,23 @@ impl Net {
     fn load_tensors(
         &mut self,
         path: &Path,
-        mut tensors: HashMap<String, Tensor>,
+        tensors: HashMap<String, Tensor>,
         squeeze: bool,
     ) -> Result<()> {
+        self.load_tensors_widening(path, tensors, squeeze, false)
+    }
+
+    /// [`Self::load_tensors`]; with `widen`, the first layer's weight may have fewer input
+    /// columns than this net's (an observation extended at its end): the missing columns
+    /// start at zero, so the loaded net computes what it computed before.
+    fn load_tensors_widening(
+        &mut self,
+        path: &Path,
+        mut tensors: HashMap<String, Tensor>,
+        squeeze: bool,
+        widen: bool,
+    ) -> Result<()> {
+        let first_weight = format!("{}.weight", self.layers[0].name);
         let mut new = Vec::with_capacity(2 * self.layers.len());
         for (name, t) in self.param_names().into_iter().zip(self.params()) {
             let expected: Vec<usize> = if squeeze {
@@ -639,6 +653,17 @@ impl Net {
                     got: got.dtype(),
                 });
             }
+            let got = match (got.dims(), expected.as_slice()) {
+                ([g @ .., gi], [e @ .., ei])
+                    if widen && name == first_weight && g == e && gi < ei =>
+                {
+                    let mut zdims = got.dims().to_vec();
+                    *zdims.last_mut().expect("non-empty dims") = ei - gi;
+                    let z = Tensor::zeros(zdims, DType::F32, got.device())?;
+                    Tensor::cat(&[&got, &z], got.dims().len() - 1)?
+                }
+                _ => got,
+            };
             if got.dims() != expected.as_slice() {
                 return Err(Td3Error::Shape {
                     path: path.into(),
@@ -1187,6 +1212,31 @@ impl Actor {
     }
 }
 
+/// Stochastic weight averaging (Izmailov et al. 2018) of saved actors: loads every file in
+/// `paths` (each checked against `shape`), writes the parameter-wise mean to `out`.
+pub fn average_actors(paths: &[PathBuf], shape: &NetShape, out: &Path) -> Result<()> {
+    let Some(first) = paths.first() else {
+        return Err(Td3Error::Config("nothing to average".into()));
+    };
+    let mut sum = Actor::load(first, shape)?.net.tensors(true)?;
+    for p in &paths[1..] {
+        let t = Actor::load(p, shape)?.net.tensors(true)?;
+        for (name, acc) in sum.iter_mut() {
+            let x = t.get(name).ok_or_else(|| Td3Error::Missing {
+                path: p.clone(),
+                name: name.clone(),
+            })?;
+            *acc = (&*acc + x)?;
+        }
+    }
+    let n = paths.len() as f64;
+    let mean = sum
+        .into_iter()
+        .map(|(k, v)| Ok((k, (v / n)?)))
+        .collect::<Result<HashMap<_, _>>>()?;
+    write_safetensors(out, &mean)
+}
+
 fn read_safetensors(path: &Path) -> Result<HashMap<String, Tensor>> {
     let bytes = std::fs::read(path).map_err(|source| Td3Error::Io {
         path: path.into(),
@@ -1540,17 +1590,24 @@ impl Td3 {
 
     /// Loads only the four networks of a checkpoint (transfer, `--init`): fresh optimisers.
     pub fn load_networks(&mut self, dir: impl AsRef<Path>) -> Result<()> {
+        self.load_networks_widening(dir, false)
+    }
+
+    /// [`Self::load_networks`]; with `widen`, a checkpoint whose observation is a prefix of
+    /// this one's: the state inputs it lacks start with zero weights (actor and critic), so
+    /// the loaded networks compute exactly what they computed before.
+    pub fn load_networks_widening(&mut self, dir: impl AsRef<Path>, widen: bool) -> Result<()> {
         let dir = dir.as_ref();
         let p = |i: usize| dir.join(CKPT_FILES[i]);
         self.actor
             .net
-            .load_tensors(&p(0), read_safetensors(&p(0))?, true)?;
+            .load_tensors_widening(&p(0), read_safetensors(&p(0))?, true, widen)?;
         self.actor_target
-            .load_tensors(&p(1), read_safetensors(&p(1))?, true)?;
+            .load_tensors_widening(&p(1), read_safetensors(&p(1))?, true, widen)?;
         self.critic
-            .load_tensors(&p(2), read_safetensors(&p(2))?, false)?;
+            .load_tensors_widening(&p(2), read_safetensors(&p(2))?, false, widen)?;
         self.critic_target
-            .load_tensors(&p(3), read_safetensors(&p(3))?, false)?;
+            .load_tensors_widening(&p(3), read_safetensors(&p(3))?, false, widen)?;
         self.actor.fast.refresh(&self.actor.net)?;
         Ok(())
     }
@@ -2070,6 +2127,68 @@ mod tests {
             "{first:?} -> {last:?}"
         );
         assert!(last.qf2_loss < 0.01 * first.qf2_loss);
+    }
+
+    #[test]
+    fn widening_init_keeps_what_the_networks_compute() {
+        let shape = tiny_shape();
+        let dir = tempfile::tempdir().unwrap();
+        let mut td3 = Td3::new(Td3Config::paper(), shape.clone(), 11).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        for u in 0..12 {
+            td3.update(&random_batch(&shape, 8, u), &mut rng).unwrap();
+        }
+        let ckpt = dir.path().join("ckpt");
+        td3.save_checkpoint(&ckpt).unwrap();
+        let wide = NetShape {
+            obs_dim: shape.obs_dim + 2,
+            ..shape.clone()
+        };
+        let mut w = Td3::new(Td3Config::paper(), wide.clone(), 3).unwrap();
+        // Without widening the narrower checkpoint is a shape error.
+        assert!(matches!(
+            w.load_networks(&ckpt),
+            Err(Td3Error::Shape { .. })
+        ));
+        w.load_networks_widening(&ckpt, true).unwrap();
+        // Any values in the two new inputs: the same actions and the same TD targets.
+        let b = random_batch(&shape, 8, 40);
+        let bw = random_batch(&wide, 8, 41);
+        let pad = |narrow: &[f32], widev: &[f32]| -> Vec<f32> {
+            narrow
+                .chunks(shape.obs_dim)
+                .zip(widev.chunks(wide.obs_dim))
+                .flat_map(|(n, x)| {
+                    n.iter()
+                        .chain(&x[shape.obs_dim..])
+                        .copied()
+                        .collect::<Vec<_>>()
+                })
+                .collect()
+        };
+        let wb = Batch {
+            obs: pad(&b.obs, &bw.obs),
+            next_obs: pad(&b.next_obs, &bw.next_obs),
+            ..b.clone()
+        };
+        assert_eq!(
+            td3.act_batch(&b.obs, 8).unwrap(),
+            w.act_batch(&wb.obs, 8).unwrap()
+        );
+        let mut r1 = ChaCha8Rng::seed_from_u64(5);
+        let mut r2 = ChaCha8Rng::seed_from_u64(5);
+        let (t1, t2) = (
+            td3.td_targets(&b, &mut r1).unwrap(),
+            w.td_targets(&wb, &mut r2).unwrap(),
+        );
+        for (x, y) in t1.iter().zip(&t2) {
+            assert!((x - y).abs() < 1e-6, "{x} vs {y}");
+        }
+        // A wider checkpoint cannot be narrowed.
+        let wc = dir.path().join("wide");
+        w.save_checkpoint(&wc).unwrap();
+        let mut n = Td3::new(Td3Config::paper(), shape.clone(), 3).unwrap();
+        assert!(n.load_networks_widening(&wc, true).is_err());
     }
 
     #[test]

@@ -676,6 +676,41 @@ pub fn init_dir(p: &Path) -> Result<PathBuf, TrainError> {
     latest_checkpoint(p).ok_or_else(|| TrainError::Checkpoint { path: p.into(), message: "no checkpoint there (expected a run directory, its checkpoints/ or a checkpoint directory)".into() })
 }
 
+/// For `--init` from checkpoint `dir`: None when its observation is `spec` (or it has no
+/// `state.json`), `Some(its spec)` when that is a proper prefix of `spec` (the networks are
+/// widened with zero weights for the new inputs); an error for any other observation.
+fn init_widens(dir: &Path, spec: ObsSpec) -> Result<Option<ObsSpec>, TrainError> {
+    let path = dir.join("state.json");
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let bad = |m: String| TrainError::Checkpoint {
+        path: dir.into(),
+        message: format!("--init: {m}"),
+    };
+    let text = fs::read_to_string(&path).map_err(|e| bad(format!("state.json: {e}")))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| bad(format!("state.json is corrupt: {e}")))?;
+    let Some(got) = v.get("obs_spec") else {
+        return Ok(None);
+    };
+    let from: ObsSpec = serde_json::from_value(got.clone())
+        .map_err(|e| bad(format!("state.json obs_spec: {e}")))?;
+    if from == spec {
+        return Ok(None);
+    }
+    let (a, b) = (from.names(), spec.names());
+    if a.len() < b.len() && b.starts_with(&a) {
+        Ok(Some(from))
+    } else {
+        Err(bad(format!(
+            "the checkpoint observes {}, the configuration {} (only an observation extended at its end can be widened)",
+            from.name(),
+            spec.name()
+        )))
+    }
+}
+
 fn save_checkpoint(
     run: &Path,
     td3: &Td3,
@@ -1138,11 +1173,21 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
             .map_err(|e| TrainError::Usage(format!("td3: {e}")))?;
         if let Some(init) = &cfg.init {
             let d = init_dir(init)?;
-            t.load_networks(&d).map_err(|e| TrainError::Checkpoint {
-                path: d.clone(),
-                message: format!("--init: {e}"),
-            })?;
+            let widen = init_widens(&d, spec)?;
+            t.load_networks_widening(&d, widen.is_some())
+                .map_err(|e| TrainError::Checkpoint {
+                    path: d.clone(),
+                    message: format!("--init: {e}"),
+                })?;
             eprintln!("init: networks from {}", d.display());
+            if let Some(from) = widen {
+                eprintln!(
+                    "init: observation {} -> {}: the {} new inputs start with zero weights",
+                    from.name(),
+                    spec.name(),
+                    spec.dim() - from.dim()
+                );
+            }
         }
         let r = PrioritizedReplay::new(cfg.td3.buffer_size, o, 1, cfg.td3.per_alpha)
             .map_err(per_err)?;
@@ -1456,6 +1501,42 @@ fn success_rate(recent: &VecDeque<bool>) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn init_widens_only_an_observation_extended_at_its_end() {
+        let d = tempfile::tempdir().expect("tmp");
+        // No state.json (a bare network directory): load as it is.
+        assert_eq!(init_widens(d.path(), ObsSpec::Eq10Width).unwrap(), None);
+        let state = |spec: &str| {
+            fs::write(
+                d.path().join("state.json"),
+                format!("{{\"version\": 1, \"obs_spec\": \"{spec}\"}}"),
+            )
+            .unwrap()
+        };
+        state("eq10");
+        assert_eq!(init_widens(d.path(), ObsSpec::Eq10).unwrap(), None);
+        assert_eq!(
+            init_widens(d.path(), ObsSpec::Eq10Width).unwrap(),
+            Some(ObsSpec::Eq10)
+        );
+        state("eq10+width");
+        let e = init_widens(d.path(), ObsSpec::Eq10)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("eq10+width") && e.contains("widened"), "{e}");
+        state("eq11");
+        assert!(init_widens(d.path(), ObsSpec::Eq10Width).is_err());
+        // eq11 -> eq11+impact is a prefix too.
+        assert_eq!(
+            init_widens(d.path(), ObsSpec::Eq11Impact).unwrap(),
+            Some(ObsSpec::Eq11)
+        );
+        state("eq99");
+        assert!(init_widens(d.path(), ObsSpec::Eq10).is_err());
+        fs::write(d.path().join("state.json"), "{not json").unwrap();
+        assert!(init_widens(d.path(), ObsSpec::Eq10).is_err());
+    }
 
     #[test]
     fn unknown_fields_are_named() {

@@ -211,3 +211,99 @@ fn eval_simulator_flags_are_checked() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+#[test]
+fn average_writes_the_mean_actor_and_its_card_and_refuses_mixed_models() {
+    let d = tempfile::tempdir().expect("tmp");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    for (src, dst) in [
+        ("small-guidance", "a"),
+        ("small-guidance", "b"),
+        ("small-aiming", "c"),
+    ] {
+        for ext in ["safetensors", "json"] {
+            std::fs::copy(
+                root.join(format!("{src}.{ext}")),
+                d.path().join(format!("{dst}.{ext}")),
+            )
+            .expect("copy");
+        }
+    }
+    let p = |n: &str| d.path().join(n).display().to_string();
+    // The mean of a model and itself flies exactly as the model does.
+    let o = skydrop()
+        .args([
+            "average",
+            "--out",
+            &p("m.safetensors"),
+            &p("a.safetensors"),
+            &p("b.safetensors"),
+        ])
+        .output()
+        .expect("runs");
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("m.json")).expect("card")).expect("json");
+    assert_eq!(
+        card["training"]["averaged"].as_array().map(Vec::len),
+        Some(2)
+    );
+    assert!(card["training"]["average_command"]
+        .as_str()
+        .is_some_and(|c| c.contains("average")));
+    assert!(card.get("evaluation").is_none());
+    let eval = |m: &str| -> serde_json::Value {
+        let out = p(&format!("{m}.eval.json"));
+        let o = skydrop()
+            .args([
+                "eval",
+                "--task",
+                "guidance",
+                "--preset",
+                "small",
+                "--episodes",
+                "6",
+            ])
+            .args([
+                "--seed-base",
+                "7000000",
+                "--threads",
+                "1",
+                "--model",
+                &p(m),
+                "--json",
+                &out,
+            ])
+            .output()
+            .expect("runs");
+        assert_eq!(
+            o.status.code(),
+            Some(0),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        serde_json::from_str(&std::fs::read_to_string(out).expect("eval")).expect("json")
+    };
+    let (a, m) = (eval("a.safetensors"), eval("m.safetensors"));
+    assert_eq!(a["success_rate"], m["success_rate"]);
+    assert_eq!(a["flight_time_s"], m["flight_time_s"]);
+    // A guidance and an aiming actor cannot be averaged; nothing is written.
+    let o = skydrop()
+        .args([
+            "average",
+            "--out",
+            &p("x.safetensors"),
+            &p("a.safetensors"),
+            &p("c.safetensors"),
+        ])
+        .output()
+        .expect("runs");
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("differs"));
+    assert!(!d.path().join("x.safetensors").exists());
+}
