@@ -362,16 +362,16 @@ pub fn observation(
                 d.sectors[1].bearing_rad,
                 d.sectors[2].edge_dist_m,
                 d.sectors[2].bearing_rad,
-                half_width(&d.sectors[0], m),
-                half_width(&d.sectors[1], m),
-                half_width(&d.sectors[2], m),
             ];
-            out.extend(
-                raw[..spec.dim()]
-                    .iter()
-                    .zip(scales)
-                    .map(|(x, s)| (x / s) as f32),
-            );
+            out.extend(raw.iter().zip(scales).map(|(x, s)| (x / s) as f32));
+            if spec == ObsSpec::Eq10Width {
+                out.extend(
+                    d.sectors
+                        .iter()
+                        .zip(&scales[raw.len()..])
+                        .map(|(r, s)| (half_width(r, m) / s) as f32),
+                );
+            }
         }
         ObsSpec::Eq11 | ObsSpec::Eq11Impact => {
             let theta = (k.h / d.d_los.max(1e-6)).atan();

@@ -1999,15 +1999,21 @@ mod tests {
         assert!(e[0].abs() <= 1.0);
     }
 
+    /// A tiny-shape learner after 12 updates on random batches (fixed seeds).
+    fn trained_12_updates(shape: &NetShape) -> Td3 {
+        let mut td3 = Td3::new(Td3Config::paper(), shape.clone(), 11).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        for u in 0..12 {
+            td3.update(&random_batch(shape, 8, u), &mut rng).unwrap();
+        }
+        td3
+    }
+
     #[test]
     fn save_load_round_trip_and_resume_is_exact() {
         let shape = tiny_shape();
         let dir = tempfile::tempdir().unwrap();
-        let mut td3 = Td3::new(Td3Config::paper(), shape.clone(), 11).unwrap();
-        let mut rng = ChaCha8Rng::seed_from_u64(1);
-        for u in 0..12 {
-            td3.update(&random_batch(&shape, 8, u), &mut rng).unwrap();
-        }
+        let mut td3 = trained_12_updates(&shape);
         let actor_path = dir.path().join("actor.safetensors");
         td3.save_actor(&actor_path).unwrap();
         let actor = Actor::load(&actor_path, &shape).unwrap();
@@ -2133,11 +2139,7 @@ mod tests {
     fn widening_init_keeps_what_the_networks_compute() {
         let shape = tiny_shape();
         let dir = tempfile::tempdir().unwrap();
-        let mut td3 = Td3::new(Td3Config::paper(), shape.clone(), 11).unwrap();
-        let mut rng = ChaCha8Rng::seed_from_u64(1);
-        for u in 0..12 {
-            td3.update(&random_batch(&shape, 8, u), &mut rng).unwrap();
-        }
+        let td3 = trained_12_updates(&shape);
         let ckpt = dir.path().join("ckpt");
         td3.save_checkpoint(&ckpt).unwrap();
         let wide = NetShape {

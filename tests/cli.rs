@@ -6,6 +6,16 @@ fn skydrop() -> Command {
     Command::new(env!("CARGO_BIN_EXE_skydrop"))
 }
 
+/// Asserts the exit code, showing stderr when it differs.
+fn assert_code(o: &std::process::Output, code: i32) {
+    assert_eq!(
+        o.status.code(),
+        Some(code),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
 #[test]
 fn bad_connection_strings_are_usage_errors() {
     for bad in [
@@ -78,12 +88,7 @@ fn demo_ends_by_itself_with_the_outputs() {
         .arg(dir.path())
         .output()
         .expect("runs");
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    assert_code(&o, 0);
     let r: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(dir.path().join("result.json")).expect("result.json"),
     )
@@ -164,12 +169,7 @@ fn a_model_card_of_the_wrong_dimension_is_a_clear_error_exit_3() {
         .arg(&m)
         .output()
         .expect("runs");
-    assert_eq!(
-        o.status.code(),
-        Some(3),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    assert_code(&o, 3);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains("actor_layers") && err.contains("does not match"),
@@ -197,19 +197,9 @@ fn eval_simulator_flags_are_checked() {
         "2",
         &["--eta-turn", "0.74", "--env", "link:udpout:127.0.0.1:9"],
     );
-    assert_eq!(
-        o.status.code(),
-        Some(2),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    assert_code(&o, 2);
     let o = eval_expert("4", &["--eta-turn", "0.74", "--wind", "0,-3"]);
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    assert_code(&o, 0);
 }
 
 #[test]
@@ -241,12 +231,7 @@ fn average_writes_the_mean_actor_and_its_card_and_refuses_mixed_models() {
         ])
         .output()
         .expect("runs");
-    assert_eq!(
-        o.status.code(),
-        Some(0),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    assert_code(&o, 0);
     let card: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(p("m.json")).expect("card")).expect("json");
     assert_eq!(
@@ -281,12 +266,7 @@ fn average_writes_the_mean_actor_and_its_card_and_refuses_mixed_models() {
             ])
             .output()
             .expect("runs");
-        assert_eq!(
-            o.status.code(),
-            Some(0),
-            "{}",
-            String::from_utf8_lossy(&o.stderr)
-        );
+        assert_code(&o, 0);
         serde_json::from_str(&std::fs::read_to_string(out).expect("eval")).expect("json")
     };
     let (a, m) = (eval("a.safetensors"), eval("m.safetensors"));
