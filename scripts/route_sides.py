@@ -1,0 +1,81 @@
+#!/usr/bin/env python3
+"""For the scenarios in which a learned guidance model is slower than the expert by more than
+--slower seconds (from the episodes.csv of two `skydrop eval ... --out DIR` runs on the same
+seeds), says whether it went round some threat on the other side from the expert or took the
+same route: re-flies the first --count of them one at a time (`skydrop eval --episodes 1
+--seed-base S --out`) and compares, for every threat within --near m of either track, the
+bearing of each track's closest approach from the threat's centre (more than 90 degrees apart:
+the other side). Standard library only; needs target/release/skydrop.
+
+  python3 scripts/route_sides.py EXPERT_DIR/episodes.csv LEARNED_DIR/episodes.csv \
+      --model models/paper-guidance.safetensors --preset paper [--count 40] [--slower 5]"""
+import argparse
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+
+BIN = os.environ.get("SKYDROP", "target/release/skydrop")
+
+
+def load(path):
+    with open(path) as f:
+        return {r["seed"]: r for r in csv.DictReader(f)}
+
+
+def fly(seed, preset, policy_args, tmp, tag):
+    out = os.path.join(tmp, f"{tag}_{seed}")
+    cmd = [BIN, "eval", "--task", "guidance", "--preset", preset, "--episodes", "1",
+           "--seed-base", seed, "--out", out] + policy_args
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"{' '.join(cmd)} failed ({r.returncode}):\n{r.stderr}")
+    with open(os.path.join(out, "tracks.json")) as f:
+        return json.load(f)["episodes"][0]
+
+
+def closest(track, c):
+    return min(track, key=lambda p: (p[0] - c[0]) ** 2 + (p[1] - c[1]) ** 2)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("expert")
+    ap.add_argument("learned")
+    ap.add_argument("--model", required=True)
+    ap.add_argument("--preset", required=True)
+    ap.add_argument("--count", type=int, default=40)
+    ap.add_argument("--slower", type=float, default=5.0)
+    ap.add_argument("--near", type=float, default=3000.0)
+    o = ap.parse_args()
+    a, b = load(o.expert), load(o.learned)
+    slow = [s for s in sorted(a, key=int)
+            if s in b and a[s]["success"] == "true" and b[s]["success"] == "true"
+            and float(b[s]["flight_time_s"]) - float(a[s]["flight_time_s"]) > o.slower][: o.count]
+    other = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for s in slow:
+            el = fly(s, o.preset, ["--model", o.model], tmp, "learned")
+            ex = fly(s, o.preset, ["--policy", "expert"], tmp, "expert")
+            differs = False
+            for t in el["threats"]:
+                c = (t["n"], t["e"])
+                pl, px = closest(el["track"], c), closest(ex["track"], c)
+                if min(math.dist(pl, c), math.dist(px, c)) - t["radius_m"] > o.near:
+                    continue
+                bl = math.atan2(pl[1] - c[1], pl[0] - c[0])
+                bx = math.atan2(px[1] - c[1], px[0] - c[0])
+                if abs((bl - bx + math.pi) % (2 * math.pi) - math.pi) > math.pi / 2:
+                    differs = True
+            other += differs
+            dt = float(b[s]["flight_time_s"]) - float(a[s]["flight_time_s"])
+            print(f"{s} +{dt} s {'other side' if differs else 'same route'}")
+    print(f"{len(slow)} scenarios slower by > {o.slower} s: {other} round a threat on the other "
+          f"side, {len(slow) - other} on the expert's route")
+
+
+if __name__ == "__main__":
+    main()
