@@ -5,7 +5,9 @@ seeds), says whether it went round some threat on the other side from the expert
 same route: re-flies the first --count of them one at a time (`skydrop eval --episodes 1
 --seed-base S --out`) and compares, for every threat within --near m of either track, the
 bearing of each track's closest approach from the threat's centre (more than 90 degrees apart:
-the other side). Standard library only; needs target/release/skydrop.
+the other side), and how much of the deficit is already there when the learned track first
+comes within the target's radius + --final m (the rest is lost in the final approach).
+Standard library only; needs target/release/skydrop.
 
   python3 scripts/route_sides.py EXPERT_DIR/episodes.csv LEARNED_DIR/episodes.csv \
       --model models/paper-guidance.safetensors --preset paper [--count 40] [--slower 5]"""
@@ -37,6 +39,14 @@ def fly(seed, preset, policy_args, tmp, tag):
         return json.load(f)["episodes"][0]
 
 
+def reach(ep, radius):
+    """Index of the first track point within `radius` of the target (the track's length if none)."""
+    for i, p in enumerate(ep["track"]):
+        if math.dist(p, ep["target"]) < radius:
+            return i
+    return len(ep["track"])
+
+
 def closest(track, c):
     return min(track, key=lambda p: (p[0] - c[0]) ** 2 + (p[1] - c[1]) ** 2)
 
@@ -50,12 +60,13 @@ def main():
     ap.add_argument("--count", type=int, default=40)
     ap.add_argument("--slower", type=float, default=5.0)
     ap.add_argument("--near", type=float, default=3000.0)
+    ap.add_argument("--final", type=float, default=8000.0)
     o = ap.parse_args()
     a, b = load(o.expert), load(o.learned)
     slow = [s for s in sorted(a, key=int)
             if s in b and a[s]["success"] == "true" and b[s]["success"] == "true"
             and float(b[s]["flight_time_s"]) - float(a[s]["flight_time_s"]) > o.slower][: o.count]
-    other = 0
+    other = late = 0
     with tempfile.TemporaryDirectory() as tmp:
         for s in slow:
             el = fly(s, o.preset, ["--model", o.model], tmp, "learned")
@@ -72,9 +83,15 @@ def main():
                     differs = True
             other += differs
             dt = float(b[s]["flight_time_s"]) - float(a[s]["flight_time_s"])
-            print(f"{s} +{dt} s {'other side' if differs else 'same route'}")
+            radius = el["r_tgt_m"] + o.final
+            period = float(b[s]["flight_time_s"]) / max(1, len(el["track"]) - 1)
+            behind = (reach(el, radius) - reach(ex, radius)) * period
+            late += behind < dt / 2
+            print(f"{s} +{dt} s {'other side' if differs else 'same route'}, "
+                  f"+{behind:.1f} s of it before the final {o.final / 1000:g} km")
     print(f"{len(slow)} scenarios slower by > {o.slower} s: {other} round a threat on the other "
-          f"side, {len(slow) - other} on the expert's route")
+          f"side, {len(slow) - other} on the expert's route; {late} lose most of the time in the "
+          f"final {o.final / 1000:g} km")
 
 
 if __name__ == "__main__":
