@@ -12,7 +12,6 @@ Standard library only; needs target/release/skydrop.
   python3 scripts/route_sides.py EXPERT_DIR/episodes.csv LEARNED_DIR/episodes.csv \
       --model models/paper-guidance.safetensors --preset paper [--count 40] [--slower 5]"""
 import argparse
-import csv
 import json
 import math
 import os
@@ -20,12 +19,9 @@ import subprocess
 import sys
 import tempfile
 
+from paired_median import load
+
 BIN = os.environ.get("SKYDROP", "target/release/skydrop")
-
-
-def load(path):
-    with open(path) as f:
-        return {r["seed"]: r for r in csv.DictReader(f)}
 
 
 def fly(seed, preset, policy_args, tmp, tag):
@@ -51,6 +47,18 @@ def closest(track, c):
     return min(track, key=lambda p: (p[0] - c[0]) ** 2 + (p[1] - c[1]) ** 2)
 
 
+def other_side(learned, expert, t, near):
+    """Whether the two tracks pass threat `t` (within `near` m of either) on opposite sides: the
+    bearings of their closest approaches from its centre more than 90 degrees apart."""
+    c = (t["n"], t["e"])
+    pl, px = closest(learned, c), closest(expert, c)
+    if min(math.dist(pl, c), math.dist(px, c)) - t["radius_m"] > near:
+        return False
+    bl = math.atan2(pl[1] - c[1], pl[0] - c[0])
+    bx = math.atan2(px[1] - c[1], px[0] - c[0])
+    return abs((bl - bx + math.pi) % (2 * math.pi) - math.pi) > math.pi / 2
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("expert")
@@ -63,28 +71,21 @@ def main():
     ap.add_argument("--final", type=float, default=8000.0)
     o = ap.parse_args()
     a, b = load(o.expert), load(o.learned)
-    slow = [s for s in sorted(a, key=int)
-            if s in b and a[s]["success"] == "true" and b[s]["success"] == "true"
-            and float(b[s]["flight_time_s"]) - float(a[s]["flight_time_s"]) > o.slower][: o.count]
+    both = [s for s in sorted(a, key=int)
+            if s in b and a[s]["success"] == "true" and b[s]["success"] == "true"]
+    ta = {s: float(a[s]["flight_time_s"]) for s in both}
+    tb = {s: float(b[s]["flight_time_s"]) for s in both}
+    slow = [s for s in both if tb[s] - ta[s] > o.slower][: o.count]
     other = late = 0
     with tempfile.TemporaryDirectory() as tmp:
         for s in slow:
             el = fly(s, o.preset, ["--model", o.model], tmp, "learned")
             ex = fly(s, o.preset, ["--policy", "expert"], tmp, "expert")
-            differs = False
-            for t in el["threats"]:
-                c = (t["n"], t["e"])
-                pl, px = closest(el["track"], c), closest(ex["track"], c)
-                if min(math.dist(pl, c), math.dist(px, c)) - t["radius_m"] > o.near:
-                    continue
-                bl = math.atan2(pl[1] - c[1], pl[0] - c[0])
-                bx = math.atan2(px[1] - c[1], px[0] - c[0])
-                if abs((bl - bx + math.pi) % (2 * math.pi) - math.pi) > math.pi / 2:
-                    differs = True
+            differs = any(other_side(el["track"], ex["track"], t, o.near) for t in el["threats"])
             other += differs
-            dt = float(b[s]["flight_time_s"]) - float(a[s]["flight_time_s"])
+            dt = tb[s] - ta[s]
             radius = el["r_tgt_m"] + o.final
-            period = float(b[s]["flight_time_s"]) / max(1, len(el["track"]) - 1)
+            period = tb[s] / max(1, len(el["track"]) - 1)
             behind = (reach(el, radius) - reach(ex, radius)) * period
             late += behind < dt / 2
             print(f"{s} +{dt} s {'other side' if differs else 'same route'}, "
