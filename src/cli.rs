@@ -5,6 +5,7 @@
 
 use crate::companion::{self, FlightReport, FlyConfig, ReleaseMethod, SetpointForm};
 use crate::eval::{EvalConfig, EvalTask, PolicySource};
+use crate::expert::Guide;
 use crate::link::{parse_key, Conn, Session};
 use crate::mdp::{RewardKind, Task};
 use crate::output::{plot_trajectory, FlightResult, PolicyKind, TlogWriter, TrajectoryPlot};
@@ -40,6 +41,8 @@ pub enum PolicyArg {
     Model,
     /// The hand-written expert baseline.
     Expert,
+    /// The hand-written tangent guide (the training teacher), with the expert's aiming.
+    Tangent,
 }
 
 /// Setpoint form.
@@ -167,6 +170,8 @@ pub enum EvalPolicyArg {
     Model,
     /// The hand-written expert baseline.
     Expert,
+    /// The hand-written tangent guide (the training teacher), with the expert's aiming.
+    Tangent,
 }
 
 /// `skydrop eval`.
@@ -499,7 +504,7 @@ pub fn load_policies(p: &PolicyArgs, cfg: &PresetConfig) -> Result<Policies, Str
     };
     let want_model = match p.policy {
         Some(PolicyArg::Model) => true,
-        Some(PolicyArg::Expert) => false,
+        Some(PolicyArg::Expert | PolicyArg::Tangent) => false,
         None => p.model.is_some() || (g_path.exists() && a_path.exists()),
     };
     if want_model {
@@ -523,19 +528,27 @@ pub fn load_policies(p: &PolicyArgs, cfg: &PresetConfig) -> Result<Policies, Str
                 "policy: expert (no trained pair for preset {preset}: {} absent)",
                 missing.join(" and ")
             );
+        }
+        let (guide, kind) = if p.policy == Some(PolicyArg::Tangent) {
+            (Guide::Tangent, PolicyKind::Tangent)
         } else {
-            eprintln!("policy: expert");
+            (Guide::Expert, PolicyKind::Expert)
+        };
+        if p.policy.is_some() {
+            eprintln!("policy: {}", guide.name());
         }
         Ok(Policies {
             guidance: Box::new(ExpertPolicy {
                 task: Task::Guidance,
                 nz_max: cfg.nz_max,
+                guide,
             }),
             aiming: Box::new(ExpertPolicy {
                 task: Task::Aiming,
                 nz_max: cfg.nz_max,
+                guide,
             }),
-            kind: PolicyKind::Expert,
+            kind,
             desc: None,
         })
     }
@@ -553,11 +566,7 @@ pub fn write_outputs(dir: &Path, r: &FlightReport) -> anyhow::Result<()> {
                 "skydrop {} — {} ({})",
                 r.result.preset,
                 r.result.outcome,
-                if r.result.policy == PolicyKind::Model {
-                    "model"
-                } else {
-                    "expert"
-                }
+                r.result.policy.name()
             ),
             info: vec![
                 format!("flight time {:.1} s", r.result.flight_time_s),
@@ -817,11 +826,15 @@ pub fn run_train(a: TrainArgs, stop: std::sync::Arc<std::sync::atomic::AtomicBoo
 fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, (i32, String)> {
     let usage = |m: &str| Err((EXIT_USAGE, m.to_string()));
     let have_model = a.model.is_some() || a.guidance_model.is_some();
-    if a.policy == Some(EvalPolicyArg::Expert) {
+    if let Some(p @ (EvalPolicyArg::Expert | EvalPolicyArg::Tangent)) = a.policy {
+        let (name, guide) = match p {
+            EvalPolicyArg::Tangent => ("tangent", Guide::Tangent),
+            _ => ("expert", Guide::Expert),
+        };
         if have_model {
-            return usage("--policy expert takes no model");
+            return usage(&format!("--policy {name} takes no model"));
         }
-        return Ok(PolicySource::Expert);
+        return Ok(PolicySource::Expert(guide));
     }
     match (a.task, &a.model, &a.guidance_model, &a.aiming_model) {
         (EvalTask::Mission, None, Some(g), Some(m)) => Ok(PolicySource::Pair(g.clone(), m.clone())),

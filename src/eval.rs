@@ -16,6 +16,7 @@
 //! can redraw) and `monte_carlo.png`.
 
 use crate::env::{Env, EnvConfig, EnvError, LinkEnv, OfflineEnv, Port};
+use crate::expert::Guide;
 use crate::mdp::{self, ObsSpec, RewardParams, Task};
 use crate::output::{
     self, plot_monte_carlo, EpisodeRow, EvalMeta, EvalSummary, MonteCarloEpisode, MonteCarloPlot,
@@ -54,8 +55,8 @@ impl EvalTask {
 /// Where the policies come from.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum PolicySource {
-    /// The expert baseline.
-    Expert,
+    /// A hand-written law: the expert baseline, or the tangent guide.
+    Expert(Guide),
     /// One model (guidance/aiming tasks).
     Model(PathBuf),
     /// A guidance and an aiming model (missions).
@@ -229,16 +230,17 @@ fn load_model(
 }
 
 fn policies(c: &EvalConfig, cfg: &PresetConfig) -> Result<Policies, EvalError> {
-    let expert = |task| -> Box<dyn TaskPolicy> {
+    let expert = |task, guide| -> Box<dyn TaskPolicy> {
         Box::new(ExpertPolicy {
             task,
             nz_max: cfg.nz_max,
+            guide,
         })
     };
     Ok(match (&c.policy, c.task) {
-        (PolicySource::Expert, t) => Policies {
-            guidance: (t != EvalTask::Aiming).then(|| expert(Task::Guidance)),
-            aiming: (t != EvalTask::Guidance).then(|| expert(Task::Aiming)),
+        (PolicySource::Expert(g), t) => Policies {
+            guidance: (t != EvalTask::Aiming).then(|| expert(Task::Guidance, *g)),
+            aiming: (t != EvalTask::Guidance).then(|| expert(Task::Aiming, *g)),
             aiming_spec: ObsSpec::Eq11,
         },
         (PolicySource::Model(p), EvalTask::Guidance) => Policies {
@@ -432,7 +434,8 @@ fn worker<P: Port>(
 fn describe(p: &PolicySource) -> (PolicyKind, Option<String>, Option<String>) {
     let sha = |p: &Path| output::sha256_file(p).ok();
     match p {
-        PolicySource::Expert => (PolicyKind::Expert, None, None),
+        PolicySource::Expert(Guide::Expert) => (PolicyKind::Expert, None, None),
+        PolicySource::Expert(Guide::Tangent) => (PolicyKind::Tangent, None, None),
         PolicySource::Model(m) => (PolicyKind::Model, Some(m.display().to_string()), sha(m)),
         PolicySource::Pair(g, a) => {
             let s = match (sha(g), sha(a)) {
@@ -510,11 +513,7 @@ pub fn evaluate(c: &EvalConfig) -> Result<EvalResult, EvalError> {
         "{} {} — {} — {} episodes, success {:.1}%",
         c.preset,
         c.task.name(),
-        if kind == PolicyKind::Expert {
-            "expert"
-        } else {
-            "model"
-        },
+        kind.name(),
         c.episodes,
         100.0 * summary.success_rate
     );
@@ -549,15 +548,7 @@ pub fn table(s: &EvalSummary, wall_s: f64) -> String {
     let mut t = String::new();
     t.push_str(&format!("{:<26} {}\n", "task", s.task));
     t.push_str(&format!("{:<26} {}\n", "preset", s.preset));
-    t.push_str(&format!(
-        "{:<26} {}\n",
-        "policy",
-        if s.policy == PolicyKind::Expert {
-            "expert"
-        } else {
-            "model"
-        }
-    ));
+    t.push_str(&format!("{:<26} {}\n", "policy", s.policy.name()));
     if let Some(m) = &s.model {
         t.push_str(&format!("{:<26} {}\n", "model", m));
     }

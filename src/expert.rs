@@ -12,8 +12,14 @@
 //! release itself is [`crate::mdp::find_release`], shared with the learned policy.
 //!
 //! The gains are fixed here and not tuned against the learned policy.
+//!
+//! A second guidance law, the tangent guide ([`Guide::Tangent`]), flies straight lines to the
+//! tangent points of the threats inflated by a margin: a shorter route than the field's. It is
+//! a teacher for training (`teacher = "tangent"`) and can be flown with `--policy tangent`;
+//! the baseline of every comparison stays the potential-field expert.
 
 use crate::mdp::{Derived, Kinematics, MissionGeom, Task};
+use serde::{Deserialize, Serialize};
 use skydrop_sitl::atmosphere::G0;
 use skydrop_sitl::geo::wrap_pi;
 
@@ -26,12 +32,52 @@ pub const K_REP: f64 = 4.0;
 /// Weight of the radial (away from the centre) part of the field against the tangent.
 pub const RADIAL: f64 = 0.6;
 
+/// Margin of the tangent guide round every threat, in turn radii at N_z max.
+pub const TANGENT_MARGIN_TURN_RADII: f64 = 1.0;
+
+/// Which hand-written guidance law (aiming is the same for both).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Guide {
+    /// The potential-field expert: the baseline every table compares with.
+    #[default]
+    Expert,
+    /// The tangent guide ([`tangent_direction`]): a second hand-written law, a shorter route,
+    /// used as a teacher (`teacher = "tangent"` in a training config).
+    Tangent,
+}
+
+impl Guide {
+    /// Lower-case name, as in configs and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Guide::Expert => "expert",
+            Guide::Tangent => "tangent",
+        }
+    }
+}
+
 /// The expert's commanded N_z (physical units) for the state.
 pub fn command(task: Task, k: &Kinematics, m: &MissionGeom, d: &Derived, nz_max: f64) -> f64 {
+    command_with(Guide::Expert, task, k, m, d, nz_max)
+}
+
+/// The commanded N_z (physical units) of a hand-written law for the state.
+pub fn command_with(
+    guide: Guide,
+    task: Task,
+    k: &Kinematics,
+    m: &MissionGeom,
+    d: &Derived,
+    nz_max: f64,
+) -> f64 {
     let v = k.groundspeed().max(1.0);
     let course = k.course();
     let desired = match task {
-        Task::Guidance => guidance_direction(k, m, d, nz_max),
+        Task::Guidance => match guide {
+            Guide::Expert => guidance_direction(k, m, d, nz_max),
+            Guide::Tangent => tangent_direction(k, m, nz_max, TANGENT_MARGIN_TURN_RADII),
+        },
         Task::Aiming => {
             // Bearing of the target from the predicted impact point.
             course + d.impact_cross.atan2(d.impact_along)
@@ -68,6 +114,73 @@ fn guidance_direction(k: &Kinematics, m: &MissionGeom, d: &Derived, nz_max: f64)
     dir[1].atan2(dir[0])
 }
 
+/// Tangent guidance, the desired ground direction: the line of sight unless a threat whose
+/// edge is within d_sensor, inflated by `margin` turn radii, blocks the segment to it; then
+/// the tangent from the aircraft to the nearest blocking inflated circle, on the side nearer
+/// the current course (a stateless hysteresis). The tangent point becomes the aim and the
+/// segment to it is checked again against the other threats (up to four; greedy: a threat
+/// already passed to is not checked again in that step). Inside an inflated circle: the
+/// circle's tangent turned outward, by 90 degrees at one margin deep.
+pub fn tangent_direction(k: &Kinematics, m: &MissionGeom, nz_max: f64, margin: f64) -> f64 {
+    let v = k.groundspeed().max(1.0);
+    let r_turn = v * v / (G0 * nz_max);
+    let mg = margin * r_turn;
+    let course = k.course();
+    let p = [k.n, k.e];
+    let mut aim = m.target;
+    let mut dir = (aim[1] - p[1]).atan2(aim[0] - p[0]);
+    let mut used: Vec<usize> = Vec::new();
+    for _ in 0..4 {
+        // Nearest seen threat whose inflated circle the segment p -> aim enters.
+        let seg = [aim[0] - p[0], aim[1] - p[1]];
+        let l2 = (seg[0] * seg[0] + seg[1] * seg[1]).max(1e-9);
+        let mut best: Option<(f64, usize)> = None;
+        for (i, t) in m.threats.iter().enumerate() {
+            let c = [t.n - p[0], t.e - p[1]];
+            let rho = c[0].hypot(c[1]);
+            if rho - t.radius_m > m.d_sensor_m || used.contains(&i) {
+                continue;
+            }
+            let ri = t.radius_m + mg;
+            let s = ((c[0] * seg[0] + c[1] * seg[1]) / l2).clamp(0.0, 1.0);
+            let q = [seg[0] * s - c[0], seg[1] * s - c[1]];
+            if q[0].hypot(q[1]) < ri && best.is_none_or(|(r, _)| rho - ri < r) {
+                best = Some((rho - ri, i));
+            }
+        }
+        let Some((_, i)) = best else { break };
+        used.push(i);
+        let t = &m.threats[i];
+        let c = [t.n - p[0], t.e - p[1]];
+        let rho = c[0].hypot(c[1]).max(1e-6);
+        let ri = t.radius_m + mg;
+        let beta = c[1].atan2(c[0]);
+        let (a, b) = if rho > ri {
+            let half = (ri / rho).asin();
+            (beta + half, beta - half)
+        } else {
+            // Inside the margin: the circle's tangent, turned outward by the depth.
+            let out = ((ri - rho) / mg.max(1.0)).min(1.0) * std::f64::consts::FRAC_PI_2;
+            (
+                beta + std::f64::consts::FRAC_PI_2 + out,
+                beta - std::f64::consts::FRAC_PI_2 - out,
+            )
+        };
+        dir = if wrap_pi(a - course).abs() <= wrap_pi(b - course).abs() {
+            a
+        } else {
+            b
+        };
+        // The tangent point becomes the next aim (checked against the other threats).
+        let reach = (rho * rho - ri * ri).max(0.0).sqrt();
+        aim = [p[0] + reach * dir.cos(), p[1] + reach * dir.sin()];
+        if rho <= ri {
+            break;
+        }
+    }
+    dir
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -75,6 +188,7 @@ mod tests {
     use skydrop_sitl::payload::FallSummary;
     use skydrop_sitl::preset::PresetConfig;
     use skydrop_sitl::sensor::Threat;
+    use std::f64::consts::FRAC_PI_2;
 
     fn geom(threats: Vec<Threat>) -> MissionGeom {
         MissionGeom::new(
@@ -137,6 +251,87 @@ mod tests {
         let d = derive(&k, &m);
         let nz = command(Task::Guidance, &k, &m, &d, 1.0);
         assert!(nz > 0.3, "expected a firm right turn, got {nz}");
+    }
+
+    /// Flying north at 20 m/s, 0.5 m/s east (course +0.025 rad) or west.
+    fn north(n: f64, ve: f64) -> Kinematics {
+        Kinematics {
+            n,
+            vn: 20.0,
+            ve,
+            h: 100.0,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn tangent_guide_flies_the_line_of_sight_when_nothing_blocks_it() {
+        // Target (3000, 0) due north. One threat 600 m beside the line (inflated radius
+        // 200 + 40.79 m does not reach it), one on the line but 1800 m from the edge
+        // (d_sensor 1500 m): neither counts.
+        for t in [(1000.0, 600.0), (2200.0, 0.0)] {
+            let m = geom(vec![Threat {
+                n: t.0,
+                e: t.1,
+                radius_m: 200.0,
+            }]);
+            let dir = tangent_direction(&north(0.0, 0.5), &m, 1.0, 1.0);
+            assert!(dir.abs() < 1e-12, "{t:?}: {dir}");
+        }
+    }
+
+    #[test]
+    fn tangent_guide_takes_the_tangent_on_the_side_of_the_course() {
+        // Threat centre 1000 m ahead on the line, radius 200 m; margin 1 turn radius at N_z 1
+        // and 20.006 m/s: 400.25 / 9.80665 = 40.814 m, so the inflated radius is 240.814 m
+        // and the tangents are asin(0.240814) = 0.243205 rad either side of north.
+        let m = geom(vec![Threat {
+            n: 1000.0,
+            e: 0.0,
+            radius_m: 200.0,
+        }]);
+        let right = tangent_direction(&north(0.0, 0.5), &m, 1.0, 1.0);
+        let left = tangent_direction(&north(0.0, -0.5), &m, 1.0, 1.0);
+        assert!((right - 0.243205).abs() < 1e-5, "{right}");
+        assert!((left + 0.243205).abs() < 1e-5, "{left}");
+        // Inside the margin, 220 m from the centre (20.814 m deep of 40.814): the tangent
+        // (+-pi/2 from the centre's bearing 0) turned outward by 0.50997 * pi/2 = 0.80106 rad.
+        let inside = tangent_direction(&north(780.0, 0.5), &m, 1.0, 1.0);
+        assert!((inside - (FRAC_PI_2 + 0.80106)).abs() < 1e-4, "{inside}");
+        // The command closes the loop on it like the expert's: 0.6 * 0.243 * 20 / g.
+        let k = north(0.0, 0.5);
+        let d = derive(&k, &m);
+        let nz = command_with(Guide::Tangent, Task::Guidance, &k, &m, &d, 1.0);
+        let err = 0.243205 - 0.5f64.atan2(20.0);
+        assert!(
+            (nz - K_PSI * err * k.groundspeed() / G0).abs() < 1e-4,
+            "{nz}"
+        );
+    }
+
+    #[test]
+    fn tangent_guide_checks_the_segment_to_the_tangent_point_against_other_threats() {
+        // The first threat's right tangent point (970.6 m along 0.2432 rad: N 942, E 234) is
+        // behind a second threat at (600, 160), radius 60 (inflated 100.81 m), which lies on
+        // that segment (10.8 m from it) and not on the line of sight (160 m east): the guide
+        // aims at the second threat's tangent instead, on the course's side. Its tangents are
+        // the centre's bearing atan2(160, 600) = 0.26060 +- asin(100.814 / 620.97) = 0.16307;
+        // the course (0.025) is nearer 0.09753. (Greedy: the first threat is not checked
+        // again for this step; the next step starts from the line of sight again.)
+        let m = geom(vec![
+            Threat {
+                n: 1000.0,
+                e: 0.0,
+                radius_m: 200.0,
+            },
+            Threat {
+                n: 600.0,
+                e: 160.0,
+                radius_m: 60.0,
+            },
+        ]);
+        let dir = tangent_direction(&north(0.0, 0.5), &m, 1.0, 1.0);
+        assert!((dir - (0.26060 - 0.16307)).abs() < 1e-4, "{dir}");
     }
 
     #[test]

@@ -221,18 +221,20 @@ pub struct PolicyOutput {
     pub replaced: bool,
 }
 
-/// The expert for one task.
+/// A hand-written law (the expert, or the tangent guide) for one task.
 pub struct ExpertPolicy {
     /// Which task.
     pub task: Task,
     /// N_z max of the preset.
     pub nz_max: f64,
+    /// Which guidance law.
+    pub guide: expert::Guide,
 }
 
 impl TaskPolicy for ExpertPolicy {
     fn command(&mut self, k: &Kinematics, m: &MissionGeom, d: &Derived) -> PolicyOutput {
         sanitize(
-            expert::command(self.task, k, m, d, self.nz_max) / self.nz_max,
+            expert::command_with(self.guide, self.task, k, m, d, self.nz_max) / self.nz_max,
             self.nz_max,
         )
     }

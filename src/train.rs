@@ -20,7 +20,7 @@
 //! would have from that checkpoint (the same episodes, actions and updates).
 
 use crate::env::{EnvConfig, EnvError, LinkEnv, OfflineEnv, StepOut};
-use crate::expert;
+use crate::expert::{self, Guide};
 use crate::mdp::{ObsSpec, Outcome, RewardKind, RewardParams, Task};
 use crate::per::{annealed_beta, Batch, PerError, PrioritizedReplay};
 use crate::policy::{ActionCard, ModelCard, ObsCard};
@@ -110,6 +110,9 @@ pub struct TrainConfig {
     /// actions, run once when learning starts, before the first TD3 update; the actor target
     /// is then set to the cloned actor (0: none, Algorithm 1). Needs `warmup = "expert"`.
     pub bc_updates: u64,
+    /// The hand-written law behind `warmup = "expert"`, `bc_updates` and `td3.bc_anchor`:
+    /// `expert` (the potential-field baseline) or `tangent` (the tangent guide; guidance only).
+    pub teacher: Guide,
     /// Observation spec (`eq10` guidance; `eq11` or `eq11+impact` aiming); default by task.
     pub obs_spec: Option<ObsSpec>,
     /// Start from this run's (or checkpoint directory's) networks: the paper's transfer.
@@ -140,6 +143,7 @@ impl Default for TrainConfig {
             num_envs: 1,
             warmup: WarmupPolicy::Random,
             bc_updates: 0,
+            teacher: Guide::Expert,
             obs_spec: None,
             init: None,
             reward: RewardParams::default(),
@@ -427,6 +431,11 @@ impl TrainConfig {
                 "bc_updates {} needs warmup = \"expert\" (behaviour cloning imitates the warm-up's actions)",
                 self.bc_updates
             ));
+        }
+        if self.teacher == Guide::Tangent && self.task != Task::Guidance {
+            return bad(
+                "teacher = \"tangent\" is a guidance law; aiming's teacher is the expert".into(),
+            );
         }
         if !(self.max_wall_s >= 0.0 && self.max_wall_s.is_finite()) {
             return bad(format!("max_wall_s {} must be >= 0", self.max_wall_s));
@@ -961,8 +970,8 @@ impl TrainEnv {
             TrainEnv::Link(e, _) => e.obs(),
         }
     }
-    /// The expert's normalised action for the current state.
-    fn expert(&self) -> f32 {
+    /// The teacher's normalised action for the current state.
+    fn expert(&self, guide: Guide) -> f32 {
         let (task, nz_max, k, g, d) = match self {
             TrainEnv::Offline(e) => (
                 e.task,
@@ -980,7 +989,9 @@ impl TrainEnv {
             ),
         };
         match (g, d) {
-            (Some(g), Some(d)) => (expert::command(task, &k, g, d, nz_max) / nz_max) as f32,
+            (Some(g), Some(d)) => {
+                (expert::command_with(guide, task, &k, g, d, nz_max) / nz_max) as f32
+            }
             _ => 0.0,
         }
     }
@@ -1290,7 +1301,7 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
             }
             // Action: warm-up policy, then the actor plus exploration noise (Eq. 36).
             let obs = envs[i].obs();
-            let expert_action = envs[i].expert();
+            let expert_action = envs[i].expert(cfg.teacher);
             action[0] = if (p.global_step as usize) < cfg.td3.learning_starts {
                 match cfg.warmup {
                     WarmupPolicy::Random => p.rng.random_range(-1.0f32..=1.0),
@@ -1556,6 +1567,30 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("dense"), "{e}");
+    }
+
+    #[test]
+    fn the_teacher_is_read_round_trips_and_is_guidance_only() {
+        let c = TrainConfig::resolve("teacher = \"tangent\"\n", "f", &TrainFlags::default())
+            .expect("resolves");
+        assert_eq!(c.teacher, Guide::Tangent);
+        let back = TrainConfig::resolve(&c.to_toml().expect("toml"), "c", &TrainFlags::default())
+            .expect("re-reads");
+        assert_eq!(back.teacher, Guide::Tangent);
+        let d = TrainConfig::resolve("", "f", &TrainFlags::default()).expect("resolves");
+        assert_eq!(d.teacher, Guide::Expert);
+        let e = TrainConfig::resolve(
+            "task = \"aiming\"\nteacher = \"tangent\"\n",
+            "f",
+            &TrainFlags::default(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("teacher"), "{e}");
+        let e = TrainConfig::resolve("teacher = \"oracle\"\n", "f", &TrainFlags::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("oracle"), "{e}");
     }
 
     #[test]

@@ -227,3 +227,72 @@ fn missing_models_and_bad_flags() {
         );
     }
 }
+
+fn eval_json(args: &[&str], json: &std::path::Path) -> serde_json::Value {
+    let o = skydrop()
+        .args(args)
+        .arg("--json")
+        .arg(json)
+        .output()
+        .expect("runs");
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(json).expect("json")).expect("json")
+}
+
+#[test]
+fn the_tangent_guide_flies_and_says_so_and_takes_no_model() {
+    let d = tempfile::tempdir().expect("tmp");
+    let run = |policy: &str| {
+        eval_json(
+            &[
+                "eval",
+                "--task",
+                "guidance",
+                "--preset",
+                "paper",
+                "--policy",
+                policy,
+                "--episodes",
+                "12",
+                "--seed-base",
+                "7000000",
+            ],
+            &d.path().join(format!("{policy}.json")),
+        )
+    };
+    let (t, e) = (run("tangent"), run("expert"));
+    assert_eq!(t["policy"], "tangent");
+    assert_eq!(e["policy"], "expert");
+    assert_eq!(t["success_rate"], 1.0, "{t}");
+    // Straight lines to the tangent points are shorter than the potential field's route.
+    let med = |v: &serde_json::Value| v["flight_time_s"]["median"].as_f64().expect("median");
+    assert!(
+        med(&t) < med(&e),
+        "tangent {} vs expert {}",
+        med(&t),
+        med(&e)
+    );
+    let o = skydrop()
+        .args([
+            "eval",
+            "--task",
+            "guidance",
+            "--episodes",
+            "2",
+            "--seed-base",
+            "0",
+            "--policy",
+            "tangent",
+            "--model",
+            "x.safetensors",
+        ])
+        .output()
+        .expect("runs");
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--policy tangent takes no model"));
+}

@@ -111,6 +111,19 @@ pub enum PolicyKind {
     Model,
     /// The hand-written expert controller.
     Expert,
+    /// The hand-written tangent guide (with the expert's aiming).
+    Tangent,
+}
+
+impl PolicyKind {
+    /// Lower-case name, as in result.json and eval.json.
+    pub fn name(self) -> &'static str {
+        match self {
+            PolicyKind::Model => "model",
+            PolicyKind::Expert => "expert",
+            PolicyKind::Tangent => "tangent",
+        }
+    }
 }
 
 /// The release point (`release` in `result.json`).
