@@ -37,6 +37,33 @@ def table_rows(preset, full):
     return [r.replace('eta_turn 0.74', 'eta 0.74') for r in out]
 
 
+def teacher_rows(preset):
+    """Rows for the hand-written teacher on the same seeds, if the guidance card has them."""
+    c = json.load(open(f'models/{preset}-guidance.json'))
+    if 'teacher_evaluation' not in c:
+        return []
+    m = c['mission_evaluation']
+    pairs = [('guidance', 'eta 1.0', c['teacher_evaluation'], c['evaluation'], c['expert_evaluation'])]
+    for k, v in c.get('teacher_evaluation_wind', {}).items():
+        pairs.append(('guidance', k, v, c['evaluation_wind'][k], c['expert_evaluation_wind'][k]))
+    for k, v in m.get('teacher_by_eta_turn', {}).items():
+        pairs.append(('mission', 'eta 1.0' if k == '1.0' else k, v, m['learned_by_eta_turn'][k],
+                      m['expert_by_eta_turn'][k]))
+    out = ["| task | conditions | tangent guide success [95 % CI] | median flight time tangent / learned / expert |",
+           "|---|---|---|---|"]
+    for task, cond, t, l, e in pairs:
+        out.append(f"| {task} | {cond} | {t['success_rate']:.3f} {ci(t)} | {ft(t):.2f} / {ft(l):.2f} / {ft(e):.2f} s |")
+    return out
+
+
+def replace_marked(s, name, new):
+    a, b = f"<!-- {name} -->\n", f"<!-- /{name} -->"
+    if a not in s:
+        return s
+    i = s.index(a) + len(a)
+    return s[:i] + "\n".join(new) + "\n" + s[s.index(b, i):]
+
+
 def replace_block(s, header, new):
     i = s.index(header)
     j = s.index("\n| guidance |", i) + 1
@@ -52,10 +79,12 @@ def main():
     r = open("README.md").read()
     r = replace_block(r, "\n`small`\n", table_rows("small", False))
     r = replace_block(r, "\n`paper`\n", table_rows("paper", False))
+    r = replace_marked(r, "paper-teacher", teacher_rows("paper"))
     open("README.md", "w").write(r)
     e = open("EXPERIMENTS.md").read()
     e = replace_block(e, "### small, Monte Carlo, 1000 episodes", table_rows("small", True))
     e = replace_block(e, "### paper, Monte Carlo, 1000 episodes", table_rows("paper", True))
+    e = replace_marked(e, "paper-teacher", teacher_rows("paper"))
     open("EXPERIMENTS.md", "w").write(e)
 
 

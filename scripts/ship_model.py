@@ -10,7 +10,7 @@ The card's `evaluation` is `skydrop eval --episodes 1000 --seed-base 7000000 --j
 shipped file (DESIGN.md); `evaluation_eta_turn` holds the same at other eta_turn values,
 `expert_evaluation` the expert on the same seeds, `evaluation_wind` the same in a constant
 wind (--wind N,E), `mission_evaluation` full missions of the shipped pair (wind off, then each
---wind)."""
+--wind); with --teacher tangent also the tangent guide (`--policy tangent`) on the same seeds."""
 import argparse
 import json
 import os
@@ -23,12 +23,15 @@ BIN = os.environ.get("SKYDROP", "target/release/skydrop")
 EPISODES, SEED_BASE = 1000, 7_000_000
 
 
-def evaluate(task, preset, model=None, eta=None, wind=None, expert=False, guidance=None, aiming=None):
+def evaluate(task, preset, model=None, eta=None, wind=None, expert=False, guidance=None, aiming=None,
+             policy=None):
     with tempfile.TemporaryDirectory() as d:
         out = os.path.join(d, "eval.json")
         cmd = [BIN, "eval", "--task", task, "--preset", preset, "--episodes", str(EPISODES),
                "--seed-base", str(SEED_BASE), "--json", out]
-        if expert:
+        if policy:
+            cmd += ["--policy", policy]
+        elif expert:
             cmd += ["--policy", "expert"]
         elif guidance:
             cmd += ["--guidance-model", guidance, "--aiming-model", aiming]
@@ -68,6 +71,9 @@ def main():
     ap.add_argument("--wind", action="append", default=[],
                     help="also evaluate in this wind N,E m/s (at eta_turn 1.0 and each --eta)")
     ap.add_argument("--mission", action="store_true")
+    ap.add_argument("--teacher", choices=["tangent"],
+                    help="also evaluate this hand-written teacher on the same seeds "
+                         "(teacher_evaluation, teacher_evaluation_wind; missions: teacher_by_eta_turn)")
     a = ap.parse_args()
     if a.mission:
         g = f"models/{a.preset}-guidance.safetensors"
@@ -82,13 +88,23 @@ def main():
                 k = f"wind {w}" + ("" if eta is None else f", eta_turn {eta}")
                 res[k] = evaluate("mission", a.preset, guidance=g, aiming=m, eta=eta, wind=w)
                 exp[k] = evaluate("mission", a.preset, expert=True, eta=eta, wind=w)
+        tea = {}
+        if a.teacher:
+            tea["1.0"] = evaluate("mission", a.preset, policy=a.teacher)
+            for w in a.wind:
+                tea[f"wind {w}"] = evaluate("mission", a.preset, policy=a.teacher, wind=w)
         for k in res:
             print(f"mission {k}: learned {summary(res[k])} | expert {summary(exp[k])}")
+        for k in tea:
+            print(f"mission {k}: {a.teacher} {summary(tea[k])}")
         for path in (g, m):
             card_path = path[: -len(".safetensors")] + ".json"
             with open(card_path) as f:
                 card = json.load(f)
             card["mission_evaluation"] = {"learned_by_eta_turn": res, "expert_by_eta_turn": exp}
+            if tea:
+                card["mission_evaluation"]["teacher"] = a.teacher
+                card["mission_evaluation"]["teacher_by_eta_turn"] = tea
             with open(card_path, "w") as f:
                 json.dump(card, f, indent=2)
                 f.write("\n")
@@ -111,12 +127,20 @@ def main():
     if a.reproduce:
         card["training"]["reproduce"] = {"commands": a.reproduce, "model": a.reproduce_model}
     for k in ("evaluation", "expert_evaluation", "evaluation_eta_turn", "expert_evaluation_eta_turn",
-              "evaluation_wind", "expert_evaluation_wind", "mission_evaluation"):
+              "evaluation_wind", "expert_evaluation_wind", "mission_evaluation",
+              "teacher_evaluation", "teacher_evaluation_wind"):
         card.pop(k, None)
     write_card(dst, card)
     card["evaluation"] = evaluate(a.task, a.preset, model=dst)
     card["expert_evaluation"] = evaluate(a.task, a.preset, expert=True)
     print(f"{dst}: {summary(card['evaluation'])} | expert {summary(card['expert_evaluation'])}")
+    if a.teacher:
+        card["teacher_evaluation"] = evaluate(a.task, a.preset, policy=a.teacher)
+        print(f"  {a.teacher}: {summary(card['teacher_evaluation'])}")
+        for w in a.wind:
+            card.setdefault("teacher_evaluation_wind", {})
+            card["teacher_evaluation_wind"][f"wind {w}"] = evaluate(
+                a.task, a.preset, policy=a.teacher, wind=w)
     if a.eta:
         card["evaluation_eta_turn"] = {}
         card["expert_evaluation_eta_turn"] = {}

@@ -5,7 +5,7 @@
 
 use crate::companion::{self, FlightReport, FlyConfig, ReleaseMethod, SetpointForm};
 use crate::eval::{EvalConfig, EvalTask, PolicySource};
-use crate::expert::Guide;
+use crate::expert::{Guide, TANGENT_MARGIN_TURN_RADII};
 use crate::link::{parse_key, Conn, Session};
 use crate::mdp::{RewardKind, Task};
 use crate::output::{plot_trajectory, FlightResult, PolicyKind, TlogWriter, TrajectoryPlot};
@@ -221,6 +221,9 @@ pub struct EvalArgs {
     /// Offline env: constant wind N,E in m/s (the air's velocity, where it blows to).
     #[arg(long, value_parser = parse_wind_arg, allow_hyphen_values = true)]
     pub wind: Option<[f64; 2]>,
+    /// --policy tangent: the margin round every threat, in turn radii at N_z max (default 1).
+    #[arg(long)]
+    pub tangent_margin: Option<f64>,
 }
 
 /// `skydrop plot`.
@@ -542,11 +545,13 @@ pub fn load_policies(p: &PolicyArgs, cfg: &PresetConfig) -> Result<Policies, Str
                 task: Task::Guidance,
                 nz_max: cfg.nz_max,
                 guide,
+                tangent_margin: TANGENT_MARGIN_TURN_RADII,
             }),
             aiming: Box::new(ExpertPolicy {
                 task: Task::Aiming,
                 nz_max: cfg.nz_max,
                 guide,
+                tangent_margin: TANGENT_MARGIN_TURN_RADII,
             }),
             kind,
             desc: None,
@@ -834,7 +839,16 @@ fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, (i32, Strin
         if have_model {
             return usage(&format!("--policy {name} takes no model"));
         }
-        return Ok(PolicySource::Expert(guide));
+        match a.tangent_margin {
+            Some(_) if guide != Guide::Tangent => {}
+            Some(t) if !(t > 0.0 && t.is_finite()) => {
+                return usage(&format!("--tangent-margin {t} must be > 0"));
+            }
+            _ => return Ok(PolicySource::Expert(guide)),
+        }
+    }
+    if a.tangent_margin.is_some() {
+        return usage("--tangent-margin is for --policy tangent");
     }
     match (a.task, &a.model, &a.guidance_model, &a.aiming_model) {
         (EvalTask::Mission, None, Some(g), Some(m)) => Ok(PolicySource::Pair(g.clone(), m.clone())),
@@ -920,6 +934,7 @@ pub fn run_eval(a: EvalArgs) -> i32 {
         link,
         threads,
         tracks: 50,
+        tangent_margin: a.tangent_margin.unwrap_or(TANGENT_MARGIN_TURN_RADII),
         sim: skydrop_sitl::scenario::SimParams {
             eta_turn: a.eta_turn.unwrap_or(1.0),
             wind_ne_m_s: a.wind.unwrap_or([0.0, 0.0]),

@@ -82,6 +82,8 @@ pub struct EvalConfig {
     pub threads: usize,
     /// Episodes whose tracks are kept for the figure.
     pub tracks: usize,
+    /// The tangent guide's margin, turn radii (`--policy tangent`).
+    pub tangent_margin: f64,
     /// Simulator parameters of the offline env (e.g. eta_turn 0.74 for ArduPlane's airframe,
     /// a wind); a link SITL has its own.
     pub sim: skydrop_sitl::scenario::SimParams,
@@ -235,6 +237,7 @@ fn policies(c: &EvalConfig, cfg: &PresetConfig) -> Result<Policies, EvalError> {
             task,
             nz_max: cfg.nz_max,
             guide,
+            tangent_margin: c.tangent_margin,
         })
     };
     Ok(match (&c.policy, c.task) {

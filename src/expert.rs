@@ -32,7 +32,8 @@ pub const K_REP: f64 = 4.0;
 /// Weight of the radial (away from the centre) part of the field against the tangent.
 pub const RADIAL: f64 = 0.6;
 
-/// Margin of the tangent guide round every threat, in turn radii at N_z max.
+/// Default margin of the tangent guide round every threat, in turn radii at N_z max
+/// (`--tangent-margin`, `tangent_margin` in a training config).
 pub const TANGENT_MARGIN_TURN_RADII: f64 = 1.0;
 
 /// Which hand-written guidance law (aiming is the same for both).
@@ -59,12 +60,22 @@ impl Guide {
 
 /// The expert's commanded N_z (physical units) for the state.
 pub fn command(task: Task, k: &Kinematics, m: &MissionGeom, d: &Derived, nz_max: f64) -> f64 {
-    command_with(Guide::Expert, task, k, m, d, nz_max)
+    command_with(
+        Guide::Expert,
+        TANGENT_MARGIN_TURN_RADII,
+        task,
+        k,
+        m,
+        d,
+        nz_max,
+    )
 }
 
-/// The commanded N_z (physical units) of a hand-written law for the state.
+/// The commanded N_z (physical units) of a hand-written law for the state;
+/// `tangent_margin` (turn radii) is the tangent guide's margin, unused by the expert.
 pub fn command_with(
     guide: Guide,
+    tangent_margin: f64,
     task: Task,
     k: &Kinematics,
     m: &MissionGeom,
@@ -76,7 +87,7 @@ pub fn command_with(
     let desired = match task {
         Task::Guidance => match guide {
             Guide::Expert => guidance_direction(k, m, d, nz_max),
-            Guide::Tangent => tangent_direction(k, m, nz_max, TANGENT_MARGIN_TURN_RADII),
+            Guide::Tangent => tangent_direction(k, m, nz_max, tangent_margin),
         },
         Task::Aiming => {
             // Bearing of the target from the predicted impact point.
@@ -301,7 +312,7 @@ mod tests {
         // The command closes the loop on it like the expert's: 0.6 * 0.243 * 20 / g.
         let k = north(0.0, 0.5);
         let d = derive(&k, &m);
-        let nz = command_with(Guide::Tangent, Task::Guidance, &k, &m, &d, 1.0);
+        let nz = command_with(Guide::Tangent, 1.0, Task::Guidance, &k, &m, &d, 1.0);
         let err = 0.243205 - 0.5f64.atan2(20.0);
         assert!(
             (nz - K_PSI * err * k.groundspeed() / G0).abs() < 1e-4,

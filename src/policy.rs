@@ -229,12 +229,22 @@ pub struct ExpertPolicy {
     pub nz_max: f64,
     /// Which guidance law.
     pub guide: expert::Guide,
+    /// The tangent guide's margin, turn radii.
+    pub tangent_margin: f64,
 }
 
 impl TaskPolicy for ExpertPolicy {
     fn command(&mut self, k: &Kinematics, m: &MissionGeom, d: &Derived) -> PolicyOutput {
         sanitize(
-            expert::command_with(self.guide, self.task, k, m, d, self.nz_max) / self.nz_max,
+            expert::command_with(
+                self.guide,
+                self.tangent_margin,
+                self.task,
+                k,
+                m,
+                d,
+                self.nz_max,
+            ) / self.nz_max,
             self.nz_max,
         )
     }

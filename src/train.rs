@@ -113,6 +113,8 @@ pub struct TrainConfig {
     /// The hand-written law behind `warmup = "expert"`, `bc_updates` and `td3.bc_anchor`:
     /// `expert` (the potential-field baseline) or `tangent` (the tangent guide; guidance only).
     pub teacher: Guide,
+    /// The tangent teacher's margin round every threat, turn radii at N_z max (default 1).
+    pub tangent_margin: f64,
     /// Observation spec (`eq10` guidance; `eq11` or `eq11+impact` aiming); default by task.
     pub obs_spec: Option<ObsSpec>,
     /// Start from this run's (or checkpoint directory's) networks: the paper's transfer.
@@ -144,6 +146,7 @@ impl Default for TrainConfig {
             warmup: WarmupPolicy::Random,
             bc_updates: 0,
             teacher: Guide::Expert,
+            tangent_margin: expert::TANGENT_MARGIN_TURN_RADII,
             obs_spec: None,
             init: None,
             reward: RewardParams::default(),
@@ -436,6 +439,12 @@ impl TrainConfig {
             return bad(
                 "teacher = \"tangent\" is a guidance law; aiming's teacher is the expert".into(),
             );
+        }
+        if !(self.tangent_margin > 0.0 && self.tangent_margin.is_finite()) {
+            return bad(format!(
+                "tangent_margin {} must be > 0",
+                self.tangent_margin
+            ));
         }
         if !(self.max_wall_s >= 0.0 && self.max_wall_s.is_finite()) {
             return bad(format!("max_wall_s {} must be >= 0", self.max_wall_s));
@@ -971,7 +980,7 @@ impl TrainEnv {
         }
     }
     /// The teacher's normalised action for the current state.
-    fn expert(&self, guide: Guide) -> f32 {
+    fn expert(&self, guide: Guide, tangent_margin: f64) -> f32 {
         let (task, nz_max, k, g, d) = match self {
             TrainEnv::Offline(e) => (
                 e.task,
@@ -990,7 +999,8 @@ impl TrainEnv {
         };
         match (g, d) {
             (Some(g), Some(d)) => {
-                (expert::command_with(guide, task, &k, g, d, nz_max) / nz_max) as f32
+                (expert::command_with(guide, tangent_margin, task, &k, g, d, nz_max) / nz_max)
+                    as f32
             }
             _ => 0.0,
         }
@@ -1301,7 +1311,7 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
             }
             // Action: warm-up policy, then the actor plus exploration noise (Eq. 36).
             let obs = envs[i].obs();
-            let expert_action = envs[i].expert(cfg.teacher);
+            let expert_action = envs[i].expert(cfg.teacher, cfg.tangent_margin);
             action[0] = if (p.global_step as usize) < cfg.td3.learning_starts {
                 match cfg.warmup {
                     WarmupPolicy::Random => p.rng.random_range(-1.0f32..=1.0),
@@ -1574,6 +1584,7 @@ mod tests {
         let c = TrainConfig::resolve("teacher = \"tangent\"\n", "f", &TrainFlags::default())
             .expect("resolves");
         assert_eq!(c.teacher, Guide::Tangent);
+        assert_eq!(c.tangent_margin, 1.0);
         let back = TrainConfig::resolve(&c.to_toml().expect("toml"), "c", &TrainFlags::default())
             .expect("re-reads");
         assert_eq!(back.teacher, Guide::Tangent);
@@ -1587,6 +1598,17 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("teacher"), "{e}");
+        let c = TrainConfig::resolve(
+            "teacher = \"tangent\"\ntangent_margin = 2.0\n",
+            "f",
+            &TrainFlags::default(),
+        )
+        .expect("resolves");
+        assert_eq!(c.tangent_margin, 2.0);
+        let e = TrainConfig::resolve("tangent_margin = -1.0\n", "f", &TrainFlags::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("tangent_margin"), "{e}");
         let e = TrainConfig::resolve("teacher = \"oracle\"\n", "f", &TrainFlags::default())
             .unwrap_err()
             .to_string();

@@ -295,4 +295,30 @@ fn the_tangent_guide_flies_and_says_so_and_takes_no_model() {
         .expect("runs");
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--policy tangent takes no model"));
+    for (policy, margin, msg) in [
+        ("expert", "2", "--tangent-margin is for --policy tangent"),
+        ("tangent", "0", "must be > 0"),
+    ] {
+        let o = skydrop()
+            .args([
+                "eval",
+                "--task",
+                "guidance",
+                "--episodes",
+                "2",
+                "--seed-base",
+                "0",
+                "--policy",
+                policy,
+                "--tangent-margin",
+                margin,
+            ])
+            .output()
+            .expect("runs");
+        assert_eq!(o.status.code(), Some(2), "{policy} {margin}");
+        assert!(
+            String::from_utf8_lossy(&o.stderr).contains(msg),
+            "{policy} {margin}"
+        );
+    }
 }
