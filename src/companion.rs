@@ -323,7 +323,7 @@ impl Flight<'_> {
             self.last_status = Instant::now();
             eprintln!(
                 "[{:7.1} s] {:8} d_tgt {:8.0} m  threat edge {:7.0} m  N_z {:+.2}  mode {}",
-                (k.time_ms - self.start_ms) as f64 / 1000.0,
+                k.time_ms.saturating_sub(self.start_ms) as f64 / 1000.0,
                 task.name(),
                 d_los,
                 edge,
@@ -734,7 +734,7 @@ pub async fn fly(
                 break;
             }
         }
-        let dt = (s.tel.time_ms().unwrap_or(t0) - t0) as f64 / 1000.0;
+        let dt = s.tel.time_ms().unwrap_or(t0).saturating_sub(t0) as f64 / 1000.0;
         let rate = if dt > 0.0 {
             (s.tel.fixes - f0) as f64 / dt
         } else {
@@ -931,7 +931,7 @@ async fn finish(
                 lon: g.lon_deg,
                 alt_m: k.h,
                 groundspeed_m_s: k.groundspeed(),
-                time_s: (k.time_ms - f.start_ms) as f64 / 1000.0,
+                time_s: k.time_ms.saturating_sub(f.start_ms) as f64 / 1000.0,
             });
             let imp = payload::fall(
                 FallState {
@@ -950,7 +950,7 @@ async fn finish(
                 if f.s.tel.impact.is_some_and(|r| r.have[0]) {
                     break;
                 }
-                let now = f.s.tel.time_ms().unwrap_or(0) as u64;
+                let now = f.s.tel.time_ms().unwrap_or(0);
                 if now >= limit
                     || wall.elapsed()
                         > Duration::from_secs(((imp.fall_time_s + 5.0) * 3.0 + 10.0) as u64)

@@ -459,7 +459,7 @@ impl<P: Port> Env<P> {
 
     /// Reads until the burst of a new vehicle time (GLOBAL_POSITION_INT and ATTITUDE of the
     /// same time_boot_ms, after `before`), then whatever is already queued.
-    fn wait_burst(&mut self, before: Option<u32>) -> Result<(), EnvError> {
+    fn wait_burst(&mut self, before: Option<u64>) -> Result<(), EnvError> {
         loop {
             self.recv()?;
             if let (Some(f), Some(r)) = (self.tel.time_ms(), self.tel.roll_time_ms) {
@@ -734,7 +734,7 @@ impl<P: Port> Env<P> {
             if let Some(r) = self.tel.impact.filter(|r| r.have == [true; 3]) {
                 return Ok(Some(r));
             }
-            if self.tel.time_ms().unwrap_or(0) as u64 >= limit {
+            if self.tel.time_ms().unwrap_or(0) >= limit {
                 return Ok(None);
             }
             let before = self.tel.time_ms();

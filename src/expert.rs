@@ -127,8 +127,11 @@ fn guidance_direction(k: &Kinematics, m: &MissionGeom, d: &Derived, nz_max: f64)
 
 /// Tangent guidance, the desired ground direction: the line of sight unless a threat whose
 /// edge is within d_sensor, inflated by `margin` turn radii, blocks the segment to it; then
-/// the tangent from the aircraft to the nearest blocking inflated circle, on the side nearer
-/// the current course (a stateless hysteresis). The tangent point becomes the aim and the
+/// the tangent from the aircraft to the nearest blocking inflated circle, on the side of the
+/// line from its centre to the target that the aircraft is on (the aim seen right of the
+/// centre: pass it on the right; exactly on the line: the side nearer the course). Moving
+/// along that tangent keeps the aircraft on its side of the line, so the choice holds without
+/// memory, and it does not change while the aircraft turns. The tangent point becomes the aim and the
 /// segment to it is checked again against the other threats (up to four; greedy: a threat
 /// already passed to is not checked again in that step). Inside an inflated circle: the
 /// circle's tangent turned outward, by 90 degrees at one margin deep.
@@ -177,11 +180,15 @@ pub fn tangent_direction(k: &Kinematics, m: &MissionGeom, nz_max: f64, margin: f
                 beta - std::f64::consts::FRAC_PI_2 - out,
             )
         };
-        dir = if wrap_pi(a - course).abs() <= wrap_pi(b - course).abs() {
-            a
+        // Round the side of the line from the centre to the aim that the aircraft is on (the
+        // aim seen right of the centre: pass right); on the line, the side nearer the course.
+        let aim_off = wrap_pi((aim[1] - p[1]).atan2(aim[0] - p[0]) - beta);
+        let right = if aim_off.abs() > 1e-9 {
+            aim_off > 0.0
         } else {
-            b
+            wrap_pi(a - course).abs() <= wrap_pi(b - course).abs()
         };
+        dir = if right { a } else { b };
         // The tangent point becomes the next aim (checked against the other threats).
         let reach = (rho * rho - ri * ri).max(0.0).sqrt();
         aim = [p[0] + reach * dir.cos(), p[1] + reach * dir.sin()];
@@ -292,7 +299,7 @@ mod tests {
     }
 
     #[test]
-    fn tangent_guide_takes_the_tangent_on_the_side_of_the_course() {
+    fn tangent_guide_takes_the_tangent_and_breaks_a_tie_by_the_course() {
         // Threat centre 1000 m ahead on the line, radius 200 m; margin 1 turn radius at N_z 1
         // and 20.006 m/s: 400.25 / 9.80665 = 40.814 m, so the inflated radius is 240.814 m
         // and the tangents are asin(0.240814) = 0.243205 rad either side of north.
@@ -321,14 +328,42 @@ mod tests {
     }
 
     #[test]
+    fn tangent_guide_passes_on_the_aircrafts_side_of_the_centre_target_line() {
+        // 10 m east of the line from the centre (1000, 0) to the target (3000, 0), heading
+        // slightly west: the target is seen right of the centre (bearings -0.00333 and -0.01),
+        // so the guide passes right whatever the course; inflated radius 240.814 m at
+        // 1000.05 m: atan2(-10, 1000) + asin(240.814 / 1000.05) = -0.01 + 0.243193.
+        let m = geom(vec![Threat {
+            n: 1000.0,
+            e: 0.0,
+            radius_m: 200.0,
+        }]);
+        let k = Kinematics {
+            e: 10.0,
+            ..north(0.0, -0.5)
+        };
+        let dir = tangent_direction(&k, &m, 1.0, 1.0);
+        let want = (-10.0f64).atan2(1000.0) + (240.81414 / 1000.0f64.hypot(10.0)).asin();
+        assert!((dir - want).abs() < 1e-5, "{dir} vs {want}");
+        // And 10 m west, heading slightly east: left.
+        let k = Kinematics {
+            e: -10.0,
+            ..north(0.0, 0.5)
+        };
+        let dir = tangent_direction(&k, &m, 1.0, 1.0);
+        assert!((dir + want).abs() < 1e-5, "{dir}");
+    }
+
+    #[test]
     fn tangent_guide_checks_the_segment_to_the_tangent_point_against_other_threats() {
         // The first threat's right tangent point (970.6 m along 0.2432 rad: N 942, E 234) is
         // behind a second threat at (600, 160), radius 60 (inflated 100.81 m), which lies on
         // that segment (10.8 m from it) and not on the line of sight (160 m east): the guide
         // aims at the second threat's tangent instead, on the course's side. Its tangents are
         // the centre's bearing atan2(160, 600) = 0.26060 +- asin(100.814 / 620.97) = 0.16307;
-        // the course (0.025) is nearer 0.09753. (Greedy: the first threat is not checked
-        // again for this step; the next step starts from the line of sight again.)
+        // the aim (bearing 0.2432) is left of that centre, so 0.09753. (Greedy: the first
+        // threat is not checked again for this step; the next step starts from the line of
+        // sight again.)
         let m = geom(vec![
             Threat {
                 n: 1000.0,

@@ -56,8 +56,10 @@ pub struct ImpactReport {
 /// Last GLOBAL_POSITION_INT, in MAVLink units.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Fix {
-    /// Vehicle clock, ms.
+    /// Vehicle clock, ms, as sent (wraps after 49.7 days).
     pub time_boot_ms: u32,
+    /// The same clock unwrapped ([`Telemetry::unwrap_ms`]).
+    pub time_ms: u64,
     /// Latitude, degE7.
     pub lat: i32,
     /// Longitude, degE7.
@@ -85,8 +87,10 @@ pub struct Telemetry {
     pub fixes: u64,
     /// Roll, rad (ATTITUDE).
     pub roll: f64,
-    /// Vehicle clock of the last ATTITUDE, ms (lockstep waits for a whole burst).
-    pub roll_time_ms: Option<u32>,
+    /// Vehicle clock of the last ATTITUDE, ms, unwrapped (lockstep waits for a whole burst).
+    pub roll_time_ms: Option<u64>,
+    /// The newest time_boot_ms seen and its unwrapped value ([`Telemetry::unwrap_ms`]).
+    pub clock: Option<(u32, u64)>,
     /// Airspeed, m/s (VFR_HUD).
     pub airspeed: Option<f64>,
     /// Wind, where the air moves to (N, E) m/s, from WIND (which gives where it comes from).
@@ -115,8 +119,10 @@ impl Telemetry {
                 self.heartbeats += 1;
             }
             MavMessage::GLOBAL_POSITION_INT(g) => {
+                let time_ms = self.unwrap_ms(g.time_boot_ms);
                 self.fix = Some(Fix {
                     time_boot_ms: g.time_boot_ms,
+                    time_ms,
                     lat: g.lat,
                     lon: g.lon,
                     alt_mm: g.alt,
@@ -129,7 +135,7 @@ impl Telemetry {
             }
             MavMessage::ATTITUDE(a) if a.roll.is_finite() => {
                 self.roll = a.roll as f64;
-                self.roll_time_ms = Some(a.time_boot_ms);
+                self.roll_time_ms = Some(self.unwrap_ms(a.time_boot_ms));
             }
             MavMessage::VFR_HUD(v) if v.airspeed.is_finite() => {
                 self.airspeed = Some(v.airspeed as f64);
@@ -202,13 +208,35 @@ impl Telemetry {
             ve: units::cm_s_to_m_s(f.vy),
             h: units::mm_to_m(f.relative_alt_mm),
             nz: self.roll.tan(),
-            time_ms: f.time_boot_ms as u64,
+            time_ms: f.time_ms,
         })
     }
 
-    /// Vehicle clock of the last fix, ms.
-    pub fn time_ms(&self) -> Option<u32> {
-        self.fix.map(|f| f.time_boot_ms)
+    /// Vehicle clock of the last fix, ms, unwrapped.
+    pub fn time_ms(&self) -> Option<u64> {
+        self.fix.map(|f| f.time_ms)
+    }
+
+    /// MAVLink's time_boot_ms (u32 ms, wrapping after 49.7 days) as a u64 clock that keeps
+    /// counting across the wrap: a sample less than 2^31 ms after the newest one seen is
+    /// after it (serial-number arithmetic), otherwise before it (a late, reordered message:
+    /// its time is returned, the newest is kept; a vehicle that rebooted looks like this until
+    /// its clock passes the old one, so the companion sees no new time and times out).
+    pub fn unwrap_ms(&mut self, raw: u32) -> u64 {
+        match self.clock {
+            None => {
+                self.clock = Some((raw, u64::from(raw)));
+                u64::from(raw)
+            }
+            Some((r0, t0)) => {
+                let d = i64::from(raw.wrapping_sub(r0) as i32);
+                let t = (t0 as i64 + d).max(0) as u64;
+                if d > 0 {
+                    self.clock = Some((raw, t));
+                }
+                t
+            }
+        }
     }
 
     /// True when the vehicle is in GUIDED.
@@ -284,5 +312,26 @@ mod tests {
         let r = t.impact.expect("report");
         assert_eq!(r.have, [true, false, true]);
         assert!((r.err_m - 3.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_vehicle_clock_keeps_counting_across_the_u32_wrap() {
+        let mut t = Telemetry::default();
+        let near = u32::MAX - 10;
+        assert_eq!(t.unwrap_ms(near), u64::from(near));
+        // 16 ms later the u32 has wrapped to 5.
+        assert_eq!(t.unwrap_ms(5), u64::from(near) + 16);
+        assert_eq!(t.unwrap_ms(105), u64::from(near) + 116);
+        // A late message from before the wrap is before, and leaves the newest alone.
+        assert_eq!(t.unwrap_ms(u32::MAX - 2), u64::from(near) + 8);
+        assert_eq!(t.unwrap_ms(106), u64::from(near) + 117);
+        // A clock that restarted (a reboot) reads as far in the past, never as a panic.
+        let mut r = Telemetry::default();
+        assert_eq!(r.unwrap_ms(5_000), 5_000);
+        assert_eq!(r.unwrap_ms(20), 20);
+        assert_eq!(r.unwrap_ms(6_000), 6_000);
+        let mut z = Telemetry::default();
+        z.unwrap_ms(100);
+        assert_eq!(z.unwrap_ms(u32::MAX), 0);
     }
 }
