@@ -61,7 +61,7 @@ def replace_marked(s, name, new):
     if a not in s:
         return s
     i = s.index(a) + len(a)
-    return s[:i] + "\n".join(new) + "\n" + s[s.index(b, i):]
+    return s[:i] + "\n" + "\n".join(new) + "\n\n" + s[s.index(b, i):]
 
 
 def replace_block(s, header, new):

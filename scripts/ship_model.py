@@ -24,13 +24,15 @@ EPISODES, SEED_BASE = 1000, 7_000_000
 
 
 def evaluate(task, preset, model=None, eta=None, wind=None, expert=False, guidance=None, aiming=None,
-             policy=None):
+             policy=None, margin=None):
     with tempfile.TemporaryDirectory() as d:
         out = os.path.join(d, "eval.json")
         cmd = [BIN, "eval", "--task", task, "--preset", preset, "--episodes", str(EPISODES),
                "--seed-base", str(SEED_BASE), "--json", out]
         if policy:
             cmd += ["--policy", policy]
+            if margin is not None:
+                cmd += ["--tangent-margin", str(margin)]
         elif expert:
             cmd += ["--policy", "expert"]
         elif guidance:
@@ -74,6 +76,7 @@ def main():
     ap.add_argument("--teacher", choices=["tangent"],
                     help="also evaluate this hand-written teacher on the same seeds "
                          "(teacher_evaluation, teacher_evaluation_wind; missions: teacher_by_eta_turn)")
+    ap.add_argument("--teacher-margin", type=float, help="its --tangent-margin (turn radii)")
     a = ap.parse_args()
     if a.mission:
         g = f"models/{a.preset}-guidance.safetensors"
@@ -90,9 +93,9 @@ def main():
                 exp[k] = evaluate("mission", a.preset, expert=True, eta=eta, wind=w)
         tea = {}
         if a.teacher:
-            tea["1.0"] = evaluate("mission", a.preset, policy=a.teacher)
+            tea["1.0"] = evaluate("mission", a.preset, policy=a.teacher, margin=a.teacher_margin)
             for w in a.wind:
-                tea[f"wind {w}"] = evaluate("mission", a.preset, policy=a.teacher, wind=w)
+                tea[f"wind {w}"] = evaluate("mission", a.preset, policy=a.teacher, margin=a.teacher_margin, wind=w)
         for k in res:
             print(f"mission {k}: learned {summary(res[k])} | expert {summary(exp[k])}")
         for k in tea:
@@ -135,12 +138,12 @@ def main():
     card["expert_evaluation"] = evaluate(a.task, a.preset, expert=True)
     print(f"{dst}: {summary(card['evaluation'])} | expert {summary(card['expert_evaluation'])}")
     if a.teacher:
-        card["teacher_evaluation"] = evaluate(a.task, a.preset, policy=a.teacher)
+        card["teacher_evaluation"] = evaluate(a.task, a.preset, policy=a.teacher, margin=a.teacher_margin)
         print(f"  {a.teacher}: {summary(card['teacher_evaluation'])}")
         for w in a.wind:
             card.setdefault("teacher_evaluation_wind", {})
             card["teacher_evaluation_wind"][f"wind {w}"] = evaluate(
-                a.task, a.preset, policy=a.teacher, wind=w)
+                a.task, a.preset, policy=a.teacher, margin=a.teacher_margin, wind=w)
     if a.eta:
         card["evaluation_eta_turn"] = {}
         card["expert_evaluation_eta_turn"] = {}
