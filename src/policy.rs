@@ -233,6 +233,18 @@ pub struct ExpertPolicy {
     pub tangent_margin: f64,
 }
 
+impl ExpertPolicy {
+    /// The potential-field expert for one task.
+    pub fn expert(task: Task, nz_max: f64) -> Self {
+        ExpertPolicy {
+            task,
+            nz_max,
+            guide: expert::Guide::Expert,
+            tangent_margin: expert::TANGENT_MARGIN_TURN_RADII,
+        }
+    }
+}
+
 impl TaskPolicy for ExpertPolicy {
     fn command(&mut self, k: &Kinematics, m: &MissionGeom, d: &Derived) -> PolicyOutput {
         sanitize(

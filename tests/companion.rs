@@ -31,14 +31,8 @@ fn cfg(preset: PresetConfig, seed: u64) -> FlyConfig {
 /// The expert pair of a preset.
 fn experts(pc: &PresetConfig) -> (ExpertPolicy, ExpertPolicy) {
     (
-        ExpertPolicy {
-            task: Task::Guidance,
-            nz_max: pc.nz_max,
-        },
-        ExpertPolicy {
-            task: Task::Aiming,
-            nz_max: pc.nz_max,
-        },
+        ExpertPolicy::expert(Task::Guidance, pc.nz_max),
+        ExpertPolicy::expert(Task::Aiming, pc.nz_max),
     )
 }
 
