@@ -127,14 +127,14 @@ fn guidance_direction(k: &Kinematics, m: &MissionGeom, d: &Derived, nz_max: f64)
 
 /// Tangent guidance, the desired ground direction: the line of sight unless a threat whose
 /// edge is within d_sensor, inflated by `margin` turn radii, blocks the segment to it; then
-/// the tangent from the aircraft to the nearest blocking inflated circle, on the side of the
-/// line from its centre to the target that the aircraft is on (the aim seen right of the
-/// centre: pass it on the right; exactly on the line: the side nearer the course). Moving
-/// along that tangent keeps the aircraft on its side of the line, so the choice holds without
-/// memory, and it does not change while the aircraft turns. The tangent point becomes the aim and the
-/// segment to it is checked again against the other threats (up to four; greedy: a threat
-/// already passed to is not checked again in that step). Inside an inflated circle: the
-/// circle's tangent turned outward, by 90 degrees at one margin deep.
+/// the tangent from the aircraft to the nearest blocking inflated circle, on the aircraft's
+/// side of the line from that circle's centre to the target (the target seen right of the
+/// centre: go right of the threat; exactly on the line: the side nearer the course). Flying
+/// that tangent keeps the aircraft on its side of the line, so the choice holds without
+/// memory and does not change while the aircraft turns. The tangent point becomes the aim and
+/// the segment to it is checked against the other threats (up to four; greedy: a threat
+/// already used is not checked again in that step). Inside an inflated circle: the circle's
+/// tangent turned outward, by 90 degrees at one margin deep.
 pub fn tangent_direction(k: &Kinematics, m: &MissionGeom, nz_max: f64, margin: f64) -> f64 {
     let v = k.groundspeed().max(1.0);
     let r_turn = v * v / (G0 * nz_max);
@@ -180,8 +180,8 @@ pub fn tangent_direction(k: &Kinematics, m: &MissionGeom, nz_max: f64, margin: f
                 beta - std::f64::consts::FRAC_PI_2 - out,
             )
         };
-        // Round the side of the line from the centre to the aim that the aircraft is on (the
-        // aim seen right of the centre: pass right); on the line, the side nearer the course.
+        // The aircraft's side of the line from the centre to the aim (the aim seen right of the
+        // centre: go right); on the line, the side nearer the course.
         let aim_off = wrap_pi((aim[1] - p[1]).atan2(aim[0] - p[0]) - beta);
         let right = if aim_off.abs() > 1e-9 {
             aim_off > 0.0
