@@ -80,11 +80,13 @@ def main():
     r = replace_block(r, "\n`small`\n", table_rows("small", False))
     r = replace_block(r, "\n`paper`\n", table_rows("paper", False))
     r = replace_marked(r, "paper-teacher", teacher_rows("paper"))
+    r = replace_marked(r, "small-teacher", teacher_rows("small"))
     open("README.md", "w").write(r)
     e = open("EXPERIMENTS.md").read()
     e = replace_block(e, "### small, Monte Carlo, 1000 episodes", table_rows("small", True))
     e = replace_block(e, "### paper, Monte Carlo, 1000 episodes", table_rows("paper", True))
     e = replace_marked(e, "paper-teacher", teacher_rows("paper"))
+    e = replace_marked(e, "small-teacher", teacher_rows("small"))
     open("EXPERIMENTS.md", "w").write(e)
 
 
