@@ -521,6 +521,11 @@ pub fn load_policies(p: &PolicyArgs, cfg: &PresetConfig) -> Result<Policies, Str
             desc: Some(format!("{},{}", g_path.display(), a_path.display())),
         })
     } else {
+        let (guide, kind) = if p.policy == Some(PolicyArg::Tangent) {
+            (Guide::Tangent, PolicyKind::Tangent)
+        } else {
+            (Guide::Expert, PolicyKind::Expert)
+        };
         if p.policy.is_none() {
             let missing: Vec<String> = [&g_path, &a_path]
                 .iter()
@@ -531,13 +536,7 @@ pub fn load_policies(p: &PolicyArgs, cfg: &PresetConfig) -> Result<Policies, Str
                 "policy: expert (no trained pair for preset {preset}: {} absent)",
                 missing.join(" and ")
             );
-        }
-        let (guide, kind) = if p.policy == Some(PolicyArg::Tangent) {
-            (Guide::Tangent, PolicyKind::Tangent)
         } else {
-            (Guide::Expert, PolicyKind::Expert)
-        };
-        if p.policy.is_some() {
             eprintln!("policy: {}", guide.name());
         }
         Ok(Policies {
@@ -831,24 +830,25 @@ pub fn run_train(a: TrainArgs, stop: std::sync::Arc<std::sync::atomic::AtomicBoo
 fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, (i32, String)> {
     let usage = |m: &str| Err((EXIT_USAGE, m.to_string()));
     let have_model = a.model.is_some() || a.guidance_model.is_some();
-    if let Some(p @ (EvalPolicyArg::Expert | EvalPolicyArg::Tangent)) = a.policy {
-        let (name, guide) = match p {
-            EvalPolicyArg::Tangent => ("tangent", Guide::Tangent),
-            _ => ("expert", Guide::Expert),
-        };
-        if have_model {
-            return usage(&format!("--policy {name} takes no model"));
+    match a.tangent_margin {
+        Some(_) if a.policy != Some(EvalPolicyArg::Tangent) => {
+            return usage("--tangent-margin is for --policy tangent");
         }
-        match a.tangent_margin {
-            Some(_) if guide != Guide::Tangent => {}
-            Some(t) if !(t > 0.0 && t.is_finite()) => {
-                return usage(&format!("--tangent-margin {t} must be > 0"));
-            }
-            _ => return Ok(PolicySource::Expert(guide)),
+        Some(t) if !(t > 0.0 && t.is_finite()) => {
+            return usage(&format!("--tangent-margin {t} must be > 0"));
         }
+        _ => {}
     }
-    if a.tangent_margin.is_some() {
-        return usage("--tangent-margin is for --policy tangent");
+    let guide = match a.policy {
+        Some(EvalPolicyArg::Expert) => Some(Guide::Expert),
+        Some(EvalPolicyArg::Tangent) => Some(Guide::Tangent),
+        _ => None,
+    };
+    if let Some(guide) = guide {
+        if have_model {
+            return usage(&format!("--policy {} takes no model", guide.name()));
+        }
+        return Ok(PolicySource::Expert(guide));
     }
     match (a.task, &a.model, &a.guidance_model, &a.aiming_model) {
         (EvalTask::Mission, None, Some(g), Some(m)) => Ok(PolicySource::Pair(g.clone(), m.clone())),

@@ -22,6 +22,8 @@ use crate::mdp::{Derived, Kinematics, MissionGeom, Task};
 use serde::{Deserialize, Serialize};
 use skydrop_sitl::atmosphere::G0;
 use skydrop_sitl::geo::wrap_pi;
+use skydrop_sitl::scenario::dist_to_segment;
+use std::f64::consts::FRAC_PI_2;
 
 /// Heading-loop gain, 1/s: turn rate commanded per radian of heading error.
 pub const K_PSI: f64 = 0.6;
@@ -145,10 +147,9 @@ pub fn tangent_direction(k: &Kinematics, m: &MissionGeom, nz_max: f64, margin: f
     let mut dir = (aim[1] - p[1]).atan2(aim[0] - p[0]);
     let mut used: Vec<usize> = Vec::new();
     for _ in 0..4 {
-        // Nearest seen threat whose inflated circle the segment p -> aim enters.
-        let seg = [aim[0] - p[0], aim[1] - p[1]];
-        let l2 = (seg[0] * seg[0] + seg[1] * seg[1]).max(1e-9);
-        let mut best: Option<(f64, usize)> = None;
+        // Nearest seen threat whose inflated circle the segment p -> aim enters: (distance of
+        // the inflated edge, index, centre relative to p, its distance, inflated radius).
+        let mut best: Option<(f64, usize, [f64; 2], f64, f64)> = None;
         for (i, t) in m.threats.iter().enumerate() {
             let c = [t.n - p[0], t.e - p[1]];
             let rho = c[0].hypot(c[1]);
@@ -156,29 +157,23 @@ pub fn tangent_direction(k: &Kinematics, m: &MissionGeom, nz_max: f64, margin: f
                 continue;
             }
             let ri = t.radius_m + mg;
-            let s = ((c[0] * seg[0] + c[1] * seg[1]) / l2).clamp(0.0, 1.0);
-            let q = [seg[0] * s - c[0], seg[1] * s - c[1]];
-            if q[0].hypot(q[1]) < ri && best.is_none_or(|(r, _)| rho - ri < r) {
-                best = Some((rho - ri, i));
+            if dist_to_segment([t.n, t.e], p, aim) < ri && best.is_none_or(|(r, ..)| rho - ri < r) {
+                best = Some((rho - ri, i, c, rho, ri));
             }
         }
-        let Some((_, i)) = best else { break };
+        let Some((_, i, c, rho, ri)) = best else {
+            break;
+        };
         used.push(i);
-        let t = &m.threats[i];
-        let c = [t.n - p[0], t.e - p[1]];
-        let rho = c[0].hypot(c[1]).max(1e-6);
-        let ri = t.radius_m + mg;
+        let rho = rho.max(1e-6);
         let beta = c[1].atan2(c[0]);
         let (a, b) = if rho > ri {
             let half = (ri / rho).asin();
             (beta + half, beta - half)
         } else {
             // Inside the margin: the circle's tangent, turned outward by the depth.
-            let out = ((ri - rho) / mg.max(1.0)).min(1.0) * std::f64::consts::FRAC_PI_2;
-            (
-                beta + std::f64::consts::FRAC_PI_2 + out,
-                beta - std::f64::consts::FRAC_PI_2 - out,
-            )
+            let out = ((ri - rho) / mg.max(1.0)).min(1.0) * FRAC_PI_2;
+            (beta + FRAC_PI_2 + out, beta - FRAC_PI_2 - out)
         };
         // The aircraft's side of the line from the centre to the aim (the aim seen right of the
         // centre: go right); on the line, the side nearer the course.
@@ -206,7 +201,6 @@ mod tests {
     use skydrop_sitl::payload::FallSummary;
     use skydrop_sitl::preset::PresetConfig;
     use skydrop_sitl::sensor::Threat;
-    use std::f64::consts::FRAC_PI_2;
 
     fn geom(threats: Vec<Threat>) -> MissionGeom {
         MissionGeom::new(
@@ -282,6 +276,15 @@ mod tests {
         }
     }
 
+    /// One threat, radius 200 m, centred 1000 m north on the line to the target (3000, 0).
+    fn threat_ahead() -> MissionGeom {
+        geom(vec![Threat {
+            n: 1000.0,
+            e: 0.0,
+            radius_m: 200.0,
+        }])
+    }
+
     #[test]
     fn tangent_guide_flies_the_line_of_sight_when_nothing_blocks_it() {
         // Target (3000, 0) due north. One threat 600 m beside the line (inflated radius
@@ -303,11 +306,7 @@ mod tests {
         // Threat centre 1000 m ahead on the line, radius 200 m; margin 1 turn radius at N_z 1
         // and 20.006 m/s: 400.25 / 9.80665 = 40.814 m, so the inflated radius is 240.814 m
         // and the tangents are asin(0.240814) = 0.243205 rad either side of north.
-        let m = geom(vec![Threat {
-            n: 1000.0,
-            e: 0.0,
-            radius_m: 200.0,
-        }]);
+        let m = threat_ahead();
         let right = tangent_direction(&north(0.0, 0.5), &m, 1.0, 1.0);
         let left = tangent_direction(&north(0.0, -0.5), &m, 1.0, 1.0);
         assert!((right - 0.243205).abs() < 1e-5, "{right}");
@@ -333,11 +332,7 @@ mod tests {
         // slightly west: the target is seen right of the centre (bearings -0.00333 and -0.01),
         // so the guide passes right whatever the course; inflated radius 240.814 m at
         // 1000.05 m: atan2(-10, 1000) + asin(240.814 / 1000.05) = -0.01 + 0.243193.
-        let m = geom(vec![Threat {
-            n: 1000.0,
-            e: 0.0,
-            radius_m: 200.0,
-        }]);
+        let m = threat_ahead();
         let k = Kinematics {
             e: 10.0,
             ..north(0.0, -0.5)

@@ -980,7 +980,7 @@ impl TrainEnv {
         }
     }
     /// The teacher's normalised action for the current state.
-    fn expert(&self, guide: Guide, tangent_margin: f64) -> f32 {
+    fn teacher(&self, guide: Guide, tangent_margin: f64) -> f32 {
         let (task, nz_max, k, g, d) = match self {
             TrainEnv::Offline(e) => (
                 e.task,
@@ -1311,7 +1311,7 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
             }
             // Action: warm-up policy, then the actor plus exploration noise (Eq. 36).
             let obs = envs[i].obs();
-            let expert_action = envs[i].expert(cfg.teacher, cfg.tangent_margin);
+            let expert_action = envs[i].teacher(cfg.teacher, cfg.tangent_margin);
             action[0] = if (p.global_step as usize) < cfg.td3.learning_starts {
                 match cfg.warmup {
                     WarmupPolicy::Random => p.rng.random_range(-1.0f32..=1.0),
@@ -1561,57 +1561,39 @@ mod tests {
 
     #[test]
     fn unknown_fields_are_named() {
-        let e = TrainConfig::resolve("episodez = 3\n", "f.toml", &TrainFlags::default())
-            .unwrap_err()
-            .to_string();
+        let e = resolve_err("episodez = 3\n");
         assert!(e.contains("episodez"), "{e}");
-        let e = TrainConfig::resolve("[td3]\nbatchsize = 3\n", "f.toml", &TrainFlags::default())
-            .unwrap_err()
-            .to_string();
+        let e = resolve_err("[td3]\nbatchsize = 3\n");
         assert!(e.contains("batchsize"), "{e}");
-        let e = TrainConfig::resolve(
-            "[reward]\nkind = \"dense\"\n",
-            "f.toml",
-            &TrainFlags::default(),
-        )
-        .unwrap_err()
-        .to_string();
+        let e = resolve_err("[reward]\nkind = \"dense\"\n");
         assert!(e.contains("dense"), "{e}");
+    }
+
+    /// A config file's text resolved with no flags.
+    fn resolve(text: &str) -> Result<TrainConfig, TrainError> {
+        TrainConfig::resolve(text, "f", &TrainFlags::default())
+    }
+
+    /// The error message of a config file that must not resolve.
+    fn resolve_err(text: &str) -> String {
+        resolve(text).unwrap_err().to_string()
     }
 
     #[test]
     fn the_teacher_is_read_round_trips_and_is_guidance_only() {
-        let c = TrainConfig::resolve("teacher = \"tangent\"\n", "f", &TrainFlags::default())
-            .expect("resolves");
+        let c = resolve("teacher = \"tangent\"\n").expect("resolves");
         assert_eq!(c.teacher, Guide::Tangent);
         assert_eq!(c.tangent_margin, 1.0);
-        let back = TrainConfig::resolve(&c.to_toml().expect("toml"), "c", &TrainFlags::default())
-            .expect("re-reads");
+        let back = resolve(&c.to_toml().expect("toml")).expect("re-reads");
         assert_eq!(back.teacher, Guide::Tangent);
-        let d = TrainConfig::resolve("", "f", &TrainFlags::default()).expect("resolves");
-        assert_eq!(d.teacher, Guide::Expert);
-        let e = TrainConfig::resolve(
-            "task = \"aiming\"\nteacher = \"tangent\"\n",
-            "f",
-            &TrainFlags::default(),
-        )
-        .unwrap_err()
-        .to_string();
+        assert_eq!(resolve("").expect("resolves").teacher, Guide::Expert);
+        let e = resolve_err("task = \"aiming\"\nteacher = \"tangent\"\n");
         assert!(e.contains("teacher"), "{e}");
-        let c = TrainConfig::resolve(
-            "teacher = \"tangent\"\ntangent_margin = 2.0\n",
-            "f",
-            &TrainFlags::default(),
-        )
-        .expect("resolves");
+        let c = resolve("teacher = \"tangent\"\ntangent_margin = 2.0\n").expect("resolves");
         assert_eq!(c.tangent_margin, 2.0);
-        let e = TrainConfig::resolve("tangent_margin = -1.0\n", "f", &TrainFlags::default())
-            .unwrap_err()
-            .to_string();
+        let e = resolve_err("tangent_margin = -1.0\n");
         assert!(e.contains("tangent_margin"), "{e}");
-        let e = TrainConfig::resolve("teacher = \"oracle\"\n", "f", &TrainFlags::default())
-            .unwrap_err()
-            .to_string();
+        let e = resolve_err("teacher = \"oracle\"\n");
         assert!(e.contains("oracle"), "{e}");
     }
 

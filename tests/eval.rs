@@ -277,27 +277,19 @@ fn the_tangent_guide_flies_and_says_so_and_takes_no_model() {
         med(&t),
         med(&e)
     );
-    let o = skydrop()
-        .args([
-            "eval",
-            "--task",
-            "guidance",
-            "--episodes",
-            "2",
-            "--seed-base",
-            "0",
-            "--policy",
-            "tangent",
-            "--model",
-            "x.safetensors",
-        ])
-        .output()
-        .expect("runs");
-    assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--policy tangent takes no model"));
-    for (policy, margin, msg) in [
-        ("expert", "2", "--tangent-margin is for --policy tangent"),
-        ("tangent", "0", "must be > 0"),
+    for (extra, msg) in [
+        (
+            ["--policy", "tangent", "--model", "x.safetensors"],
+            "--policy tangent takes no model",
+        ),
+        (
+            ["--policy", "expert", "--tangent-margin", "2"],
+            "--tangent-margin is for --policy tangent",
+        ),
+        (
+            ["--policy", "tangent", "--tangent-margin", "0"],
+            "must be > 0",
+        ),
     ] {
         let o = skydrop()
             .args([
@@ -308,17 +300,14 @@ fn the_tangent_guide_flies_and_says_so_and_takes_no_model() {
                 "2",
                 "--seed-base",
                 "0",
-                "--policy",
-                policy,
-                "--tangent-margin",
-                margin,
             ])
+            .args(extra)
             .output()
             .expect("runs");
-        assert_eq!(o.status.code(), Some(2), "{policy} {margin}");
+        assert_eq!(o.status.code(), Some(2), "{extra:?}");
         assert!(
             String::from_utf8_lossy(&o.stderr).contains(msg),
-            "{policy} {margin}"
+            "{extra:?}"
         );
     }
 }
