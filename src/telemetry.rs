@@ -223,20 +223,13 @@ impl Telemetry {
     /// its time is returned, the newest is kept; a vehicle that rebooted looks like this until
     /// its clock passes the old one, so the companion sees no new time and times out).
     pub fn unwrap_ms(&mut self, raw: u32) -> u64 {
-        match self.clock {
-            None => {
-                self.clock = Some((raw, u64::from(raw)));
-                u64::from(raw)
-            }
-            Some((r0, t0)) => {
-                let d = i64::from(raw.wrapping_sub(r0) as i32);
-                let t = (t0 as i64 + d).max(0) as u64;
-                if d > 0 {
-                    self.clock = Some((raw, t));
-                }
-                t
-            }
+        let (r0, t0) = *self.clock.get_or_insert((raw, u64::from(raw)));
+        let d = i64::from(raw.wrapping_sub(r0) as i32);
+        let t = (t0 as i64 + d).max(0) as u64;
+        if d > 0 {
+            self.clock = Some((raw, t));
         }
+        t
     }
 
     /// True when the vehicle is in GUIDED.
