@@ -7,7 +7,7 @@ evaluation into the card (standard library only; needs target/release/skydrop).
   python3 scripts/ship_model.py --preset small --mission [--eta 0.74]   # after both tasks
 
 The card's `evaluation` is `skydrop eval --episodes 1000 --seed-base 7000000 --json` of the
-shipped file (DESIGN.md); `evaluation_eta_turn` holds the same at other eta_turn values,
+shipped file (docs/design.md); `evaluation_eta_turn` holds the same at other eta_turn values,
 `expert_evaluation` the expert on the same seeds, `evaluation_wind` the same in a constant
 wind (--wind N,E), `mission_evaluation` full missions of the shipped pair (wind off, then each
 --wind); with --teacher tangent also the tangent guide (`--policy tangent`) on the same seeds."""

@@ -1,4 +1,4 @@
-//! Command-line front end: `skydrop demo|fly|train|eval|plot` (DESIGN.md "Commands and files").
+//! Command-line front end: `skydrop demo|fly|train|eval|plot` (docs/design.md "Commands and files").
 //!
 //! Exit codes of `fly` and `demo`: 0 success, 1 flown but failed, 2 usage error, 3 could not be
 //! flown (no link, no target, bad model).

@@ -1,5 +1,5 @@
 //! The MDP of paper 2.1 over telemetry-derived state: observations (Eq. 10-11), their fixed
-//! normalisation, rewards (Eq. 13, 18-28, DESIGN.md's deviations) and terminations (Eq. 3, 6).
+//! normalisation, rewards (Eq. 13, 18-28, docs/design.md's deviations) and terminations (Eq. 3, 6).
 //!
 //! One implementation for the companion (`fly`), the offline environment and the link
 //! environment: everything here is a pure function of a [`Kinematics`] (what telemetry says
@@ -157,7 +157,7 @@ impl ObsSpec {
     }
 }
 
-/// Scale of a_payload in observations: the preset's largest a_payload, rounded (DESIGN.md's
+/// Scale of a_payload in observations: the preset's largest a_payload, rounded (docs/design.md's
 /// table: about 1.4 km for `paper`, 171 m for `small`). Fixed numbers, so cards stay valid.
 pub fn a_payload_scale(p: Preset) -> f64 {
     match p {
@@ -500,7 +500,7 @@ pub fn potential(task: Task, m: &MissionGeom, d: &Derived) -> f64 {
             for s in &d.sectors {
                 if let Some(i) = s.threat {
                     let r = m.threats[i].radius_m;
-                    // Deviation (DESIGN.md): a penalty, growing as the centre gets closer.
+                    // Deviation (docs/design.md): a penalty, growing as the centre gets closer.
                     phi_thr -= (m.d_sensor_m - s.centre_dist_m) / (m.d_sensor_m - r).max(1.0);
                 }
             }

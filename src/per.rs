@@ -71,7 +71,7 @@ pub enum PerError {
 }
 
 /// `beta` of the IS weights, annealed linearly from `beta0` at `progress = 0` to 1 at
-/// `progress >= 1` (progress = episodes done / planned episodes, DESIGN.md "Algorithm").
+/// `progress >= 1` (progress = episodes done / planned episodes, docs/design.md "Algorithm").
 pub fn annealed_beta(beta0: f64, progress: f64) -> f64 {
     let p = if progress.is_nan() {
         0.0

@@ -60,7 +60,7 @@ pub struct ActionCard {
     pub scale: f64,
 }
 
-/// The model card (JSON beside the safetensors), DESIGN.md's keys.
+/// The model card (JSON beside the safetensors), docs/design.md's keys.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelCard {
     /// Task the actor flies.

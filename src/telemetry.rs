@@ -1,7 +1,7 @@
 //! Vehicle state from MAVLink telemetry, in the local NED frame around home.
 //!
 //! Fed every message the link receives; [`Telemetry::kinematics`] gives the MDP's view
-//! (DESIGN.md's quantities: groundspeed and course from GLOBAL_POSITION_INT vx/vy, h =
+//! (docs/design.md's quantities: groundspeed and course from GLOBAL_POSITION_INT vx/vy, h =
 //! relative_alt, N_z = tan(ATTITUDE.roll)). Pure: no clock, no socket.
 
 use crate::mdp::Kinematics;

@@ -12,7 +12,7 @@
 //! episode whose env step failed (a dead link) is dropped whole, never half-stored. Only a real
 //! terminal state is stored `terminated`; a truncated episode bootstraps (CleanRL).
 //!
-//! Run directory (DESIGN.md "Commands and files"): `config.toml` (resolved), `metrics.csv`
+//! Run directory (docs/design.md "Commands and files"): `config.toml` (resolved), `metrics.csv`
 //! (one flushed row per finished episode), `checkpoints/epNNNNNNNN/` (the six networks and
 //! both Adam states, `replay.bin`, `state.json` with the counters and the RNG), written into
 //! a temporary directory and renamed, and on finish `actor.safetensors` + `actor.json`.
@@ -503,7 +503,7 @@ impl TrainConfig {
 // Run directory: metrics.csv and checkpoints
 // ---------------------------------------------------------------------------------------
 
-/// The columns of `metrics.csv`, in order (DESIGN.md).
+/// The columns of `metrics.csv`, in order (docs/design.md).
 pub const METRICS_COLUMNS: [&str; 11] = [
     "global_step",
     "episode",

@@ -1,4 +1,4 @@
-//! 3-DOF point-mass fixed wing in level flight at constant airspeed (DESIGN.md).
+//! 3-DOF point-mass fixed wing in level flight at constant airspeed (docs/design.md).
 //!
 //! `n' = V cos(psi) + w_n`, `e' = V sin(psi) + w_e`, `psi' = eta_turn * g * N_z / V` (the
 //! coordinated turn, N_z = tan(bank)), and the inner loop tracks the commanded N_z with a

@@ -238,7 +238,7 @@ mod tests {
 
     #[test]
     fn a_payload_at_the_preset_corners_matches_the_design_table() {
-        // DESIGN.md: paper about 0.7-1.4 km, small about 67-171 m.
+        // docs/design.md: paper about 0.7-1.4 km, small about 67-171 m.
         for (p, lo, hi) in [(Preset::Paper, 650.0, 1450.0), (Preset::Small, 60.0, 180.0)] {
             let c = p.config();
             let mut min = f64::INFINITY;

@@ -1,4 +1,4 @@
-//! The two scenario presets of DESIGN.md (`paper` and `small`) and every number they fix.
+//! The two scenario presets of docs/design.md (`paper` and `small`) and every number they fix.
 //!
 //! Every number is a serde field whose default is the design value, so a TOML file can
 //! override any of them and the resolved value is what gets saved.
@@ -20,7 +20,7 @@ pub enum Preset {
 }
 
 impl Preset {
-    /// The preset's configuration with DESIGN.md's defaults.
+    /// The preset's configuration with docs/design.md's defaults.
     pub fn config(self) -> PresetConfig {
         match self {
             Preset::Paper => PresetConfig::paper(),
@@ -53,7 +53,7 @@ impl FromStr for Preset {
     }
 }
 
-/// All numbers of one preset (DESIGN.md's table).
+/// All numbers of one preset (docs/design.md's table).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PresetConfig {
@@ -98,7 +98,7 @@ pub struct PresetConfig {
 }
 
 impl PresetConfig {
-    /// DESIGN.md's `paper` column.
+    /// docs/design.md's `paper` column.
     pub fn paper() -> Self {
         Self {
             preset: Preset::Paper,
@@ -126,7 +126,7 @@ impl PresetConfig {
         }
     }
 
-    /// DESIGN.md's `small` column.
+    /// docs/design.md's `small` column.
     pub fn small() -> Self {
         Self {
             preset: Preset::Small,

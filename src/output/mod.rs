@@ -2,7 +2,7 @@
 //! figures.
 //!
 //! Everything here is a sink: the companion, the evaluator and the trainer hand over plain
-//! values and these modules turn them into the files DESIGN.md ("Commands and files") fixes:
+//! values and these modules turn them into the files docs/design.md ("Commands and files") fixes:
 //! `flight.tlog` ([`tlog`], the MAVProxy/pymavlink format, so the usual log tools open it),
 //! `result.json`, the `eval --json` summary and `episodes.csv` ([`result`], with exactly the
 //! contract's keys and columns), and `trajectory.png`, Monte Carlo and training-curve figures

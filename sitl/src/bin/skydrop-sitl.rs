@@ -1,4 +1,4 @@
-//! `skydrop-sitl`: the fixed-wing SITL as a program (DESIGN.md "Commands and files").
+//! `skydrop-sitl`: the fixed-wing SITL as a program (docs/design.md "Commands and files").
 //!
 //! Exit codes: 0 after Ctrl-C, 1 when an endpoint cannot be bound, 2 for usage errors (bad
 //! flags or values, unreadable or invalid scenario/config files).

@@ -7,7 +7,7 @@
 //! sends to an [`Outgoing`] list the caller owns and reuses. [`FlightController::burst`]
 //! appends one of each streamed message (the lockstep telemetry burst).
 //!
-//! It presents itself as ArduPlane (DESIGN.md "MAVLink personality"): HEARTBEAT type
+//! It presents itself as ArduPlane (docs/design.md "MAVLink personality"): HEARTBEAT type
 //! FIXED_WING, autopilot ARDUPILOTMEGA, base_mode 81 disarmed / 217 armed, ArduPlane's custom
 //! mode numbers, and what each mode does on a plane with no RC input:
 //! MANUAL / FBWA hold wings level; LOITER and CIRCLE circle (radius WP_LOITER_RAD, positive =
@@ -174,7 +174,7 @@ pub struct FcConfig {
 }
 
 impl FcConfig {
-    /// DESIGN.md's defaults for `preset`: CMAC home, real time at speed-up 1, sysid 1 comp 1.
+    /// docs/design.md's defaults for `preset`: CMAC home, real time at speed-up 1, sysid 1 comp 1.
     pub fn new(preset: Preset) -> Self {
         Self {
             preset: preset.config(),
