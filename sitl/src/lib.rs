@@ -10,6 +10,7 @@
 //! - [`scenario`]: seeded scenario generator and TOML scenario files.
 //! - [`fc`]: the flight controller (ArduPlane personality, modes, params, mission protocol,
 //!   payload, lockstep commands): MAVLink messages in and out, transport- and clock-free.
+//! - [`frame`]: raw frames the typed dialect cannot hold (COMMAND_ACK for unknown command ids).
 //! - [`server`]: tokio server owning the sockets (TCP, UDP out, UDP in, signing, real-time
 //!   pacing or lockstep) around one [`FlightController`].
 //!
@@ -18,6 +19,7 @@
 pub mod atmosphere;
 pub mod dynamics;
 pub mod fc;
+pub mod frame;
 pub mod geo;
 pub mod payload;
 pub mod preset;

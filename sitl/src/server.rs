@@ -27,6 +27,7 @@
 //! badly signed frames are dropped, as ArduPilot does once a key is set.
 
 use crate::fc::{Dest, FcConfig, FlightController, Outgoing};
+use crate::frame::{self, Decoded, UnknownCommand};
 use crate::scenario::Scenario;
 use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::error::MessageReadError;
@@ -155,6 +156,8 @@ enum Event {
     Accepted(TcpStream, SocketAddr),
     /// A frame from a TCP client.
     Msg(u64, MavHeader, Box<MavMessage>),
+    /// A command id outside the dialect from a TCP client.
+    Unknown(u64, MavHeader, UnknownCommand),
     /// A TCP client went away.
     Closed(u64),
 }
@@ -173,6 +176,8 @@ struct Core {
     signing: Option<Arc<SigningData>>,
     /// Reused output list.
     out: Vec<Outgoing>,
+    /// Unknown command ids to answer UNSUPPORTED on the link being answered (raw frames).
+    unknown: Vec<(MavHeader, UnknownCommand)>,
     /// Reused serialisation buffer.
     buf: Vec<u8>,
 }
@@ -269,6 +274,7 @@ impl Server {
                 routes: HashMap::new(),
                 signing,
                 out: Vec::with_capacity(64),
+                unknown: Vec::new(),
                 buf: Vec::with_capacity(4096),
             },
             socks,
@@ -341,6 +347,12 @@ impl Server {
                         core.routes.insert((h.system_id, h.component_id), link);
                         core.out.clear();
                         core.fc.handle(h, &m, &mut core.out);
+                        core.dispatch(&socks, Some(link));
+                    }
+                    Event::Unknown(link, h, c) => {
+                        core.routes.insert((h.system_id, h.component_id), link);
+                        core.out.clear();
+                        core.unknown_command(h, c);
                         core.dispatch(&socks, Some(link));
                     }
                     Event::Closed(link) => core.links.retain(|l| l.id != link),
@@ -455,17 +467,20 @@ impl Core {
         tasks.spawn(async move {
             let mut r = AsyncMavlinkReader::new(rd);
             loop {
-                match r
-                    .read_any_message_signed::<MavMessage>(signing.as_deref())
+                let e = match r
+                    .read_any_raw_message_signed::<MavMessage>(signing.as_deref())
                     .await
                 {
-                    Ok((h, m)) => {
-                        if ev.send(Event::Msg(id, h, Box::new(m))).await.is_err() {
-                            return;
-                        }
-                    }
+                    Ok(raw) => match frame::decode(&raw) {
+                        Decoded::Msg(h, m) => Event::Msg(id, h, Box::new(m)),
+                        Decoded::UnknownCommand(h, c) => Event::Unknown(id, h, c),
+                        Decoded::Skip => continue,
+                    },
                     Err(MessageReadError::Parse(_)) => continue,
                     Err(MessageReadError::Io(_)) => break,
+                };
+                if ev.send(e).await.is_err() {
+                    return;
                 }
             }
             tracing::info!("tcp client {addr} gone (link {id})");
@@ -514,11 +529,20 @@ impl Core {
         let mut link = None;
         self.out.clear();
         loop {
-            match reader.read_any_message_signed::<MavMessage>(self.signing.as_deref()) {
-                Ok((h, m)) => {
+            match reader.read_any_raw_message_signed::<MavMessage>(self.signing.as_deref()) {
+                Ok(raw) => {
+                    let d = frame::decode(&raw);
+                    if matches!(d, Decoded::Skip) {
+                        continue;
+                    }
+                    let h = frame::header(&raw);
                     let id = *link.get_or_insert_with(|| self.udp_link(sock, addr));
                     self.routes.insert((h.system_id, h.component_id), id);
-                    self.fc.handle(h, &m, &mut self.out);
+                    match d {
+                        Decoded::Msg(h, m) => self.fc.handle(h, &m, &mut self.out),
+                        Decoded::UnknownCommand(h, c) => self.unknown_command(h, c),
+                        Decoded::Skip => {}
+                    }
                 }
                 Err(MessageReadError::Parse(_)) => continue,
                 Err(MessageReadError::Io(_)) => break,
@@ -529,9 +553,20 @@ impl Core {
         }
     }
 
-    /// Sends `self.out` to its destinations; `from` is the link being answered.
+    /// Queues COMMAND_ACK UNSUPPORTED for a command id outside the dialect addressed to this
+    /// vehicle (ArduPilot answers every command it does not implement).
+    fn unknown_command(&mut self, from: MavHeader, c: UnknownCommand) {
+        let (sys, comp) = c.target;
+        if (sys == 0 || sys == self.fc.system_id()) && (comp == 0 || comp == self.fc.component_id())
+        {
+            self.unknown.push((from, c));
+        }
+    }
+
+    /// Sends `self.out` (and the raw acks of `self.unknown`) to their destinations; `from` is
+    /// the link being answered.
     fn dispatch(&mut self, socks: &[UdpSocket], from: Option<u64>) {
-        if self.out.is_empty() {
+        if self.out.is_empty() && self.unknown.is_empty() {
             return;
         }
         let sysid = self.fc.system_id() as u32;
@@ -580,6 +615,23 @@ impl Core {
                     }
                 }
             }
+            if from == Some(link.id) {
+                for (h, c) in &self.unknown {
+                    let header = MavHeader {
+                        system_id: sysid,
+                        component_id: compid,
+                        sequence: link.seq,
+                    };
+                    link.seq = link.seq.wrapping_add(1);
+                    self.buf.extend_from_slice(&frame::command_ack_frame(
+                        header,
+                        c.command,
+                        mavlink::dialects::ardupilotmega::MavResult::MAV_RESULT_UNSUPPORTED,
+                        (h.system_id as u8, h.component_id),
+                        self.signing.as_deref(),
+                    ));
+                }
+            }
             if self.buf.len() == chunk_start {
                 continue;
             }
@@ -598,6 +650,7 @@ impl Core {
                 },
             }
         }
+        self.unknown.clear();
         if !dead.is_empty() {
             self.links.retain(|l| !dead.contains(&l.id));
         }

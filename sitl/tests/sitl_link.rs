@@ -836,3 +836,114 @@ async fn with_signing_unsigned_commands_are_ignored_and_signed_ones_obeyed() {
     signed.set_mode(15).await;
     assert_eq!(signed.heartbeat().await.custom_mode, 15);
 }
+
+/// A COMMAND_LONG (msg 76, CRC_EXTRA 152) or COMMAND_INT (75, 158) frame for a command id the
+/// dialect cannot hold: serialised by the crate with a placeholder id, the real id patched in
+/// at payload bytes 28..30 and the CRC recomputed.
+fn raw_command_frame(int: bool, command: u16) -> Vec<u8> {
+    let h = MavHeader {
+        system_id: 255,
+        component_id: 190,
+        sequence: 0,
+    };
+    let m = if int {
+        MavMessage::COMMAND_INT(COMMAND_INT_DATA {
+            command: MavCmd::MAV_CMD_USER_1,
+            target_system: 1,
+            target_component: 1,
+            ..Default::default()
+        })
+    } else {
+        MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            command: MavCmd::MAV_CMD_USER_1,
+            target_system: 1,
+            target_component: 1,
+            ..Default::default()
+        })
+    };
+    let mut raw = mavlink::MAVLinkV2MessageRaw::new();
+    raw.serialize_message(h, &m);
+    let len = raw.payload_length() as usize;
+    let b = raw.as_mut_slice();
+    b[10 + 28..10 + 30].copy_from_slice(&command.to_le_bytes());
+    let crc = mavlink::calculate_crc(&b[1..10 + len], if int { 158 } else { 152 });
+    b[10 + len..12 + len].copy_from_slice(&crc.to_le_bytes());
+    raw.raw_bytes().to_vec()
+}
+
+/// The (command, result) of every COMMAND_ACK in `bytes`, read raw (the id may be outside the
+/// dialect).
+fn raw_acks(bytes: &[u8]) -> Vec<(u16, u8)> {
+    let mut r = MavlinkReader::with_capacity(0, bytes);
+    let mut v = Vec::new();
+    loop {
+        match r.read_any_raw_message_signed::<MavMessage>(None) {
+            Ok(raw) if raw.message_id() == 77 => {
+                let p = raw.payload();
+                v.push((u16::from_le_bytes([p[0], p[1]]), p.get(2).copied().unwrap_or(0)));
+            }
+            Ok(_) | Err(MessageReadError::Parse(_)) => continue,
+            Err(MessageReadError::Io(_)) => break,
+        }
+    }
+    v
+}
+
+#[tokio::test]
+async fn an_unknown_command_id_is_answered_unsupported_over_udp_and_tcp() {
+    let mut cfg = lockstep_config();
+    cfg.tcp = vec!["127.0.0.1:0".parse().unwrap()];
+    let (addrs, _stop) = start(cfg).await;
+    // UDP: COMMAND_LONG and COMMAND_INT 31999 each get COMMAND_ACK 31999 UNSUPPORTED (3), as
+    // ArduPlane answers.
+    let sock = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    for int in [false, true] {
+        sock.send_to(&raw_command_frame(int, 31999), addrs.udpin[0])
+            .await
+            .unwrap();
+        let mut got = Vec::new();
+        let end = tokio::time::Instant::now() + Duration::from_secs(3);
+        while got.is_empty() && tokio::time::Instant::now() < end {
+            let mut buf = vec![0u8; 65536];
+            if let Ok(Ok((n, _))) =
+                tokio::time::timeout(Duration::from_millis(500), sock.recv_from(&mut buf)).await
+            {
+                got = raw_acks(&buf[..n]);
+            }
+        }
+        assert_eq!(got, vec![(31999, 3)], "COMMAND_{}", if int { "INT" } else { "LONG" });
+    }
+    // TCP, the frame split in two writes.
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut tcp = tokio::net::TcpStream::connect(addrs.tcp[0]).await.unwrap();
+    let f = raw_command_frame(false, 31999);
+    tcp.write_all(&f[..7]).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    tcp.write_all(&f[7..]).await.unwrap();
+    let mut all = Vec::new();
+    let end = tokio::time::Instant::now() + Duration::from_secs(3);
+    while tokio::time::Instant::now() < end {
+        let mut buf = vec![0u8; 4096];
+        if let Ok(Ok(n)) = tokio::time::timeout(Duration::from_millis(300), tcp.read(&mut buf)).await
+        {
+            all.extend_from_slice(&buf[..n]);
+            if raw_acks(&all).contains(&(31999, 3)) {
+                break;
+            }
+        }
+    }
+    assert!(raw_acks(&all).contains(&(31999, 3)), "no ack over TCP");
+    // A command addressed to another system is not answered.
+    let mut other = raw_command_frame(false, 31999);
+    other[10 + 30] = 42;
+    let len = other[1] as usize;
+    let crc = mavlink::calculate_crc(&other[1..10 + len], 152);
+    other[10 + len..12 + len].copy_from_slice(&crc.to_le_bytes());
+    sock.send_to(&other, addrs.udpin[0]).await.unwrap();
+    let mut buf = vec![0u8; 65536];
+    if let Ok(Ok((n, _))) =
+        tokio::time::timeout(Duration::from_millis(500), sock.recv_from(&mut buf)).await
+    {
+        assert!(raw_acks(&buf[..n]).is_empty(), "answered a command for system 42");
+    }
+}
