@@ -275,6 +275,23 @@ pub fn setpoint(target: (u8, u8), form: SetpointForm, nz: f64, v: f64, time_ms: 
     })
 }
 
+/// The decision period in vehicle milliseconds.
+pub const DECISION_MS: u64 = (timing::DECISION_PERIOD * 1000.0) as u64;
+
+/// The next decision mark after a decision at vehicle time `now_ms` for the mark `mark_ms`:
+/// marks fall every `period_ms` from the first decision, and a decision is taken at the first
+/// fix at or after each mark; marks already passed without a fix are skipped, so the cadence
+/// never drifts by the fix interval.
+pub fn next_mark(mark_ms: u64, now_ms: u64, period_ms: u64) -> u64 {
+    let next = mark_ms + period_ms;
+    if next > now_ms {
+        next
+    } else {
+        // Skip the marks missed (a lost fix, a stalled link): the first one after `now_ms`.
+        next + (now_ms - next) / period_ms * period_ms + period_ms
+    }
+}
+
 /// A MavCmd from its number (the MAV_CMD_USER_* ones).
 pub fn cmd_id(n: u32) -> MavCmd {
     num_traits::FromPrimitive::from_u32(n).unwrap_or(MavCmd::MAV_CMD_USER_1)
@@ -294,9 +311,22 @@ struct Flight<'a> {
     clock0: Option<(Instant, u64)>,
 }
 
+/// Release tries before the flight ends `release_failed` (fewer once the release is no
+/// longer useful).
+pub const RELEASE_TRIES: u8 = 5;
+
 /// What ended the flight before or at the release.
 enum End {
-    Released { k: Kinematics, predicted_err: f64 },
+    /// The vehicle ACCEPTED the release in state `k`.
+    Released {
+        k: Kinematics,
+        predicted_err: f64,
+    },
+    /// The vehicle never ACCEPTED the release; `why` is its last answer.
+    ReleaseFailed {
+        predicted_err: f64,
+        why: String,
+    },
     Failed(ResultOutcome),
 }
 
@@ -355,7 +385,13 @@ impl Flight<'_> {
     }
 
     /// Waits in real time for the next fix; handles link loss. Err = give up.
-    async fn next_fix(&mut self, lost_since: &mut Option<Instant>) -> Result<(), ResultOutcome> {
+    /// `mark_ms`: the next decision mark; fixes queued before it are read in order up to the
+    /// first one at or after it, so the decision falls on that fix.
+    async fn next_fix(
+        &mut self,
+        lost_since: &mut Option<Instant>,
+        mark_ms: u64,
+    ) -> Result<(), ResultOutcome> {
         let before = self.s.tel.fixes;
         loop {
             self.s.next(Duration::from_millis(200)).await;
@@ -377,8 +413,11 @@ impl Flight<'_> {
                 return Err(ResultOutcome::PilotOverride);
             }
             if self.s.tel.fixes > before {
-                // Decide on the newest fix: a sped-up vehicle may have queued several.
-                self.s.drain().await;
+                // A sped-up vehicle may have queued several fixes: catch up to the newest, but
+                // stop at the first fix at or after the decision mark.
+                while self.s.queued() && self.s.tel.time_ms().is_some_and(|t| t < mark_ms) {
+                    self.s.next(Duration::from_millis(1)).await;
+                }
                 return Ok(());
             }
         }
@@ -396,8 +435,45 @@ impl Flight<'_> {
         )
     }
 
-    async fn release(&mut self) {
-        let (cmd, p) = match self.cfg.release {
+    /// Sends the release and retries while it is still useful (the predicted impact error
+    /// from the newest fix still <= R_fine; a lockstep vehicle does not move meanwhile), at
+    /// most [`RELEASE_TRIES`] times. Ok once the vehicle ACCEPTED it; Err with the last
+    /// answer otherwise.
+    async fn release(&mut self) -> Result<(), String> {
+        let (cmd, p) = self.release_command();
+        // A lockstep vehicle is frozen meanwhile. A real one acks within a radio round trip:
+        // wait 250 ms of vehicle time (a sped-up SITL answers on loopback at once), so the
+        // tries fit in the time the release stays useful.
+        let wait = match self.kin() {
+            Some(k) if !self.lockstep => {
+                let rate = self.clock_rate(&k);
+                Duration::from_secs_f64((0.25 / rate).max(0.02))
+            }
+            _ => Duration::from_secs(1),
+        };
+        let mut last = None;
+        for attempt in 0..RELEASE_TRIES {
+            last = self.s.command_once(cmd, p, attempt, wait).await;
+            if last == Some(MavResult::MAV_RESULT_ACCEPTED) {
+                return Ok(());
+            }
+            eprintln!(
+                "warning: release command (try {}) answered {}",
+                attempt + 1,
+                last.map_or("nothing".to_string(), |r| format!("{r:?}"))
+            );
+            let useful = self
+                .kin()
+                .is_some_and(|k| derive(&k, &self.geom).impact_err <= self.geom.r_fine_m);
+            if !useful {
+                break;
+            }
+        }
+        Err(last.map_or("no answer".to_string(), |r| format!("{r:?}")))
+    }
+
+    fn release_command(&self) -> (MavCmd, [f32; 7]) {
+        match self.cfg.release {
             ReleaseMethod::Gripper => (
                 MavCmd::MAV_CMD_DO_GRIPPER,
                 [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
@@ -406,10 +482,6 @@ impl Flight<'_> {
                 MavCmd::MAV_CMD_DO_SET_SERVO,
                 [ch as f32, pwm as f32, 0.0, 0.0, 0.0, 0.0, 0.0],
             ),
-        };
-        match self.s.command(cmd, p).await {
-            Ok(MavResult::MAV_RESULT_ACCEPTED) => {}
-            other => eprintln!("warning: release command answered {other:?}"),
         }
     }
 
@@ -490,10 +562,7 @@ impl Flight<'_> {
                 }
                 nz = out.nz;
                 steps += 1;
-                next_decision_ms += timing::DECISION_PERIOD as u64 * 1000 / 2 * 2;
-                if next_decision_ms <= k.time_ms {
-                    next_decision_ms = k.time_ms + 500;
-                }
+                next_decision_ms = next_mark(next_decision_ms, k.time_ms, DECISION_MS);
             }
             self.status(task, &k, nz, d.d_los, d.min_edge);
             let v = k.groundspeed();
@@ -518,11 +587,17 @@ impl Flight<'_> {
                             return End::Failed(ResultOutcome::LinkLost);
                         }
                     }
-                    self.release().await;
+                    let accepted = self.release().await;
                     let k = self.kin().unwrap_or(k);
-                    return End::Released {
-                        k,
-                        predicted_err: err,
+                    return match accepted {
+                        Ok(()) => End::Released {
+                            k,
+                            predicted_err: err,
+                        },
+                        Err(why) => End::ReleaseFailed {
+                            predicted_err: err,
+                            why,
+                        },
                     };
                 }
                 if !self.step(&sp).await {
@@ -566,15 +641,21 @@ impl Flight<'_> {
                             tokio::time::sleep(Duration::from_secs_f64(vehicle_ms / 1000.0 / rate))
                                 .await;
                         }
-                        self.release().await;
+                        let accepted = self.release().await;
                         let kr = self.kin().unwrap_or(k);
-                        return End::Released {
-                            k: kr,
-                            predicted_err: err,
+                        return match accepted {
+                            Ok(()) => End::Released {
+                                k: kr,
+                                predicted_err: err,
+                            },
+                            Err(why) => End::ReleaseFailed {
+                                predicted_err: err,
+                                why,
+                            },
                         };
                     }
                 }
-                if let Err(o) = self.next_fix(&mut lost).await {
+                if let Err(o) = self.next_fix(&mut lost, next_decision_ms).await {
                     return End::Failed(o);
                 }
             }
@@ -981,8 +1062,14 @@ async fn finish(
             }
             // Give the remaining impact values a moment to arrive (same burst).
             let _ = f.s.wait_for(Duration::from_millis(300), |_| false).await;
-            end_ms = f.kin().map(|k| k.time_ms).unwrap_or(end_ms);
+            // flight_time_s counts to the release, as eval does (not to the impact).
+            end_ms = k.time_ms;
             outcome = ResultOutcome::Success; // refined below by the impact error
+        }
+        End::ReleaseFailed { predicted_err, why } => {
+            eprintln!("release failed: the vehicle never accepted the release ({why})");
+            predicted = Some(predicted_err);
+            outcome = ResultOutcome::ReleaseFailed;
         }
         End::Failed(o) => outcome = o,
     }

@@ -8,8 +8,8 @@
 use crate::output::tlog::TlogWriter;
 use crate::telemetry::Telemetry;
 use mavlink::dialects::ardupilotmega::*;
-use mavlink::{AsyncMavConnection, MavHeader};
-use std::net::ToSocketAddrs;
+use mavlink::{AsyncMavConnection, MavHeader, SigningConfig, SigningData};
+use std::net::{SocketAddr, ToSocketAddrs};
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -155,10 +155,102 @@ fn unix_us() -> u64 {
 
 type Connection = mavlink::AsyncConnection<MavMessage>;
 
+/// The companion's own UDP transport. The `mavlink` crate's `udpin` answers whoever sent the
+/// last datagram, so one foreign or garbage datagram takes the link away from the autopilot.
+/// This one talks to the address the autopilot's HEARTBEAT comes from (`udpin`: learned from
+/// the first autopilot HEARTBEAT, re-learned only when that autopilot's own HEARTBEAT arrives
+/// from a new address) or to the fixed address of `udpout`.
+struct UdpLink {
+    /// The bound socket.
+    sock: tokio::net::UdpSocket,
+    /// Where frames go (None: udpin before the autopilot was heard).
+    peer: std::sync::Mutex<Option<SocketAddr>>,
+    /// `udpout`: the destination never changes.
+    fixed: bool,
+    /// MAVLink 2 signing (outgoing signatures, incoming checks).
+    signing: Option<SigningData>,
+}
+
+impl UdpLink {
+    fn peer(&self) -> Option<SocketAddr> {
+        *self.peer.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn set_peer(&self, a: SocketAddr) {
+        *self.peer.lock().unwrap_or_else(|e| e.into_inner()) = Some(a);
+    }
+
+    async fn send(&self, h: MavHeader, m: &MavMessage) {
+        let Some(to) = self.peer() else { return };
+        let mut v = Vec::with_capacity(64);
+        if mavlink::write_v2_msg_signed(&mut v, h, m, self.signing.as_ref()).is_ok() {
+            // Errors (ECONNREFUSED while nobody listens) are the link-loss failsafe's business.
+            let _ = self.sock.send_to(&v, to).await;
+        }
+    }
+}
+
+/// How frames reach the vehicle.
+enum Transport {
+    /// The `mavlink` crate's connection (TCP, serial).
+    Mav(Arc<Connection>),
+    /// Our UDP (udpin, udpout).
+    Udp(Arc<UdpLink>),
+}
+
+impl Transport {
+    async fn send(&self, h: MavHeader, m: &MavMessage) {
+        match self {
+            Transport::Mav(c) => {
+                let _ = c.send(&h, m).await;
+            }
+            Transport::Udp(u) => u.send(h, m).await,
+        }
+    }
+
+    fn clone_ref(&self) -> Transport {
+        match self {
+            Transport::Mav(c) => Transport::Mav(c.clone()),
+            Transport::Udp(u) => Transport::Udp(u.clone()),
+        }
+    }
+}
+
+/// True for a HEARTBEAT of an autopilot (not a GCS, not an onboard controller like us).
+pub fn is_autopilot_heartbeat(m: &MavMessage) -> bool {
+    matches!(m, MavMessage::HEARTBEAT(hb)
+        if hb.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID && hb.mavtype != MavType::MAV_TYPE_GCS)
+}
+
+/// Which frames the receive task passes on: before the autopilot is known only autopilot
+/// heartbeats, then only the autopilot's system (a barrage of foreign frames never fills the
+/// queue the flight reads).
+#[derive(Debug, Default)]
+pub struct Gate {
+    /// The autopilot's (sysid, compid), once heard.
+    pub target: Option<(u8, u8)>,
+}
+
+impl Gate {
+    /// Whether a frame from `h` is the autopilot's; learns the autopilot from its first
+    /// HEARTBEAT.
+    pub fn pass(&mut self, h: &MavHeader, m: &MavMessage) -> bool {
+        let from = (h.system_id as u8, h.component_id);
+        match self.target {
+            None if is_autopilot_heartbeat(m) => {
+                self.target = Some(from);
+                true
+            }
+            None => false,
+            Some(t) => h.system_id as u8 == t.0,
+        }
+    }
+}
+
 /// An open link to one autopilot.
 pub struct Session {
     /// The connection, shared with the receive and heartbeat tasks.
-    conn: Arc<Connection>,
+    conn: Transport,
     /// Messages from the receive task.
     rx: mpsc::Receiver<(MavHeader, MavMessage)>,
     /// What we know of the vehicle.
@@ -200,42 +292,116 @@ impl Session {
         tlog: Option<TlogWriter>,
     ) -> Result<Self, LinkError> {
         let addr = conn.mavlink_address();
-        let mut c = mavlink::connect_async::<MavMessage>(&addr)
-            .await
-            .map_err(|e| LinkError::Open(addr.clone(), e))?;
-        c.set_protocol_version(mavlink::MavlinkVersion::V2);
-        if let Some(k) = key {
-            c.setup_signing(Some(mavlink::SigningConfig::new(k, 0, true, false)));
-        }
-        let conn = Arc::new(c);
         let (tx, rx) = mpsc::channel(4096);
-        let rc = conn.clone();
-        let recv = tokio::spawn(async move {
-            loop {
-                match rc.recv().await {
-                    Ok(m) => {
-                        if tx.send(m).await.is_err() {
-                            break;
+        let (transport, recv) = match conn {
+            Conn::UdpIn(a) | Conn::UdpOut(a) => {
+                let fixed = matches!(conn, Conn::UdpOut(_));
+                let (bind, peer) = if fixed {
+                    let to = a
+                        .to_socket_addrs()
+                        .map_err(|e| LinkError::Open(addr.clone(), e))?
+                        .next()
+                        .ok_or_else(|| {
+                            LinkError::BadConn(addr.clone(), "resolves to no address".into())
+                        })?;
+                    let any = if to.is_ipv6() { "[::]:0" } else { "0.0.0.0:0" };
+                    (any.to_string(), Some(to))
+                } else {
+                    (a.clone(), None)
+                };
+                let sock = tokio::net::UdpSocket::bind(&bind)
+                    .await
+                    .map_err(|e| LinkError::Open(addr.clone(), e))?;
+                let u = Arc::new(UdpLink {
+                    sock,
+                    peer: std::sync::Mutex::new(peer),
+                    fixed,
+                    signing: key
+                        .map(|k| SigningData::from_config(SigningConfig::new(k, 0, true, false))),
+                });
+                let ru = u.clone();
+                let recv = tokio::spawn(async move {
+                    let mut gate = Gate::default();
+                    let mut buf = vec![0u8; 65_536];
+                    loop {
+                        let (n, from) = match ru.sock.recv_from(&mut buf).await {
+                            Ok(x) => x,
+                            // ICMP port unreachable (ECONNREFUSED) and the like are transient.
+                            Err(_) => {
+                                tokio::time::sleep(Duration::from_millis(5)).await;
+                                continue;
+                            }
+                        };
+                        let mut r = mavlink::MavlinkReader::with_capacity(0, &buf[..n]);
+                        loop {
+                            match r.read_any_message_signed::<MavMessage>(ru.signing.as_ref()) {
+                                Ok((h, m)) => {
+                                    if !gate.pass(&h, &m) {
+                                        continue;
+                                    }
+                                    // Follow the autopilot (and only it) to a new address.
+                                    if !ru.fixed
+                                        && is_autopilot_heartbeat(&m)
+                                        && Some((h.system_id as u8, h.component_id)) == gate.target
+                                        && ru.peer() != Some(from)
+                                    {
+                                        ru.set_peer(from);
+                                    }
+                                    if tx.send((h, m)).await.is_err() {
+                                        return;
+                                    }
+                                }
+                                Err(mavlink::error::MessageReadError::Parse(_)) => continue,
+                                Err(mavlink::error::MessageReadError::Io(_)) => break,
+                            }
                         }
                     }
-                    Err(mavlink::error::MessageReadError::Io(e))
-                        if e.kind() == std::io::ErrorKind::UnexpectedEof =>
-                    {
-                        // TCP peer closed: keep the task alive but idle, the link-loss
-                        // failsafe notices the silence.
-                        tokio::time::sleep(Duration::from_millis(200)).await;
-                    }
-                    Err(_) => tokio::task::yield_now().await,
-                }
+                });
+                (Transport::Udp(u), recv)
             }
-        });
+            _ => {
+                let mut c = mavlink::connect_async::<MavMessage>(&addr)
+                    .await
+                    .map_err(|e| LinkError::Open(addr.clone(), e))?;
+                c.set_protocol_version(mavlink::MavlinkVersion::V2);
+                if let Some(k) = key {
+                    c.setup_signing(Some(SigningConfig::new(k, 0, true, false)));
+                }
+                let conn = Arc::new(c);
+                let rc = conn.clone();
+                let recv = tokio::spawn(async move {
+                    let mut gate = Gate::default();
+                    loop {
+                        match rc.recv().await {
+                            Ok((h, m)) => {
+                                if !gate.pass(&h, &m) {
+                                    continue;
+                                }
+                                if tx.send((h, m)).await.is_err() {
+                                    break;
+                                }
+                            }
+                            Err(mavlink::error::MessageReadError::Io(e))
+                                if e.kind() == std::io::ErrorKind::UnexpectedEof =>
+                            {
+                                // TCP peer closed: keep the task alive but idle, the link-loss
+                                // failsafe notices the silence.
+                                tokio::time::sleep(Duration::from_millis(200)).await;
+                            }
+                            Err(_) => tokio::task::yield_now().await,
+                        }
+                    }
+                });
+                (Transport::Mav(conn), recv)
+            }
+        };
         let seq = Arc::new(AtomicU8::new(0));
         let own = MavHeader {
             system_id: sysid as u32,
             component_id: compid,
             sequence: 0,
         };
-        let hc = conn.clone();
+        let hc = transport.clone_ref();
         let hseq = seq.clone();
         let hb = tokio::spawn(async move {
             let mut iv = tokio::time::interval(Duration::from_secs(1));
@@ -245,11 +411,11 @@ impl Session {
                     sequence: hseq.fetch_add(1, Ordering::Relaxed),
                     ..own
                 };
-                let _ = hc.send(&h, &heartbeat()).await;
+                hc.send(h, &heartbeat()).await;
             }
         });
         Ok(Self {
-            conn,
+            conn: transport,
             rx,
             tel: Telemetry::default(),
             own,
@@ -276,7 +442,7 @@ impl Session {
         }
         // A send error (no peer yet on udpin, a closed TCP socket) is the link-loss
         // failsafe's business, never fatal here.
-        let _ = self.conn.send(&h, m).await;
+        self.conn.send(h, m).await;
     }
 
     /// Receives the next message from the autopilot within `wait`, updating telemetry.
@@ -289,11 +455,10 @@ impl Session {
             if let Some(t) = self.tlog.as_mut() {
                 let _ = t.write_frame(unix_us(), &frame_bytes(&h, &m));
             }
-            // Only the autopilot we fly (the first one heard) counts; GCS heartbeats do not.
-            if let MavMessage::HEARTBEAT(hb) = &m {
-                if hb.autopilot == MavAutopilot::MAV_AUTOPILOT_INVALID
-                    || hb.mavtype == MavType::MAV_TYPE_GCS
-                {
+            // Only the autopilot we fly (the first one heard) counts; GCS heartbeats do not
+            // (the receive task's [`Gate`] already dropped other systems).
+            if let MavMessage::HEARTBEAT(_) = &m {
+                if !is_autopilot_heartbeat(&m) {
                     continue;
                 }
                 if self.tel.heartbeats == 0 {
@@ -309,6 +474,11 @@ impl Session {
             self.tel.update(&m);
             return Some(m);
         }
+    }
+
+    /// Whether messages are queued (received, not yet read).
+    pub fn queued(&self) -> bool {
+        !self.rx.is_empty()
     }
 
     /// Takes every message already queued (no waiting), so decisions use the newest fix.
@@ -336,34 +506,51 @@ impl Session {
     /// Sends COMMAND_LONG and waits for its COMMAND_ACK (3 tries, 1 s each).
     pub async fn command(&mut self, cmd: MavCmd, p: [f32; 7]) -> Result<MavResult, LinkError> {
         for attempt in 0..3u8 {
-            let m = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-                param1: p[0],
-                param2: p[1],
-                param3: p[2],
-                param4: p[3],
-                param5: p[4],
-                param6: p[5],
-                param7: p[6],
-                command: cmd,
-                target_system: self.target.0,
-                target_component: self.target.1,
-                confirmation: attempt,
-            });
-            self.send(&m).await;
-            let deadline = Instant::now() + Duration::from_secs(1);
-            loop {
-                let left = deadline.saturating_duration_since(Instant::now());
-                if left.is_zero() {
-                    break;
-                }
-                if let Some(MavMessage::COMMAND_ACK(a)) = self.next(left).await {
-                    if a.command == cmd {
-                        return Ok(a.result);
-                    }
-                }
+            if let Some(r) = self
+                .command_once(cmd, p, attempt, Duration::from_secs(1))
+                .await
+            {
+                return Ok(r);
             }
         }
         Err(LinkError::NoAnswer(format!("{cmd:?}"), 3))
+    }
+
+    /// Sends COMMAND_LONG once (`confirmation` = the try number) and waits up to `wait` for
+    /// its COMMAND_ACK; telemetry keeps updating meanwhile.
+    pub async fn command_once(
+        &mut self,
+        cmd: MavCmd,
+        p: [f32; 7],
+        confirmation: u8,
+        wait: Duration,
+    ) -> Option<MavResult> {
+        let m = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            param1: p[0],
+            param2: p[1],
+            param3: p[2],
+            param4: p[3],
+            param5: p[4],
+            param6: p[5],
+            param7: p[6],
+            command: cmd,
+            target_system: self.target.0,
+            target_component: self.target.1,
+            confirmation,
+        });
+        self.send(&m).await;
+        let deadline = Instant::now() + wait;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return None;
+            }
+            if let Some(MavMessage::COMMAND_ACK(a)) = self.next(left).await {
+                if a.command == cmd {
+                    return Some(a.result);
+                }
+            }
+        }
     }
 
     /// Waits up to `wait` for a message matching `pred`.

@@ -285,6 +285,9 @@ async fn a_second_client_switching_to_loiter_is_a_pilot_override() {
         .expect("flown");
     assert_eq!(r.result.outcome, Outcome::PilotOverride, "{:?}", r.result);
     // The companion stopped commanding and never switched back: the vehicle stays in LOITER.
+    // (A setpoint already on its way through the relay when the flight ended is not "kept
+    // flowing": count from 300 ms later.)
+    tokio::time::sleep(Duration::from_millis(300)).await;
     let n = count.load(Ordering::SeqCst);
     tokio::time::sleep(Duration::from_secs(2)).await;
     assert_eq!(count.load(Ordering::SeqCst), n);
@@ -436,4 +439,252 @@ async fn an_uploaded_mission_replaces_the_vehicles_target_and_threats() {
     assert_eq!(geom.threats.len(), 1);
     assert!((geom.threats[0].n - threats[0].n).abs() < 0.05 && geom.threats[0].radius_m == 150.0);
     assert!(r.result.success, "{:?}", r.result);
+}
+
+/// A UDP relay like [`relay`] that records every message the companion sends and drops the
+/// companion's datagrams that `drop` matches (a lossy radio that loses exactly those).
+async fn lossy_relay(
+    to: std::net::SocketAddr,
+    drop: fn(&MavMessage) -> bool,
+    seen: Arc<std::sync::Mutex<Vec<MavMessage>>>,
+) -> std::net::SocketAddr {
+    let front = Arc::new(tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    let back = Arc::new(tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    back.connect(to).await.unwrap();
+    let addr = front.local_addr().unwrap();
+    let peer: Arc<tokio::sync::Mutex<Option<std::net::SocketAddr>>> = Default::default();
+    let (f, b, p) = (front.clone(), back.clone(), peer.clone());
+    tokio::spawn(async move {
+        let mut buf = vec![0u8; 65536];
+        while let Ok((n, from)) = f.recv_from(&mut buf).await {
+            *p.lock().await = Some(from);
+            let mut r = mavlink::MavlinkReader::new(&buf[..n]);
+            let mut dropped = false;
+            while let Ok((_, m)) = r.read_any_message::<MavMessage>() {
+                dropped |= drop(&m);
+                seen.lock().unwrap().push(m);
+            }
+            if !dropped {
+                let _ = b.send(&buf[..n]).await;
+            }
+        }
+    });
+    tokio::spawn(async move {
+        let mut buf = vec![0u8; 65536];
+        while let Ok(n) = back.recv(&mut buf).await {
+            if let Some(to) = *peer.lock().await {
+                let _ = front.send_to(&buf[..n], to).await;
+            }
+        }
+    });
+    addr
+}
+
+fn is_gripper(m: &MavMessage) -> bool {
+    matches!(m, MavMessage::COMMAND_LONG(c) if c.command == MavCmd::MAV_CMD_DO_GRIPPER)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_release_the_vehicle_never_accepts_ends_release_failed() {
+    // Real time (sped up) and lockstep: the relay loses every DO_GRIPPER, so the vehicle never
+    // releases; the flight must not report a success from the predicted impact.
+    for lockstep in [false, true] {
+        let (server, udp) = if lockstep {
+            lockstep_sitl(Preset::Small, 2, None).await
+        } else {
+            let (s, u, _) = realtime_sitl(2, 10.0).await;
+            (s, u)
+        };
+        let (stop_tx, srv) = spawn(server);
+        let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let front = lossy_relay(udp, is_gripper, seen.clone()).await;
+        let s = open(front).await;
+        let pc = Preset::Small.config();
+        let (mut g, mut a) = experts(&pc);
+        let r = tokio::time::timeout(
+            Duration::from_secs(120),
+            fly(s, &cfg(pc.clone(), 2), Some(lockstep), &mut g, &mut a),
+        )
+        .await
+        .expect("in time")
+        .expect("flown");
+        let _ = stop_tx.send(());
+        let _ = srv.await;
+        let res = &r.result;
+        assert_eq!(
+            res.outcome,
+            Outcome::ReleaseFailed,
+            "lockstep {lockstep}: {res:?}"
+        );
+        assert!(!res.success);
+        assert!(res.release.is_none() && res.reported_impact_error_m.is_none());
+        // It was retried (each try is a new COMMAND_LONG), within the try budget.
+        let tries = seen
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|m| is_gripper(m))
+            .count();
+        assert!(
+            tries >= 2 && tries <= skydrop::companion::RELEASE_TRIES as usize,
+            "lockstep {lockstep}: {tries} release tries"
+        );
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn decisions_fall_every_500_ms_of_vehicle_time_in_real_time() {
+    let (server, udp, _tcp) = realtime_sitl(3, 10.0).await;
+    let (stop_tx, srv) = spawn(server);
+    let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let front = lossy_relay(udp, |_| false, seen.clone()).await;
+    let s = open(front).await;
+    let pc = Preset::Small.config();
+    let (mut g, mut a) = experts(&pc);
+    let r = tokio::time::timeout(
+        Duration::from_secs(120),
+        fly(s, &cfg(pc.clone(), 3), Some(false), &mut g, &mut a),
+    )
+    .await
+    .expect("in time")
+    .expect("flown");
+    let _ = stop_tx.send(());
+    let _ = srv.await;
+    assert!(r.result.success, "{:?}", r.result);
+    // The setpoints of the decisions carry the deciding fix's time_boot_ms (the keep-alive
+    // setpoints after the release are left out).
+    let times: Vec<u32> = seen
+        .lock()
+        .unwrap()
+        .iter()
+        .take_while(|m| !is_gripper(m))
+        .filter_map(|m| match m {
+            MavMessage::SET_ATTITUDE_TARGET(s) => Some(s.time_boot_ms),
+            _ => None,
+        })
+        .collect();
+    assert!(times.len() > 100, "{} decisions", times.len());
+    let iv: Vec<u32> = times.windows(2).map(|w| w[1] - w[0]).collect();
+    let on_time = iv.iter().filter(|&&d| d == 500).count();
+    let mean = iv.iter().map(|&d| d as f64).sum::<f64>() / iv.len() as f64;
+    // Fixes come every 100 ms, on the marks: every interval is 500 ms but for a fix lost on
+    // loopback now and then (which moves one decision to the next fix, never the cadence).
+    assert!(
+        on_time as f64 >= 0.95 * iv.len() as f64 && (mean - 500.0).abs() < 5.0,
+        "{on_time} of {} intervals at 500 ms, mean {mean:.1} ms: {iv:?}",
+        iv.len()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_barrage_of_garbage_and_foreign_frames_on_udpin_cannot_take_the_link() {
+    // The companion listens (udpin) and a real-time SITL (x10) streams to it (its UDP out, as
+    // ArduPilot SITL's 14550); a hostile sender floods the companion's port with garbage and with
+    // another system's MAVLink, including autopilot HEARTBEATs and DENIED acks.
+    let port = {
+        let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        s.local_addr().unwrap().port()
+    };
+    let listen: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let mut fc = FcConfig::new(Preset::Small);
+    fc.speedup = 10.0;
+    let sc = fc.generate(4, StartKind::Guidance);
+    let mut c = ServerConfig::new(fc, sc);
+    c.tcp = vec![];
+    c.udpin = vec![];
+    c.out = vec![listen];
+    let server = Server::bind(c).await.expect("bind");
+    let (stop_tx, srv) = spawn(server);
+    let s = Session::open(&Conn::UdpIn(listen.to_string()), 255, 191, None, None)
+        .await
+        .expect("open");
+    let done = Arc::new(AtomicBool::new(false));
+    let sent = Arc::new(AtomicU64::new(0));
+    let (d2, s2) = (done.clone(), sent.clone());
+    let flood = tokio::spawn(async move {
+        // Start once the companion has heard its vehicle (the first autopilot heard is the one
+        // it flies), then flood at about 8,000 datagrams/s until the flight ends (at most
+        // 400,000).
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        let sock = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let h = MavHeader {
+            system_id: 77,
+            component_id: 1,
+            sequence: 0,
+        };
+        let foreign = [
+            MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                custom_mode: 12,
+                mavtype: MavType::MAV_TYPE_FIXED_WING,
+                autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+                ..Default::default()
+            }),
+            MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                command: MavCmd::MAV_CMD_DO_GRIPPER,
+                result: MavResult::MAV_RESULT_DENIED,
+                ..Default::default()
+            }),
+            MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
+                relative_alt: 5_000,
+                ..Default::default()
+            }),
+        ];
+        let frames: Vec<Vec<u8>> = foreign
+            .iter()
+            .map(|m| {
+                let mut v = Vec::new();
+                mavlink::write_v2_msg(&mut v, h, m).unwrap();
+                v
+            })
+            .collect();
+        let mut x = 0x2545_f491_u32;
+        let mut i = 0u64;
+        while !d2.load(Ordering::SeqCst) && i < 400_000 {
+            let d: Vec<u8> = if i % 2 == 0 {
+                frames[(i / 2 % 3) as usize].clone()
+            } else {
+                // xorshift garbage, sometimes starting with a MAVLink 2 magic byte.
+                (0..(i % 64 + 1))
+                    .map(|j| {
+                        x ^= x << 13;
+                        x ^= x >> 17;
+                        x ^= x << 5;
+                        if j == 0 && i % 3 == 0 {
+                            0xFD
+                        } else {
+                            x as u8
+                        }
+                    })
+                    .collect()
+            };
+            let _ = sock.send_to(&d, listen).await;
+            i += 1;
+            s2.store(i, Ordering::SeqCst);
+            if i % 16 == 0 {
+                tokio::time::sleep(Duration::from_millis(2)).await;
+            }
+        }
+    });
+    let pc = Preset::Small.config();
+    let (mut g, mut a) = experts(&pc);
+    let r = tokio::time::timeout(
+        Duration::from_secs(120),
+        fly(s, &cfg(pc.clone(), 4), Some(false), &mut g, &mut a),
+    )
+    .await
+    .expect("in time")
+    .expect("flown");
+    done.store(true, Ordering::SeqCst);
+    let _ = flood.await;
+    let _ = stop_tx.send(());
+    let _ = srv.await;
+    let n = sent.load(Ordering::SeqCst);
+    assert!(n > 1000, "only {n} hostile datagrams were sent");
+    let res = &r.result;
+    assert!(res.success, "{res:?}");
+    assert_eq!(
+        res.impact_error_source,
+        skydrop::output::result::ImpactSource::Vehicle,
+        "{res:?}"
+    );
 }

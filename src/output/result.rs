@@ -1,9 +1,9 @@
-//! The result files of DESIGN.md "Commands and files": `result.json` of `fly`/`demo`
+//! The result files of docs/design.md "Commands and files": `result.json` of `fly`/`demo`
 //! ([`FlightResult`]), the `eval --json` summary ([`EvalSummary`]) and `episodes.csv`
 //! ([`EpisodeRow`], [`EpisodeCsvWriter`]).
 //!
 //! Field names are the contract: scripts and CI read these files, so the serde names here are
-//! exactly DESIGN.md's and the tests check them key by key. Optional values are written as
+//! exactly docs/design.md's and the tests check them key by key. Optional values are written as
 //! JSON `null` (never omitted) so that every key is always present, except
 //! `real_impact_error_m`, which the summary only has for the `mission` task. JSON is written
 //! atomically (temporary file + rename) so a reader never sees half a file. The statistics
@@ -69,6 +69,9 @@ pub enum Outcome {
     PilotOverride,
     /// Stopped for any other reason (ctrl-c, a refused command).
     Aborted,
+    /// The vehicle never ACCEPTED the release command (no answer, DENIED, FAILED,
+    /// UNSUPPORTED) while the release was still useful.
+    ReleaseFailed,
 }
 
 impl Outcome {
@@ -83,6 +86,7 @@ impl Outcome {
             Outcome::LinkLost => "link_lost",
             Outcome::PilotOverride => "pilot_override",
             Outcome::Aborted => "aborted",
+            Outcome::ReleaseFailed => "release_failed",
         }
     }
 }
@@ -597,6 +601,7 @@ mod tests {
             (Outcome::LinkLost, "link_lost"),
             (Outcome::PilotOverride, "pilot_override"),
             (Outcome::Aborted, "aborted"),
+            (Outcome::ReleaseFailed, "release_failed"),
         ];
         for (o, s) in all {
             assert_eq!(serde_json::to_value(o).expect("ser"), s);
