@@ -29,7 +29,7 @@ use skydrop_sitl::preset::{Preset, PresetConfig};
 use skydrop_sitl::scenario::{SimParams, StartKind};
 use skydrop_sitl::sensor::Threat;
 use std::collections::VecDeque;
-use std::io::{Read, Write};
+use std::io::Write;
 use std::time::{Duration, Instant};
 
 /// Errors of an environment (a dead link, a vehicle that does not answer).
@@ -108,21 +108,25 @@ impl Port for MemPort {
 }
 
 enum Sock {
+    /// A UDP socket and the peer to answer (udpin: the first sender).
     Udp(std::net::UdpSocket, Option<std::net::SocketAddr>),
-    Tcp(std::net::TcpStream),
+    /// A TCP stream: the `mavlink` crate's framing reads it (a frame split across reads, or
+    /// several in one, is reassembled), a clone of the stream writes.
+    Tcp {
+        reader: mavlink::MavlinkReader<std::net::TcpStream>,
+        writer: std::net::TcpStream,
+    },
 }
 
 /// A lockstep SITL over a socket (`link:udpout:HOST:PORT`, `link:udpin:ADDR:PORT`,
 /// `link:tcp:HOST:PORT`).
 pub struct SocketPort {
     sock: Sock,
-    /// Bytes received and not yet parsed into whole frames (TCP).
-    pending: Vec<u8>,
     /// Parsed messages not yet read.
     queue: VecDeque<MavMessage>,
     /// Outgoing sequence number.
     seq: u8,
-    /// Receive buffer.
+    /// Receive buffer (UDP datagrams).
     buf: Vec<u8>,
     /// SET_ATTITUDE_TARGET frames written to the socket (proof that it really goes over it).
     pub setpoints_sent: u64,
@@ -142,7 +146,11 @@ impl SocketPort {
             Conn::TcpOut(a) => {
                 let s = std::net::TcpStream::connect(&a)?;
                 s.set_nodelay(true)?;
-                Sock::Tcp(s)
+                let writer = s.try_clone()?;
+                Sock::Tcp {
+                    reader: mavlink::MavlinkReader::new(s),
+                    writer,
+                }
             }
             other => {
                 return Err(EnvError::Conn(format!(
@@ -152,42 +160,19 @@ impl SocketPort {
         };
         Ok(Self {
             sock,
-            pending: Vec::new(),
             queue: VecDeque::new(),
             seq: 0,
             buf: vec![0u8; 65536],
             setpoints_sent: 0,
         })
     }
+}
 
-    fn parse_pending(&mut self) {
-        let mut r = mavlink::MavlinkReader::new(&self.pending[..]);
-        let mut consumed_all = true;
-        loop {
-            match r.read_any_message::<MavMessage>() {
-                Ok((_, m)) => self.queue.push_back(m),
-                Err(mavlink::error::MessageReadError::Io(_)) => break,
-                Err(_) => {}
-            }
-        }
-        // A UDP datagram holds whole frames; on TCP keep a possibly partial tail (at most one
-        // frame) for the next read.
-        if let Sock::Tcp(_) = self.sock {
-            let tail = self.pending.len().min(280);
-            let keep = self.pending.split_off(self.pending.len() - tail);
-            // Re-parse the tail next time only if it did not parse now (cheap heuristic: keep
-            // it when the last byte read was not the end of a frame).
-            consumed_all = false;
-            self.pending = if self.queue.is_empty() {
-                keep
-            } else {
-                Vec::new()
-            };
-        }
-        if consumed_all {
-            self.pending.clear();
-        }
-    }
+fn timed_out(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+    )
 }
 
 impl Port for SocketPort {
@@ -209,7 +194,7 @@ impl Port for SocketPort {
                     None => s.send(&v)?,
                 };
             }
-            Sock::Tcp(s) => s.write_all(&v)?,
+            Sock::Tcp { writer, .. } => writer.write_all(&v)?,
         }
         Ok(())
     }
@@ -221,51 +206,53 @@ impl Port for SocketPort {
             if left.is_zero() {
                 return Ok(None);
             }
-            let n = match &mut self.sock {
+            match &mut self.sock {
                 Sock::Udp(s, peer) => {
                     s.set_read_timeout(Some(left))?;
-                    match s.recv_from(&mut self.buf) {
+                    let n = match s.recv_from(&mut self.buf) {
                         Ok((n, from)) => {
                             if peer.is_none() && s.peer_addr().is_err() {
                                 *peer = Some(from);
                             }
                             n
                         }
-                        Err(e)
-                            if matches!(
-                                e.kind(),
-                                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                            ) =>
-                        {
-                            return Ok(None)
-                        }
+                        Err(e) if timed_out(&e) => return Ok(None),
                         // ECONNREFUSED on loopback while the SITL is down: keep waiting.
                         Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => {
                             std::thread::sleep(left.min(Duration::from_millis(50)));
                             continue;
                         }
                         Err(e) => return Err(e.into()),
+                    };
+                    // A datagram holds whole frames.
+                    let mut r = mavlink::MavlinkReader::new(&self.buf[..n]);
+                    loop {
+                        match r.read_any_message::<MavMessage>() {
+                            Ok((_, m)) => self.queue.push_back(m),
+                            Err(mavlink::error::MessageReadError::Io(_)) => break,
+                            Err(_) => {}
+                        }
                     }
                 }
-                Sock::Tcp(s) => {
-                    s.set_read_timeout(Some(left))?;
-                    match s.read(&mut self.buf) {
-                        Ok(0) => return Err(EnvError::Timeout("the TCP connection closed".into())),
-                        Ok(n) => n,
-                        Err(e)
-                            if matches!(
-                                e.kind(),
-                                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                            ) =>
-                        {
+                Sock::Tcp { reader, writer } => {
+                    writer.set_read_timeout(Some(left))?;
+                    // The reader keeps a partial frame across a timed-out read.
+                    match reader.read_any_message::<MavMessage>() {
+                        Ok((_, m)) => self.queue.push_back(m),
+                        Err(mavlink::error::MessageReadError::Io(e)) if timed_out(&e) => {
                             return Ok(None)
                         }
-                        Err(e) => return Err(e.into()),
+                        Err(mavlink::error::MessageReadError::Io(e))
+                            if e.kind() == std::io::ErrorKind::UnexpectedEof =>
+                        {
+                            return Err(EnvError::Timeout("the TCP connection closed".into()))
+                        }
+                        Err(mavlink::error::MessageReadError::Io(e)) => return Err(e.into()),
+                        // A bad CRC or an unknown message: skipped, as the SITL does.
+                        Err(_) => {}
                     }
                 }
-            };
-            self.pending.extend_from_slice(&self.buf[..n]);
-            self.parse_pending();
+            }
         }
         Ok(self.queue.pop_front())
     }

@@ -156,3 +156,120 @@ fn offline_and_link_are_bit_identical_and_the_link_is_real() {
     );
     drop(relay);
 }
+
+/// A TCP proxy client <-> SITL that re-cuts the byte stream both ways into pieces of 1-40
+/// bytes (seeded), each written on its own with a pause, so frames arrive split anywhere.
+fn chopping_proxy(sitl: SocketAddr) -> SocketAddr {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind proxy");
+    let addr = l.local_addr().expect("addr");
+    std::thread::spawn(move || {
+        let Ok((client, _)) = l.accept() else { return };
+        let Ok(server) = std::net::TcpStream::connect(sitl) else {
+            return;
+        };
+        let _ = client.set_nodelay(true);
+        let _ = server.set_nodelay(true);
+        let pipe = |mut from: std::net::TcpStream, mut to: std::net::TcpStream, seed: u32| {
+            std::thread::spawn(move || {
+                use std::io::{Read, Write};
+                let mut x = seed;
+                let mut buf = [0u8; 4096];
+                while let Ok(n) = from.read(&mut buf) {
+                    if n == 0 {
+                        break;
+                    }
+                    let mut rest = &buf[..n];
+                    while !rest.is_empty() {
+                        x ^= x << 13;
+                        x ^= x >> 17;
+                        x ^= x << 5;
+                        let k = (1 + x % 40) as usize;
+                        let (piece, r) = rest.split_at(k.min(rest.len()));
+                        if to.write_all(piece).is_err() {
+                            return;
+                        }
+                        std::thread::sleep(Duration::from_micros(50));
+                        rest = r;
+                    }
+                }
+            })
+        };
+        let (c2, s2) = (
+            client.try_clone().expect("clone"),
+            server.try_clone().expect("clone"),
+        );
+        pipe(client, s2, 0x9e37_79b9);
+        pipe(server, c2, 0x85eb_ca6b);
+    });
+    addr
+}
+
+#[test]
+fn the_link_env_over_tcp_equals_offline_whatever_the_segmentation() {
+    // A link env that loses a split frame waits for it forever: fail after 90 s instead.
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        tcp_equals_offline();
+        let _ = tx.send(());
+    });
+    match rx.recv_timeout(Duration::from_secs(90)) {
+        Ok(()) => {}
+        Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+            panic!("the link env over the chopping TCP proxy did not finish in 90 s")
+        }
+        Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+            panic!("the link env over the chopping TCP proxy failed (see above)")
+        }
+    }
+}
+
+fn tcp_equals_offline() {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let mut fc = skydrop_sitl::FcConfig::new(Preset::Small);
+    fc.lockstep = true;
+    let sc = fc.generate(0, skydrop_sitl::scenario::StartKind::Guidance);
+    let mut c = skydrop_sitl::ServerConfig::new(fc, sc);
+    c.tcp = vec!["127.0.0.1:0".parse().unwrap()];
+    c.out = vec![];
+    c.udpin = vec![];
+    let server = rt
+        .block_on(skydrop_sitl::Server::bind(c))
+        .expect("bind sitl");
+    let tcp = server.addrs().tcp[0];
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let srv = rt.spawn(server.run(async {
+        let _ = stop_rx.await;
+    }));
+    let proxy = chopping_proxy(tcp);
+    for task in [Task::Guidance, Task::Aiming] {
+        let cfg = EnvConfig::new(Preset::Small, task, RewardParams::default());
+        let mut off = OfflineEnv::offline(cfg.clone());
+        let mut link = if task == Task::Guidance {
+            LinkEnv::link(&format!("tcp:{proxy}"), cfg).expect("link env")
+        } else {
+            // The proxy serves one client: a second env gets its own proxy.
+            LinkEnv::link(&format!("tcp:{}", chopping_proxy(tcp)), cfg).expect("link env")
+        };
+        for seed in [3u32, 11] {
+            let o1 = off.reset(seed).expect("offline reset").to_vec();
+            let o2 = link.reset(seed).expect("link reset").to_vec();
+            assert_eq!(o1, o2, "{task:?} seed {seed}: first observation");
+            for i in 0..120u32 {
+                let a = (0.7 * (i as f32 * 0.13).sin()).clamp(-1.0, 1.0);
+                let s1 = off.step(a).expect("offline step");
+                let s2 = link.step(a).expect("link step");
+                assert_eq!(s1, s2, "{task:?} seed {seed} step {i}");
+                assert_eq!(off.obs(), link.obs(), "{task:?} seed {seed} step {i}");
+                if s1.terminated || s1.truncated {
+                    break;
+                }
+            }
+        }
+    }
+    let _ = stop_tx.send(());
+    let _ = rt.block_on(srv);
+}
