@@ -8,6 +8,7 @@
 //! - [`mission`]: the mission-protocol download as a state machine (shared with the envs).
 //! - [`mdp`]: observations (Eq. 10-11), rewards (Eq. 13, 18-28), terminations, the release instant.
 //! - [`policy`]: model cards, the learned actor, the expert behind one trait.
+//! - [`shipped`]: where the shipped models are (beside the executable, else built in).
 //! - [`expert`]: the hand-written baseline (pursuit + potential field, analytic aiming).
 //! - [`companion`]: the fly loop (pre-flight, GUIDED, decisions, release, failsafes).
 //! - [`demo`]: the in-process lockstep SITL of `skydrop demo`.
@@ -34,6 +35,7 @@ pub mod mission;
 pub mod output;
 pub mod per;
 pub mod policy;
+pub mod shipped;
 pub mod td3;
 pub mod telemetry;
 pub mod train;

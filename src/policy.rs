@@ -323,12 +323,11 @@ impl TaskPolicy for ModelPolicy {
     }
 }
 
-/// The default model path of a preset and task: `models/<preset>-<task>.safetensors`.
+/// The default model path of a preset and task: the shipped
+/// `models/<preset>-<task>.safetensors`, found wherever the binary runs from
+/// ([`crate::shipped`]).
 pub fn default_model_path(preset: Preset, task: Task) -> PathBuf {
-    let root = std::env::var_os("SKYDROP_MODELS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("models"));
-    root.join(format!("{}-{}.safetensors", preset.name(), task.name()))
+    crate::shipped::model_path(preset, task)
 }
 
 #[cfg(test)]

@@ -180,7 +180,7 @@ fn demo_flies_the_shipped_paper_models_by_default() {
 
 #[test]
 fn an_incomplete_model_pair_flies_the_expert_and_says_why() {
-    // A working directory whose models/ has paper-aiming but no paper-guidance.
+    // A models folder (SKYDROP_MODELS) with paper-aiming but no paper-guidance.
     let dir = tempfile::tempdir().expect("tmp");
     let models = dir.path().join("models");
     std::fs::create_dir(&models).expect("mkdir");
@@ -191,9 +191,61 @@ fn an_incomplete_model_pair_flies_the_expert_and_says_why() {
         )
         .expect("copy");
     }
-    let (err, r) = demo(&["--seed", "0"], Some(dir.path()));
+    let out = dir.path().join("out");
+    let err = run_ok(
+        skydrop()
+            .args(["demo", "--seed", "0", "--out"])
+            .arg(&out)
+            .env("SKYDROP_MODELS", &models),
+        None,
+    );
+    let r = read_json(&out.join("result.json"));
     assert!(err.contains("paper-guidance.safetensors absent"), "{err}");
     assert!(!err.contains("paper-aiming.safetensors absent"), "{err}");
     assert_eq!(r["policy"], "expert");
     assert_eq!(r["preset"], "paper");
+}
+
+#[test]
+fn the_shipped_models_fly_from_any_working_directory_and_from_an_installed_binary() {
+    let elsewhere = tempfile::tempdir().expect("tmp");
+    // The built binary, run from a directory with no models/: it finds the checkout's models
+    // beside it (target/release/skydrop -> models/).
+    let (err, r) = demo(
+        &["--preset", "small", "--seed", "3"],
+        Some(elsewhere.path()),
+    );
+    assert_flew_the_pair(&r, "small");
+    assert!(!err.contains("absent"), "{err}");
+    // A copy of the binary installed alone (no models/ anywhere near it), run from yet another
+    // directory with a fresh cache: it flies the models built into it.
+    let prefix = tempfile::tempdir().expect("tmp");
+    let bin = prefix.path().join("bin");
+    std::fs::create_dir(&bin).expect("mkdir");
+    let exe = bin.join("skydrop");
+    std::fs::copy(env!("CARGO_BIN_EXE_skydrop"), &exe).expect("install");
+    let cache = tempfile::tempdir().expect("tmp");
+    let out = elsewhere.path().join("out-installed");
+    let o = Command::new(&exe)
+        .args(["demo", "--preset", "small", "--seed", "3", "--out"])
+        .arg(&out)
+        .current_dir(elsewhere.path())
+        .env("XDG_CACHE_HOME", cache.path())
+        .env_remove("SKYDROP_MODELS")
+        .output()
+        .expect("runs");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(0), "{err}");
+    let r2 = read_json(&out.join("result.json"));
+    assert_flew_the_pair(&r2, "small");
+    assert!(
+        r2["model"]
+            .as_str()
+            .expect("model")
+            .starts_with(&*cache.path().to_string_lossy()),
+        "{r2}"
+    );
+    // The same flight either way.
+    assert_eq!(r["impact_error_m"], r2["impact_error_m"]);
+    assert_eq!(r["flight_time_s"], r2["flight_time_s"]);
 }
