@@ -17,7 +17,7 @@
 
 use crate::link::{LinkError, Session};
 use crate::mdp::{
-    derive, find_release, model_airframe, terminal, Kinematics, MissionGeom, Outcome, Task,
+    self, derive, find_release, model_airframe, terminal, Kinematics, MissionGeom, Outcome, Task,
 };
 use crate::mission::Download;
 use crate::output::result::{
@@ -560,7 +560,9 @@ impl Flight<'_> {
                 if out.replaced {
                     eprintln!("warning: policy output non-finite or out of range: wings level");
                 }
-                nz = out.nz;
+                // Through the f32 action every env steps with: the same N_z to the bit.
+                let nz_max = self.cfg.preset.nz_max;
+                nz = mdp::action_nz(mdp::nz_action(out.nz, nz_max), nz_max);
                 steps += 1;
                 next_decision_ms = next_mark(next_decision_ms, k.time_ms, DECISION_MS);
             }
@@ -774,22 +776,23 @@ pub async fn fly(
     // Pre-flight: a fresh fix, armed, airborne, telemetry rate.
     let want_fix = s.tel.fixes + 1;
     if lockstep {
-        let _ = s
-            .command(
-                MavCmd::MAV_CMD_REQUEST_MESSAGE,
-                [33.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-            )
-            .await;
-        let _ = s
-            .command(
-                MavCmd::MAV_CMD_REQUEST_MESSAGE,
-                [30.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-            )
-            .await;
-        s.wait_for(Duration::from_secs(2), |m| {
-            matches!(m, MavMessage::ATTITUDE(_))
-        })
-        .await;
+        // Nothing streams until the vehicle is stepped: ask for the fix, the attitude, and the
+        // airspeed and wind the episode constants come from (as the envs read them from the
+        // reset's burst), each answered right after its ack.
+        for id in [33u32, 30, 74, 168] {
+            let asked = s
+                .command(
+                    MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                    [id as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                )
+                .await;
+            if matches!(asked, Ok(MavResult::MAV_RESULT_ACCEPTED)) {
+                s.wait_for(Duration::from_secs(2), |m| {
+                    mavlink::Message::message_id(m) == id
+                })
+                .await;
+            }
+        }
         if s.tel.fixes < want_fix {
             return Err(FlyError::Preflight(
                 "the lockstep vehicle sent no telemetry when asked".into(),

@@ -638,12 +638,7 @@ impl<P: Port> Env<P> {
         if self.done {
             return Err(EnvError::Vehicle("step after the episode ended".into()));
         }
-        let a = if action.is_finite() {
-            action.clamp(-1.0, 1.0) as f64
-        } else {
-            0.0
-        };
-        let nz = a * self.cfg.preset.nz_max;
+        let nz = mdp::action_nz(action, self.cfg.preset.nz_max);
         let k = self.k;
         let sp = setpoint(
             self.target,

@@ -332,7 +332,7 @@ fn fly_episode<P: Port>(
         };
         let p = slot.ok_or_else(|| EnvError::Vehicle("no policy for the task".into()))?;
         let cmd = p.command(&k, g, &d);
-        let s = env.step((cmd.nz / nz_max) as f32)?;
+        let s = env.step(mdp::nz_action(cmd.nz, nz_max))?;
         steps += 1;
         if !(s.terminated || s.truncated) {
             continue;

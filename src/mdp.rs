@@ -425,6 +425,23 @@ impl Outcome {
     }
 }
 
+/// The commanded N_z of a normalised action (Eq. 12): `N_z max * a`, `a` clamped to [-1, 1],
+/// a non-finite action wings level. Actions are f32, as every learner's are; the companion
+/// rounds its policy's N_z through [`nz_action`] too, so a flight and an env episode command
+/// bit-identical N_z.
+pub fn action_nz(action: f32, nz_max: f64) -> f64 {
+    if action.is_finite() {
+        action.clamp(-1.0, 1.0) as f64 * nz_max
+    } else {
+        0.0
+    }
+}
+
+/// The normalised (f32) action of a commanded N_z: the inverse of [`action_nz`].
+pub fn nz_action(nz: f64, nz_max: f64) -> f32 {
+    (nz / nz_max) as f32
+}
+
 /// Terminal condition of a state (Eq. 3 for guidance, Eq. 6 for aiming), release excluded
 /// (see [`find_release`]). Truncation is the caller's step count.
 pub fn terminal(task: Task, k: &Kinematics, m: &MissionGeom, d: &Derived) -> Option<Outcome> {

@@ -998,10 +998,10 @@ impl TrainEnv {
             ),
         };
         match (g, d) {
-            (Some(g), Some(d)) => {
-                (expert::command_with(guide, tangent_margin, task, &k, g, d, nz_max) / nz_max)
-                    as f32
-            }
+            (Some(g), Some(d)) => crate::mdp::nz_action(
+                expert::command_with(guide, tangent_margin, task, &k, g, d, nz_max),
+                nz_max,
+            ),
             _ => 0.0,
         }
     }

@@ -1,0 +1,265 @@
+//! One mission, one flight: `skydrop demo`, `skydrop fly` against a lockstep SITL and
+//! `skydrop eval --task mission` fly bit-identical flights for the same seed (the same release
+//! state, predicted and real impact, flight time to the release), and so do the companion's
+//! fly loop and the offline env driven through the library, in wind, for models and experts.
+
+use skydrop::companion::{fly, FlyConfig, ReleaseMethod, SetpointForm};
+use skydrop::eval::{evaluate, EvalConfig, EvalTask, PolicySource};
+use skydrop::expert::Guide;
+use skydrop::link::{Conn, Session};
+use skydrop::mdp::Task;
+use skydrop::output::PolicyKind;
+use skydrop::policy::{ExpertPolicy, ModelPolicy, TaskPolicy};
+use skydrop_sitl::preset::Preset;
+use skydrop_sitl::scenario::{SimParams, StartKind};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+fn model(preset: Preset, task: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join(format!("models/{}-{task}.safetensors", preset.name()))
+}
+
+fn fly_cfg(preset: Preset, seed: u64) -> FlyConfig {
+    FlyConfig {
+        preset: preset.config(),
+        policy: PolicyKind::Model,
+        model_desc: None,
+        target_seq: None,
+        upload: None,
+        no_mode_change: false,
+        setpoint: SetpointForm::Bank,
+        release: ReleaseMethod::Gripper,
+        release_lead_ms: 0,
+        threat_margin_m: 0.0,
+        area_margin_m: 0.0,
+        link_timeout: Duration::from_secs(5),
+        seed: Some(seed),
+        status: false,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
+    let cases = [
+        (Preset::Small, true, [0.0, 0.0], 7_000_005u32),
+        (Preset::Small, true, [3.0, -4.0], 7_000_011),
+        (Preset::Small, false, [0.0, 0.0], 7_000_005),
+        (Preset::Small, false, [3.0, -4.0], 7_000_011),
+        (Preset::Paper, false, [3.0, -4.0], 7_000_011),
+    ];
+    for (preset, learned, wind, seed) in cases {
+        let pc = preset.config();
+        let sim = SimParams {
+            wind_ne_m_s: wind,
+            ..SimParams::default()
+        };
+        let what = format!("{preset:?} learned {learned} wind {wind:?} seed {seed}");
+        let sitl = skydrop::demo::start_sitl(preset, sim.clone(), seed)
+            .await
+            .expect("sitl");
+        let s = Session::open(
+            &Conn::parse(&sitl.conn).expect("conn"),
+            255,
+            191,
+            None,
+            None,
+        )
+        .await
+        .expect("open");
+        let (mut g, mut a): (Box<dyn TaskPolicy>, Box<dyn TaskPolicy>) = if learned {
+            (
+                Box::new(
+                    ModelPolicy::load(&model(preset, "guidance"), &pc, Task::Guidance).unwrap(),
+                ),
+                Box::new(ModelPolicy::load(&model(preset, "aiming"), &pc, Task::Aiming).unwrap()),
+            )
+        } else {
+            (
+                Box::new(ExpertPolicy::expert(Task::Guidance, pc.nz_max)),
+                Box::new(ExpertPolicy::expert(Task::Aiming, pc.nz_max)),
+            )
+        };
+        let r = fly(
+            s,
+            &fly_cfg(preset, seed as u64),
+            Some(true),
+            g.as_mut(),
+            a.as_mut(),
+        )
+        .await
+        .expect("flown");
+        sitl.stop().await;
+        let e = evaluate(&EvalConfig {
+            task: EvalTask::Mission,
+            preset,
+            policy: if learned {
+                PolicySource::Pair(model(preset, "guidance"), model(preset, "aiming"))
+            } else {
+                PolicySource::Expert(Guide::Expert)
+            },
+            episodes: 1,
+            seed_base: seed as u64,
+            link: None,
+            threads: 1,
+            tracks: 1,
+            tangent_margin: 1.0,
+            sim,
+        })
+        .expect("evaluated");
+        let row = &e.rows[0];
+        let track = &e.tracks.episodes[0].track;
+        // The eval track ends with the release state; the flight's with the last decision.
+        assert_eq!(r.track.len() + 1, track.len(), "{what}");
+        for (i, (p, q)) in r.track.iter().zip(track).enumerate() {
+            assert!(
+                p.n == q[0] && p.e == q[1],
+                "{what}: step {i} differs: {p:?} vs {q:?}"
+            );
+        }
+        let res = &r.result;
+        assert_eq!(
+            res.reported_impact_error_m, row.real_impact_error_m,
+            "{what}"
+        );
+        assert_eq!(
+            res.predicted_impact_error_m, row.predicted_impact_error_m,
+            "{what}"
+        );
+        assert_eq!(res.flight_time_s, row.flight_time_s, "{what}");
+        assert_eq!(res.min_threat_edge_m, row.min_threat_edge_m, "{what}");
+        assert_eq!(res.outcome, row.outcome, "{what}");
+    }
+}
+
+fn read_json(p: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).expect("json")).expect("parse")
+}
+
+#[test]
+fn demo_fly_and_eval_report_the_same_flight() {
+    let seed = 7_000_005u64;
+    let d = tempfile::tempdir().expect("tmp");
+    let skydrop = || Command::new(env!("CARGO_BIN_EXE_skydrop"));
+    // demo
+    let o = skydrop()
+        .args([
+            "demo",
+            "--preset",
+            "small",
+            "--seed",
+            &seed.to_string(),
+            "--out",
+        ])
+        .arg(d.path().join("demo"))
+        .output()
+        .expect("demo");
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let demo = read_json(&d.path().join("demo/result.json"));
+    // eval
+    let o = skydrop()
+        .args([
+            "eval",
+            "--task",
+            "mission",
+            "--preset",
+            "small",
+            "--episodes",
+            "1",
+        ])
+        .args(["--seed-base", &seed.to_string(), "--json"])
+        .arg(d.path().join("eval.json"))
+        .arg("--out")
+        .arg(d.path().join("eval"))
+        .output()
+        .expect("eval");
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let csv = std::fs::read_to_string(d.path().join("eval/episodes.csv")).expect("csv");
+    let mut rows = csv.lines();
+    let head: Vec<&str> = rows.next().expect("header").split(',').collect();
+    let row: Vec<&str> = rows.next().expect("row").split(',').collect();
+    let col = |name: &str| -> f64 {
+        let i = head.iter().position(|h| *h == name).expect(name);
+        row[i].parse().expect(name)
+    };
+    // fly, against a lockstep SITL of the same seed (in-process, on a loopback UDP port)
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let mut fc = skydrop_sitl::FcConfig::new(Preset::Small);
+    fc.lockstep = true;
+    let sc = fc.generate(seed, StartKind::Guidance);
+    let mut c = skydrop_sitl::ServerConfig::new(fc, sc);
+    c.tcp = vec![];
+    c.out = vec![];
+    c.udpin = vec!["127.0.0.1:0".parse().expect("addr")];
+    let server = rt.block_on(skydrop_sitl::Server::bind(c)).expect("bind");
+    let udp = server.addrs().udpin[0];
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let srv = rt.spawn(server.run(async {
+        let _ = stop_rx.await;
+    }));
+    let o = skydrop()
+        .args([
+            "fly",
+            "--connect",
+            &format!("udpout:{udp}"),
+            "--preset",
+            "small",
+            "--out",
+        ])
+        .arg(d.path().join("fly"))
+        .output()
+        .expect("fly");
+    let _ = stop_tx.send(());
+    let _ = rt.block_on(srv);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let fly = read_json(&d.path().join("fly/result.json"));
+    for r in [&demo, &fly] {
+        assert_eq!(r["impact_error_source"], "vehicle", "{r}");
+        assert_eq!(
+            r["reported_impact_error_m"].as_f64(),
+            Some(col("real_impact_error_m")),
+            "{r}"
+        );
+        assert_eq!(
+            r["predicted_impact_error_m"].as_f64(),
+            Some(col("predicted_impact_error_m")),
+            "{r}"
+        );
+        assert_eq!(
+            r["flight_time_s"].as_f64(),
+            Some(col("flight_time_s")),
+            "{r}"
+        );
+        assert_eq!(
+            r["release"]["time_s"].as_f64(),
+            Some(col("flight_time_s")),
+            "{r}"
+        );
+        assert_eq!(
+            r["min_threat_edge_m"].as_f64(),
+            Some(col("min_threat_edge_m")),
+            "{r}"
+        );
+    }
+    assert_eq!(demo["release"], fly["release"]);
+}
