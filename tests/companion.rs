@@ -640,7 +640,7 @@ async fn a_barrage_of_garbage_and_foreign_frames_on_udpin_cannot_take_the_link()
         let mut x = 0x2545_f491_u32;
         let mut i = 0u64;
         while !d2.load(Ordering::SeqCst) && i < 400_000 {
-            let d: Vec<u8> = if i % 2 == 0 {
+            let d: Vec<u8> = if i.is_multiple_of(2) {
                 frames[(i / 2 % 3) as usize].clone()
             } else {
                 // xorshift garbage, sometimes starting with a MAVLink 2 magic byte.
@@ -649,7 +649,7 @@ async fn a_barrage_of_garbage_and_foreign_frames_on_udpin_cannot_take_the_link()
                         x ^= x << 13;
                         x ^= x >> 17;
                         x ^= x << 5;
-                        if j == 0 && i % 3 == 0 {
+                        if j == 0 && i.is_multiple_of(3) {
                             0xFD
                         } else {
                             x as u8
@@ -660,7 +660,7 @@ async fn a_barrage_of_garbage_and_foreign_frames_on_udpin_cannot_take_the_link()
             let _ = sock.send_to(&d, listen).await;
             i += 1;
             s2.store(i, Ordering::SeqCst);
-            if i % 16 == 0 {
+            if i.is_multiple_of(16) {
                 tokio::time::sleep(Duration::from_millis(2)).await;
             }
         }

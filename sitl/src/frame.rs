@@ -7,9 +7,7 @@
 //! checked by the crate), decodes them into the typed message when it can, and otherwise
 //! recognises an unknown command and writes its COMMAND_ACK by hand.
 
-use mavlink::dialects::ardupilotmega::{
-    MavCmd, MavMessage, MavResult, COMMAND_ACK_DATA,
-};
+use mavlink::dialects::ardupilotmega::{MavCmd, MavMessage, MavResult, COMMAND_ACK_DATA};
 use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader, Message, SigningData};
 
 /// COMMAND_LONG's message id.
@@ -34,7 +32,7 @@ pub struct UnknownCommand {
 #[derive(Debug)]
 pub enum Decoded {
     /// A message of the dialect.
-    Msg(MavHeader, MavMessage),
+    Msg(MavHeader, Box<MavMessage>),
     /// A COMMAND_LONG / COMMAND_INT with a command id outside the dialect.
     UnknownCommand(MavHeader, UnknownCommand),
     /// A valid frame that does not decode otherwise (skipped, as ArduPilot does).
@@ -55,7 +53,7 @@ pub fn decode(raw: &MAVLinkMessageRaw) -> Decoded {
     let h = header(raw);
     let id = raw.message_id();
     match MavMessage::parse(raw.version(), id, raw.payload()) {
-        Ok(m) => Decoded::Msg(h, m),
+        Ok(m) => Decoded::Msg(h, Box::new(m)),
         Err(_) => match unknown_command(id, raw.payload()) {
             Some(c) => Decoded::UnknownCommand(h, c),
             None => Decoded::Skip,
@@ -182,7 +180,9 @@ mod tests {
         let f = command_long_frame(400);
         let mut r = mavlink::MavlinkReader::new(&f[..]);
         let raw = r.read_any_raw_message_signed::<MavMessage>(None).unwrap();
-        assert!(matches!(decode(&raw), Decoded::Msg(_, MavMessage::COMMAND_LONG(_))));
+        assert!(
+            matches!(decode(&raw), Decoded::Msg(_, m) if matches!(*m, MavMessage::COMMAND_LONG(_)))
+        );
     }
 
     #[test]
@@ -192,7 +192,13 @@ mod tests {
             component_id: 1,
             sequence: 9,
         };
-        let f = command_ack_frame(h, 31999, MavResult::MAV_RESULT_UNSUPPORTED, (255, 190), None);
+        let f = command_ack_frame(
+            h,
+            31999,
+            MavResult::MAV_RESULT_UNSUPPORTED,
+            (255, 190),
+            None,
+        );
         let mut r = mavlink::MavlinkReader::new(&f[..]);
         let raw = r
             .read_any_raw_message_signed::<MavMessage>(None)
@@ -204,12 +210,21 @@ mod tests {
         // Signed: the signature verifies with the same key.
         let key = [5u8; 32];
         let sd = SigningData::from_config(mavlink::SigningConfig::new(key, 0, true, false));
-        let f = command_ack_frame(h, 31999, MavResult::MAV_RESULT_UNSUPPORTED, (255, 190), Some(&sd));
+        let f = command_ack_frame(
+            h,
+            31999,
+            MavResult::MAV_RESULT_UNSUPPORTED,
+            (255, 190),
+            Some(&sd),
+        );
         let check = SigningData::from_config(mavlink::SigningConfig::new(key, 0, true, false));
         let mut r = mavlink::MavlinkReader::new(&f[..]);
         let raw = r
             .read_any_raw_message_signed::<MavMessage>(Some(&check))
             .expect("signature valid");
-        assert_eq!(u16::from_le_bytes([raw.payload()[0], raw.payload()[1]]), 31999);
+        assert_eq!(
+            u16::from_le_bytes([raw.payload()[0], raw.payload()[1]]),
+            31999
+        );
     }
 }

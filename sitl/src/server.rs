@@ -472,7 +472,7 @@ impl Core {
                     .await
                 {
                     Ok(raw) => match frame::decode(&raw) {
-                        Decoded::Msg(h, m) => Event::Msg(id, h, Box::new(m)),
+                        Decoded::Msg(h, m) => Event::Msg(id, h, m),
                         Decoded::UnknownCommand(h, c) => Event::Unknown(id, h, c),
                         Decoded::Skip => continue,
                     },

@@ -880,7 +880,10 @@ fn raw_acks(bytes: &[u8]) -> Vec<(u16, u8)> {
         match r.read_any_raw_message_signed::<MavMessage>(None) {
             Ok(raw) if raw.message_id() == 77 => {
                 let p = raw.payload();
-                v.push((u16::from_le_bytes([p[0], p[1]]), p.get(2).copied().unwrap_or(0)));
+                v.push((
+                    u16::from_le_bytes([p[0], p[1]]),
+                    p.get(2).copied().unwrap_or(0),
+                ));
             }
             Ok(_) | Err(MessageReadError::Parse(_)) => continue,
             Err(MessageReadError::Io(_)) => break,
@@ -911,7 +914,12 @@ async fn an_unknown_command_id_is_answered_unsupported_over_udp_and_tcp() {
                 got = raw_acks(&buf[..n]);
             }
         }
-        assert_eq!(got, vec![(31999, 3)], "COMMAND_{}", if int { "INT" } else { "LONG" });
+        assert_eq!(
+            got,
+            vec![(31999, 3)],
+            "COMMAND_{}",
+            if int { "INT" } else { "LONG" }
+        );
     }
     // TCP, the frame split in two writes.
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -924,7 +932,8 @@ async fn an_unknown_command_id_is_answered_unsupported_over_udp_and_tcp() {
     let end = tokio::time::Instant::now() + Duration::from_secs(3);
     while tokio::time::Instant::now() < end {
         let mut buf = vec![0u8; 4096];
-        if let Ok(Ok(n)) = tokio::time::timeout(Duration::from_millis(300), tcp.read(&mut buf)).await
+        if let Ok(Ok(n)) =
+            tokio::time::timeout(Duration::from_millis(300), tcp.read(&mut buf)).await
         {
             all.extend_from_slice(&buf[..n]);
             if raw_acks(&all).contains(&(31999, 3)) {
@@ -944,6 +953,9 @@ async fn an_unknown_command_id_is_answered_unsupported_over_udp_and_tcp() {
     if let Ok(Ok((n, _))) =
         tokio::time::timeout(Duration::from_millis(500), sock.recv_from(&mut buf)).await
     {
-        assert!(raw_acks(&buf[..n]).is_empty(), "answered a command for system 42");
+        assert!(
+            raw_acks(&buf[..n]).is_empty(),
+            "answered a command for system 42"
+        );
     }
 }
