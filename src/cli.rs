@@ -716,10 +716,18 @@ pub async fn run_fly(a: FlyArgs) -> i32 {
             return EXIT_CANNOT_FLY;
         }
     };
-    let rep = tokio::select! {
-        r = companion::fly(s, &fc, None, pol.guidance.as_mut(), pol.aiming.as_mut()) => r,
-        _ = tokio::signal::ctrl_c() => { eprintln!("interrupted"); return EXIT_FAILED; }
-    };
+    // Ctrl-C ends the flight `aborted`: the vehicle goes to LOITER and result.json is written.
+    let rep = companion::fly_until(
+        s,
+        &fc,
+        None,
+        pol.guidance.as_mut(),
+        pol.aiming.as_mut(),
+        async {
+            let _ = tokio::signal::ctrl_c().await;
+        },
+    )
+    .await;
     finish(rep, &a.p.out)
 }
 

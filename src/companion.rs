@@ -31,6 +31,9 @@ use skydrop_sitl::geo::{units, Geodetic, Ned, Origin};
 use skydrop_sitl::payload::{self, FallState};
 use skydrop_sitl::preset::{timing, PresetConfig};
 use skydrop_sitl::sensor::Threat;
+use std::future::Future;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Simulator command: reset an episode from a seed (skydrop-sitl).
@@ -68,6 +71,9 @@ pub enum FlyError {
     /// The mission/fence transfer failed.
     #[error("mission transfer failed: {0}")]
     Mission(String),
+    /// Interrupted (Ctrl-C) before the flight began: nothing was commanded.
+    #[error("interrupted before the flight began")]
+    Interrupted,
 }
 
 /// Options of one flight.
@@ -309,6 +315,8 @@ struct Flight<'a> {
     last_status: Instant,
     /// (wall, vehicle ms) when commanding started, for the clock rate.
     clock0: Option<(Instant, u64)>,
+    /// Set when the shutdown future completed (Ctrl-C): end `aborted`, vehicle to LOITER.
+    stop: Arc<AtomicBool>,
 }
 
 /// Release tries before the flight ends `release_failed` (fewer once the release is no
@@ -503,6 +511,10 @@ impl Flight<'_> {
         let mut nz = 0.0;
         let mut lost: Option<Instant> = None;
         loop {
+            if self.stop.load(Ordering::SeqCst) {
+                eprintln!("interrupted: flight aborted");
+                return End::Failed(ResultOutcome::Aborted);
+            }
             let Some(k) = self.kin() else {
                 return End::Failed(ResultOutcome::Aborted);
             };
@@ -667,14 +679,56 @@ impl Flight<'_> {
 
 /// Flies one mission over an open session. `lockstep`: the vehicle is a lockstep SITL.
 pub async fn fly(
-    mut s: Session,
+    s: Session,
     cfg: &FlyConfig,
     lockstep: Option<bool>,
     guidance: &mut dyn TaskPolicy,
     aiming: &mut dyn TaskPolicy,
 ) -> Result<FlightReport, FlyError> {
+    fly_until(s, cfg, lockstep, guidance, aiming, std::future::pending()).await
+}
+
+/// [`fly`] until `shutdown` completes (the binary passes Ctrl-C): then the flight ends
+/// `aborted` at once, the vehicle is switched to LOITER (unless `--no-mode-change`) and the
+/// report is returned as for any other end. Before the flight (pre-flight checks) it is
+/// [`FlyError::Interrupted`].
+pub async fn fly_until(
+    s: Session,
+    cfg: &FlyConfig,
+    lockstep: Option<bool>,
+    guidance: &mut dyn TaskPolicy,
+    aiming: &mut dyn TaskPolicy,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<FlightReport, FlyError> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let st = stop.clone();
+    let watcher = tokio::spawn(async move {
+        shutdown.await;
+        st.store(true, Ordering::SeqCst);
+    });
+    let r = fly_inner(s, cfg, lockstep, guidance, aiming, stop).await;
+    watcher.abort();
+    r
+}
+
+async fn fly_inner(
+    mut s: Session,
+    cfg: &FlyConfig,
+    lockstep: Option<bool>,
+    guidance: &mut dyn TaskPolicy,
+    aiming: &mut dyn TaskPolicy,
+    stop: Arc<AtomicBool>,
+) -> Result<FlightReport, FlyError> {
+    let interrupted = || -> Result<(), FlyError> {
+        if stop.load(Ordering::SeqCst) {
+            Err(FlyError::Interrupted)
+        } else {
+            Ok(())
+        }
+    };
     s.wait_heartbeat(Duration::from_secs(10), "the link")
         .await?;
+    interrupted()?;
     let lockstep = match lockstep {
         Some(l) => l,
         None => s.param("SIM_LOCKSTEP").await.is_some_and(|v| v > 0.5),
@@ -720,8 +774,10 @@ pub async fn fly(
     if let Some((target, threats)) = &cfg.upload {
         upload_mission(&mut s, target, threats).await?;
     }
+    interrupted()?;
     let mission = download(&mut s, MavMissionType::MAV_MISSION_TYPE_MISSION).await?;
     let fence = download(&mut s, MavMissionType::MAV_MISSION_TYPE_FENCE).await?;
+    interrupted()?;
     // Home: HOME_POSITION, else the mission's seq 0.
     if s.tel.home.is_none() {
         if let Some(h) = mission.first() {
@@ -830,6 +886,7 @@ pub async fn fly(
             )));
         }
     }
+    interrupted()?;
     if !s.tel.armed {
         return Err(FlyError::Preflight("the vehicle is not armed".into()));
     }
@@ -881,6 +938,7 @@ pub async fn fly(
             start_ms: 0,
             last_status: Instant::now(),
             clock0: None,
+            stop: stop.clone(),
         };
         if !f.set_mode(mode::GUIDED).await {
             return Err(FlyError::Preflight("the vehicle refused GUIDED".into()));
@@ -927,6 +985,7 @@ pub async fn fly(
         start_ms: 0,
         last_status: Instant::now(),
         clock0: None,
+        stop: stop.clone(),
     };
     finish(f, guidance, aiming).await
 }
@@ -1031,7 +1090,7 @@ async fn finish(
             let limit = k.time_ms + ((imp.fall_time_s + 5.0) * 1000.0) as u64;
             let wall = Instant::now();
             loop {
-                if f.s.tel.impact.is_some_and(|r| r.have[0]) {
+                if f.s.tel.impact.is_some_and(|r| r.have[0]) || f.stop.load(Ordering::SeqCst) {
                     break;
                 }
                 let now = f.s.tel.time_ms().unwrap_or(0);
@@ -1087,7 +1146,9 @@ async fn finish(
         && outcome != ResultOutcome::PilotOverride
         && outcome != ResultOutcome::LinkLost
     {
-        let m = if release.is_some() {
+        // After a release, or when the operator interrupted: LOITER where it is. After an
+        // abort by a failsafe: RTL.
+        let m = if release.is_some() || f.stop.load(Ordering::SeqCst) {
             mode::LOITER
         } else {
             mode::RTL

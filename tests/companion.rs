@@ -688,3 +688,77 @@ async fn a_barrage_of_garbage_and_foreign_frames_on_udpin_cannot_take_the_link()
         "{res:?}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ctrl_c_ends_fly_aborted_with_result_json_and_the_vehicle_in_loiter() {
+    let (server, udp, tcp) = realtime_sitl(13, 5.0).await;
+    let (stop_tx, srv) = spawn(server);
+    let out = tempfile::tempdir().expect("tmp");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_skydrop"))
+        .args([
+            "fly",
+            "--connect",
+            &format!("udpout:{udp}"),
+            "--preset",
+            "small",
+        ])
+        .args(["--policy", "expert", "--out"])
+        .arg(out.path())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("fly");
+    // A GCS on TCP watches the mode; interrupt once the companion has the vehicle in GUIDED.
+    let gcs = mavlink::connect_async::<MavMessage>(&format!("tcpout:{tcp}"))
+        .await
+        .expect("gcs");
+    let mode = |want: u32| {
+        let gcs = &gcs;
+        async move {
+            let t = std::time::Instant::now();
+            while t.elapsed() < Duration::from_secs(20) {
+                if let Ok(Ok((_, MavMessage::HEARTBEAT(hb)))) =
+                    tokio::time::timeout(Duration::from_secs(2), gcs.recv()).await
+                {
+                    if hb.autopilot == MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA
+                        && hb.custom_mode == want
+                    {
+                        return true;
+                    }
+                }
+            }
+            false
+        }
+    };
+    assert!(mode(15).await, "never in GUIDED");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    // SIGINT, as Ctrl-C sends it (bash's builtin kill: no procps needed).
+    let st = std::process::Command::new("bash")
+        .args(["-c", &format!("kill -INT {}", child.id())])
+        .status()
+        .expect("kill");
+    assert!(st.success());
+    let t = std::time::Instant::now();
+    let code = loop {
+        if let Some(s) = child.try_wait().expect("wait") {
+            break s.code();
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(20),
+            "fly did not exit after Ctrl-C"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let mut err = String::new();
+    use std::io::Read;
+    let _ = child.stderr.take().map(|mut e| e.read_to_string(&mut err));
+    assert_eq!(code, Some(1), "{err}");
+    let r: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.path().join("result.json")).expect("result.json"),
+    )
+    .expect("json");
+    assert_eq!(r["outcome"], "aborted", "{r}");
+    assert_eq!(r["success"], false);
+    assert!(mode(12).await, "the vehicle is not in LOITER after Ctrl-C");
+    let _ = stop_tx.send(());
+    let _ = srv.await;
+}
