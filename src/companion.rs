@@ -19,7 +19,7 @@ use crate::link::{LinkError, Session};
 use crate::mdp::{
     self, derive, find_release, model_airframe, terminal, Kinematics, MissionGeom, Outcome, Task,
 };
-use crate::mission::Download;
+use crate::mission::{self, Download, StepPlan};
 use crate::output::result::{
     FlightResult, ImpactSource, Outcome as ResultOutcome, PolicyKind, Release,
 };
@@ -36,10 +36,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-/// Simulator command: reset an episode from a seed (skydrop-sitl).
-pub const MAV_CMD_USER_1: u32 = 31010;
-/// Simulator command: advance a lockstep SITL by param1 substeps (skydrop-sitl).
-pub const MAV_CMD_USER_2: u32 = 31011;
+pub use crate::mission::{cmd_id, MAV_CMD_USER_1, MAV_CMD_USER_2};
 
 /// How the turn command is sent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -170,9 +167,9 @@ pub async fn download(
     let mut d = Download::new(mission_type, s.target);
     while !d.done() {
         let mut ok = false;
-        for _ in 0..5 {
+        for _ in 0..mission::DOWNLOAD_TRIES {
             s.send(&d.request()).await;
-            if s.wait_for(Duration::from_millis(1000), |m| d.on(m))
+            if s.wait_for(mission::DOWNLOAD_WAIT, |m| d.on(m))
                 .await
                 .is_some()
             {
@@ -182,8 +179,9 @@ pub async fn download(
         }
         if !ok {
             return Err(FlyError::Mission(format!(
-                "no {} after 5 tries",
-                d.waiting_for()
+                "no {} after {} tries",
+                d.waiting_for(),
+                mission::DOWNLOAD_TRIES
             )));
         }
     }
@@ -279,28 +277,6 @@ pub fn setpoint(target: (u8, u8), form: SetpointForm, nz: f64, v: f64, time_ms: 
         type_mask: AttitudeTargetTypemask::from_bits_retain(mask),
         ..Default::default()
     })
-}
-
-/// The decision period in vehicle milliseconds.
-pub const DECISION_MS: u64 = (timing::DECISION_PERIOD * 1000.0) as u64;
-
-/// The next decision mark after a decision at vehicle time `now_ms` for the mark `mark_ms`:
-/// marks fall every `period_ms` from the first decision, and a decision is taken at the first
-/// fix at or after each mark; marks already passed without a fix are skipped, so the cadence
-/// never drifts by the fix interval.
-pub fn next_mark(mark_ms: u64, now_ms: u64, period_ms: u64) -> u64 {
-    let next = mark_ms + period_ms;
-    if next > now_ms {
-        next
-    } else {
-        // Skip the marks missed (a lost fix, a stalled link): the first one after `now_ms`.
-        next + (now_ms - next) / period_ms * period_ms + period_ms
-    }
-}
-
-/// A MavCmd from its number (the MAV_CMD_USER_* ones).
-pub fn cmd_id(n: u32) -> MavCmd {
-    num_traits::FromPrimitive::from_u32(n).unwrap_or(MavCmd::MAV_CMD_USER_1)
 }
 
 struct Flight<'a> {
@@ -576,19 +552,20 @@ impl Flight<'_> {
                 let nz_max = self.cfg.preset.nz_max;
                 nz = mdp::action_nz(mdp::nz_action(out.nz, nz_max), nz_max);
                 steps += 1;
-                next_decision_ms = next_mark(next_decision_ms, k.time_ms, DECISION_MS);
+                next_decision_ms =
+                    mission::next_mark(next_decision_ms, k.time_ms, mission::DECISION_MS);
             }
             self.status(task, &k, nz, d.d_los, d.min_edge);
             let v = k.groundspeed();
             if self.lockstep {
                 // One decision period per step; a release inside it advances only to its substep.
-                let rel = if task == Task::Aiming {
-                    find_release(&k, &self.geom, nz, &af, timing::SUBSTEPS_PER_DECISION)
-                } else {
-                    None
-                };
+                let plan = mission::plan_step(task, &k, &self.geom, nz, &af);
                 let sp = setpoint_msg(&self.s, self.cfg.setpoint, nz, v, k.time_ms as u32);
-                if let Some((j, err)) = rel {
+                if let StepPlan::Release {
+                    substeps: j,
+                    predicted_err: err,
+                } = plan
+                {
                     if j > 0 {
                         let _ = self
                             .s
@@ -791,43 +768,14 @@ async fn fly_inner(
     let home = s.tel.home.ok_or_else(|| {
         FlyError::Preflight("no home position (HOME_POSITION or mission seq 0)".into())
     })?;
-    let tgt = match cfg.target_seq {
-        Some(n) => mission.iter().find(|i| i.seq == n),
-        None => mission
-            .iter()
-            .find(|i| i.seq >= 1 && i.command == MavCmd::MAV_CMD_NAV_WAYPOINT),
-    }
-    .ok_or_else(|| {
+    let tgt = mission::target_item(&mission, cfg.target_seq).ok_or_else(|| {
         FlyError::Preflight(match cfg.target_seq {
             Some(n) => format!("no mission item seq {n} to use as the target"),
             None => "no target: the mission has no NAV_WAYPOINT with seq >= 1".into(),
         })
     })?;
-    let tn = home.to_ned(Geodetic {
-        lat_deg: units::e7_to_deg(tgt.x),
-        lon_deg: units::e7_to_deg(tgt.y),
-        alt_m: home.geo.alt_m,
-    });
-    let threats: Vec<Threat> = fence
-        .iter()
-        .filter(|i| {
-            i.command == MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION
-                && i.param1.is_finite()
-                && i.param1 > 0.0
-        })
-        .map(|i| {
-            let p = home.to_ned(Geodetic {
-                lat_deg: units::e7_to_deg(i.x),
-                lon_deg: units::e7_to_deg(i.y),
-                alt_m: home.geo.alt_m,
-            });
-            Threat {
-                n: p.n,
-                e: p.e,
-                radius_m: i.param1 as f64,
-            }
-        })
-        .collect();
+    let target = mission::item_ned(&home, tgt);
+    let threats = mission::threats(&home, &fence);
 
     // Pre-flight: a fresh fix, armed, airborne, telemetry rate.
     let want_fix = s.tel.fixes + 1;
@@ -902,29 +850,16 @@ async fn fly_inner(
         )));
     }
 
-    // Episode constants: airspeed (VFR_HUD, else groundspeed less wind) and height.
-    let wind = s.tel.wind_ne;
-    let air = s
-        .tel
-        .airspeed
-        .unwrap_or_else(|| (k.vn - wind[0]).hypot(k.ve - wind[1]));
-    let fall = payload::still_air_fall(air, k.h, &cfg.preset.payload, home.geo.alt_m);
-    // The mission area: the preset's square centred between home (the start) and target.
-    let geom = MissionGeom::new(
+    // Episode constants (airspeed, height, wind) and the mission area, as the envs read them.
+    let geom = mission::geometry(
         &cfg.preset,
-        [tn.n, tn.e],
+        &home,
+        target,
         threats,
-        [0.0, 0.0],
-        cfg.preset.area_m / 2.0,
-        fall,
-        wind,
+        &k,
+        s.tel.airspeed,
+        s.tel.wind_ne,
     );
-    let mut geom = geom;
-    // A vehicle already well inside the area but not at home: centre between it and the target.
-    if (k.n.hypot(k.e)) > 1.0 && derive(&k, &geom).d_los > geom.r_tgt_m {
-        geom.area_centre = [(k.n + tn.n) / 2.0, (k.e + tn.e) / 2.0];
-        geom.d_los0_m = (tn.n - k.n).hypot(tn.e - k.e);
-    }
 
     if !cfg.no_mode_change {
         let mut f = Flight {
@@ -1087,7 +1022,7 @@ async fn finish(
                 Some(&mut payload_path),
             );
             // Wait for the vehicle's impact report: fall time + 5 s of vehicle time.
-            let limit = k.time_ms + ((imp.fall_time_s + 5.0) * 1000.0) as u64;
+            let limit = mission::impact_deadline_ms(k.time_ms, imp.fall_time_s);
             let wall = Instant::now();
             loop {
                 if f.s.tel.impact.is_some_and(|r| r.have[0]) || f.stop.load(Ordering::SeqCst) {
@@ -1101,16 +1036,8 @@ async fn finish(
                     break;
                 }
                 if f.lockstep {
-                    if !f
-                        .step(&MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-                            param1: 25.0,
-                            command: cmd_id(MAV_CMD_USER_2),
-                            target_system: f.s.target.0,
-                            target_component: f.s.target.1,
-                            ..Default::default()
-                        }))
-                        .await
-                    {
+                    let adv = mission::advance(f.s.target, timing::SUBSTEPS_PER_DECISION, false);
+                    if !f.step(&adv).await {
                         break;
                     }
                 } else {
@@ -1156,15 +1083,14 @@ async fn finish(
         f.set_mode(m).await;
     }
     f.s.flush();
-    let impact_error = reported.or(predicted);
-    let breach = f.s.tel.breach;
-    let success =
-        release.is_some() && !breach && impact_error.is_some_and(|e| e <= cfg.preset.r_fine_m);
-    let outcome = match outcome {
-        ResultOutcome::Success if breach => ResultOutcome::Breach,
-        ResultOutcome::Success if !success => ResultOutcome::Missed,
-        o => o,
-    };
+    let (outcome, success, impact_error) = mission::verdict(
+        outcome,
+        release.is_some(),
+        f.s.tel.breach,
+        reported,
+        predicted,
+        cfg.preset.r_fine_m,
+    );
     let result = FlightResult {
         outcome,
         success,

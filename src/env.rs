@@ -11,23 +11,20 @@
 //! companion's [`Download`], and release mid-period with MAV_CMD_USER_2 exactly as `fly`
 //! does; so the same seed and actions give bit-identical observations, rewards and flags.
 
-use crate::companion::{cmd_id, setpoint, SetpointForm, MAV_CMD_USER_1, MAV_CMD_USER_2};
+use crate::companion::{setpoint, SetpointForm};
 use crate::link::Conn;
 use crate::mdp::{
-    self, derive, find_release, model_airframe, Derived, Kinematics, MissionGeom, ObsSpec, Outcome,
-    RewardParams, Task,
+    self, derive, model_airframe, Derived, Kinematics, MissionGeom, ObsSpec, Outcome, RewardParams,
+    Task,
 };
-use crate::mission::Download;
+use crate::mission::{self, command_long, Download, StepPlan, DOWNLOAD_TRIES};
 use crate::telemetry::{ImpactReport, Telemetry};
 use mavlink::dialects::ardupilotmega::*;
 use mavlink::MavHeader;
 use skydrop_sitl::dynamics::Airframe;
 use skydrop_sitl::fc::{FcConfig, FlightController, Outgoing};
-use skydrop_sitl::geo::{units, Geodetic};
-use skydrop_sitl::payload;
 use skydrop_sitl::preset::{Preset, PresetConfig};
 use skydrop_sitl::scenario::{SimParams, StartKind};
-use skydrop_sitl::sensor::Threat;
 use std::collections::VecDeque;
 use std::io::Write;
 use std::time::{Duration, Instant};
@@ -362,18 +359,6 @@ impl LinkEnv {
     }
 }
 
-fn command_long(target: (u8, u8), cmd: MavCmd, p: [f32; 3]) -> MavMessage {
-    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-        param1: p[0],
-        param2: p[1],
-        param3: p[2],
-        command: cmd,
-        target_system: target.0,
-        target_component: target.1,
-        ..Default::default()
-    })
-}
-
 impl<P: Port> Env<P> {
     /// Wraps a port.
     pub fn new(port: P, cfg: EnvConfig) -> Self {
@@ -429,7 +414,15 @@ impl<P: Port> Env<P> {
 
     /// Sends a command and waits for its ack (3 tries on a link).
     fn command(&mut self, cmd: MavCmd, p: [f32; 3]) -> Result<MavResult, EnvError> {
-        let m = command_long(self.target, cmd, p);
+        self.command_msg(command_long(self.target, cmd, p))
+    }
+
+    /// Sends a COMMAND_LONG and waits for its ack (3 tries on a link).
+    fn command_msg(&mut self, m: MavMessage) -> Result<MavResult, EnvError> {
+        let cmd = match &m {
+            MavMessage::COMMAND_LONG(c) => c.command,
+            _ => return Err(EnvError::Vehicle("not a COMMAND_LONG".into())),
+        };
         for _ in 0..3 {
             self.port.send(&m)?;
             loop {
@@ -465,7 +458,7 @@ impl<P: Port> Env<P> {
         let mut d = Download::new(ty, self.target);
         while !d.done() {
             let mut ok = false;
-            for _ in 0..5 {
+            for _ in 0..DOWNLOAD_TRIES {
                 self.port.send(&d.request())?;
                 loop {
                     match self.recv() {
@@ -494,17 +487,13 @@ impl<P: Port> Env<P> {
     /// first observation.
     pub fn reset(&mut self, seed: u32) -> Result<&[f32], EnvError> {
         self.task = self.cfg.task;
-        let kind = if self.task == Task::Aiming { 1.0 } else { 0.0 };
         // Keep home across episodes (it never moves); start the rest afresh.
         let home = self.tel.home;
         self.tel = Telemetry {
             home,
             ..Telemetry::default()
         };
-        let r = self.command(
-            cmd_id(MAV_CMD_USER_1),
-            [(seed & 0xffff) as f32, (seed >> 16) as f32, kind],
-        )?;
+        let r = self.command_msg(mission::reset(self.target, seed, self.task == Task::Aiming))?;
         if r != MavResult::MAV_RESULT_ACCEPTED {
             return Err(EnvError::Vehicle(format!(
                 "reset refused: {r:?} (is it a skydrop-sitl --lockstep?)"
@@ -520,7 +509,7 @@ impl<P: Port> Env<P> {
                 self.recv()?;
             }
         }
-        let mission = self.download(MavMissionType::MAV_MISSION_TYPE_MISSION)?;
+        let items = self.download(MavMissionType::MAV_MISSION_TYPE_MISSION)?;
         let fence = self.download(MavMissionType::MAV_MISSION_TYPE_FENCE)?;
         let r = self.command(MavCmd::MAV_CMD_DO_SET_MODE, [1.0, 15.0, 0.0])?;
         if r != MavResult::MAV_RESULT_ACCEPTED {
@@ -530,53 +519,22 @@ impl<P: Port> Env<P> {
             .tel
             .home
             .ok_or_else(|| EnvError::Vehicle("no HOME_POSITION".into()))?;
-        let tgt = mission
-            .iter()
-            .find(|i| i.seq >= 1 && i.command == MavCmd::MAV_CMD_NAV_WAYPOINT)
+        let tgt = mission::target_item(&items, None)
             .ok_or_else(|| EnvError::Vehicle("the mission has no target".into()))?;
-        let at = |lat: i32, lon: i32| {
-            home.to_ned(Geodetic {
-                lat_deg: units::e7_to_deg(lat),
-                lon_deg: units::e7_to_deg(lon),
-                alt_m: home.geo.alt_m,
-            })
-        };
-        let t = at(tgt.x, tgt.y);
-        let threats: Vec<Threat> = fence
-            .iter()
-            .filter(|i| i.command == MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION && i.param1 > 0.0)
-            .map(|i| {
-                let p = at(i.x, i.y);
-                Threat {
-                    n: p.n,
-                    e: p.e,
-                    radius_m: i.param1 as f64,
-                }
-            })
-            .collect();
+        let target = mission::item_ned(&home, tgt);
+        let threats = mission::threats(&home, &fence);
         let k = self
             .tel
             .kinematics()
             .ok_or_else(|| EnvError::Vehicle("no position".into()))?;
-        let wind = self.tel.wind_ne;
-        let air = self
-            .tel
-            .airspeed
-            .unwrap_or_else(|| (k.vn - wind[0]).hypot(k.ve - wind[1]));
-        let fall = payload::still_air_fall(air, k.h, &self.cfg.preset.payload, home.geo.alt_m);
-        let start = if self.task == Task::Guidance {
-            [k.n, k.e]
-        } else {
-            [0.0, 0.0]
-        };
-        let geom = MissionGeom::new(
+        let geom = mission::geometry(
             &self.cfg.preset,
-            [t.n, t.e],
+            &home,
+            target,
             threats,
-            start,
-            self.cfg.preset.area_m / 2.0,
-            fall,
-            wind,
+            &k,
+            self.tel.airspeed,
+            self.tel.wind_ne,
         );
         self.geom = Some(geom);
         self.steps = 0;
@@ -648,24 +606,22 @@ impl<P: Port> Env<P> {
             k.time_ms as u32,
         );
         let before = self.tel.time_ms();
-        let rel = if self.task == Task::Aiming {
-            find_release(&k, geom, nz, &self.af, 25)
-        } else {
-            None
-        };
         let mut end = None;
         let mut release_err = None;
-        match rel {
-            Some((j, err)) => {
-                if j > 0 {
-                    self.command(cmd_id(MAV_CMD_USER_2), [j as f32, 1.0, 0.0])?;
+        match mission::plan_step(self.task, &k, geom, nz, &self.af) {
+            StepPlan::Release {
+                substeps,
+                predicted_err,
+            } => {
+                if substeps > 0 {
+                    self.command_msg(mission::advance(self.target, substeps, true))?;
                     self.port.send(&sp)?;
                     self.wait_burst(before)?;
                 }
                 end = Some(Outcome::Success);
-                release_err = Some(err);
+                release_err = Some(predicted_err);
             }
-            None => {
+            StepPlan::Full => {
                 self.port.send(&sp)?;
                 self.wait_burst(before)?;
             }
@@ -705,12 +661,8 @@ impl<P: Port> Env<P> {
         if r != MavResult::MAV_RESULT_ACCEPTED {
             return Err(EnvError::Vehicle(format!("DO_GRIPPER refused: {r:?}")));
         }
-        let fall_ms = self
-            .geom
-            .as_ref()
-            .map(|g| g.fall.fall_time_s * 1000.0)
-            .unwrap_or(60_000.0) as u64;
-        let limit = self.k.time_ms + fall_ms + 5000;
+        let fall_s = self.geom.as_ref().map_or(60.0, |g| g.fall.fall_time_s);
+        let limit = mission::impact_deadline_ms(self.k.time_ms, fall_s);
         self.tel.impact = None;
         loop {
             if let Some(r) = self.tel.impact.filter(|r| r.have == [true; 3]) {
@@ -720,7 +672,11 @@ impl<P: Port> Env<P> {
                 return Ok(None);
             }
             let before = self.tel.time_ms();
-            let m = command_long(self.target, cmd_id(MAV_CMD_USER_2), [25.0, 0.0, 0.0]);
+            let m = mission::advance(
+                self.target,
+                skydrop_sitl::preset::timing::SUBSTEPS_PER_DECISION,
+                false,
+            );
             self.port.send(&m)?;
             self.wait_burst(before)?;
         }

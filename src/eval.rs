@@ -197,16 +197,6 @@ pub struct EvalResult {
     pub wall_s: f64,
 }
 
-fn map_outcome(o: mdp::Outcome) -> output::Outcome {
-    match o {
-        mdp::Outcome::Success => output::Outcome::Success,
-        mdp::Outcome::Breach => output::Outcome::Breach,
-        mdp::Outcome::OutOfArea => output::Outcome::OutOfArea,
-        mdp::Outcome::Missed => output::Outcome::Missed,
-        mdp::Outcome::Timeout => output::Outcome::Timeout,
-    }
-}
-
 /// The two slots' policies of one worker.
 struct Policies {
     guidance: Option<Box<dyn TaskPolicy>>,
@@ -354,20 +344,24 @@ fn fly_episode<P: Port>(
                     .ok_or_else(|| EnvError::Vehicle("no geometry".into()))?;
                 let real = rep.map(|r| r.err_m);
                 let impact = rep.map(|r| [g.target[0] + r.n_m, g.target[1] + r.e_m]);
-                let o = if env.breached() {
-                    output::Outcome::Breach
-                } else if real.is_some_and(|e| e <= g.r_fine_m) {
-                    output::Outcome::Success
-                } else {
-                    output::Outcome::Missed
-                };
+                // The verdict of `fly`: released (a skydrop-sitl always accepts), no breach,
+                // the impact the SITL reports within R_fine (no report: no success, the
+                // prediction does not stand in for it here).
+                let (o, _, _) = crate::mission::verdict(
+                    output::Outcome::Success,
+                    true,
+                    env.breached(),
+                    real,
+                    None,
+                    g.r_fine_m,
+                );
                 break (o, s.release_err, real, impact);
             }
             (_, Task::Aiming, mdp::Outcome::Success) => {
                 let impact = env.derived().map(|d| d.impact);
                 break (output::Outcome::Success, s.release_err, None, impact);
             }
-            _ => break (map_outcome(out), None, None, None),
+            _ => break (crate::mission::outcome_of(out), None, None, None),
         }
     };
     let k = *env.kinematics();

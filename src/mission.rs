@@ -1,8 +1,31 @@
-//! The mission protocol's download side as a transport-free state machine, shared by the
-//! companion (async link) and the training environments (in-memory queue or lockstep socket),
-//! so both read the mission and the fence exactly the same way.
+//! The mission, written once. Everything a flight decides that is not I/O lives here, as
+//! transport- and clock-free functions over plain structs, driven by the companion's fly
+//! loop (async, over any link, real time or lockstep) and by the envs / eval (sync, in memory
+//! or over a lockstep link), so a flight and an env episode of the same seed are the same
+//! flight to the bit:
+//! - [`Download`]: the mission protocol's download side (with [`DOWNLOAD_TRIES`] /
+//!   [`DOWNLOAD_WAIT`]);
+//! - [`target_item`], [`threats`], [`geometry`]: the episode's geometry from the downloaded
+//!   mission and fence and the vehicle's first state;
+//! - [`next_mark`]: the decision clock (one decision per 500 ms of vehicle time);
+//! - [`plan_step`]: one lockstep decision, a full period or an advance to the release substep;
+//! - [`advance`], [`reset`]: the simulator's MAV_CMD_USER_* commands;
+//! - [`impact_deadline_ms`], [`verdict`]: the wait for the impact report and the judgement.
 
+use crate::mdp::{self, derive, find_release, Kinematics, MissionGeom, Task};
+use crate::output::Outcome;
 use mavlink::dialects::ardupilotmega::*;
+use skydrop_sitl::dynamics::Airframe;
+use skydrop_sitl::geo::{units, Geodetic, Origin};
+use skydrop_sitl::payload;
+use skydrop_sitl::preset::{timing, PresetConfig};
+use skydrop_sitl::sensor::Threat;
+use std::time::Duration;
+
+/// Requests per step of a download before it fails.
+pub const DOWNLOAD_TRIES: u32 = 5;
+/// Wait for the answer to one download request.
+pub const DOWNLOAD_WAIT: Duration = Duration::from_secs(1);
 
 /// One download of all items of a mission type (MISSION_REQUEST_LIST, MISSION_COUNT, then
 /// MISSION_REQUEST_INT / MISSION_ITEM_INT per item, then MISSION_ACK).
@@ -91,6 +114,224 @@ impl Download {
     }
 }
 
+/// The drop target: mission item `seq` when given, else the first NAV_WAYPOINT with
+/// seq >= 1 (seq 0 is home, as in ArduPilot).
+pub fn target_item(
+    mission: &[MISSION_ITEM_INT_DATA],
+    seq: Option<u16>,
+) -> Option<&MISSION_ITEM_INT_DATA> {
+    match seq {
+        Some(n) => mission.iter().find(|i| i.seq == n),
+        None => mission
+            .iter()
+            .find(|i| i.seq >= 1 && i.command == MavCmd::MAV_CMD_NAV_WAYPOINT),
+    }
+}
+
+/// Local NED (at home's altitude) of a mission item's lat/lon.
+pub fn item_ned(home: &Origin, i: &MISSION_ITEM_INT_DATA) -> [f64; 2] {
+    let p = home.to_ned(Geodetic {
+        lat_deg: units::e7_to_deg(i.x),
+        lon_deg: units::e7_to_deg(i.y),
+        alt_m: home.geo.alt_m,
+    });
+    [p.n, p.e]
+}
+
+/// The threats of a fence: its circle exclusions with a finite positive radius (param1).
+pub fn threats(home: &Origin, fence: &[MISSION_ITEM_INT_DATA]) -> Vec<Threat> {
+    fence
+        .iter()
+        .filter(|i| {
+            i.command == MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION
+                && i.param1.is_finite()
+                && i.param1 > 0.0
+        })
+        .map(|i| {
+            let [n, e] = item_ned(home, i);
+            Threat {
+                n,
+                e,
+                radius_m: i.param1 as f64,
+            }
+        })
+        .collect()
+}
+
+/// The episode's geometry from the target, the threats and the vehicle's first state `k`:
+/// the fall is cached for the airspeed (VFR_HUD, else groundspeed less the wind) and height,
+/// and the mission area (the preset's square) is centred between the start and the target,
+/// the start being the vehicle when it begins outside R_tgt (guidance), else home (an aiming
+/// start).
+pub fn geometry(
+    preset: &PresetConfig,
+    home: &Origin,
+    target: [f64; 2],
+    threats: Vec<Threat>,
+    k: &Kinematics,
+    airspeed: Option<f64>,
+    wind_ne: [f64; 2],
+) -> MissionGeom {
+    let air = airspeed.unwrap_or_else(|| (k.vn - wind_ne[0]).hypot(k.ve - wind_ne[1]));
+    let fall = payload::still_air_fall(air, k.h, &preset.payload, home.geo.alt_m);
+    let at_home = MissionGeom::new(
+        preset,
+        target,
+        threats,
+        [0.0, 0.0],
+        preset.area_m / 2.0,
+        fall,
+        wind_ne,
+    );
+    if k.n.hypot(k.e) > 1.0 && derive(k, &at_home).d_los > at_home.r_tgt_m {
+        MissionGeom {
+            area_centre: [(k.n + target[0]) / 2.0, (k.e + target[1]) / 2.0],
+            d_los0_m: (target[0] - k.n).hypot(target[1] - k.e),
+            ..at_home
+        }
+    } else {
+        at_home
+    }
+}
+
+/// The decision period in vehicle milliseconds.
+pub const DECISION_MS: u64 = (timing::DECISION_PERIOD * 1000.0) as u64;
+
+/// The next decision mark after a decision at vehicle time `now_ms` for the mark `mark_ms`:
+/// marks fall every `period_ms` from the first decision, and a decision is taken at the first
+/// fix at or after each mark; marks already passed without a fix are skipped, so the cadence
+/// never drifts by the fix interval.
+pub fn next_mark(mark_ms: u64, now_ms: u64, period_ms: u64) -> u64 {
+    let next = mark_ms + period_ms;
+    if next > now_ms {
+        next
+    } else {
+        // Skip the marks missed (a lost fix, a stalled link): the first one after `now_ms`.
+        next + (now_ms - next) / period_ms * period_ms + period_ms
+    }
+}
+
+/// One lockstep decision.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StepPlan {
+    /// Send the setpoint: the vehicle flies one decision period under it.
+    Full,
+    /// Release inside this period: advance `substeps` (0 = now) under the setpoint, then
+    /// release; `predicted_err` is the predicted impact error at that substep.
+    Release { substeps: u32, predicted_err: f64 },
+}
+
+/// Plans one lockstep decision under the commanded `nz` (the release instant is followed at
+/// the physics rate only in aiming, [`find_release`]).
+pub fn plan_step(
+    task: Task,
+    k: &Kinematics,
+    geom: &MissionGeom,
+    nz: f64,
+    airframe: &Airframe,
+) -> StepPlan {
+    if task != Task::Aiming {
+        return StepPlan::Full;
+    }
+    match find_release(k, geom, nz, airframe, timing::SUBSTEPS_PER_DECISION) {
+        Some((substeps, predicted_err)) => StepPlan::Release {
+            substeps,
+            predicted_err,
+        },
+        None => StepPlan::Full,
+    }
+}
+
+/// Simulator command: reset an episode from a seed (skydrop-sitl).
+pub const MAV_CMD_USER_1: u32 = 31010;
+/// Simulator command: advance a lockstep SITL by param1 substeps (skydrop-sitl).
+pub const MAV_CMD_USER_2: u32 = 31011;
+
+/// A MavCmd from its number (the MAV_CMD_USER_* ones).
+pub fn cmd_id(n: u32) -> MavCmd {
+    num_traits::FromPrimitive::from_u32(n).unwrap_or(MavCmd::MAV_CMD_USER_1)
+}
+
+/// A COMMAND_LONG to `target` (params 4-7 zero).
+pub fn command_long(target: (u8, u8), cmd: MavCmd, p: [f32; 3]) -> MavMessage {
+    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+        param1: p[0],
+        param2: p[1],
+        param3: p[2],
+        command: cmd,
+        target_system: target.0,
+        target_component: target.1,
+        ..Default::default()
+    })
+}
+
+/// MAV_CMD_USER_2: advance a lockstep SITL by `substeps` (one burst after), or with
+/// `next_setpoint_only` set, make the next SET_ATTITUDE_TARGET advance only `substeps`.
+pub fn advance(target: (u8, u8), substeps: u32, next_setpoint_only: bool) -> MavMessage {
+    command_long(
+        target,
+        cmd_id(MAV_CMD_USER_2),
+        [
+            substeps as f32,
+            if next_setpoint_only { 1.0 } else { 0.0 },
+            0.0,
+        ],
+    )
+}
+
+/// MAV_CMD_USER_1: reset the episode of a 32-bit seed, carried exactly (param1 = low 16 bits,
+/// param2 = high 16 bits; param3 1 = an aiming start).
+pub fn reset(target: (u8, u8), seed: u32, aiming: bool) -> MavMessage {
+    command_long(
+        target,
+        cmd_id(MAV_CMD_USER_1),
+        [
+            (seed & 0xffff) as f32,
+            (seed >> 16) as f32,
+            if aiming { 1.0 } else { 0.0 },
+        ],
+    )
+}
+
+/// Vehicle time by which the impact report must have come after a release at `release_ms`:
+/// the fall time + 5 s.
+pub fn impact_deadline_ms(release_ms: u64, fall_time_s: f64) -> u64 {
+    release_ms + (fall_time_s * 1000.0) as u64 + 5000
+}
+
+/// The verdict of a mission: success = the release ACCEPTED by the vehicle, no breach, and the
+/// impact error (the vehicle's report when there is one, else the prediction) <= R_fine.
+/// `ended` is how the flight ended otherwise (`Success` when it released). Returns the
+/// outcome, the success flag and the impact error used.
+pub fn verdict(
+    ended: Outcome,
+    released: bool,
+    breach: bool,
+    reported_m: Option<f64>,
+    predicted_m: Option<f64>,
+    r_fine_m: f64,
+) -> (Outcome, bool, Option<f64>) {
+    let impact = reported_m.or(predicted_m);
+    let success = released && !breach && impact.is_some_and(|e| e <= r_fine_m);
+    let outcome = match ended {
+        Outcome::Success if breach => Outcome::Breach,
+        Outcome::Success if !success => Outcome::Missed,
+        o => o,
+    };
+    (outcome, success, impact)
+}
+
+/// The result.json / eval outcome of an env's terminal [`mdp::Outcome`].
+pub fn outcome_of(o: mdp::Outcome) -> Outcome {
+    match o {
+        mdp::Outcome::Success => Outcome::Success,
+        mdp::Outcome::Breach => Outcome::Breach,
+        mdp::Outcome::OutOfArea => Outcome::OutOfArea,
+        mdp::Outcome::Missed => Outcome::Missed,
+        mdp::Outcome::Timeout => Outcome::Timeout,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -123,5 +364,101 @@ mod tests {
         assert!(!d.on(&item(0)), "duplicate");
         assert!(d.on(&item(1)));
         assert!(d.done());
+    }
+
+    #[test]
+    fn decision_marks_every_500_ms_skipping_missed_ones() {
+        // A fix on the mark: the next mark is 500 ms on.
+        assert_eq!(next_mark(1000, 1000, 500), 1500);
+        // A fix 60 ms after the mark (fixes every 120 ms): the cadence stays on the marks.
+        assert_eq!(next_mark(1500, 1560, 500), 2000);
+        // A fix exactly on the next mark, or past several: the first mark after it.
+        assert_eq!(next_mark(1000, 1500, 500), 2000);
+        assert_eq!(next_mark(1000, 2730, 500), 3000);
+    }
+
+    #[test]
+    fn verdicts() {
+        let v =
+            |ended, released, breach, rep, pred| verdict(ended, released, breach, rep, pred, 10.0);
+        assert_eq!(
+            v(Outcome::Success, true, false, Some(3.0), Some(1.0)),
+            (Outcome::Success, true, Some(3.0))
+        );
+        // The vehicle's report wins over the prediction.
+        assert_eq!(
+            v(Outcome::Success, true, false, Some(12.0), Some(1.0)),
+            (Outcome::Missed, false, Some(12.0))
+        );
+        // No report (ArduPlane): the prediction.
+        assert_eq!(
+            v(Outcome::Success, true, false, None, Some(1.0)),
+            (Outcome::Success, true, Some(1.0))
+        );
+        assert_eq!(
+            v(Outcome::Success, true, true, Some(1.0), None).0,
+            Outcome::Breach
+        );
+        // Never released: never a success, whatever the prediction.
+        assert_eq!(
+            v(Outcome::ReleaseFailed, false, false, None, Some(1.0)),
+            (Outcome::ReleaseFailed, false, Some(1.0))
+        );
+        assert_eq!(
+            v(Outcome::Timeout, false, false, None, None),
+            (Outcome::Timeout, false, None)
+        );
+    }
+
+    #[test]
+    fn the_fence_gives_finite_positive_circles_only() {
+        let home = Origin::default();
+        let circle = |r: f32| MISSION_ITEM_INT_DATA {
+            command: MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION,
+            param1: r,
+            x: home_e7(home.geo.lat_deg) + 1000,
+            y: home_e7(home.geo.lon_deg),
+            ..Default::default()
+        };
+        let t = threats(
+            &home,
+            &[
+                circle(150.0),
+                circle(f32::NAN),
+                circle(f32::INFINITY),
+                circle(0.0),
+                circle(-5.0),
+            ],
+        );
+        assert_eq!(t.len(), 1);
+        assert_eq!(t[0].radius_m, 150.0);
+        // 1000e-7 degrees of latitude north of home: about 11.1 m.
+        assert!(
+            (t[0].n - 11.1).abs() < 0.1 && t[0].e.abs() < 1e-6,
+            "{:?}",
+            t[0]
+        );
+    }
+
+    fn home_e7(deg: f64) -> i32 {
+        units::deg_to_e7(deg)
+    }
+
+    #[test]
+    fn the_target_is_the_first_waypoint_after_home_or_the_named_seq() {
+        let wp = |seq, command| MISSION_ITEM_INT_DATA {
+            seq,
+            command,
+            ..Default::default()
+        };
+        let m = [
+            wp(0, MavCmd::MAV_CMD_NAV_WAYPOINT),
+            wp(1, MavCmd::MAV_CMD_NAV_LOITER_UNLIM),
+            wp(2, MavCmd::MAV_CMD_NAV_WAYPOINT),
+        ];
+        assert_eq!(target_item(&m, None).map(|i| i.seq), Some(2));
+        assert_eq!(target_item(&m, Some(1)).map(|i| i.seq), Some(1));
+        assert!(target_item(&m, Some(7)).is_none());
+        assert!(target_item(&m[..2], None).is_none());
     }
 }
