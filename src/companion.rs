@@ -512,9 +512,11 @@ impl Flight<'_> {
                 );
                 return End::Failed(ResultOutcome::Aborted);
             }
-            let dn = (k.n - self.geom.area_centre[0]).abs();
-            let de = (k.e - self.geom.area_centre[1]).abs();
-            let to_edge = self.geom.area_half_m - dn.max(de);
+            let to_edge = skydrop_sitl::sensor::area_edge_distance(
+                self.geom.area_centre,
+                self.geom.area_half_m,
+                [k.n, k.e],
+            );
             if to_edge < 0.0 {
                 return End::Failed(ResultOutcome::OutOfArea);
             }

@@ -123,20 +123,10 @@ impl Conn {
     }
 }
 
-/// Parses a 32-byte signing key given as 64 hex digits.
+/// Parses a 32-byte signing key given as 64 hex digits (the SITL's parser: one spelling of
+/// a key for both ends of a link).
 pub fn parse_key(hex: &str) -> Result<[u8; 32], LinkError> {
-    let h = hex.trim();
-    if h.len() != 64 || !h.bytes().all(|b| b.is_ascii_hexdigit()) {
-        return Err(LinkError::BadKey(
-            "expected 64 hex digits (32 bytes)".into(),
-        ));
-    }
-    let mut k = [0u8; 32];
-    for (i, c) in k.iter_mut().enumerate() {
-        *c = u8::from_str_radix(&h[2 * i..2 * i + 2], 16)
-            .map_err(|e| LinkError::BadKey(e.to_string()))?;
-    }
-    Ok(k)
+    skydrop_sitl::server::parse_signing_key(hex).map_err(LinkError::BadKey)
 }
 
 /// Serializes a message as a MAVLink 2 frame (for the tlog).

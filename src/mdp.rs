@@ -303,17 +303,13 @@ pub fn derive(k: &Kinematics, m: &MissionGeom) -> Derived {
     let impact = predict_impact([k.n, k.e], [k.vn, k.ve], m.wind_ne, &m.fall);
     let w = [m.target[0] - impact[0], m.target[1] - impact[1]];
     let (s, c) = course.sin_cos();
-    let mut min_edge = f64::INFINITY;
-    let mut inside = None;
-    for (i, t) in m.threats.iter().enumerate() {
-        let d = (k.n - t.n).hypot(k.e - t.e) - t.radius_m;
-        if d < min_edge {
-            min_edge = d;
-        }
-        if d < 0.0 && inside.is_none() {
-            inside = Some(i);
-        }
-    }
+    let p = [k.n, k.e];
+    let min_edge = m
+        .threats
+        .iter()
+        .map(|t| t.edge_distance(p))
+        .fold(f64::INFINITY, f64::min);
+    let inside = sensor::inside_threat(&m.threats, p);
     Derived {
         d_los,
         phi_los,
@@ -451,9 +447,7 @@ pub fn terminal(task: Task, k: &Kinematics, m: &MissionGeom, d: &Derived) -> Opt
                 Some(Outcome::Breach)
             } else if d.d_los <= m.r_tgt_m {
                 Some(Outcome::Success)
-            } else if (k.n - m.area_centre[0]).abs() > m.area_half_m
-                || (k.e - m.area_centre[1]).abs() > m.area_half_m
-            {
+            } else if sensor::area_edge_distance(m.area_centre, m.area_half_m, [k.n, k.e]) < 0.0 {
                 Some(Outcome::OutOfArea)
             } else {
                 None

@@ -944,11 +944,9 @@ fn host(t: &Tensor) -> Result<Vec<f32>> {
     Ok(v)
 }
 
-/// One standard normal draw (Box-Muller; the trainer's RNG is passed in for determinism).
+/// One standard normal draw (the trainer's RNG is passed in for determinism).
 pub fn gaussian(rng: &mut impl Rng) -> f64 {
-    let u1: f64 = 1.0 - rng.random::<f64>(); // (0, 1]
-    let u2: f64 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    skydrop_sitl::scenario::normal_pair(rng).0
 }
 
 // ---------------------------------------------------------------------------------------

@@ -8,33 +8,31 @@ use crate::mdp::Kinematics;
 use mavlink::dialects::ardupilotmega::MavMessage;
 use skydrop_sitl::geo::{units, Geodetic, Origin};
 
-/// ArduPlane custom mode numbers.
+/// ArduPlane custom mode numbers: the SITL's [`skydrop_sitl::Mode`] table, as plain numbers
+/// for a vehicle of any kind.
 pub mod mode {
+    use skydrop_sitl::Mode;
     /// MANUAL.
-    pub const MANUAL: u32 = 0;
+    pub const MANUAL: u32 = Mode::Manual.custom_mode();
     /// CIRCLE.
-    pub const CIRCLE: u32 = 1;
+    pub const CIRCLE: u32 = Mode::Circle.custom_mode();
     /// FBWA.
-    pub const FBWA: u32 = 5;
+    pub const FBWA: u32 = Mode::Fbwa.custom_mode();
     /// AUTO.
-    pub const AUTO: u32 = 10;
+    pub const AUTO: u32 = Mode::Auto.custom_mode();
     /// RTL.
-    pub const RTL: u32 = 11;
+    pub const RTL: u32 = Mode::Rtl.custom_mode();
     /// LOITER.
-    pub const LOITER: u32 = 12;
+    pub const LOITER: u32 = Mode::Loiter.custom_mode();
     /// GUIDED.
-    pub const GUIDED: u32 = 15;
+    pub const GUIDED: u32 = Mode::Guided.custom_mode();
+    /// ArduPlane's INITIALISING (the vehicle is booting; not flown by the SITL).
+    pub const INITIALISING: u32 = 16;
     /// Name of a mode number.
     pub fn name(m: u32) -> &'static str {
-        match m {
-            MANUAL => "MANUAL",
-            CIRCLE => "CIRCLE",
-            FBWA => "FBWA",
-            AUTO => "AUTO",
-            RTL => "RTL",
-            LOITER => "LOITER",
-            GUIDED => "GUIDED",
-            16 => "INITIALISING",
+        match (Mode::from_custom(m), m) {
+            (Some(x), _) => x.name(),
+            (None, INITIALISING) => "INITIALISING",
             _ => "OTHER",
         }
     }

@@ -148,6 +148,19 @@ pub enum ScenarioError {
     },
 }
 
+/// Two independent standard normal draws from `rng` (Box-Muller: one pair of uniforms,
+/// `sqrt(-2 ln u1) * (cos, sin)(2 pi u2)`), the one normal sampler of the workspace (the
+/// trainer's exploration noise takes the first, the SITL's gusts both). Kept rather than
+/// `rand_distr`'s ziggurat: every seeded stream (the shipped models' training runs, gusts)
+/// reproduces as it was drawn.
+pub fn normal_pair(rng: &mut impl rand::Rng) -> (f64, f64) {
+    let u1: f64 = 1.0 - rng.random::<f64>(); // (0, 1]
+    let u2: f64 = rng.random();
+    let r = (-2.0 * u1.ln()).sqrt();
+    let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+    (r * c, r * s)
+}
+
 fn uniform(rng: &mut ChaCha8Rng, r: [f64; 2]) -> f64 {
     if r[1] > r[0] {
         rng.random_range(r[0]..r[1])
@@ -485,14 +498,11 @@ impl ScenarioFile {
 impl Scenario {
     /// True when (n, e) is inside the square mission area.
     pub fn in_area(&self, n: f64, e: f64) -> bool {
-        (n - self.area_centre[0]).abs() <= self.area_half_m
-            && (e - self.area_centre[1]).abs() <= self.area_half_m
+        crate::sensor::area_edge_distance(self.area_centre, self.area_half_m, [n, e]) >= 0.0
     }
     /// Index of a threat containing (n, e), if any.
     pub fn inside_threat(&self, n: f64, e: f64) -> Option<usize> {
-        self.threats
-            .iter()
-            .position(|t| (n - t.n).hypot(e - t.e) < t.radius_m)
+        crate::sensor::inside_threat(&self.threats, [n, e])
     }
     /// a_payload, m.
     pub fn a_payload(&self) -> f64 {

@@ -20,6 +20,25 @@ pub struct Threat {
     pub radius_m: f64,
 }
 
+impl Threat {
+    /// Distance from `p` (N, E) to the threat's edge, m (negative inside).
+    pub fn edge_distance(&self, p: [f64; 2]) -> f64 {
+        (p[0] - self.n).hypot(p[1] - self.e) - self.radius_m
+    }
+}
+
+/// Index of the first threat containing `p` (N, E) strictly: the one test of "inside a
+/// no-fly zone" that the vehicle's fence, the scenario generator and the MDP all use.
+pub fn inside_threat(threats: &[Threat], p: [f64; 2]) -> Option<usize> {
+    threats.iter().position(|t| t.edge_distance(p) < 0.0)
+}
+
+/// Distance from `p` (N, E) to the edge of the square area of half side `half_m` about
+/// `centre`, m: positive inside, negative outside (the one test of "in the mission area").
+pub fn area_edge_distance(centre: [f64; 2], half_m: f64, p: [f64; 2]) -> f64 {
+    half_m - (p[0] - centre[0]).abs().max((p[1] - centre[1]).abs())
+}
+
 /// Sector index into the readings array, in the observation's order (Eq. 10).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Sector {

@@ -58,7 +58,7 @@ use mavlink::dialects::ardupilotmega::{
 use mavlink::MavHeader;
 use mission::MissionProtocol;
 use params::{ParamDefaults, Params};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::f64::consts::FRAC_PI_2;
 pub use telemetry::{Streams, BURST_IDS};
@@ -116,7 +116,7 @@ pub enum Mode {
 
 impl Mode {
     /// ArduPlane custom_mode number.
-    pub fn custom_mode(self) -> u32 {
+    pub const fn custom_mode(self) -> u32 {
         match self {
             Mode::Manual => 0,
             Mode::Circle => 1,
@@ -892,21 +892,14 @@ impl FlightController {
     }
 
     fn step_gust(&mut self) {
-        // Box-Muller: two independent normals per substep, one per axis.
-        let u1: f64 = 1.0 - self.gust_rng.random::<f64>();
-        let u2: f64 = self.gust_rng.random::<f64>();
-        let r = (-2.0 * u1.ln()).sqrt();
-        let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
-        self.gust[0] = self.gust_a * self.gust[0] + self.gust_b * r * c;
-        self.gust[1] = self.gust_a * self.gust[1] + self.gust_b * r * s;
+        // Two independent normals per substep, one per axis.
+        let (x, y) = crate::scenario::normal_pair(&mut self.gust_rng);
+        self.gust[0] = self.gust_a * self.gust[0] + self.gust_b * x;
+        self.gust[1] = self.gust_a * self.gust[1] + self.gust_b * y;
     }
 
     fn threat_at(&self, n: f64, e: f64) -> Option<usize> {
-        self.threats.iter().position(|t| {
-            let dn = n - t.n;
-            let de = e - t.e;
-            dn * dn + de * de < t.radius_m * t.radius_m
-        })
+        crate::sensor::inside_threat(&self.threats, [n, e])
     }
 
     fn check_fence(&mut self, out: &mut Vec<Outgoing>) {
