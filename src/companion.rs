@@ -534,10 +534,9 @@ impl Flight<'_> {
                         task = Task::Aiming;
                         steps = 0;
                     }
-                    Some(Outcome::Missed) => return End::Failed(ResultOutcome::Missed),
-                    Some(Outcome::OutOfArea) => return End::Failed(ResultOutcome::OutOfArea),
-                    Some(Outcome::Breach) => return End::Failed(ResultOutcome::Breach),
-                    _ => {}
+                    // Aiming's success is the release, found below at the physics rate.
+                    Some(Outcome::Success) | None => {}
+                    Some(o) => return End::Failed(o),
                 }
                 if steps >= self.cfg.preset.max_steps {
                     return End::Failed(ResultOutcome::Timeout);

@@ -361,7 +361,7 @@ fn fly_episode<P: Port>(
                 let impact = env.derived().map(|d| d.impact);
                 break (output::Outcome::Success, s.release_err, None, impact);
             }
-            _ => break (crate::mission::outcome_of(out), None, None, None),
+            _ => break (out, None, None, None),
         }
     };
     let k = *env.kinematics();

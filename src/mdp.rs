@@ -392,34 +392,9 @@ pub fn observation(
     }
 }
 
-/// How an episode (or a task) ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Hash)]
-#[serde(rename_all = "snake_case")]
-pub enum Outcome {
-    /// Guidance reached R_tgt, or aiming released with the predicted error <= R_fine.
-    Success,
-    /// Inside a threat.
-    Breach,
-    /// Outside the mission area.
-    OutOfArea,
-    /// Aiming: farther than e_max from the target.
-    Missed,
-    /// T steps without an end (a truncation, not a terminal state).
-    Timeout,
-}
-
-impl Outcome {
-    /// snake_case name as in result.json and eval failures.
-    pub fn name(self) -> &'static str {
-        match self {
-            Outcome::Success => "success",
-            Outcome::Breach => "breach",
-            Outcome::OutOfArea => "out_of_area",
-            Outcome::Missed => "missed",
-            Outcome::Timeout => "timeout",
-        }
-    }
-}
+/// How an episode (or a task) ended: the one outcome type of flights, episodes and
+/// evaluations (terminations use `success`, `breach`, `out_of_area`, `missed`, `timeout`).
+pub use crate::output::Outcome;
 
 /// The commanded N_z of a normalised action (Eq. 12): `N_z max * a`, `a` clamped to [-1, 1],
 /// a non-finite action wings level. Actions are f32, as every learner's are; the companion

@@ -12,7 +12,7 @@
 //! - [`advance`], [`reset`]: the simulator's MAV_CMD_USER_* commands;
 //! - [`impact_deadline_ms`], [`verdict`]: the wait for the impact report and the judgement.
 
-use crate::mdp::{self, derive, find_release, Kinematics, MissionGeom, Task};
+use crate::mdp::{derive, find_release, Kinematics, MissionGeom, Task};
 use crate::output::Outcome;
 use mavlink::dialects::ardupilotmega::*;
 use skydrop_sitl::dynamics::Airframe;
@@ -319,17 +319,6 @@ pub fn verdict(
         o => o,
     };
     (outcome, success, impact)
-}
-
-/// The result.json / eval outcome of an env's terminal [`mdp::Outcome`].
-pub fn outcome_of(o: mdp::Outcome) -> Outcome {
-    match o {
-        mdp::Outcome::Success => Outcome::Success,
-        mdp::Outcome::Breach => Outcome::Breach,
-        mdp::Outcome::OutOfArea => Outcome::OutOfArea,
-        mdp::Outcome::Missed => Outcome::Missed,
-        mdp::Outcome::Timeout => Outcome::Timeout,
-    }
 }
 
 #[cfg(test)]
