@@ -575,65 +575,107 @@ pub struct Progress {
 
 const PROGRESS_VERSION: u32 = 1;
 
-fn metrics_header() -> String {
-    METRICS_COLUMNS.join(",")
+/// One row of `metrics.csv`, written by the `csv` crate through serde (the column names
+/// are [`METRICS_COLUMNS`]; an empty loss cell before learning starts).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MetricsLine {
+    /// Env steps so far.
+    pub global_step: u64,
+    /// Episodes finished.
+    pub episode: u64,
+    /// Return of the episode.
+    #[serde(rename = "charts/episodic_return")]
+    pub episodic_return: f64,
+    /// Steps of the episode.
+    #[serde(rename = "charts/episodic_length")]
+    pub episodic_length: u64,
+    /// Success rate over the last 100 episodes.
+    #[serde(rename = "charts/success_rate_100")]
+    pub success_rate_100: f64,
+    /// Env steps per second of this session.
+    #[serde(rename = "charts/SPS")]
+    pub sps: u64,
+    /// Last critic 1 loss.
+    #[serde(rename = "losses/qf1_loss")]
+    pub qf1_loss: Option<f32>,
+    /// Last critic 2 loss.
+    #[serde(rename = "losses/qf2_loss")]
+    pub qf2_loss: Option<f32>,
+    /// Last actor loss.
+    #[serde(rename = "losses/actor_loss")]
+    pub actor_loss: Option<f32>,
+    /// Last mean Q1 of the batch.
+    #[serde(rename = "losses/qf1_values")]
+    pub qf1_values: Option<f32>,
+    /// Training wall time so far, s (ms resolution).
+    pub wall_s: f64,
 }
 
-/// Cuts `metrics.csv` back to the rows of episodes <= `episode` (atomically).
+fn csv_io(path: &Path) -> impl FnOnce(csv::Error) -> TrainError + '_ {
+    move |e| TrainError::Io(format!("{}: {e}", path.display()))
+}
+
+/// Cuts `metrics.csv` back to the rows of episodes <= `episode` (atomically; a torn last
+/// row of a killed run is dropped).
 fn cut_metrics(path: &Path, episode: u64) -> Result<(), TrainError> {
-    let text = match fs::read_to_string(path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+    let kept = match fs::File::open(path) {
+        Ok(f) => {
+            let mut r = csv::ReaderBuilder::new().flexible(true).from_reader(f);
+            let h = r.headers().map_err(csv_io(path))?.clone();
+            if !h.is_empty() && h.iter().ne(METRICS_COLUMNS) {
+                return Err(TrainError::Io(format!(
+                    "{}: unexpected header `{}`",
+                    path.display(),
+                    h.iter().collect::<Vec<_>>().join(",")
+                )));
+            }
+            let mut kept = Vec::new();
+            for rec in r.records() {
+                // A torn last line: too few cells, or an unreadable one.
+                let Ok(rec) = rec else { continue };
+                let ep = rec.get(1).and_then(|s| s.parse::<u64>().ok());
+                if rec.len() == METRICS_COLUMNS.len() && ep.is_some_and(|e| e <= episode) {
+                    kept.push(rec);
+                }
+            }
+            kept
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
         Err(e) => return Err(io(path.display())(e)),
     };
-    let mut out = String::new();
-    let mut lines = text.lines();
-    match lines.next() {
-        Some(h) if h == metrics_header() => {}
-        None => {}
-        Some(h) => {
-            return Err(TrainError::Io(format!(
-                "{}: unexpected header `{h}`",
-                path.display()
-            )))
-        }
-    }
-    out.push_str(&metrics_header());
-    out.push('\n');
-    for l in lines {
-        let ep = l.split(',').nth(1).and_then(|s| s.parse::<u64>().ok());
-        match ep {
-            Some(e) if e <= episode => {
-                out.push_str(l);
-                out.push('\n');
-            }
-            Some(_) => {}
-            // A torn last line of a killed run.
-            None => {}
-        }
-    }
     let tmp = path.with_extension("csv.tmp");
-    fs::write(&tmp, out).map_err(io(tmp.display()))?;
+    let mut w = csv::Writer::from_path(&tmp).map_err(csv_io(&tmp))?;
+    w.write_record(METRICS_COLUMNS).map_err(csv_io(&tmp))?;
+    for rec in &kept {
+        w.write_record(rec).map_err(csv_io(&tmp))?;
+    }
+    w.flush().map_err(io(tmp.display()))?;
+    drop(w);
     fs::rename(&tmp, path).map_err(io(path.display()))
 }
 
 /// Appends rows to `metrics.csv`, flushing each.
 struct MetricsWriter {
-    file: fs::File,
+    /// The `csv` crate's writer (the header only into a new file).
+    out: csv::Writer<fs::File>,
 }
 
 impl MetricsWriter {
     fn open(path: &Path) -> Result<Self, TrainError> {
         let new = !path.exists();
-        let mut file = fs::OpenOptions::new()
+        let file = fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(path)
             .map_err(io(path.display()))?;
+        let mut out = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_writer(file);
         if new {
-            writeln!(file, "{}", metrics_header()).map_err(io(path.display()))?;
+            out.write_record(METRICS_COLUMNS).map_err(csv_io(path))?;
+            out.flush().map_err(io(path.display()))?;
         }
-        Ok(Self { file })
+        Ok(Self { out })
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -648,17 +690,23 @@ impl MetricsWriter {
         l: &LastLosses,
         wall_s: f64,
     ) -> Result<(), TrainError> {
-        let o = |v: Option<f32>| v.map(|x| x.to_string()).unwrap_or_default();
-        writeln!(
-            self.file,
-            "{global_step},{episode},{ret},{len},{sr},{sps},{},{},{},{},{wall_s:.3}",
-            o(l.qf1),
-            o(l.qf2),
-            o(l.actor),
-            o(l.qf1_values)
-        )
-        .and_then(|_| self.file.flush())
-        .map_err(io("metrics.csv"))
+        let line = MetricsLine {
+            global_step,
+            episode,
+            episodic_return: ret,
+            episodic_length: len,
+            success_rate_100: sr,
+            sps,
+            qf1_loss: l.qf1,
+            qf2_loss: l.qf2,
+            actor_loss: l.actor,
+            qf1_values: l.qf1_values,
+            wall_s: (wall_s * 1000.0).round() / 1000.0,
+        };
+        self.out
+            .serialize(line)
+            .map_err(|e| TrainError::Io(format!("metrics.csv: {e}")))?;
+        self.out.flush().map_err(io("metrics.csv"))
     }
 }
 
@@ -1639,7 +1687,7 @@ mod tests {
             &m,
             format!(
                 "{}\n10,1,0,10,0,1,,,,,0.1\n20,2,0,10,0,1,,,,,0.2\n30,3,0,1",
-                metrics_header()
+                METRICS_COLUMNS.join(",")
             ),
         )
         .expect("write");
@@ -1647,5 +1695,21 @@ mod tests {
         let t = fs::read_to_string(&m).expect("read");
         assert_eq!(t.lines().count(), 2, "{t}");
         assert!(t.ends_with("10,1,0,10,0,1,,,,,0.1\n"));
+        // The writer appends to it, and the rows read back through serde.
+        let mut w = MetricsWriter::open(&m).expect("open");
+        let l = LastLosses {
+            qf1: Some(0.25),
+            ..LastLosses::default()
+        };
+        w.row(30, 2, -1.5, 20, 0.5, 100, &l, 1.23456).expect("row");
+        let rows: Vec<MetricsLine> = csv::Reader::from_path(&m)
+            .expect("read")
+            .deserialize()
+            .collect::<Result<_, _>>()
+            .expect("rows");
+        assert_eq!(rows.len(), 2);
+        assert_eq!(rows[1].qf1_loss, Some(0.25));
+        assert_eq!(rows[1].actor_loss, None);
+        assert_eq!(rows[1].wall_s, 1.235);
     }
 }

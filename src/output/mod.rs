@@ -18,8 +18,8 @@ pub use plot::{
     TrackPoint, TrajectoryPlot,
 };
 pub use result::{
-    percentiles, sha256_file, wilson_ci95, write_episodes_csv, write_json_atomic, EpisodeCsvWriter,
-    EpisodeRow, EvalMeta, EvalSummary, FlightResult, ImpactSource, Outcome, OutputError,
-    Percentiles, PolicyKind, Release,
+    percentiles, read_episodes_csv, sha256_file, wilson_ci95, write_episodes_csv,
+    write_json_atomic, EpisodeCsvWriter, EpisodeRow, EvalMeta, EvalSummary, FlightResult,
+    ImpactSource, Outcome, OutputError, Percentiles, PolicyKind, Release,
 };
 pub use tlog::{unix_us, TlogError, TlogReader, TlogRecord, TlogWriter};

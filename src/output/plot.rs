@@ -771,68 +771,58 @@ fn draw_monte_carlo<DB: DrawingBackend>(
     draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)
 }
 
-/// One row of `metrics.csv`, as far as the training-curve figure needs it.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// One row of `metrics.csv`, as far as the training-curve figure needs it (read by the `csv`
+/// crate through serde by column name; other columns are ignored, a missing or empty
+/// optional cell is None).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Deserialize)]
 pub struct MetricsRow {
     /// Episodes finished so far (the x axis).
     pub episode: f64,
     /// Success rate over the last 100 episodes.
+    #[serde(rename = "charts/success_rate_100", default)]
     pub success_rate_100: Option<f64>,
     /// Actor loss (empty before learning starts and between delayed actor updates).
+    #[serde(rename = "losses/actor_loss", default)]
     pub actor_loss: Option<f64>,
     /// First critic's loss.
+    #[serde(rename = "losses/qf1_loss", default)]
     pub qf1_loss: Option<f64>,
     /// Second critic's loss.
+    #[serde(rename = "losses/qf2_loss", default)]
     pub qf2_loss: Option<f64>,
 }
 
 /// Reads the columns of `metrics.csv` the training curves use, by header name; empty cells
-/// (and missing optional columns) are None.
+/// (and missing optional columns) are None. An unreadable row is an error naming its line.
 pub fn read_metrics_csv(path: &Path) -> Result<Vec<MetricsRow>, PlotError> {
-    let text = fs::read_to_string(path).map_err(|source| PlotError::Io {
+    let file = fs::File::open(path).map_err(|source| PlotError::Io {
         path: path.to_path_buf(),
         source,
     })?;
-    let bad = |line: usize, reason: String| PlotError::Metrics {
+    let bad = |line: u64, reason: String| PlotError::Metrics {
         path: path.to_path_buf(),
-        line,
+        line: line as usize,
         reason,
     };
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty());
-    let Some((_, header)) = lines.next() else {
+    let mut r = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_reader(file);
+    let headers = r.headers().map_err(|e| bad(1, e.to_string()))?.clone();
+    if headers.is_empty() {
         return Err(bad(1, "empty file: no header".into()));
-    };
-    let cols: Vec<&str> = header.split(',').map(str::trim).collect();
-    let col = |name: &str| cols.iter().position(|c| *c == name);
-    let episode = col("episode").ok_or_else(|| bad(1, "no `episode` column".into()))?;
-    let success = col("charts/success_rate_100");
-    let actor = col("losses/actor_loss");
-    let qf1 = col("losses/qf1_loss");
-    let qf2 = col("losses/qf2_loss");
+    }
+    if !headers.iter().any(|h| h == "episode") {
+        return Err(bad(1, "no `episode` column".into()));
+    }
     let mut rows = Vec::new();
-    for (i, line) in lines {
-        let cells: Vec<&str> = line.split(',').map(str::trim).collect();
-        let cell = |c: Option<usize>, name: &str| -> Result<Option<f64>, PlotError> {
-            match c.and_then(|c| cells.get(c)) {
-                None | Some(&"") => Ok(None),
-                Some(s) => s
-                    .parse::<f64>()
-                    .map(Some)
-                    .map_err(|_| bad(i + 1, format!("{name}: not a number: {s:?}"))),
+    for rec in r.deserialize::<MetricsRow>() {
+        match rec {
+            Ok(row) => rows.push(row),
+            Err(e) => {
+                let line = e.position().map_or(0, |p| p.line());
+                return Err(bad(line, e.to_string()));
             }
-        };
-        let ep = cell(Some(episode), "episode")?
-            .ok_or_else(|| bad(i + 1, "empty `episode` cell".into()))?;
-        rows.push(MetricsRow {
-            episode: ep,
-            success_rate_100: cell(success, "charts/success_rate_100")?,
-            actor_loss: cell(actor, "losses/actor_loss")?,
-            qf1_loss: cell(qf1, "losses/qf1_loss")?,
-            qf2_loss: cell(qf2, "losses/qf2_loss")?,
-        });
+        }
     }
     Ok(rows)
 }

@@ -379,8 +379,9 @@ pub fn write_json_atomic<T: Serialize + ?Sized>(path: &Path, value: &T) -> Resul
     })
 }
 
-/// One row of `episodes.csv`.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// One row of `episodes.csv` (the `csv` crate writes and reads it through serde: the header
+/// is these field names, None an empty cell, floats in shortest round-trip form).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRow {
     /// Episode index within the evaluation, from 0.
     pub episode: u64,
@@ -415,58 +416,62 @@ pub const EPISODE_CSV_COLUMNS: [&str; 9] = [
     "min_threat_edge_m",
 ];
 
-impl EpisodeRow {
-    /// The row as one CSV line (no newline). None is an empty cell; floats use Rust's
-    /// shortest round-trip form, so the file reads back bit-exact.
-    pub fn to_csv_line(&self) -> String {
-        fn opt(v: Option<f64>) -> String {
-            v.map(|x| x.to_string()).unwrap_or_default()
-        }
-        format!(
-            "{},{},{},{},{},{},{},{},{}",
-            self.episode,
-            self.seed,
-            self.outcome,
-            self.success,
-            self.steps,
-            self.flight_time_s,
-            opt(self.predicted_impact_error_m),
-            opt(self.real_impact_error_m),
-            self.min_threat_edge_m
-        )
+/// Streaming writer of `episodes.csv`: the header with the first row, then one row per
+/// episode.
+#[derive(Debug)]
+pub struct EpisodeCsvWriter {
+    /// The `csv` crate's writer over the buffered file.
+    out: csv::Writer<BufWriter<File>>,
+    /// Kept for error messages.
+    path: PathBuf,
+    /// Whether the header is out (the csv writer writes it with the first row).
+    header: bool,
+}
+
+/// An error of the `csv` crate as an I/O error of `path`.
+fn csv_err(path: &Path) -> impl FnOnce(csv::Error) -> OutputError + '_ {
+    move |e| OutputError::Io {
+        path: path.to_path_buf(),
+        source: io::Error::other(e),
     }
 }
 
-/// Streaming writer of `episodes.csv`: the header on creation, then one row per episode.
-#[derive(Debug)]
-pub struct EpisodeCsvWriter {
-    /// Buffered file; rows are small and many.
-    out: BufWriter<File>,
-    /// Kept for error messages.
-    path: PathBuf,
-}
-
 impl EpisodeCsvWriter {
-    /// Creates (or truncates) `path` and writes the header.
+    /// Creates (or truncates) `path`; the header is written with the first row (or by
+    /// [`EpisodeCsvWriter::flush`] when there is none).
     pub fn create(path: &Path) -> Result<Self, OutputError> {
         let file = File::create(path).map_err(io_err(path))?;
-        let mut w = Self {
-            out: BufWriter::new(file),
+        Ok(Self {
+            out: csv::Writer::from_writer(BufWriter::new(file)),
             path: path.to_path_buf(),
-        };
-        writeln!(w.out, "{}", EPISODE_CSV_COLUMNS.join(",")).map_err(io_err(path))?;
-        Ok(w)
+            header: false,
+        })
     }
 
     /// Appends one row.
     pub fn write_row(&mut self, row: &EpisodeRow) -> Result<(), OutputError> {
-        writeln!(self.out, "{}", row.to_csv_line()).map_err(io_err(&self.path))
+        self.header = true;
+        self.out.serialize(row).map_err(csv_err(&self.path))
     }
 
-    /// Flushes buffered rows to the file.
+    /// Flushes buffered rows to the file (an empty evaluation still gets its header).
     pub fn flush(&mut self) -> Result<(), OutputError> {
+        if !self.header {
+            self.header = true;
+            self.out
+                .write_record(EPISODE_CSV_COLUMNS)
+                .map_err(csv_err(&self.path))?;
+        }
         self.out.flush().map_err(io_err(&self.path))
     }
+}
+
+/// Reads `episodes.csv` back.
+pub fn read_episodes_csv(path: &Path) -> Result<Vec<EpisodeRow>, OutputError> {
+    let mut r = csv::Reader::from_path(path).map_err(csv_err(path))?;
+    r.deserialize()
+        .collect::<Result<_, _>>()
+        .map_err(csv_err(path))
 }
 
 /// Writes all of `rows` to `path` as `episodes.csv`.
@@ -787,7 +792,7 @@ mod tests {
         assert_eq!(parsed.len(), rs.len());
         assert_eq!(
             parsed[2],
-            ["2", "7000002", "breach", "false", "402", "50", "", "", "120.5"]
+            ["2", "7000002", "breach", "false", "402", "50.0", "", "", "120.5"]
         );
         for (cells, r) in parsed.iter().zip(&rs) {
             assert_eq!(cells.len(), EPISODE_CSV_COLUMNS.len());
@@ -800,5 +805,15 @@ mod tests {
             assert_eq!(f(cells[7]), r.real_impact_error_m);
             assert_eq!(f(cells[8]), Some(r.min_threat_edge_m));
         }
+        assert_eq!(read_episodes_csv(&path).expect("read back"), rs);
+        // No rows: the header alone.
+        write_episodes_csv(&path, &[]).expect("write");
+        assert_eq!(
+            std::fs::read_to_string(&path)
+                .expect("read")
+                .lines()
+                .count(),
+            1
+        );
     }
 }
