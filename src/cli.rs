@@ -259,20 +259,14 @@ pub struct AverageArgs {
 /// the last model whose `training` also says what was averaged (`averaged`: paths and
 /// sha256) and how (`average_command`); its `evaluation` is dropped.
 pub fn run_average(a: AverageArgs) -> i32 {
-    match average(&a) {
-        Ok(()) => {
-            eprintln!(
-                "wrote {} ({} actors averaged)",
-                a.out.display(),
-                a.models.len()
-            );
-            0
-        }
-        Err(e) => {
-            eprintln!("error: {e}");
-            EXIT_USAGE
-        }
-    }
+    report(average(&a).map_err(CliError::Usage).map(|()| {
+        eprintln!(
+            "wrote {} ({} actors averaged)",
+            a.out.display(),
+            a.models.len()
+        );
+        0
+    }))
 }
 
 fn average(a: &AverageArgs) -> Result<(), String> {
@@ -653,48 +647,81 @@ fn prepare_out(dir: &Option<PathBuf>) -> Result<Option<TlogWriter>, String> {
     }
 }
 
+/// Why a command stopped, with its exit code: every command returns one of these, and
+/// [`report`] prints it once (`error: ...`) and turns it into the process's exit code.
+#[derive(Debug, thiserror::Error)]
+pub enum CliError {
+    /// A bad flag value or combination, a malformed file the user named (exit 2).
+    #[error("{0}")]
+    Usage(String),
+    /// The command could not run: no link, no target, a bad model, an unwritable output
+    /// (exit 3).
+    #[error("{0}")]
+    CannotRun(String),
+    /// A library error that knows its own exit code (train, eval).
+    #[error("{message}")]
+    Coded {
+        /// The message.
+        message: String,
+        /// The exit code.
+        code: i32,
+    },
+}
+
+impl CliError {
+    /// A usage error (exit 2) from anything printable.
+    pub fn usage(e: impl std::fmt::Display) -> Self {
+        CliError::Usage(e.to_string())
+    }
+
+    /// A could-not-run error (exit 3) from anything printable.
+    pub fn cannot(e: impl std::fmt::Display) -> Self {
+        CliError::CannotRun(e.to_string())
+    }
+
+    /// The process exit code.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            CliError::Usage(_) => EXIT_USAGE,
+            CliError::CannotRun(_) => EXIT_CANNOT_FLY,
+            CliError::Coded { code, .. } => *code,
+        }
+    }
+}
+
+/// Prints a command's error once and returns the exit code.
+pub fn report(r: Result<i32, CliError>) -> i32 {
+    r.unwrap_or_else(|e| {
+        eprintln!("error: {e}");
+        e.exit_code()
+    })
+}
+
 /// `skydrop fly`.
 pub async fn run_fly(a: FlyArgs) -> i32 {
-    let conn = match Conn::parse(&a.connect) {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_USAGE;
-        }
-    };
+    report(fly(a).await)
+}
+
+async fn fly(a: FlyArgs) -> Result<i32, CliError> {
+    let conn = Conn::parse(&a.connect).map_err(CliError::usage)?;
     let preset: Preset = a.p.preset.into();
     let cfg = preset.config();
     let upload = match &a.mission {
-        Some(path) => match ScenarioFile::load(path) {
-            Ok(f) => Some((
+        Some(path) => {
+            let f = ScenarioFile::load(path).map_err(CliError::usage)?;
+            Some((
                 Ned {
                     n: f.target.n,
                     e: f.target.e,
                     d: -f.alt_m,
                 },
                 f.threats.clone(),
-            )),
-            Err(e) => {
-                eprintln!("error: {e}");
-                return EXIT_USAGE;
-            }
-        },
+            ))
+        }
         None => None,
     };
-    let mut pol = match load_policies(&a.p, &cfg) {
-        Ok(p) => p,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_CANNOT_FLY;
-        }
-    };
-    let tlog = match prepare_out(&a.p.out) {
-        Ok(t) => t,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_CANNOT_FLY;
-        }
-    };
+    let mut pol = load_policies(&a.p, &cfg).map_err(CliError::cannot)?;
+    let tlog = prepare_out(&a.p.out).map_err(CliError::cannot)?;
     let mut fc = fly_config(&a.p, &pol, cfg);
     fc.target_seq = a.target_seq;
     fc.upload = upload;
@@ -709,13 +736,9 @@ pub async fn run_fly(a: FlyArgs) -> i32 {
     fc.threat_margin_m = a.threat_margin;
     fc.area_margin_m = a.area_margin;
     fc.link_timeout = Duration::from_secs_f64(a.link_timeout.max(1.0));
-    let s = match Session::open(&conn, a.sysid, a.compid, a.signing_key, tlog).await {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_CANNOT_FLY;
-        }
-    };
+    let s = Session::open(&conn, a.sysid, a.compid, a.signing_key, tlog)
+        .await
+        .map_err(CliError::cannot)?;
     // Ctrl-C ends the flight `aborted`: the vehicle goes to LOITER and result.json is written.
     let rep = companion::fly_until(
         s,
@@ -731,69 +754,45 @@ pub async fn run_fly(a: FlyArgs) -> i32 {
     finish(rep, &a.p.out)
 }
 
-fn finish(rep: Result<FlightReport, companion::FlyError>, out: &Option<PathBuf>) -> i32 {
-    match rep {
-        Ok(r) => {
-            summary(&r.result);
-            if let Some(d) = out {
-                if let Err(e) = write_outputs(d, &r) {
-                    eprintln!("error: {e:#}");
-                }
-            }
-            exit_for(&r.result)
-        }
-        Err(e) => {
-            eprintln!("error: {e}");
-            EXIT_CANNOT_FLY
+/// A flight's report: the summary, the outputs, the exit code (0 success, 1 failed).
+fn finish(
+    rep: Result<FlightReport, companion::FlyError>,
+    out: &Option<PathBuf>,
+) -> Result<i32, CliError> {
+    let r = rep.map_err(CliError::cannot)?;
+    summary(&r.result);
+    if let Some(d) = out {
+        // The flight happened: a failed write is reported but does not change its verdict.
+        if let Err(e) = write_outputs(d, &r) {
+            eprintln!("error: {e:#}");
         }
     }
+    Ok(exit_for(&r.result))
 }
 
 /// `skydrop demo`: SITL in-process, lockstep over loopback UDP.
 pub async fn run_demo(a: DemoArgs) -> i32 {
+    report(demo(a).await)
+}
+
+async fn demo(a: DemoArgs) -> Result<i32, CliError> {
     let preset: Preset = a.p.preset.into();
     let cfg = preset.config();
-    let mut pol = match load_policies(&a.p, &cfg) {
-        Ok(p) => p,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_CANNOT_FLY;
-        }
-    };
-    let tlog = match prepare_out(&a.p.out) {
-        Ok(t) => t,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_CANNOT_FLY;
-        }
-    };
-    let sitl = match crate::demo::start_sitl(preset, SimParams::default(), a.seed).await {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("error: cannot start the SITL: {e:#}");
-            return EXIT_CANNOT_FLY;
-        }
-    };
+    let mut pol = load_policies(&a.p, &cfg).map_err(CliError::cannot)?;
+    let tlog = prepare_out(&a.p.out).map_err(CliError::cannot)?;
+    let sitl = crate::demo::start_sitl(preset, SimParams::default(), a.seed)
+        .await
+        .map_err(|e| CliError::cannot(format!("cannot start the SITL: {e:#}")))?;
     eprintln!(
         "demo: preset {preset}, seed {}, SITL in lockstep at {}",
         a.seed, sitl.conn
     );
     let mut fc = fly_config(&a.p, &pol, cfg);
     fc.seed = Some(a.seed as u64);
-    let conn = match Conn::parse(&sitl.conn) {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_CANNOT_FLY;
-        }
-    };
-    let s = match Session::open(&conn, 255, 191, None, tlog).await {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_CANNOT_FLY;
-        }
-    };
+    let conn = Conn::parse(&sitl.conn).map_err(CliError::cannot)?;
+    let s = Session::open(&conn, 255, 191, None, tlog)
+        .await
+        .map_err(CliError::cannot)?;
     let rep = companion::fly(
         s,
         &fc,
@@ -826,17 +825,18 @@ pub fn run_train(a: TrainArgs, stop: std::sync::Arc<std::sync::atomic::AtomicBoo
         num_envs: a.num_envs,
         command: std::env::args().collect::<Vec<_>>().join(" "),
     };
-    match crate::train::run(&flags, stop) {
-        Ok(_) => 0,
-        Err(e) => {
-            eprintln!("error: {e}");
-            e.exit_code()
-        }
-    }
+    report(
+        crate::train::run(&flags, stop)
+            .map(|_| 0)
+            .map_err(|e| CliError::Coded {
+                message: e.to_string(),
+                code: e.exit_code(),
+            }),
+    )
 }
 
-fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, (i32, String)> {
-    let usage = |m: &str| Err((EXIT_USAGE, m.to_string()));
+fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, CliError> {
+    let usage = |m: &str| Err(CliError::usage(m));
     let have_model = a.model.is_some() || a.guidance_model.is_some();
     match a.tangent_margin {
         Some(_) if a.policy != Some(EvalPolicyArg::Tangent) => {
@@ -890,7 +890,7 @@ fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, (i32, Strin
                 .map(|p| p.display().to_string())
                 .collect();
             if !missing.is_empty() {
-                return Err((EXIT_CANNOT_FLY, format!("no model given and the shipped model(s) {} are absent (give --model / --guidance-model --aiming-model, or --policy expert)", missing.join(", "))));
+                return Err(CliError::cannot(format!("no model given and the shipped model(s) {} are absent (give --model / --guidance-model --aiming-model, or --policy expert)", missing.join(", "))));
             }
             Ok(match t {
                 EvalTask::Mission => PolicySource::Pair(g, am),
@@ -903,29 +903,21 @@ fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, (i32, Strin
 
 /// `skydrop eval` (blocking).
 pub fn run_eval(a: EvalArgs) -> i32 {
+    report(eval(a))
+}
+
+fn eval(a: EvalArgs) -> Result<i32, CliError> {
     let preset: Preset = a.preset.into();
-    let policy = match eval_source(&a, preset) {
-        Ok(p) => p,
-        Err((code, m)) => {
-            eprintln!("error: {m}");
-            return code;
-        }
-    };
-    let link = match crate::train::EnvKind::parse(&a.env) {
-        Ok(crate::train::EnvKind::Offline) => None,
-        Ok(crate::train::EnvKind::Link(c)) => Some(c),
-        Err(e) => {
-            eprintln!("error: {e}");
-            return EXIT_USAGE;
-        }
+    let policy = eval_source(&a, preset)?;
+    let link = match crate::train::EnvKind::parse(&a.env).map_err(CliError::usage)? {
+        crate::train::EnvKind::Offline => None,
+        crate::train::EnvKind::Link(c) => Some(c),
     };
     if link.is_some() && (a.eta_turn.is_some() || a.wind.is_some()) {
-        eprintln!("error: --eta-turn and --wind set the offline env; a link SITL has its own (SIM_ETA_TURN, SIM_WIND_N/E)");
-        return EXIT_USAGE;
+        return Err(CliError::usage("--eta-turn and --wind set the offline env; a link SITL has its own (SIM_ETA_TURN, SIM_WIND_N/E)"));
     }
     if a.eta_turn.is_some_and(|e| !(e.is_finite() && e > 0.0)) {
-        eprintln!("error: --eta-turn must be a positive number");
-        return EXIT_USAGE;
+        return Err(CliError::usage("--eta-turn must be a positive number"));
     }
     let threads = a.threads.unwrap_or_else(|| {
         std::thread::available_parallelism()
@@ -949,53 +941,40 @@ pub fn run_eval(a: EvalArgs) -> i32 {
             ..Default::default()
         },
     };
-    let r = match crate::eval::evaluate(&c) {
-        Ok(r) => r,
-        Err(e) => {
-            eprintln!("error: {e}");
-            return e.exit_code();
-        }
-    };
+    let r = crate::eval::evaluate(&c).map_err(|e| CliError::Coded {
+        message: e.to_string(),
+        code: e.exit_code(),
+    })?;
     print!("{}", crate::eval::table(&r.summary, r.wall_s));
     if let Some(j) = &a.json {
-        if let Err(e) = r.summary.write_json(j) {
-            eprintln!("error: {e}");
-            return EXIT_CANNOT_FLY;
-        }
+        r.summary.write_json(j).map_err(CliError::cannot)?;
     }
     if let Some(d) = &a.out {
-        if let Err(e) = crate::eval::write_outputs(d, &r) {
-            eprintln!("error: {e}");
-            return EXIT_CANNOT_FLY;
-        }
+        crate::eval::write_outputs(d, &r).map_err(CliError::cannot)?;
     }
-    0
+    Ok(0)
 }
 
 /// `skydrop plot RUN_DIR|EVAL_DIR`.
 pub fn run_plot(a: PlotArgs) -> i32 {
+    report(plot(a))
+}
+
+fn plot(a: PlotArgs) -> Result<i32, CliError> {
     if a.dirs.len() > 1 {
         let mut runs = Vec::with_capacity(a.dirs.len());
         for d in &a.dirs {
-            let m = d.join("metrics.csv");
-            match crate::output::read_metrics_csv(&m) {
-                Ok(rows) => runs.push(crate::output::ComparedRun {
-                    group: run_group(d),
-                    rows,
-                }),
-                Err(e) => {
-                    eprintln!("error: {e}");
-                    return EXIT_CANNOT_FLY;
-                }
-            }
+            let rows = crate::output::read_metrics_csv(&d.join("metrics.csv"))
+                .map_err(CliError::cannot)?;
+            runs.push(crate::output::ComparedRun {
+                group: run_group(d),
+                rows,
+            });
         }
         let title = a.title.clone().unwrap_or_else(|| "training".into());
-        if let Err(e) = crate::output::plot_training_comparison(&a.out, &title, &runs) {
-            eprintln!("error: {e}");
-            return EXIT_CANNOT_FLY;
-        }
+        crate::output::plot_training_comparison(&a.out, &title, &runs).map_err(CliError::cannot)?;
         eprintln!("wrote {} ({} runs)", a.out.display(), runs.len());
-        return 0;
+        return Ok(0);
     }
     let dir = &a.dirs[0];
     let metrics = dir.join("metrics.csv");
@@ -1003,37 +982,27 @@ pub fn run_plot(a: PlotArgs) -> i32 {
     let mut drew = false;
     if metrics.is_file() {
         let png = dir.join("training_curves.png");
-        if let Err(e) = crate::output::plot_training_curves(&png, &metrics) {
-            eprintln!("error: {e}");
-            return EXIT_CANNOT_FLY;
-        }
+        crate::output::plot_training_curves(&png, &metrics).map_err(CliError::cannot)?;
         eprintln!("wrote {}", png.display());
         drew = true;
     }
     if tracks.is_file() {
-        let t: crate::eval::TracksFile = match std::fs::read_to_string(&tracks)
+        let t: crate::eval::TracksFile = std::fs::read_to_string(&tracks)
             .map_err(|e| e.to_string())
             .and_then(|s| serde_json::from_str(&s).map_err(|e| e.to_string()))
-        {
-            Ok(t) => t,
-            Err(e) => {
-                eprintln!("error: {}: {e}", tracks.display());
-                return EXIT_CANNOT_FLY;
-            }
-        };
+            .map_err(|e| CliError::cannot(format!("{}: {e}", tracks.display())))?;
         let png = dir.join("monte_carlo.png");
-        if let Err(e) = crate::output::plot_monte_carlo(&png, &t.plot()) {
-            eprintln!("error: {e}");
-            return EXIT_CANNOT_FLY;
-        }
+        crate::output::plot_monte_carlo(&png, &t.plot()).map_err(CliError::cannot)?;
         eprintln!("wrote {}", png.display());
         drew = true;
     }
     if !drew {
-        eprintln!("error: {} is neither a run directory (metrics.csv) nor an eval directory (tracks.json)", dir.display());
-        return EXIT_USAGE;
+        return Err(CliError::usage(format!(
+            "{} is neither a run directory (metrics.csv) nor an eval directory (tracks.json)",
+            dir.display()
+        )));
     }
-    0
+    Ok(0)
 }
 
 #[cfg(test)]
