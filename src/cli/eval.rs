@@ -1,0 +1,186 @@
+//! `skydrop eval`: its flags, the policy source they name, the evaluation and its outputs.
+
+use super::*;
+
+/// Which policy `eval` flies when no model is given.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum EvalPolicyArg {
+    /// The models given, or the shipped models/<preset>-<task>.safetensors.
+    Model,
+    /// The hand-written expert baseline.
+    Expert,
+    /// The hand-written tangent guide (the training teacher), with the expert's aiming.
+    Tangent,
+}
+
+/// `skydrop eval`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// What to evaluate: one task from its own start, or full missions.
+    #[arg(long, value_enum)]
+    pub task: EvalTask,
+    /// Scenario preset.
+    #[arg(long, value_enum, default_value = "paper")]
+    pub preset: PresetArg,
+    /// The model (guidance/aiming; for mission, the guidance model, the aiming one named with
+    /// `guidance` replaced by `aiming`).
+    #[arg(long, conflicts_with_all = ["guidance_model", "aiming_model"])]
+    pub model: Option<PathBuf>,
+    /// Guidance model of a mission.
+    #[arg(long, requires = "aiming_model")]
+    pub guidance_model: Option<PathBuf>,
+    /// Aiming model of a mission.
+    #[arg(long, requires = "guidance_model")]
+    pub aiming_model: Option<PathBuf>,
+    /// expert: the baseline; model (default): the models given or the shipped ones.
+    #[arg(long, value_enum)]
+    pub policy: Option<EvalPolicyArg>,
+    /// Episodes (episode i flies scenario seed seed-base + i).
+    #[arg(long)]
+    pub episodes: u64,
+    /// Scenario seed of episode 0 (7,000,000 and up are never used by training).
+    #[arg(long)]
+    pub seed_base: u64,
+    /// Environment: offline, or link:CONN (a skydrop-sitl --lockstep).
+    #[arg(long, default_value = "offline")]
+    pub env: String,
+    /// Write the eval JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Output directory: episodes.csv, eval.json, tracks.json, monte_carlo.png.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Worker threads of the offline env (default: the cores, at most 2 used well here).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Offline env: the airframe's turn efficiency (1 = the ideal coordinated turn;
+    /// ArduPlane's measures 0.74).
+    #[arg(long)]
+    pub eta_turn: Option<f64>,
+    /// Offline env: constant wind N,E in m/s (the air's velocity, where it blows to).
+    #[arg(long, value_parser = parse_wind_arg, allow_hyphen_values = true)]
+    pub wind: Option<[f64; 2]>,
+    /// --policy tangent: the margin round every threat, in turn radii at N_z max (default 1).
+    #[arg(long)]
+    pub tangent_margin: Option<f64>,
+}
+
+fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, CliError> {
+    let usage = |m: &str| Err(CliError::usage(m));
+    let have_model = a.model.is_some() || a.guidance_model.is_some();
+    match a.tangent_margin {
+        Some(_) if a.policy != Some(EvalPolicyArg::Tangent) => {
+            return usage("--tangent-margin is for --policy tangent");
+        }
+        Some(t) if !(t > 0.0 && t.is_finite()) => {
+            return usage(&format!("--tangent-margin {t} must be > 0"));
+        }
+        _ => {}
+    }
+    let guide = match a.policy {
+        Some(EvalPolicyArg::Expert) => Some(Guide::Expert),
+        Some(EvalPolicyArg::Tangent) => Some(Guide::Tangent),
+        _ => None,
+    };
+    if let Some(guide) = guide {
+        if have_model {
+            return usage(&format!("--policy {} takes no model", guide.name()));
+        }
+        return Ok(PolicySource::Expert(guide));
+    }
+    match (a.task, &a.model, &a.guidance_model, &a.aiming_model) {
+        (EvalTask::Mission, None, Some(g), Some(m)) => Ok(PolicySource::Pair(g.clone(), m.clone())),
+        (_, None, Some(_), _) => {
+            usage("--guidance-model/--aiming-model are for --task mission; one task takes --model")
+        }
+        (EvalTask::Mission, Some(m), _, _) => {
+            let name = m.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+            if !name.contains("guidance") {
+                return usage("--task mission with --model needs a file named *guidance* (the aiming model is the same name with aiming); or give --guidance-model and --aiming-model");
+            }
+            Ok(PolicySource::Pair(
+                m.clone(),
+                m.with_file_name(name.replace("guidance", "aiming")),
+            ))
+        }
+        (_, Some(m), _, _) => Ok(PolicySource::Model(m.clone())),
+        (t, None, None, _) => {
+            let (g, am) = (
+                default_model_path(preset, Task::Guidance),
+                default_model_path(preset, Task::Aiming),
+            );
+            let need: Vec<&PathBuf> = match t {
+                EvalTask::Mission => vec![&g, &am],
+                EvalTask::Guidance => vec![&g],
+                EvalTask::Aiming => vec![&am],
+            };
+            let missing: Vec<String> = need
+                .iter()
+                .filter(|p| !p.exists() || !crate::eval::card_exists(p))
+                .map(|p| p.display().to_string())
+                .collect();
+            if !missing.is_empty() {
+                return Err(CliError::cannot(format!("no model given and the shipped model(s) {} are absent (give --model / --guidance-model --aiming-model, or --policy expert)", missing.join(", "))));
+            }
+            Ok(match t {
+                EvalTask::Mission => PolicySource::Pair(g, am),
+                EvalTask::Guidance => PolicySource::Model(g),
+                EvalTask::Aiming => PolicySource::Model(am),
+            })
+        }
+    }
+}
+
+/// `skydrop eval` (blocking).
+pub fn run_eval(a: EvalArgs) -> i32 {
+    report(eval(a))
+}
+
+fn eval(a: EvalArgs) -> Result<i32, CliError> {
+    let preset: Preset = a.preset.into();
+    let policy = eval_source(&a, preset)?;
+    let link = match crate::train::EnvKind::parse(&a.env).map_err(CliError::usage)? {
+        crate::train::EnvKind::Offline => None,
+        crate::train::EnvKind::Link(c) => Some(c),
+    };
+    if link.is_some() && (a.eta_turn.is_some() || a.wind.is_some()) {
+        return Err(CliError::usage("--eta-turn and --wind set the offline env; a link SITL has its own (SIM_ETA_TURN, SIM_WIND_N/E)"));
+    }
+    if a.eta_turn.is_some_and(|e| !(e.is_finite() && e > 0.0)) {
+        return Err(CliError::usage("--eta-turn must be a positive number"));
+    }
+    let threads = a.threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+            .min(2)
+    });
+    let c = EvalConfig {
+        task: a.task,
+        preset,
+        policy,
+        episodes: a.episodes,
+        seed_base: a.seed_base,
+        link,
+        threads,
+        tracks: 50,
+        tangent_margin: a.tangent_margin.unwrap_or(TANGENT_MARGIN_TURN_RADII),
+        sim: skydrop_sitl::scenario::SimParams {
+            eta_turn: a.eta_turn.unwrap_or(1.0),
+            wind_ne_m_s: a.wind.unwrap_or([0.0, 0.0]),
+            ..Default::default()
+        },
+    };
+    let r = crate::eval::evaluate(&c).map_err(|e| CliError::Coded {
+        message: e.to_string(),
+        code: e.exit_code(),
+    })?;
+    print!("{}", crate::eval::table(&r.summary, r.wall_s));
+    if let Some(j) = &a.json {
+        r.summary.write_json(j).map_err(CliError::cannot)?;
+    }
+    if let Some(d) = &a.out {
+        crate::eval::write_outputs(d, &r).map_err(CliError::cannot)?;
+    }
+    Ok(0)
+}
