@@ -252,12 +252,9 @@ fn setpoint_msg(s: &Session, form: SetpointForm, nz: f64, v: f64, time_ms: u32) 
 pub fn setpoint(target: (u8, u8), form: SetpointForm, nz: f64, v: f64, time_ms: u32) -> MavMessage {
     let (q, mask, rate) = match form {
         SetpointForm::Bank => {
-            let phi = nz.atan();
-            (
-                [(phi / 2.0).cos() as f32, (phi / 2.0).sin() as f32, 0.0, 0.0],
-                254u8,
-                0.0,
-            )
+            // The attitude of a pure roll by the coordinated-turn bank, MAVLink order [w, x, y, z].
+            let q = nalgebra::UnitQuaternion::from_euler_angles(nz.atan(), 0.0, 0.0);
+            ([q.w as f32, q.i as f32, q.j as f32, q.k as f32], 254u8, 0.0)
         }
         SetpointForm::YawRate => (
             [1.0, 0.0, 0.0, 0.0],

@@ -8,6 +8,7 @@
 //! episode and add `wind * fall_time` (Eq. 4), see [`predict_impact`].
 
 use crate::atmosphere;
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 /// Integration step of the fall, seconds.
@@ -63,31 +64,40 @@ pub struct FallSummary {
     pub fall_time_s: f64,
 }
 
-fn accel(vel: [f64; 3], pos_d: f64, wind_ne: [f64; 2], k: f64, origin_alt_m: f64) -> [f64; 3] {
-    let rel = [vel[0] - wind_ne[0], vel[1] - wind_ne[1], vel[2]];
-    let speed = (rel[0] * rel[0] + rel[1] * rel[1] + rel[2] * rel[2]).sqrt();
+fn accel(
+    vel: &Vector3<f64>,
+    pos_d: f64,
+    wind_ne: [f64; 2],
+    k: f64,
+    origin_alt_m: f64,
+) -> Vector3<f64> {
+    let rel = vel - Vector3::new(wind_ne[0], wind_ne[1], 0.0);
+    let speed = rel.norm();
     let c = if k > 0.0 {
         k * atmosphere::density(origin_alt_m - pos_d) * speed
     } else {
         0.0
     };
-    [-c * rel[0], -c * rel[1], atmosphere::G0 - c * rel[2]]
+    // Drag against the air-relative velocity, gravity down (NED): [-c r_n, -c r_e, g - c r_d].
+    let mut a = rel * -c;
+    a[2] += atmosphere::G0;
+    a
 }
 
 fn rk4(s: &FallState, dt: f64, wind_ne: [f64; 2], k: f64, alt0: f64) -> FallState {
-    let f = |p: [f64; 3], v: [f64; 3]| (v, accel(v, p[2], wind_ne, k, alt0));
-    let add =
-        |a: [f64; 3], b: [f64; 3], h: f64| [a[0] + h * b[0], a[1] + h * b[1], a[2] + h * b[2]];
-    let (k1p, k1v) = f(s.pos, s.vel);
-    let (k2p, k2v) = f(add(s.pos, k1p, dt / 2.0), add(s.vel, k1v, dt / 2.0));
-    let (k3p, k3v) = f(add(s.pos, k2p, dt / 2.0), add(s.vel, k2v, dt / 2.0));
-    let (k4p, k4v) = f(add(s.pos, k3p, dt), add(s.vel, k3v, dt));
-    let mut out = *s;
-    for i in 0..3 {
-        out.pos[i] += dt / 6.0 * (k1p[i] + 2.0 * k2p[i] + 2.0 * k3p[i] + k4p[i]);
-        out.vel[i] += dt / 6.0 * (k1v[i] + 2.0 * k2v[i] + 2.0 * k3v[i] + k4v[i]);
+    let f = |p: &Vector3<f64>, v: &Vector3<f64>| (*v, accel(v, p[2], wind_ne, k, alt0));
+    let (pos, vel) = (Vector3::from(s.pos), Vector3::from(s.vel));
+    let h = dt / 2.0;
+    let (k1p, k1v) = f(&pos, &vel);
+    let (k2p, k2v) = f(&(pos + k1p * h), &(vel + k1v * h));
+    let (k3p, k3v) = f(&(pos + k2p * h), &(vel + k2v * h));
+    let (k4p, k4v) = f(&(pos + k3p * dt), &(vel + k3v * dt));
+    let pos = pos + (k1p + k2p * 2.0 + k3p * 2.0 + k4p) * (dt / 6.0);
+    let vel = vel + (k1v + k2v * 2.0 + k3v * 2.0 + k4v) * (dt / 6.0);
+    FallState {
+        pos: pos.into(),
+        vel: vel.into(),
     }
-    out
 }
 
 /// Integrates the fall from `release` to the ground. `path`, if given, receives every state
