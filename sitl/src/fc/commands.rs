@@ -151,9 +151,9 @@ impl FlightController {
         let all = ty == MavMissionType::MAV_MISSION_TYPE_ALL;
         if all || ty == MavMissionType::MAV_MISSION_TYPE_MISSION {
             self.refresh_mission();
-            self.mission_current = 1;
-            self.auto_done = false;
-            self.prev_wp_dist = f64::INFINITY;
+            self.nav.mission_current = 1;
+            self.nav.auto_done = false;
+            self.nav.prev_wp_dist = f64::INFINITY;
         }
         if all || ty == MavMissionType::MAV_MISSION_TYPE_FENCE {
             self.refresh_fence();
@@ -166,9 +166,9 @@ impl FlightController {
             .items(MavMissionType::MAV_MISSION_TYPE_MISSION)
             .len();
         if (seq as usize) < n {
-            self.mission_current = seq.max(1);
-            self.auto_done = false;
-            self.prev_wp_dist = f64::INFINITY;
+            self.nav.mission_current = seq.max(1);
+            self.nav.auto_done = false;
+            self.nav.prev_wp_dist = f64::INFINITY;
             true
         } else {
             false
@@ -197,11 +197,11 @@ impl FlightController {
         } else {
             return;
         };
-        self.setpoint = Some(Setpoint {
+        self.nav.setpoint = Some(Setpoint {
             nz,
             at_ms: self.time_ms(),
         });
-        self.heading = None;
+        self.nav.heading = None;
     }
 
     fn param_value(&self, i: usize) -> MavMessage {
@@ -225,7 +225,7 @@ impl FlightController {
             "GUID_TIMEOUT" => self.guid_timeout_ms = (v * 1000.0).round() as u64,
             "WP_LOITER_RAD" => self.loiter_rad = v,
             "WP_RADIUS" => self.wp_radius = v,
-            "FENCE_ENABLE" => self.fence_enable = v != 0.0,
+            "FENCE_ENABLE" => self.fence.enable = v != 0.0,
             "SIM_WIND_N" | "SIM_WIND_E" => {
                 let w = [
                     self.params.value("SIM_WIND_N"),
@@ -283,7 +283,7 @@ impl FlightController {
     }
 
     fn set_mean_wind(&mut self, w: [f64; 2]) {
-        self.mean_wind = w;
+        self.wind.mean = w;
         self.sim.wind_ne_m_s = w;
         self.put_wind_params(w);
     }
@@ -335,7 +335,7 @@ impl FlightController {
             self.text("Gripper load released", out);
         } else {
             self.text("Gripper load grabbing", out);
-            self.loaded = true;
+            self.payload.loaded = true;
             self.text("Gripper load grabbed", out);
         }
     }
@@ -483,13 +483,13 @@ impl FlightController {
                 } else if self.mode != Mode::Guided {
                     MAV_RESULT_FAILED
                 } else if p[0] == 2.0 {
-                    self.heading = None;
+                    self.nav.heading = None;
                     MAV_RESULT_ACCEPTED
                 } else if (p[0] == 0.0 || p[0] == 1.0)
                     && (0.0..360.0).contains(&p[1])
                     && p[2] >= 0.0
                 {
-                    self.heading = Some(HeadingHold {
+                    self.nav.heading = Some(HeadingHold {
                         target: (p[1] as f64).to_radians(),
                         course: p[0] == 0.0,
                         nz_cap: if p[2] > 0.0 {
@@ -498,7 +498,7 @@ impl FlightController {
                             f64::INFINITY
                         },
                     });
-                    self.setpoint = None;
+                    self.nav.setpoint = None;
                     MAV_RESULT_ACCEPTED
                 } else {
                     MAV_RESULT_DENIED

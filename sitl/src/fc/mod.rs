@@ -256,6 +256,72 @@ struct HeadingHold {
     nz_cap: f64,
 }
 
+/// Mean wind and gusts (SIM_WIND_*, SIM_GUST_*).
+#[derive(Debug, Clone)]
+struct WindState {
+    /// Mean wind (N, E), m/s.
+    mean: [f64; 2],
+    /// Current gust (N, E), m/s.
+    gust: [f64; 2],
+    /// Gust Gauss-Markov decay per substep.
+    gust_a: f64,
+    /// Gust innovation scale per substep.
+    gust_b: f64,
+    /// Gust draws (stream scenario::GUST_STREAM of the seed).
+    rng: ChaCha8Rng,
+}
+
+/// Where the vehicle is told to go: GUIDED setpoints, LOITER / CIRCLE centres, AUTO progress.
+#[derive(Debug, Clone)]
+struct Navigation {
+    /// Centre of LOITER / CIRCLE.
+    loiter_centre: [f64; 2],
+    /// Centre GUIDED circles without a setpoint.
+    guided_point: [f64; 2],
+    /// Current GUIDED attitude setpoint.
+    setpoint: Option<Setpoint>,
+    /// Current GUIDED heading hold.
+    heading: Option<HeadingHold>,
+    /// MISSION_CURRENT seq.
+    mission_current: u16,
+    /// AUTO has reached its last waypoint (circles it).
+    auto_done: bool,
+    /// Distance to the AUTO waypoint at the last substep (passing detection).
+    prev_wp_dist: f64,
+    /// Navigation targets from the mission list.
+    waypoints: Vec<Waypoint>,
+}
+
+/// The fence: exclusion zones from the fence list and the breach state (report-only).
+#[derive(Debug, Clone)]
+struct FenceState {
+    /// FENCE_ENABLE.
+    enable: bool,
+    /// Exclusion zones used for breach detection.
+    threats: Vec<Threat>,
+    /// Fence seq of each entry of `threats` (names the zone in the breach text).
+    seq: Vec<u16>,
+    /// Index into `threats` of the zone the vehicle is in.
+    inside: Option<usize>,
+    /// FENCE_STATUS breach_count.
+    breach_count: u16,
+    /// FENCE_STATUS breach_time (time_boot_ms of the last breach).
+    breach_time_ms: u32,
+    /// Mission failed by a breach this episode.
+    breached: bool,
+}
+
+/// The payload: on board, falling, landed.
+#[derive(Debug, Clone)]
+struct PayloadState {
+    /// A payload is on board.
+    loaded: bool,
+    /// Payloads in the air.
+    falls: Vec<Fall>,
+    /// The last impact of this episode.
+    impact: Option<ImpactReport>,
+}
+
 /// The transport-free, clock-free ArduPlane-like flight controller.
 #[derive(Debug, Clone)]
 pub struct FlightController {
@@ -287,58 +353,20 @@ pub struct FlightController {
     loiter_rad: f64,
     /// WP_RADIUS, m.
     wp_radius: f64,
-    /// FENCE_ENABLE.
-    fence_enable: bool,
     /// Course-loop gain, 1/s (0.5 / tau: about 0.7 damping against the N_z lag).
     k_course: f64,
-    /// Mean wind (N, E), m/s.
-    mean_wind: [f64; 2],
-    /// Current gust (N, E), m/s.
-    gust: [f64; 2],
-    /// Gust Gauss-Markov decay per substep.
-    gust_a: f64,
-    /// Gust innovation scale per substep.
-    gust_b: f64,
-    /// Gust draws (stream scenario::GUST_STREAM of the seed).
-    gust_rng: ChaCha8Rng,
-    /// Centre of LOITER / CIRCLE.
-    loiter_centre: [f64; 2],
-    /// Centre GUIDED circles without a setpoint.
-    guided_point: [f64; 2],
-    /// Current GUIDED attitude setpoint.
-    setpoint: Option<Setpoint>,
-    /// Current GUIDED heading hold.
-    heading: Option<HeadingHold>,
-    /// MISSION_CURRENT seq.
-    mission_current: u16,
-    /// AUTO has reached its last waypoint (circles it).
-    auto_done: bool,
-    /// Distance to the AUTO waypoint at the last substep (passing detection).
-    prev_wp_dist: f64,
+    /// Mean wind and gusts.
+    wind: WindState,
+    /// GUIDED / LOITER / AUTO navigation state.
+    nav: Navigation,
     /// Mission/fence/rally store and upload state machine.
     mission: MissionProtocol,
-    /// Navigation targets from the mission list.
-    waypoints: Vec<Waypoint>,
     /// Drop target (N, E): the first NAV_WAYPOINT with seq >= 1, else the scenario's.
     target: [f64; 2],
-    /// Exclusion zones used for breach detection (from the fence list).
-    threats: Vec<Threat>,
-    /// Fence seq of each entry of `threats` (names the zone in the breach text).
-    threat_seq: Vec<u16>,
-    /// Index into `threats` of the zone the vehicle is in.
-    inside: Option<usize>,
-    /// FENCE_STATUS breach_count.
-    breach_count: u16,
-    /// FENCE_STATUS breach_time (time_boot_ms of the last breach).
-    breach_time_ms: u32,
-    /// Mission failed by a breach this episode.
-    breached: bool,
-    /// A payload is on board.
-    loaded: bool,
-    /// Payloads in the air.
-    falls: Vec<Fall>,
-    /// The last impact of this episode.
-    impact: Option<ImpactReport>,
+    /// Fence (exclusion zones) and breach state.
+    fence: FenceState,
+    /// The payload on board and in the air.
+    payload: PayloadState,
     /// Stream rates and due times.
     streams: Streams,
     /// One-shot substep count for the next lockstep SET_ATTITUDE_TARGET.
@@ -531,31 +559,39 @@ impl FlightController {
             guid_timeout_ms: 3000,
             loiter_rad: d.loiter_rad_m,
             wp_radius: d.wp_radius_m,
-            fence_enable: true,
             k_course: 1.0,
-            mean_wind: scenario.wind_ne_m_s,
-            gust: [0.0; 2],
-            gust_a: 1.0,
-            gust_b: 0.0,
-            gust_rng: ChaCha8Rng::seed_from_u64(0),
-            loiter_centre: [0.0; 2],
-            guided_point: [0.0; 2],
-            setpoint: None,
-            heading: None,
-            mission_current: 1,
-            auto_done: false,
-            prev_wp_dist: f64::INFINITY,
-            waypoints: Vec::new(),
+            wind: WindState {
+                mean: scenario.wind_ne_m_s,
+                gust: [0.0; 2],
+                gust_a: 1.0,
+                gust_b: 0.0,
+                rng: ChaCha8Rng::seed_from_u64(0),
+            },
+            nav: Navigation {
+                loiter_centre: [0.0; 2],
+                guided_point: [0.0; 2],
+                setpoint: None,
+                heading: None,
+                mission_current: 1,
+                auto_done: false,
+                prev_wp_dist: f64::INFINITY,
+                waypoints: Vec::new(),
+            },
             target: scenario.target,
-            threats: Vec::new(),
-            threat_seq: Vec::new(),
-            inside: None,
-            breach_count: 0,
-            breach_time_ms: 0,
-            breached: false,
-            loaded: true,
-            falls: Vec::new(),
-            impact: None,
+            fence: FenceState {
+                enable: true,
+                threats: Vec::new(),
+                seq: Vec::new(),
+                inside: None,
+                breach_count: 0,
+                breach_time_ms: 0,
+                breached: false,
+            },
+            payload: PayloadState {
+                loaded: true,
+                falls: Vec::new(),
+                impact: None,
+            },
             streams: Streams::new(),
             pending_advance: None,
             text_id: 0,
@@ -580,27 +616,27 @@ impl FlightController {
             nz: 0.0,
             airspeed: s.airspeed_m_s,
         };
-        self.mean_wind = s.wind_ne_m_s;
-        self.gust = [0.0; 2];
+        self.wind.mean = s.wind_ne_m_s;
+        self.wind.gust = [0.0; 2];
         let mut rng = ChaCha8Rng::seed_from_u64(s.seed);
         rng.set_stream(scenario::GUST_STREAM);
-        self.gust_rng = rng;
+        self.wind.rng = rng;
         self.mode = Mode::Loiter;
         self.armed = true;
-        self.loiter_centre = [s.start.n, s.start.e];
-        self.guided_point = self.loiter_centre;
-        self.setpoint = None;
-        self.heading = None;
-        self.mission_current = 1;
-        self.auto_done = false;
-        self.prev_wp_dist = f64::INFINITY;
-        self.inside = None;
-        self.breach_count = 0;
-        self.breach_time_ms = 0;
-        self.breached = false;
-        self.loaded = true;
-        self.falls.clear();
-        self.impact = None;
+        self.nav.loiter_centre = [s.start.n, s.start.e];
+        self.nav.guided_point = self.nav.loiter_centre;
+        self.nav.setpoint = None;
+        self.nav.heading = None;
+        self.nav.mission_current = 1;
+        self.nav.auto_done = false;
+        self.nav.prev_wp_dist = f64::INFINITY;
+        self.fence.inside = None;
+        self.fence.breach_count = 0;
+        self.fence.breach_time_ms = 0;
+        self.fence.breached = false;
+        self.payload.loaded = true;
+        self.payload.falls.clear();
+        self.payload.impact = None;
         self.pending_advance = None;
         let af = s.airframe;
         let seed = s.seed;
@@ -617,7 +653,7 @@ impl FlightController {
         self.refresh_fence();
         // An episode's first decision must not see a breach already inside (the start is
         // clear of every generated threat; an uploaded fence may not be).
-        self.inside = self.threat_at(self.state.n, self.state.e);
+        self.fence.inside = self.threat_at(self.state.n, self.state.e);
     }
 
     fn put_wind_params(&mut self, w: [f64; 2]) {
@@ -641,18 +677,18 @@ impl FlightController {
         let std = self.sim.gust_std_m_s.max(0.0);
         if std > 0.0 {
             let a = (-timing::PHYSICS_DT / self.sim.gust_tau_s.max(0.1)).exp();
-            self.gust_a = a;
-            self.gust_b = std * (1.0 - a * a).sqrt();
+            self.wind.gust_a = a;
+            self.wind.gust_b = std * (1.0 - a * a).sqrt();
         } else {
-            self.gust_a = 1.0;
-            self.gust_b = 0.0;
-            self.gust = [0.0; 2];
+            self.wind.gust_a = 1.0;
+            self.wind.gust_b = 0.0;
+            self.wind.gust = [0.0; 2];
         }
     }
 
     /// Rebuilds waypoints and the target from the MISSION list.
     fn refresh_mission(&mut self) {
-        self.waypoints.clear();
+        self.nav.waypoints.clear();
         let mut target = None;
         for it in self.mission.items(MavMissionType::MAV_MISSION_TYPE_MISSION) {
             if it.seq == 0 || !mission::is_global(it.frame) || (it.x == 0 && it.y == 0) {
@@ -674,7 +710,7 @@ impl FlightController {
             if !loiter && target.is_none() {
                 target = Some([p.n, p.e]);
             }
-            self.waypoints.push(Waypoint {
+            self.nav.waypoints.push(Waypoint {
                 seq: it.seq,
                 n: p.n,
                 e: p.e,
@@ -686,8 +722,8 @@ impl FlightController {
 
     /// Rebuilds the exclusion zones from the FENCE list.
     fn refresh_fence(&mut self) {
-        self.threats.clear();
-        self.threat_seq.clear();
+        self.fence.threats.clear();
+        self.fence.seq.clear();
         for it in self.mission.items(MavMissionType::MAV_MISSION_TYPE_FENCE) {
             if it.command != MavCmd::MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION {
                 continue;
@@ -697,16 +733,17 @@ impl FlightController {
                 lon_deg: geo::units::e7_to_deg(it.y),
                 alt_m: self.origin.geo.alt_m,
             });
-            self.threats.push(Threat {
+            self.fence.threats.push(Threat {
                 n: p.n,
                 e: p.e,
                 radius_m: it.param1 as f64,
             });
-            self.threat_seq.push(it.seq);
+            self.fence.seq.push(it.seq);
         }
         // The generated threats exactly (the fence items carry them quantised to degE7).
-        if self.threats.len() == self.scenario.threats.len()
+        if self.fence.threats.len() == self.scenario.threats.len()
             && self
+                .fence
                 .threats
                 .iter()
                 .zip(&self.scenario.threats)
@@ -716,9 +753,9 @@ impl FlightController {
                         && a.radius_m == b.radius_m as f32 as f64
                 })
         {
-            self.threats.clone_from(&self.scenario.threats);
+            self.fence.threats.clone_from(&self.scenario.threats);
         }
-        self.inside = None;
+        self.fence.inside = None;
     }
 
     /// Regenerates the episode of `seed` (see the module doc) and announces it.
@@ -798,27 +835,27 @@ impl FlightController {
     }
     /// A payload is on board.
     pub fn payload_loaded(&self) -> bool {
-        self.loaded
+        self.payload.loaded
     }
     /// Payloads released and not yet on the ground.
     pub fn payloads_falling(&self) -> usize {
-        self.falls.len()
+        self.payload.falls.len()
     }
     /// The last impact of this episode.
     pub fn impact(&self) -> Option<&ImpactReport> {
-        self.impact.as_ref()
+        self.payload.impact.as_ref()
     }
     /// The vehicle entered an exclusion zone this episode.
     pub fn breached(&self) -> bool {
-        self.breached
+        self.fence.breached
     }
     /// FENCE_STATUS breach_count this episode.
     pub fn breach_count(&self) -> u16 {
-        self.breach_count
+        self.fence.breach_count
     }
     /// Exclusion zones in force (generated or uploaded).
     pub fn threats(&self) -> &[Threat] {
-        &self.threats
+        &self.fence.threats
     }
     /// Drop target (N, E).
     pub fn target(&self) -> [f64; 2] {
@@ -827,8 +864,8 @@ impl FlightController {
     /// Wind now (mean + gust), air velocity N, E.
     pub fn wind_ne(&self) -> [f64; 2] {
         [
-            self.mean_wind[0] + self.gust[0],
-            self.mean_wind[1] + self.gust[1],
+            self.wind.mean[0] + self.wind.gust[0],
+            self.wind.mean[1] + self.wind.gust[1],
         ]
     }
     /// Ground velocity (N, E).
@@ -867,16 +904,16 @@ impl FlightController {
     pub fn advance(&mut self, substeps: u32, out: &mut Vec<Outgoing>) {
         for _ in 0..substeps {
             let nz_cmd = self.nz_command(out);
-            if self.gust_b > 0.0 {
+            if self.wind.gust_b > 0.0 {
                 self.step_gust();
             }
             let wind = self.wind_ne();
             self.integrator.step(&mut self.state, nz_cmd, wind);
             self.substeps += 1;
-            if self.fence_enable && !self.threats.is_empty() {
+            if self.fence.enable && !self.fence.threats.is_empty() {
                 self.check_fence(out);
             }
-            if !self.falls.is_empty() {
+            if !self.payload.falls.is_empty() {
                 self.check_impacts(out);
             }
             let now = self.time_ms();
@@ -893,49 +930,49 @@ impl FlightController {
 
     fn step_gust(&mut self) {
         // Two independent normals per substep, one per axis.
-        let (x, y) = crate::scenario::normal_pair(&mut self.gust_rng);
-        self.gust[0] = self.gust_a * self.gust[0] + self.gust_b * x;
-        self.gust[1] = self.gust_a * self.gust[1] + self.gust_b * y;
+        let (x, y) = crate::scenario::normal_pair(&mut self.wind.rng);
+        self.wind.gust[0] = self.wind.gust_a * self.wind.gust[0] + self.wind.gust_b * x;
+        self.wind.gust[1] = self.wind.gust_a * self.wind.gust[1] + self.wind.gust_b * y;
     }
 
     fn threat_at(&self, n: f64, e: f64) -> Option<usize> {
-        crate::sensor::inside_threat(&self.threats, [n, e])
+        crate::sensor::inside_threat(&self.fence.threats, [n, e])
     }
 
     fn check_fence(&mut self, out: &mut Vec<Outgoing>) {
         let now_in = self.threat_at(self.state.n, self.state.e);
-        if let Some(i) = now_in.filter(|_| now_in != self.inside) {
-            self.breach_count = self.breach_count.wrapping_add(1);
-            self.breach_time_ms = self.time_boot_ms();
-            self.breached = true;
+        if let Some(i) = now_in.filter(|_| now_in != self.fence.inside) {
+            self.fence.breach_count = self.fence.breach_count.wrapping_add(1);
+            self.fence.breach_time_ms = self.time_boot_ms();
+            self.fence.breached = true;
             out.push(Outgoing {
                 msg: statustext(
                     MavSeverity::MAV_SEVERITY_CRITICAL,
-                    &format!("Fence breach: exclusion zone {}", self.threat_seq[i]),
+                    &format!("Fence breach: exclusion zone {}", self.fence.seq[i]),
                 ),
                 to: Dest::All,
             });
-            self.inside = now_in;
+            self.fence.inside = now_in;
             out.push(Outgoing {
                 msg: self.fence_status(),
                 to: Dest::All,
             });
-        } else if now_in.is_none() && self.inside.is_some() {
-            self.inside = None;
+        } else if now_in.is_none() && self.fence.inside.is_some() {
+            self.fence.inside = None;
         }
     }
 
     fn check_impacts(&mut self, out: &mut Vec<Outgoing>) {
         let now = self.time_ms();
         let mut k = 0;
-        while k < self.falls.len() {
-            let f = self.falls[k];
+        while k < self.payload.falls.len() {
+            let f = self.payload.falls[k];
             let due = f.release_ms as f64 + f.impact.fall_time_s * 1000.0;
             if (now as f64) < due {
                 k += 1;
                 continue;
             }
-            self.falls.swap_remove(k);
+            self.payload.falls.swap_remove(k);
             let err_n = f.impact.n - self.target[0];
             let err_e = f.impact.e - self.target[1];
             let rep = ImpactReport {
@@ -948,7 +985,7 @@ impl FlightController {
                 report_ms: now,
                 fall_time_s: f.impact.fall_time_s,
             };
-            self.impact = Some(rep);
+            self.payload.impact = Some(rep);
             let text = format!(
                 "Payload impact: {:.1} m from target ({:.1} N, {:.1} E)",
                 rep.err_m, err_n, err_e
@@ -979,10 +1016,10 @@ impl FlightController {
 
     /// Releases the payload now with the vehicle's full 3-D ground velocity; false if none.
     fn release_payload(&mut self) -> bool {
-        if !self.loaded {
+        if !self.payload.loaded {
             return false;
         }
-        self.loaded = false;
+        self.payload.loaded = false;
         let wind = self.wind_ne();
         let v = self.state.ground_velocity(wind);
         let impact = payload::fall(
@@ -995,7 +1032,7 @@ impl FlightController {
             self.cfg.home.alt_m,
             None,
         );
-        self.falls.push(Fall {
+        self.payload.falls.push(Fall {
             impact,
             release_ms: self.time_ms(),
         });
@@ -1036,18 +1073,18 @@ impl FlightController {
     fn nz_command(&mut self, out: &mut Vec<Outgoing>) -> f64 {
         match self.mode {
             Mode::Manual | Mode::Fbwa => 0.0,
-            Mode::Loiter | Mode::Circle => self.loiter_nz(self.loiter_centre, self.loiter_rad),
+            Mode::Loiter | Mode::Circle => self.loiter_nz(self.nav.loiter_centre, self.loiter_rad),
             Mode::Rtl => self.loiter_nz([0.0, 0.0], self.loiter_rad),
             Mode::Guided => {
-                if let Some(sp) = self.setpoint {
+                if let Some(sp) = self.nav.setpoint {
                     let now = self.time_ms();
                     if self.guid_timeout_ms == 0 || now < sp.at_ms + self.guid_timeout_ms {
                         return sp.nz;
                     }
-                    self.setpoint = None;
-                    self.guided_point = [self.state.n, self.state.e];
+                    self.nav.setpoint = None;
+                    self.nav.guided_point = [self.state.n, self.state.e];
                 }
-                if let Some(h) = self.heading {
+                if let Some(h) = self.nav.heading {
                     let cur = if h.course {
                         self.course()
                     } else {
@@ -1056,7 +1093,7 @@ impl FlightController {
                     let cap = h.nz_cap.min(self.nz_limit);
                     return self.steer(h.target, cur, 0.0).clamp(-cap, cap);
                 }
-                self.loiter_nz(self.guided_point, self.loiter_rad)
+                self.loiter_nz(self.nav.guided_point, self.loiter_rad)
             }
             Mode::Auto => self.auto_nz(out),
         }
@@ -1064,19 +1101,21 @@ impl FlightController {
 
     fn auto_nz(&mut self, out: &mut Vec<Outgoing>) -> f64 {
         let Some(k) = self
+            .nav
             .waypoints
             .iter()
-            .position(|w| w.seq >= self.mission_current)
+            .position(|w| w.seq >= self.nav.mission_current)
         else {
             // Nothing (left) to fly: circle where AUTO ran out.
             let c = self
+                .nav
                 .waypoints
                 .last()
-                .map_or(self.loiter_centre, |w| [w.n, w.e]);
+                .map_or(self.nav.loiter_centre, |w| [w.n, w.e]);
             return self.loiter_nz(c, self.loiter_rad);
         };
-        let w = self.waypoints[k];
-        if self.auto_done || w.loiter {
+        let w = self.nav.waypoints[k];
+        if self.nav.auto_done || w.loiter {
             return self.loiter_nz([w.n, w.e], self.loiter_rad);
         }
         let dn = w.n - self.state.n;
@@ -1084,7 +1123,7 @@ impl FlightController {
         let d = dn.hypot(de);
         let v = self.state.airspeed;
         let turn_r = v * v / (crate::atmosphere::G0 * self.nz_limit.max(0.05));
-        let passed = d < 2.0 * turn_r && d > self.prev_wp_dist;
+        let passed = d < 2.0 * turn_r && d > self.nav.prev_wp_dist;
         if d < self.wp_radius || passed {
             out.push(Outgoing {
                 msg: MavMessage::MISSION_ITEM_REACHED(MISSION_ITEM_REACHED_DATA { seq: w.seq }),
@@ -1097,13 +1136,13 @@ impl FlightController {
                 ),
                 to: Dest::All,
             });
-            self.prev_wp_dist = f64::INFINITY;
-            match self.waypoints.get(k + 1) {
+            self.nav.prev_wp_dist = f64::INFINITY;
+            match self.nav.waypoints.get(k + 1) {
                 Some(nx) => {
-                    self.mission_current = nx.seq;
+                    self.nav.mission_current = nx.seq;
                 }
                 None => {
-                    self.auto_done = true;
+                    self.nav.auto_done = true;
                     return self.loiter_nz([w.n, w.e], self.loiter_rad);
                 }
             }
@@ -1113,7 +1152,7 @@ impl FlightController {
             });
             return 0.0;
         }
-        self.prev_wp_dist = d;
+        self.nav.prev_wp_dist = d;
         self.steer(de.atan2(dn), self.course(), 0.0)
     }
 
@@ -1121,21 +1160,21 @@ impl FlightController {
     fn set_mode(&mut self, m: Mode, out: &mut Vec<Outgoing>) {
         let here = [self.state.n, self.state.e];
         match m {
-            Mode::Loiter | Mode::Circle => self.loiter_centre = here,
+            Mode::Loiter | Mode::Circle => self.nav.loiter_centre = here,
             Mode::Guided => {
-                self.guided_point = here;
-                self.setpoint = None;
-                self.heading = None;
+                self.nav.guided_point = here;
+                self.nav.setpoint = None;
+                self.nav.heading = None;
             }
             Mode::Auto => {
-                self.auto_done = false;
-                self.prev_wp_dist = f64::INFINITY;
+                self.nav.auto_done = false;
+                self.nav.prev_wp_dist = f64::INFINITY;
             }
             _ => {}
         }
         if m != Mode::Guided {
-            self.setpoint = None;
-            self.heading = None;
+            self.nav.setpoint = None;
+            self.nav.heading = None;
         }
         let changed = m != self.mode;
         self.mode = m;

@@ -239,7 +239,7 @@ impl FlightController {
         // As ArduPlane: the GEOFENCE bit (0x100000) is present and enabled with a fence, and
         // healthy unless inside a zone (MAVProxy's fence module reads "fence breach" from it).
         let s = MavSysStatusSensor::from_bits_retain(0x0020_002F | 0x0000_1C00 | 0x0010_0000);
-        let health = if self.inside.is_some() {
+        let health = if self.fence.inside.is_some() {
             MavSysStatusSensor::from_bits_retain(s.bits() & !0x0010_0000)
         } else {
             s
@@ -346,10 +346,10 @@ impl FlightController {
 
     pub(super) fn fence_status(&self) -> MavMessage {
         MavMessage::FENCE_STATUS(FENCE_STATUS_DATA {
-            breach_time: self.breach_time_ms,
-            breach_count: self.breach_count,
-            breach_status: self.inside.is_some() as u8,
-            breach_type: if self.breach_count > 0 {
+            breach_time: self.fence.breach_time_ms,
+            breach_count: self.fence.breach_count,
+            breach_status: self.fence.inside.is_some() as u8,
+            breach_type: if self.fence.breach_count > 0 {
                 FenceBreach::FENCE_BREACH_BOUNDARY
             } else {
                 FenceBreach::FENCE_BREACH_NONE
@@ -365,7 +365,7 @@ impl FlightController {
             .len() as u16;
         let state = if total <= 1 {
             MissionState::MISSION_STATE_NO_MISSION
-        } else if self.mode == Mode::Auto && self.auto_done {
+        } else if self.mode == Mode::Auto && self.nav.auto_done {
             MissionState::MISSION_STATE_COMPLETE
         } else if self.mode == Mode::Auto {
             MissionState::MISSION_STATE_ACTIVE
@@ -373,7 +373,7 @@ impl FlightController {
             MissionState::MISSION_STATE_NOT_STARTED
         };
         MavMessage::MISSION_CURRENT(MISSION_CURRENT_DATA {
-            seq: self.mission_current,
+            seq: self.nav.mission_current,
             total,
             mission_state: state,
             mission_mode: (self.mode == Mode::Auto) as u8,
