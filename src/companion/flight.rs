@@ -1,0 +1,524 @@
+//! One flight after the pre-flight: the decision loop (guidance, hand-over, aiming), the
+//! lockstep step and mid-period release, the real-time release on the vehicle clock, the
+//! release retries, the failsafes, then the wait for the impact report and the report.
+
+use super::*;
+
+pub(crate) struct Flight<'a> {
+    pub(crate) s: Session,
+    pub(crate) cfg: &'a FlyConfig,
+    pub(crate) lockstep: bool,
+    pub(crate) home: Origin,
+    pub(crate) geom: MissionGeom,
+    pub(crate) track: Vec<TrackPoint>,
+    pub(crate) min_edge: f64,
+    pub(crate) start_ms: u64,
+    pub(crate) last_status: Instant,
+    /// (wall, vehicle ms) when commanding started, for the clock rate.
+    pub(crate) clock0: Option<(Instant, u64)>,
+    /// Set when the shutdown future completed (Ctrl-C): end `aborted`, vehicle to LOITER.
+    pub(crate) stop: Arc<AtomicBool>,
+}
+
+/// Release tries before the flight ends `release_failed` (fewer once the release is no
+/// longer useful).
+pub const RELEASE_TRIES: u8 = 5;
+
+/// What ended the flight before or at the release.
+pub(crate) enum End {
+    /// The vehicle ACCEPTED the release in state `k`.
+    Released {
+        k: Kinematics,
+        predicted_err: f64,
+    },
+    /// The vehicle never ACCEPTED the release; `why` is its last answer.
+    ReleaseFailed {
+        predicted_err: f64,
+        why: String,
+    },
+    Failed(ResultOutcome),
+}
+
+impl Flight<'_> {
+    pub(crate) fn kin(&self) -> Option<Kinematics> {
+        self.s.tel.kinematics()
+    }
+
+    /// Vehicle ms per wall ms, measured since commanding started (1 for a real vehicle,
+    /// SIM_SPEEDUP for a sped-up SITL).
+    pub(crate) fn clock_rate(&mut self, k: &Kinematics) -> f64 {
+        let (w0, t0) = *self.clock0.get_or_insert((Instant::now(), k.time_ms));
+        let dw = w0.elapsed().as_secs_f64() * 1000.0;
+        let dv = k.time_ms.saturating_sub(t0) as f64;
+        if dw > 500.0 && dv > 0.0 {
+            (dv / dw).clamp(0.01, 1000.0)
+        } else {
+            1.0
+        }
+    }
+
+    pub(crate) fn status(&mut self, task: Task, k: &Kinematics, nz: f64, d_los: f64, edge: f64) {
+        if self.cfg.status && self.last_status.elapsed() >= Duration::from_secs(1) {
+            self.last_status = Instant::now();
+            eprintln!(
+                "[{:7.1} s] {:8} d_tgt {:8.0} m  threat edge {:7.0} m  N_z {:+.2}  mode {}",
+                k.time_ms.saturating_sub(self.start_ms) as f64 / 1000.0,
+                task.name(),
+                d_los,
+                edge,
+                nz,
+                mode::name(self.s.tel.custom_mode.unwrap_or(99))
+            );
+        }
+    }
+
+    /// Lockstep: sends `m` (which advances the SITL) and waits for the whole burst of the new
+    /// time (GLOBAL_POSITION_INT and ATTITUDE stamped with it). False if none came in 3 s.
+    pub(crate) async fn step(&mut self, m: &MavMessage) -> bool {
+        let before = self.s.tel.time_ms().unwrap_or(0);
+        self.s.send(m).await;
+        let deadline = Instant::now() + Duration::from_secs(3);
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return false;
+            }
+            self.s.next(left).await;
+            let t = &self.s.tel;
+            if let (Some(f), Some(r)) = (t.time_ms(), t.roll_time_ms) {
+                if f > before && r == f {
+                    return true;
+                }
+            }
+        }
+    }
+
+    /// Waits in real time for the next fix; handles link loss. Err = give up.
+    /// `mark_ms`: the next decision mark; fixes queued before it are read in order up to the
+    /// first one at or after it, so the decision falls on that fix.
+    pub(crate) async fn next_fix(
+        &mut self,
+        lost_since: &mut Option<Instant>,
+        mark_ms: u64,
+    ) -> Result<(), ResultOutcome> {
+        let before = self.s.tel.fixes;
+        loop {
+            self.s.next(Duration::from_millis(200)).await;
+            if self.s.last_heartbeat.elapsed() > Duration::from_secs(3) {
+                if lost_since.is_none() {
+                    eprintln!("link lost: no autopilot heartbeat for 3 s; commanding stopped");
+                    *lost_since = Some(Instant::now());
+                }
+                if lost_since.is_some_and(|t| t.elapsed() > self.cfg.link_timeout) {
+                    return Err(ResultOutcome::LinkLost);
+                }
+                continue;
+            }
+            if lost_since.take().is_some() {
+                eprintln!("link back");
+            }
+            if !self.cfg.no_mode_change && !self.s.tel.guided() && self.s.tel.custom_mode.is_some()
+            {
+                return Err(ResultOutcome::PilotOverride);
+            }
+            if self.s.tel.fixes > before {
+                // A sped-up vehicle may have queued several fixes: catch up to the newest, but
+                // stop at the first fix at or after the decision mark.
+                while self.s.queued() && self.s.tel.time_ms().is_some_and(|t| t < mark_ms) {
+                    self.s.next(Duration::from_millis(1)).await;
+                }
+                return Ok(());
+            }
+        }
+    }
+
+    pub(crate) async fn set_mode(&mut self, m: u32) -> bool {
+        matches!(
+            self.s
+                .command(
+                    MavCmd::MAV_CMD_DO_SET_MODE,
+                    [1.0, m as f32, 0.0, 0.0, 0.0, 0.0, 0.0]
+                )
+                .await,
+            Ok(MavResult::MAV_RESULT_ACCEPTED)
+        )
+    }
+
+    /// Sends the release and retries while it is still useful (the predicted impact error
+    /// from the newest fix still <= R_fine; a lockstep vehicle does not move meanwhile), at
+    /// most [`RELEASE_TRIES`] times. Ok once the vehicle ACCEPTED it; Err with the last
+    /// answer otherwise.
+    pub(crate) async fn release(&mut self) -> Result<(), String> {
+        let (cmd, p) = self.release_command();
+        // A lockstep vehicle is frozen meanwhile. A real one acks within a radio round trip:
+        // wait 250 ms of vehicle time (a sped-up SITL answers on loopback at once), so the
+        // tries fit in the time the release stays useful.
+        let wait = match self.kin() {
+            Some(k) if !self.lockstep => {
+                let rate = self.clock_rate(&k);
+                Duration::from_secs_f64((0.25 / rate).max(0.02))
+            }
+            _ => Duration::from_secs(1),
+        };
+        let mut last = None;
+        for attempt in 0..RELEASE_TRIES {
+            last = self.s.command_once(cmd, p, attempt, wait).await;
+            if last == Some(MavResult::MAV_RESULT_ACCEPTED) {
+                return Ok(());
+            }
+            eprintln!(
+                "warning: release command (try {}) answered {}",
+                attempt + 1,
+                last.map_or("nothing".to_string(), |r| format!("{r:?}"))
+            );
+            let useful = self
+                .kin()
+                .is_some_and(|k| derive(&k, &self.geom).impact_err <= self.geom.r_fine_m);
+            if !useful {
+                break;
+            }
+        }
+        Err(last.map_or("no answer".to_string(), |r| format!("{r:?}")))
+    }
+
+    pub(crate) fn release_command(&self) -> (MavCmd, [f32; 7]) {
+        match self.cfg.release {
+            ReleaseMethod::Gripper => (
+                MavCmd::MAV_CMD_DO_GRIPPER,
+                [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            ),
+            ReleaseMethod::Servo(ch, pwm) => (
+                MavCmd::MAV_CMD_DO_SET_SERVO,
+                [ch as f32, pwm as f32, 0.0, 0.0, 0.0, 0.0, 0.0],
+            ),
+        }
+    }
+
+    /// Guidance then aiming until release or failure.
+    pub(crate) async fn run(
+        &mut self,
+        guidance: &mut dyn TaskPolicy,
+        aiming: &mut dyn TaskPolicy,
+    ) -> End {
+        let Some(k0) = self.kin() else {
+            return End::Failed(ResultOutcome::Aborted);
+        };
+        self.start_ms = k0.time_ms;
+        self.clock0 = Some((Instant::now(), k0.time_ms));
+        let mut task = if derive(&k0, &self.geom).d_los <= self.geom.r_tgt_m {
+            Task::Aiming
+        } else {
+            Task::Guidance
+        };
+        let mut steps = 0u32;
+        let af = model_airframe(&self.cfg.preset);
+        let mut next_decision_ms = k0.time_ms;
+        let mut nz = 0.0;
+        let mut lost: Option<Instant> = None;
+        loop {
+            if self.stop.load(Ordering::SeqCst) {
+                eprintln!("interrupted: flight aborted");
+                return End::Failed(ResultOutcome::Aborted);
+            }
+            let Some(k) = self.kin() else {
+                return End::Failed(ResultOutcome::Aborted);
+            };
+            let d = derive(&k, &self.geom);
+            self.min_edge = self.min_edge.min(d.min_edge);
+            self.track.push(TrackPoint {
+                n: k.n,
+                e: k.e,
+                aiming: task == Task::Aiming,
+            });
+            // Failsafes and terminations, from telemetry.
+            if self.s.tel.breach || d.inside_threat.is_some() {
+                return End::Failed(ResultOutcome::Breach);
+            }
+            if d.min_edge < self.cfg.threat_margin_m {
+                eprintln!(
+                    "abort: {:.0} m from a threat edge (margin {} m)",
+                    d.min_edge, self.cfg.threat_margin_m
+                );
+                return End::Failed(ResultOutcome::Aborted);
+            }
+            let to_edge = skydrop_sitl::sensor::area_edge_distance(
+                self.geom.area_centre,
+                self.geom.area_half_m,
+                [k.n, k.e],
+            );
+            if to_edge < 0.0 {
+                return End::Failed(ResultOutcome::OutOfArea);
+            }
+            if to_edge < self.cfg.area_margin_m {
+                eprintln!(
+                    "abort: {to_edge:.0} m from the mission area's edge (margin {} m)",
+                    self.cfg.area_margin_m
+                );
+                return End::Failed(ResultOutcome::Aborted);
+            }
+            let decide = k.time_ms >= next_decision_ms;
+            if decide {
+                match terminal(task, &k, &self.geom, &d) {
+                    Some(Outcome::Success) if task == Task::Guidance => {
+                        task = Task::Aiming;
+                        steps = 0;
+                    }
+                    // Aiming's success is the release, found below at the physics rate.
+                    Some(Outcome::Success) | None => {}
+                    Some(o) => return End::Failed(o),
+                }
+                if steps >= self.cfg.preset.max_steps {
+                    return End::Failed(ResultOutcome::Timeout);
+                }
+                let out = if task == Task::Guidance {
+                    guidance.command(&k, &self.geom, &d)
+                } else {
+                    aiming.command(&k, &self.geom, &d)
+                };
+                if out.replaced {
+                    eprintln!("warning: policy output non-finite or out of range: wings level");
+                }
+                // Through the f32 action every env steps with: the same N_z to the bit.
+                let nz_max = self.cfg.preset.nz_max;
+                nz = mdp::action_nz(mdp::nz_action(out.nz, nz_max), nz_max);
+                steps += 1;
+                next_decision_ms =
+                    mission::next_mark(next_decision_ms, k.time_ms, mission::DECISION_MS);
+            }
+            self.status(task, &k, nz, d.d_los, d.min_edge);
+            let v = k.groundspeed();
+            if self.lockstep {
+                // One decision period per step; a release inside it advances only to its substep.
+                let plan = mission::plan_step(task, &k, &self.geom, nz, &af);
+                let sp = setpoint_msg(&self.s, self.cfg.setpoint, nz, v, k.time_ms as u32);
+                if let StepPlan::Release {
+                    substeps: j,
+                    predicted_err: err,
+                } = plan
+                {
+                    if j > 0 {
+                        let _ = self
+                            .s
+                            .command(
+                                cmd_id(MAV_CMD_USER_2),
+                                [j as f32, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                            )
+                            .await;
+                        if !self.step(&sp).await {
+                            return End::Failed(ResultOutcome::LinkLost);
+                        }
+                    }
+                    let accepted = self.release().await;
+                    let k = self.kin().unwrap_or(k);
+                    return match accepted {
+                        Ok(()) => End::Released {
+                            k,
+                            predicted_err: err,
+                        },
+                        Err(why) => End::ReleaseFailed {
+                            predicted_err: err,
+                            why,
+                        },
+                    };
+                }
+                if !self.step(&sp).await {
+                    // The burst never came: wait for the vehicle to come back, then re-step.
+                    let t0 = Instant::now();
+                    eprintln!("link lost: no telemetry for 3 s; commanding stopped");
+                    loop {
+                        if t0.elapsed() > self.cfg.link_timeout {
+                            return End::Failed(ResultOutcome::LinkLost);
+                        }
+                        self.s.next(Duration::from_millis(500)).await;
+                        if self.s.last_heartbeat.elapsed() < Duration::from_secs(2) {
+                            if !self.s.tel.guided() && !self.cfg.no_mode_change {
+                                return End::Failed(ResultOutcome::PilotOverride);
+                            }
+                            if self.step(&sp).await {
+                                break;
+                            }
+                        }
+                    }
+                }
+                if !self.cfg.no_mode_change
+                    && self.s.tel.custom_mode.is_some()
+                    && !self.s.tel.guided()
+                {
+                    return End::Failed(ResultOutcome::PilotOverride);
+                }
+            } else {
+                if decide && lost.is_none() {
+                    let sp = setpoint_msg(&self.s, self.cfg.setpoint, nz, v, k.time_ms as u32);
+                    self.s.send(&sp).await;
+                }
+                if task == Task::Aiming {
+                    // Follow the predicted error until the next fix (~100 ms) at the physics
+                    // rate, and time the release on the vehicle clock (wall = vehicle / rate).
+                    if let Some((j, err)) = find_release(&k, &self.geom, nz, &af, 10) {
+                        let lead = self.cfg.release_lead_ms as f64;
+                        let vehicle_ms = (j as f64 * timing::PHYSICS_DT_MS as f64 - lead).max(0.0);
+                        let rate = self.clock_rate(&k);
+                        if vehicle_ms > 0.0 {
+                            tokio::time::sleep(Duration::from_secs_f64(vehicle_ms / 1000.0 / rate))
+                                .await;
+                        }
+                        let accepted = self.release().await;
+                        let kr = self.kin().unwrap_or(k);
+                        return match accepted {
+                            Ok(()) => End::Released {
+                                k: kr,
+                                predicted_err: err,
+                            },
+                            Err(why) => End::ReleaseFailed {
+                                predicted_err: err,
+                                why,
+                            },
+                        };
+                    }
+                }
+                if let Err(o) = self.next_fix(&mut lost, next_decision_ms).await {
+                    return End::Failed(o);
+                }
+            }
+        }
+    }
+}
+
+pub(crate) async fn finish(
+    mut f: Flight<'_>,
+    guidance: &mut dyn TaskPolicy,
+    aiming: &mut dyn TaskPolicy,
+) -> Result<FlightReport, FlyError> {
+    let end = f.run(guidance, aiming).await;
+    let cfg = f.cfg;
+    let mut release = None;
+    let mut release_ne = None;
+    let mut payload_path = Vec::new();
+    let mut predicted = None;
+    let outcome;
+    let mut end_ms = f.kin().map(|k| k.time_ms).unwrap_or(f.start_ms);
+    match end {
+        End::Released { k, predicted_err } => {
+            predicted = Some(predicted_err);
+            release_ne = Some([k.n, k.e]);
+            let g = f.home.to_geodetic(Ned {
+                n: k.n,
+                e: k.e,
+                d: -k.h,
+            });
+            release = Some(Release {
+                lat: g.lat_deg,
+                lon: g.lon_deg,
+                alt_m: k.h,
+                groundspeed_m_s: k.groundspeed(),
+                time_s: k.time_ms.saturating_sub(f.start_ms) as f64 / 1000.0,
+            });
+            let imp = payload::fall(
+                FallState {
+                    pos: [k.n, k.e, -k.h],
+                    vel: [k.vn, k.ve, 0.0],
+                },
+                f.geom.wind_ne,
+                &cfg.preset.payload,
+                f.home.geo.alt_m,
+                Some(&mut payload_path),
+            );
+            // Wait for the vehicle's impact report: fall time + 5 s of vehicle time.
+            let limit = mission::impact_deadline_ms(k.time_ms, imp.fall_time_s);
+            let wall = Instant::now();
+            loop {
+                if f.s.tel.impact.is_some_and(|r| r.have[0]) || f.stop.load(Ordering::SeqCst) {
+                    break;
+                }
+                let now = f.s.tel.time_ms().unwrap_or(0);
+                if now >= limit
+                    || wall.elapsed()
+                        > Duration::from_secs(((imp.fall_time_s + 5.0) * 3.0 + 10.0) as u64)
+                {
+                    break;
+                }
+                if f.lockstep {
+                    let adv = mission::advance(f.s.target, timing::SUBSTEPS_PER_DECISION, false);
+                    if !f.step(&adv).await {
+                        break;
+                    }
+                } else {
+                    f.s.next(Duration::from_millis(200)).await;
+                }
+                // Keep the vehicle's last setpoint fresh while the payload falls (GUID_TIMEOUT).
+                if !f.lockstep && f.s.tel.guided() && wall.elapsed().as_millis() % 1000 < 200 {
+                    let sp = setpoint_msg(&f.s, cfg.setpoint, 0.0, 20.0, now as u32);
+                    f.s.send(&sp).await;
+                }
+            }
+            // Give the remaining impact values a moment to arrive (same burst).
+            let _ = f.s.wait_for(Duration::from_millis(300), |_| false).await;
+            // flight_time_s counts to the release, as eval does (not to the impact).
+            end_ms = k.time_ms;
+            outcome = ResultOutcome::Success; // refined below by the impact error
+        }
+        End::ReleaseFailed { predicted_err, why } => {
+            eprintln!("release failed: the vehicle never accepted the release ({why})");
+            predicted = Some(predicted_err);
+            outcome = ResultOutcome::ReleaseFailed;
+        }
+        End::Failed(o) => outcome = o,
+    }
+    let reported = f.s.tel.impact.filter(|r| r.have[0]).map(|r| r.err_m);
+    let impact_ne =
+        f.s.tel
+            .impact
+            .filter(|r| r.have[1] && r.have[2])
+            .map(|r| [f.geom.target[0] + r.n_m, f.geom.target[1] + r.e_m]);
+    // Abort or finish: LOITER (after a release) / RTL (after an abort), unless told not to.
+    if !cfg.no_mode_change
+        && outcome != ResultOutcome::PilotOverride
+        && outcome != ResultOutcome::LinkLost
+    {
+        // After a release, or when the operator interrupted: LOITER where it is. After an
+        // abort by a failsafe: RTL.
+        let m = if release.is_some() || f.stop.load(Ordering::SeqCst) {
+            mode::LOITER
+        } else {
+            mode::RTL
+        };
+        f.set_mode(m).await;
+    }
+    f.s.flush();
+    let (outcome, success, impact_error) = mission::verdict(
+        outcome,
+        release.is_some(),
+        f.s.tel.breach,
+        reported,
+        predicted,
+        cfg.preset.r_fine_m,
+    );
+    let result = FlightResult {
+        outcome,
+        success,
+        impact_error_m: impact_error,
+        impact_error_source: if reported.is_some() {
+            ImpactSource::Vehicle
+        } else {
+            ImpactSource::Predicted
+        },
+        predicted_impact_error_m: predicted,
+        reported_impact_error_m: reported,
+        preset: cfg.preset.preset,
+        policy: cfg.policy,
+        model: cfg.model_desc.clone(),
+        seed: cfg.seed,
+        flight_time_s: end_ms.saturating_sub(f.start_ms) as f64 / 1000.0,
+        release,
+        min_threat_edge_m: f.min_edge,
+    };
+    Ok(FlightReport {
+        result,
+        track: std::mem::take(&mut f.track),
+        geom: Some(f.geom.clone()),
+        release_ne,
+        payload_path,
+        impact_ne,
+        setpoints_sent: f.s.sent_setpoints,
+    })
+}

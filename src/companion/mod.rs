@@ -1,0 +1,445 @@
+//! The companion: flies guidance -> aiming -> release over any MAVLink link.
+//!
+//! Sequence: heartbeat discovery, stream requests (SET_MESSAGE_INTERVAL, falling back to
+//! REQUEST_DATA_STREAM), mission and fence download (or `--mission` upload first), pre-flight
+//! checks (target, armed, airborne, telemetry rate), GUIDED, then one decision per 500 ms of
+//! vehicle time: the policy's N_z as a coordinated-turn bank in SET_ATTITUDE_TARGET
+//! (type_mask 254) or as a yaw rate. In aiming, the release instant is followed at the physics
+//! rate ([`crate::mdp::find_release`]); against a lockstep SITL the companion advances it to
+//! that substep (MAV_CMD_USER_2), in real time it times the release on the vehicle clock.
+//! After the release it waits for the vehicle's impact report (fall time + 5 s of vehicle
+//! time), switches to LOITER and returns the report. Failsafes: link loss (3 s without an
+//! autopilot HEARTBEAT: stop commanding; resume if GUIDED when it returns; give up after
+//! `link_timeout`), pilot override (out of GUIDED: stop at once, never switch back),
+//! non-finite policy output (wings level), threat and area margins (abort to RTL).
+//!
+//! Layout: this file holds the flight's configuration, errors and report, the setpoint, and
+//! the pre-flight ([`fly`], [`fly_until`]); `transfer` the mission/fence download and upload;
+//! `flight` the decision loop, the release and the report. What a flight decides that is not
+//! I/O is [`crate::mission`]'s, shared with the envs.
+
+#![allow(deprecated)] // MISSION_REQUEST and REQUEST_DATA_STREAM: ArduPilot still uses both.
+
+use crate::link::{LinkError, Session};
+use crate::mdp::{
+    self, derive, find_release, model_airframe, terminal, Kinematics, MissionGeom, Outcome, Task,
+};
+use crate::mission::{self, Download, StepPlan};
+use crate::output::result::{
+    FlightResult, ImpactSource, Outcome as ResultOutcome, PolicyKind, Release,
+};
+use crate::policy::TaskPolicy;
+use crate::telemetry::mode;
+use mavlink::dialects::ardupilotmega::*;
+use skydrop_sitl::atmosphere::G0;
+use skydrop_sitl::geo::{units, Geodetic, Ned, Origin};
+use skydrop_sitl::payload::{self, FallState};
+use skydrop_sitl::preset::{timing, PresetConfig};
+use skydrop_sitl::sensor::Threat;
+use std::future::Future;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+mod flight;
+mod transfer;
+
+pub use flight::RELEASE_TRIES;
+use flight::*;
+use transfer::*;
+pub use transfer::{download, upload};
+
+pub use crate::mission::{cmd_id, MAV_CMD_USER_1, MAV_CMD_USER_2};
+
+/// How the turn command is sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SetpointForm {
+    /// Coordinated-turn bank atan(N_z), SET_ATTITUDE_TARGET type_mask 254 (ArduPlane).
+    Bank,
+    /// Body yaw rate g N_z / V (type_mask 128|64|2|1, PX4 style).
+    YawRate,
+}
+
+/// How the payload is released.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReleaseMethod {
+    /// MAV_CMD_DO_GRIPPER p2 = 0.
+    Gripper,
+    /// MAV_CMD_DO_SET_SERVO channel, PWM.
+    Servo(u16, u16),
+}
+
+/// Errors that mean the mission could not be flown (exit code 3).
+#[derive(Debug, thiserror::Error)]
+pub enum FlyError {
+    /// The link failed before flying.
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    /// A pre-flight check failed.
+    #[error("pre-flight check failed: {0}")]
+    Preflight(String),
+    /// The mission/fence transfer failed.
+    #[error("mission transfer failed: {0}")]
+    Mission(String),
+    /// Interrupted (Ctrl-C) before the flight began: nothing was commanded.
+    #[error("interrupted before the flight began")]
+    Interrupted,
+}
+
+/// Options of one flight.
+#[derive(Debug, Clone)]
+pub struct FlyConfig {
+    /// The preset's numbers (N_z max, R_fine, d_sensor, T ...).
+    pub preset: PresetConfig,
+    /// Model or expert (result.json).
+    pub policy: PolicyKind,
+    /// Model path(s) for result.json.
+    pub model_desc: Option<String>,
+    /// Target = this mission seq (default: first NAV_WAYPOINT with seq >= 1).
+    pub target_seq: Option<u16>,
+    /// Target and threats to upload first, as a GCS would.
+    pub upload: Option<(Ned, Vec<Threat>)>,
+    /// Never change the vehicle's mode.
+    pub no_mode_change: bool,
+    /// Turn setpoint form.
+    pub setpoint: SetpointForm,
+    /// Release method.
+    pub release: ReleaseMethod,
+    /// Release this much earlier than the predicted instant (latency), ms.
+    pub release_lead_ms: u32,
+    /// Abort when closer than this to a threat's edge, m.
+    pub threat_margin_m: f64,
+    /// Abort when closer than this to the mission area's edge, m (outside: out_of_area).
+    pub area_margin_m: f64,
+    /// Give up with link_lost after this long without the autopilot.
+    pub link_timeout: Duration,
+    /// Scenario seed, for result.json (demo).
+    pub seed: Option<u64>,
+    /// Print the status line each second.
+    pub status: bool,
+}
+
+pub use crate::output::TrackPoint;
+
+/// Everything a flight produced.
+#[derive(Debug, Clone)]
+pub struct FlightReport {
+    /// result.json.
+    pub result: FlightResult,
+    /// The flown track.
+    pub track: Vec<TrackPoint>,
+    /// Mission geometry as downloaded.
+    pub geom: Option<MissionGeom>,
+    /// Release point (N, E).
+    pub release_ne: Option<[f64; 2]>,
+    /// Predicted payload path from the release (N, E, D).
+    pub payload_path: Vec<[f64; 3]>,
+    /// Reported impact point (N, E), if any.
+    pub impact_ne: Option<[f64; 2]>,
+    /// Setpoints sent.
+    pub setpoints_sent: u64,
+}
+
+fn setpoint_msg(s: &Session, form: SetpointForm, nz: f64, v: f64, time_ms: u32) -> MavMessage {
+    setpoint(s.target, form, nz, v, time_ms)
+}
+
+/// The turn setpoint for `nz` at groundspeed `v`: bank atan(N_z) (type_mask 254) or the
+/// yaw rate g N_z / V.
+pub fn setpoint(target: (u8, u8), form: SetpointForm, nz: f64, v: f64, time_ms: u32) -> MavMessage {
+    let (q, mask, rate) = match form {
+        SetpointForm::Bank => {
+            // The attitude of a pure roll by the coordinated-turn bank, MAVLink order [w, x, y, z].
+            let q = nalgebra::UnitQuaternion::from_euler_angles(nz.atan(), 0.0, 0.0);
+            ([q.w as f32, q.i as f32, q.j as f32, q.k as f32], 254u8, 0.0)
+        }
+        SetpointForm::YawRate => (
+            [1.0, 0.0, 0.0, 0.0],
+            128 | 64 | 2 | 1,
+            (G0 * nz / v.max(1.0)) as f32,
+        ),
+    };
+    MavMessage::SET_ATTITUDE_TARGET(SET_ATTITUDE_TARGET_DATA {
+        time_boot_ms: time_ms,
+        q,
+        body_roll_rate: 0.0,
+        body_pitch_rate: 0.0,
+        body_yaw_rate: rate,
+        thrust: 0.0,
+        target_system: target.0,
+        target_component: target.1,
+        type_mask: AttitudeTargetTypemask::from_bits_retain(mask),
+        ..Default::default()
+    })
+}
+
+/// Flies one mission over an open session. `lockstep`: the vehicle is a lockstep SITL.
+pub async fn fly(
+    s: Session,
+    cfg: &FlyConfig,
+    lockstep: Option<bool>,
+    guidance: &mut dyn TaskPolicy,
+    aiming: &mut dyn TaskPolicy,
+) -> Result<FlightReport, FlyError> {
+    fly_until(s, cfg, lockstep, guidance, aiming, std::future::pending()).await
+}
+
+/// [`fly`] until `shutdown` completes (the binary passes Ctrl-C): then the flight ends
+/// `aborted` at once, the vehicle is switched to LOITER (unless `--no-mode-change`) and the
+/// report is returned as for any other end. Before the flight (pre-flight checks) it is
+/// [`FlyError::Interrupted`].
+pub async fn fly_until(
+    s: Session,
+    cfg: &FlyConfig,
+    lockstep: Option<bool>,
+    guidance: &mut dyn TaskPolicy,
+    aiming: &mut dyn TaskPolicy,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<FlightReport, FlyError> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let st = stop.clone();
+    let watcher = tokio::spawn(async move {
+        shutdown.await;
+        st.store(true, Ordering::SeqCst);
+    });
+    let r = fly_inner(s, cfg, lockstep, guidance, aiming, stop).await;
+    watcher.abort();
+    r
+}
+
+async fn fly_inner(
+    mut s: Session,
+    cfg: &FlyConfig,
+    lockstep: Option<bool>,
+    guidance: &mut dyn TaskPolicy,
+    aiming: &mut dyn TaskPolicy,
+    stop: Arc<AtomicBool>,
+) -> Result<FlightReport, FlyError> {
+    let interrupted = || -> Result<(), FlyError> {
+        if stop.load(Ordering::SeqCst) {
+            Err(FlyError::Interrupted)
+        } else {
+            Ok(())
+        }
+    };
+    s.wait_heartbeat(Duration::from_secs(10), "the link")
+        .await?;
+    interrupted()?;
+    let lockstep = match lockstep {
+        Some(l) => l,
+        None => s.param("SIM_LOCKSTEP").await.is_some_and(|v| v > 0.5),
+    };
+    // Streams: GLOBAL_POSITION_INT and ATTITUDE at 10 Hz, the rest at 2 Hz.
+    let mut interval_ok = true;
+    for (id, us) in [
+        (33u32, 100_000f32),
+        (30, 100_000.0),
+        (74, 500_000.0),
+        (168, 500_000.0),
+        (242, 1_000_000.0),
+    ] {
+        match s
+            .command(
+                MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                [id as f32, us, 0.0, 0.0, 0.0, 0.0, 0.0],
+            )
+            .await
+        {
+            Ok(MavResult::MAV_RESULT_ACCEPTED) => {}
+            _ => interval_ok = false,
+        }
+    }
+    if !interval_ok {
+        let t = s.target;
+        s.send(&MavMessage::REQUEST_DATA_STREAM(REQUEST_DATA_STREAM_DATA {
+            req_message_rate: 10,
+            target_system: t.0,
+            target_component: t.1,
+            req_stream_id: MavDataStream::MAV_DATA_STREAM_ALL,
+            start_stop: 1,
+        }))
+        .await;
+    }
+    let _ = s
+        .command(
+            MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            [242.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )
+        .await;
+
+    if let Some((target, threats)) = &cfg.upload {
+        upload_mission(&mut s, target, threats).await?;
+    }
+    interrupted()?;
+    let mission = download(&mut s, MavMissionType::MAV_MISSION_TYPE_MISSION).await?;
+    let fence = download(&mut s, MavMissionType::MAV_MISSION_TYPE_FENCE).await?;
+    interrupted()?;
+    // Home: HOME_POSITION, else the mission's seq 0.
+    if s.tel.home.is_none() {
+        if let Some(h) = mission.first() {
+            s.tel.home = Some(Origin::new(Geodetic {
+                lat_deg: units::e7_to_deg(h.x),
+                lon_deg: units::e7_to_deg(h.y),
+                alt_m: h.z as f64,
+            }));
+        }
+    }
+    let home = s.tel.home.ok_or_else(|| {
+        FlyError::Preflight("no home position (HOME_POSITION or mission seq 0)".into())
+    })?;
+    let tgt = mission::target_item(&mission, cfg.target_seq).ok_or_else(|| {
+        FlyError::Preflight(match cfg.target_seq {
+            Some(n) => format!("no mission item seq {n} to use as the target"),
+            None => "no target: the mission has no NAV_WAYPOINT with seq >= 1".into(),
+        })
+    })?;
+    let target = mission::item_ned(&home, tgt);
+    let threats = mission::threats(&home, &fence);
+
+    // Pre-flight: a fresh fix, armed, airborne, telemetry rate.
+    let want_fix = s.tel.fixes + 1;
+    if lockstep {
+        // Nothing streams until the vehicle is stepped: ask for the fix, the attitude, and the
+        // airspeed and wind the episode constants come from (as the envs read them from the
+        // reset's burst), each answered right after its ack.
+        for id in [33u32, 30, 74, 168] {
+            let asked = s
+                .command(
+                    MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                    [id as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                )
+                .await;
+            if matches!(asked, Ok(MavResult::MAV_RESULT_ACCEPTED)) {
+                s.wait_for(Duration::from_secs(2), |m| {
+                    mavlink::Message::message_id(m) == id
+                })
+                .await;
+            }
+        }
+        if s.tel.fixes < want_fix {
+            return Err(FlyError::Preflight(
+                "the lockstep vehicle sent no telemetry when asked".into(),
+            ));
+        }
+    } else {
+        // Count fixes over 2 s of vehicle time (at most 10 s of wall time).
+        let wall = Instant::now();
+        let (f0, t0) = loop {
+            s.next(Duration::from_millis(200)).await;
+            if let Some(t) = s.tel.time_ms() {
+                break (s.tel.fixes, t);
+            }
+            if wall.elapsed() > Duration::from_secs(10) {
+                return Err(FlyError::Preflight(
+                    "no GLOBAL_POSITION_INT from the vehicle".into(),
+                ));
+            }
+        };
+        while s.tel.time_ms().unwrap_or(t0) < t0 + 2000 {
+            s.next(Duration::from_millis(200)).await;
+            if wall.elapsed() > Duration::from_secs(10) {
+                break;
+            }
+        }
+        let dt = s.tel.time_ms().unwrap_or(t0).saturating_sub(t0) as f64 / 1000.0;
+        let rate = if dt > 0.0 {
+            (s.tel.fixes - f0) as f64 / dt
+        } else {
+            0.0
+        };
+        if rate < 8.0 {
+            return Err(FlyError::Preflight(format!(
+                "GLOBAL_POSITION_INT at {rate:.1} Hz, need >= 10 Hz (requested)"
+            )));
+        }
+    }
+    interrupted()?;
+    if !s.tel.armed {
+        return Err(FlyError::Preflight("the vehicle is not armed".into()));
+    }
+    let k = s
+        .tel
+        .kinematics()
+        .ok_or_else(|| FlyError::Preflight("no position".into()))?;
+    if k.h < 10.0 || k.groundspeed() < 5.0 {
+        return Err(FlyError::Preflight(format!(
+            "the vehicle is not airborne (h {:.1} m, groundspeed {:.1} m/s)",
+            k.h,
+            k.groundspeed()
+        )));
+    }
+
+    // Episode constants (airspeed, height, wind) and the mission area, as the envs read them.
+    let geom = mission::geometry(
+        &cfg.preset,
+        &home,
+        target,
+        threats,
+        &k,
+        s.tel.airspeed,
+        s.tel.wind_ne,
+    );
+
+    if !cfg.no_mode_change {
+        let mut f = Flight {
+            s,
+            cfg,
+            lockstep,
+            home,
+            geom: geom.clone(),
+            track: vec![],
+            min_edge: f64::INFINITY,
+            start_ms: 0,
+            last_status: Instant::now(),
+            clock0: None,
+            stop: stop.clone(),
+        };
+        if !f.set_mode(mode::GUIDED).await {
+            return Err(FlyError::Preflight("the vehicle refused GUIDED".into()));
+        }
+        if lockstep {
+            // A lockstep vehicle's HEARTBEAT comes once a wall second: ask for one now.
+            let _ =
+                f.s.command(
+                    MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                    [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                )
+                .await;
+        }
+        f.s.wait_for(
+            Duration::from_secs(3),
+            |m| matches!(m, MavMessage::HEARTBEAT(h) if h.custom_mode == mode::GUIDED),
+        )
+        .await;
+        if !f.s.tel.guided() {
+            return Err(FlyError::Preflight(
+                "the vehicle did not enter GUIDED".into(),
+            ));
+        }
+        return finish(f, guidance, aiming).await;
+    }
+    // --no-mode-change: the operator puts the vehicle in GUIDED.
+    let wall = Instant::now();
+    while !s.tel.guided() {
+        if wall.elapsed() > Duration::from_secs(60) {
+            return Err(FlyError::Preflight(
+                "--no-mode-change: the vehicle never entered GUIDED".into(),
+            ));
+        }
+        s.next(Duration::from_millis(500)).await;
+    }
+    let f = Flight {
+        s,
+        cfg,
+        lockstep,
+        home,
+        geom,
+        track: vec![],
+        min_edge: f64::INFINITY,
+        start_ms: 0,
+        last_status: Instant::now(),
+        clock0: None,
+        stop: stop.clone(),
+    };
+    finish(f, guidance, aiming).await
+}
