@@ -5,7 +5,8 @@
 //! - [`link`]: connection strings (udpin/udpout/tcp/tcpin/serial), the session (receive and
 //!   heartbeat tasks, tlog, command/ack helpers).
 //! - [`telemetry`]: vehicle state in local NED from what the autopilot sends.
-//! - [`mission`]: the mission-protocol download as a state machine (shared with the envs).
+//! - [`mission`]: the mission written once (download, geometry, decision marks, lockstep step
+//!   plan, simulator commands, impact deadline, verdict), driven by the fly loop and the envs.
 //! - [`mdp`]: observations (Eq. 10-11), rewards (Eq. 13, 18-28), terminations, the release instant.
 //! - [`policy`]: model cards, the learned actor, the expert behind one trait.
 //! - [`shipped`]: where the shipped models are (beside the executable, else built in).
@@ -13,7 +14,7 @@
 //! - [`companion`]: the fly loop (pre-flight, GUIDED, decisions, release, failsafes).
 //! - [`demo`]: the in-process lockstep SITL of `skydrop demo`.
 //! - [`output`]: flight.tlog, result.json / eval JSON / episodes.csv, and the PNG figures.
-//! - [`cli`]: the `skydrop` command line.
+//! - [`cli`]: the `skydrop` command line, one module per command, one error type.
 //!
 //! Trainer:
 //! - [`env`]: gym-like training environments (offline flight controller, lockstep link).

@@ -3,7 +3,7 @@
 use skydrop::companion::{fly, FlyConfig, ReleaseMethod, SetpointForm};
 use skydrop::link::{Conn, Session};
 use skydrop::mdp::{Derived, Kinematics, MissionGeom, Task};
-use skydrop::output::{Outcome, PolicyKind};
+use skydrop::output::Outcome;
 use skydrop::policy::{ExpertPolicy, PolicyOutput, TaskPolicy};
 use skydrop_sitl::preset::{Preset, PresetConfig};
 use skydrop_sitl::scenario::SimParams;
@@ -11,20 +11,10 @@ use std::time::Duration;
 
 fn cfg(preset: PresetConfig, seed: u64) -> FlyConfig {
     FlyConfig {
-        preset,
-        policy: PolicyKind::Expert,
-        model_desc: None,
-        target_seq: None,
-        upload: None,
-        no_mode_change: false,
-        setpoint: SetpointForm::Bank,
-        release: ReleaseMethod::Gripper,
-        release_lead_ms: 0,
-        threat_margin_m: 0.0,
-        area_margin_m: 0.0,
         link_timeout: Duration::from_secs(5),
         seed: Some(seed),
         status: false,
+        ..FlyConfig::new(preset)
     }
 }
 

@@ -3,7 +3,7 @@
 //! state, predicted and real impact, flight time to the release), and so do the companion's
 //! fly loop and the offline env driven through the library, in wind, for models and experts.
 
-use skydrop::companion::{fly, FlyConfig, ReleaseMethod, SetpointForm};
+use skydrop::companion::{fly, FlyConfig};
 use skydrop::eval::{evaluate, EvalConfig, EvalTask, PolicySource};
 use skydrop::expert::Guide;
 use skydrop::link::{Conn, Session};
@@ -23,20 +23,11 @@ fn model(preset: Preset, task: &str) -> PathBuf {
 
 fn fly_cfg(preset: Preset, seed: u64) -> FlyConfig {
     FlyConfig {
-        preset: preset.config(),
         policy: PolicyKind::Model,
-        model_desc: None,
-        target_seq: None,
-        upload: None,
-        no_mode_change: false,
-        setpoint: SetpointForm::Bank,
-        release: ReleaseMethod::Gripper,
-        release_lead_ms: 0,
-        threat_margin_m: 0.0,
-        area_margin_m: 0.0,
         link_timeout: Duration::from_secs(5),
         seed: Some(seed),
         status: false,
+        ..FlyConfig::new(preset.config())
     }
 }
 

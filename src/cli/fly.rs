@@ -226,20 +226,9 @@ fn exit_for(r: &FlightResult) -> i32 {
 fn fly_config(p: &PolicyArgs, pol: &Policies, cfg: PresetConfig) -> FlyConfig {
     let _ = p;
     FlyConfig {
-        preset: cfg,
         policy: pol.kind,
         model_desc: pol.desc.clone(),
-        target_seq: None,
-        upload: None,
-        no_mode_change: false,
-        setpoint: SetpointForm::Bank,
-        release: ReleaseMethod::Gripper,
-        release_lead_ms: 0,
-        threat_margin_m: 0.0,
-        area_margin_m: 0.0,
-        link_timeout: Duration::from_secs(30),
-        seed: None,
-        status: true,
+        ..FlyConfig::new(cfg)
     }
 }
 

@@ -119,6 +119,29 @@ pub struct FlyConfig {
     pub status: bool,
 }
 
+impl FlyConfig {
+    /// The defaults of `skydrop fly` for `preset`: the expert, the first waypoint after home,
+    /// no upload, bank setpoints, the gripper, no margins, 30 s link timeout, status lines.
+    pub fn new(preset: PresetConfig) -> Self {
+        Self {
+            preset,
+            policy: PolicyKind::Expert,
+            model_desc: None,
+            target_seq: None,
+            upload: None,
+            no_mode_change: false,
+            setpoint: SetpointForm::Bank,
+            release: ReleaseMethod::Gripper,
+            release_lead_ms: 0,
+            threat_margin_m: 0.0,
+            area_margin_m: 0.0,
+            link_timeout: Duration::from_secs(30),
+            seed: None,
+            status: true,
+        }
+    }
+}
+
 pub use crate::output::TrackPoint;
 
 /// Everything a flight produced.
