@@ -299,22 +299,9 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
                 interrupted = true;
                 break 'outer;
             }
-            // Action: warm-up policy, then the actor plus exploration noise (Eq. 36).
-            let obs = envs[i].obs();
+            // Act: warm-up policy, then the actor plus exploration noise (Eq. 36).
             let expert_action = envs[i].teacher(cfg.teacher, cfg.tangent_margin);
-            action[0] = if (p.global_step as usize) < cfg.td3.learning_starts {
-                match cfg.warmup {
-                    WarmupPolicy::Random => p.rng.random_range(-1.0f32..=1.0),
-                    WarmupPolicy::Expert => {
-                        let a = f64::from(expert_action)
-                            + cfg.td3.exploration_noise * crate::td3::gaussian(&mut p.rng);
-                        a.clamp(-1.0, 1.0) as f32
-                    }
-                    WarmupPolicy::Actor => td3.explore(obs, &mut p.rng).map_err(td3_err)?[0],
-                }
-            } else {
-                td3.explore(obs, &mut p.rng).map_err(td3_err)?[0]
-            };
+            action[0] = act(&cfg, &td3, &mut p, envs[i].obs(), expert_action)?;
             let b = &mut bufs[i];
             b.obs.extend_from_slice(envs[i].obs());
             let out = match envs[i].step(action[0]) {
@@ -346,50 +333,9 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
             b.terminated.push(out.terminated);
             b.ret += out.reward;
 
-            // Algorithm 1: one critic update every K env steps (the actor every N_delayed-th).
-            if p.global_step as usize >= cfg.td3.learning_starts
-                && replay.len() >= cfg.td3.batch_size
-                && p.global_step.is_multiple_of(cfg.td3.train_every as u64)
-            {
-                let beta = annealed_beta(
-                    cfg.td3.per_beta0,
-                    p.episode as f64 / cfg.episodes.max(1) as f64,
-                );
-                if cfg.bc_updates > 0 && !p.bc_done {
-                    // Behaviour cloning on the warm-up's transitions (all of them expert +
-                    // noise: the mean of the noisy actions is the expert's).
-                    let mut first = None;
-                    let mut last = 0.0;
-                    for _ in 0..cfg.bc_updates {
-                        replay
-                            .sample_into(cfg.td3.batch_size, beta, &mut p.rng, &mut batch)
-                            .map_err(per_err)?;
-                        last = td3.bc_step(&batch.obs, &batch.actions).map_err(td3_err)?;
-                        first.get_or_insert(last);
-                    }
-                    td3.sync_actor_target().map_err(td3_err)?;
-                    p.bc_done = true;
-                    let msg = format!(
-                        "behaviour cloning: {} steps on {} warm-up transitions, loss {:.4} -> {last:.4}",
-                        cfg.bc_updates,
-                        replay.len(),
-                        first.unwrap_or(last)
-                    );
-                    if bar.is_hidden() {
-                        eprintln!("{msg}");
-                    } else {
-                        bar.println(msg);
-                    }
-                }
-                replay
-                    .sample_into(cfg.td3.batch_size, beta, &mut p.rng, &mut batch)
-                    .map_err(per_err)?;
-                let st = td3.update(&batch, &mut p.rng).map_err(td3_err)?;
-                replay
-                    .update_priorities(&batch.indices, &st.td_abs)
-                    .map_err(per_err)?;
-                p.losses.record(&st);
-            }
+            // Learn: Algorithm 1, one critic update every K env steps (the actor every
+            // N_delayed-th), after the behaviour-cloning start when configured.
+            learn(&cfg, &mut td3, &mut replay, &mut p, &mut batch, &bar)?;
 
             if out.terminated || out.truncated {
                 b.store(&mut replay).map_err(per_err)?;
@@ -484,6 +430,88 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
         run_dir.join("actor.safetensors").display()
     );
     Ok(summary(&p, &td3, false))
+}
+
+/// One env step's action: the warm-up policy before `learning_starts` (random, the teacher
+/// plus noise, or the actor), then the actor plus Gaussian exploration noise (Eq. 36).
+fn act(
+    cfg: &TrainConfig,
+    td3: &Td3,
+    p: &mut Progress,
+    obs: &[f32],
+    expert_action: f32,
+) -> Result<f32, TrainError> {
+    Ok(if (p.global_step as usize) < cfg.td3.learning_starts {
+        match cfg.warmup {
+            WarmupPolicy::Random => p.rng.random_range(-1.0f32..=1.0),
+            WarmupPolicy::Expert => {
+                let a = f64::from(expert_action)
+                    + cfg.td3.exploration_noise * crate::td3::gaussian(&mut p.rng);
+                a.clamp(-1.0, 1.0) as f32
+            }
+            WarmupPolicy::Actor => td3.explore(obs, &mut p.rng).map_err(td3_err)?[0],
+        }
+    } else {
+        td3.explore(obs, &mut p.rng).map_err(td3_err)?[0]
+    })
+}
+
+/// After an env step: one critic update of a PER minibatch every `train_every` (K) steps once
+/// learning has started (the actor every `policy_delay`-th, inside [`Td3::update`]), preceded
+/// once by the behaviour-cloning start when `bc_updates` > 0; priorities updated from the TD
+/// errors, beta annealed over the planned episodes.
+fn learn(
+    cfg: &TrainConfig,
+    td3: &mut Td3,
+    replay: &mut PrioritizedReplay,
+    p: &mut Progress,
+    batch: &mut Batch,
+    bar: &indicatif::ProgressBar,
+) -> Result<(), TrainError> {
+    if p.global_step as usize >= cfg.td3.learning_starts
+        && replay.len() >= cfg.td3.batch_size
+        && p.global_step.is_multiple_of(cfg.td3.train_every as u64)
+    {
+        let beta = annealed_beta(
+            cfg.td3.per_beta0,
+            p.episode as f64 / cfg.episodes.max(1) as f64,
+        );
+        if cfg.bc_updates > 0 && !p.bc_done {
+            // Behaviour cloning on the warm-up's transitions (all of them expert +
+            // noise: the mean of the noisy actions is the expert's).
+            let mut first = None;
+            let mut last = 0.0;
+            for _ in 0..cfg.bc_updates {
+                replay
+                    .sample_into(cfg.td3.batch_size, beta, &mut p.rng, batch)
+                    .map_err(per_err)?;
+                last = td3.bc_step(&batch.obs, &batch.actions).map_err(td3_err)?;
+                first.get_or_insert(last);
+            }
+            td3.sync_actor_target().map_err(td3_err)?;
+            p.bc_done = true;
+            let msg = format!(
+                "behaviour cloning: {} steps on {} warm-up transitions, loss {:.4} -> {last:.4}",
+                cfg.bc_updates,
+                replay.len(),
+                first.unwrap_or(last)
+            );
+            if bar.is_hidden() {
+                eprintln!("{msg}");
+            } else {
+                bar.println(msg);
+            }
+        }
+        replay
+            .sample_into(cfg.td3.batch_size, beta, &mut p.rng, batch)
+            .map_err(per_err)?;
+        let st = td3.update(batch, &mut p.rng).map_err(td3_err)?;
+        replay
+            .update_priorities(&batch.indices, &st.td_abs)
+            .map_err(per_err)?;
+        p.losses.record(&st);
+    }
+    Ok(())
 }
 
 /// A failed env: reconnect (link) and start a new episode, three tries.
