@@ -39,6 +39,32 @@ pub(crate) enum End {
     Failed(ResultOutcome),
 }
 
+impl<'a> Flight<'a> {
+    /// A flight over `s` from the state the pre-flight left (commanding not started).
+    pub(crate) fn new(
+        s: Session,
+        cfg: &'a FlyConfig,
+        lockstep: bool,
+        home: Origin,
+        geom: MissionGeom,
+        stop: Arc<AtomicBool>,
+    ) -> Self {
+        Self {
+            s,
+            cfg,
+            lockstep,
+            home,
+            geom,
+            track: vec![],
+            min_edge: f64::INFINITY,
+            start_ms: 0,
+            last_status: Instant::now(),
+            clock0: None,
+            stop,
+        }
+    }
+}
+
 impl Flight<'_> {
     pub(crate) fn kin(&self) -> Option<Kinematics> {
         self.s.tel.kinematics()

@@ -404,19 +404,7 @@ async fn fly_inner(
     );
 
     if !cfg.no_mode_change {
-        let mut f = Flight {
-            s,
-            cfg,
-            lockstep,
-            home,
-            geom: geom.clone(),
-            track: vec![],
-            min_edge: f64::INFINITY,
-            start_ms: 0,
-            last_status: Instant::now(),
-            clock0: None,
-            stop: stop.clone(),
-        };
+        let mut f = Flight::new(s, cfg, lockstep, home, geom, stop.clone());
         if !f.set_mode(mode::GUIDED).await {
             return Err(FlyError::Preflight("the vehicle refused GUIDED".into()));
         }
@@ -451,18 +439,6 @@ async fn fly_inner(
         }
         s.next(Duration::from_millis(500)).await;
     }
-    let f = Flight {
-        s,
-        cfg,
-        lockstep,
-        home,
-        geom,
-        track: vec![],
-        min_edge: f64::INFINITY,
-        start_ms: 0,
-        last_status: Instant::now(),
-        clock0: None,
-        stop: stop.clone(),
-    };
+    let f = Flight::new(s, cfg, lockstep, home, geom, stop.clone());
     finish(f, guidance, aiming).await
 }
