@@ -260,7 +260,7 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
         run_dir.display(),
         cfg.td3
     );
-    let mut metrics = MetricsWriter::open(&run_dir.join("metrics.csv"))?;
+    let metrics = MetricsWriter::open(&run_dir.join("metrics.csv"))?;
 
     // Environments, each on its first episode.
     let env_cfg = cfg.env_config();
@@ -284,9 +284,16 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
         .progress_chars("=> "),
     );
     bar.set_position(p.episode);
-    let t_start = Instant::now();
-    let wall0 = p.wall_s;
-    let (step0, upd0) = (p.global_step, td3.critic_updates());
+    let mut log = Log {
+        metrics,
+        bar,
+        t_start: Instant::now(),
+        wall0: p.wall_s,
+        step0: p.global_step,
+        upd0: td3.critic_updates(),
+        run_dir: run_dir.clone(),
+        command: command.clone(),
+    };
     let mut batch = Batch::default();
     let mut action = [0.0f32; 1];
     let mut last_ckpt_episode = p.episode;
@@ -311,9 +318,9 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
                     eprintln!("train: env step failed ({e}): episode dropped");
                     b.clear();
                     if let Err(e2) = reconnect(&mut envs[i], &mut p.rng) {
-                        p.wall_s = wall0 + t_start.elapsed().as_secs_f64();
+                        p.wall_s = log.wall0 + log.t_start.elapsed().as_secs_f64();
                         let ck = save_checkpoint(&run_dir, &td3, &replay, &p)?;
-                        bar.abandon();
+                        log.bar.abandon();
                         return Err(TrainError::Env(format!(
                             "{}: the vehicle stopped answering ({e2}); checkpointed at episode {} ({}); continue with `skydrop train --resume {}`",
                             cfg.env,
@@ -335,52 +342,13 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
 
             // Learn: Algorithm 1, one critic update every K env steps (the actor every
             // N_delayed-th), after the behaviour-cloning start when configured.
-            learn(&cfg, &mut td3, &mut replay, &mut p, &mut batch, &bar)?;
+            learn(&cfg, &mut td3, &mut replay, &mut p, &mut batch, &log.bar)?;
 
             if out.terminated || out.truncated {
-                b.store(&mut replay).map_err(per_err)?;
-                let (ret, len) = (b.ret, b.len() as u64);
-                b.clear();
-                p.episode += 1;
-                p.recent.push_back(out.outcome == Some(Outcome::Success));
-                if p.recent.len() > 100 {
-                    p.recent.pop_front();
-                }
-                let el = t_start.elapsed().as_secs_f64();
-                p.wall_s = wall0 + el;
-                let sps = ((p.global_step - step0) as f64 / el.max(1e-9)) as u64;
-                let ups = (td3.critic_updates() - upd0) as f64 / el.max(1e-9);
-                let sr = success_rate(&p.recent);
-                metrics.row(
-                    p.global_step,
-                    p.episode,
-                    ret,
-                    len,
-                    sr,
-                    sps,
-                    &p.losses,
-                    p.wall_s,
-                )?;
-                bar.set_position(p.episode);
-                bar.set_message(format!(
-                    "{sps} steps/s  {ups:.1} updates/s  success(100) {:.0}%",
-                    100.0 * sr
-                ));
-                if cfg.checkpoint_every > 0
-                    && p.episode.is_multiple_of(cfg.checkpoint_every)
-                    && !done(&p)
-                {
-                    save_checkpoint(&run_dir, &td3, &replay, &p)?;
+                // End of episode: store it, log it, checkpoint on schedule.
+                let success = out.outcome == Some(Outcome::Success);
+                if end_episode(&cfg, &td3, &mut replay, &mut p, b, success, &mut log, &done)? {
                     last_ckpt_episode = p.episode;
-                    if cfg.keep_actors {
-                        let dir = run_dir.join("actors");
-                        fs::create_dir_all(&dir).map_err(io(dir.display()))?;
-                        let f = dir.join(format!("ep{:08}.safetensors", p.episode));
-                        write_model_at(&f, &cfg, &td3, &p, &command)?;
-                    }
-                    if bar.is_hidden() {
-                        eprintln!("episode {}/{}  step {}  {sps} steps/s  {ups:.1} updates/s  success(100) {:.0}%", p.episode, cfg.episodes, p.global_step, 100.0 * sr);
-                    }
                 }
                 if done(&p) {
                     break 'outer;
@@ -390,7 +358,7 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
                     eprintln!("train: reset failed ({e})");
                     if let Err(e2) = reconnect(&mut envs[i], &mut p.rng) {
                         let ck = save_checkpoint(&run_dir, &td3, &replay, &p)?;
-                        bar.abandon();
+                        log.bar.abandon();
                         return Err(TrainError::Env(format!(
                             "{}: the vehicle stopped answering ({e2}); checkpointed at episode {} ({}); continue with `skydrop train --resume {}`",
                             cfg.env,
@@ -403,8 +371,8 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
             }
         }
     }
-    bar.finish_and_clear();
-    p.wall_s = wall0 + t_start.elapsed().as_secs_f64();
+    log.bar.finish_and_clear();
+    p.wall_s = log.wall0 + log.t_start.elapsed().as_secs_f64();
     if interrupted {
         // Episodes in progress are dropped: the checkpoint holds finished episodes only.
         let ck = save_checkpoint(&run_dir, &td3, &replay, &p)?;
@@ -430,6 +398,91 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
         run_dir.join("actor.safetensors").display()
     );
     Ok(summary(&p, &td3, false))
+}
+
+/// The loop's logging: `metrics.csv`, the progress bar, this session's clock, and where the
+/// checkpoints and kept actors go.
+struct Log {
+    /// Appends one row per finished episode.
+    metrics: MetricsWriter,
+    /// Episodes done / planned, with the rates.
+    bar: indicatif::ProgressBar,
+    /// When this session's loop started (SPS and updates/s are per session).
+    t_start: Instant,
+    /// Training wall time before this session (resumes add to it).
+    wall0: f64,
+    /// Env steps before this session.
+    step0: u64,
+    /// Critic updates before this session.
+    upd0: u64,
+    /// The run directory.
+    run_dir: PathBuf,
+    /// The command line, for the kept actors' cards.
+    command: String,
+}
+
+/// The end of an episode: its transitions into the replay buffer (whole), the counters and
+/// the success window, one `metrics.csv` row, the bar, and every `checkpoint_every` episodes
+/// (unless the run is `done`) a checkpoint and the kept actor. True when it checkpointed.
+#[allow(clippy::too_many_arguments)]
+fn end_episode(
+    cfg: &TrainConfig,
+    td3: &Td3,
+    replay: &mut PrioritizedReplay,
+    p: &mut Progress,
+    b: &mut EpisodeBuf,
+    success: bool,
+    log: &mut Log,
+    done: &dyn Fn(&Progress) -> bool,
+) -> Result<bool, TrainError> {
+    b.store(replay).map_err(per_err)?;
+    let (ret, len) = (b.ret, b.len() as u64);
+    b.clear();
+    p.episode += 1;
+    p.recent.push_back(success);
+    if p.recent.len() > 100 {
+        p.recent.pop_front();
+    }
+    let el = log.t_start.elapsed().as_secs_f64();
+    p.wall_s = log.wall0 + el;
+    let sps = ((p.global_step - log.step0) as f64 / el.max(1e-9)) as u64;
+    let ups = (td3.critic_updates() - log.upd0) as f64 / el.max(1e-9);
+    let sr = success_rate(&p.recent);
+    log.metrics.row(
+        p.global_step,
+        p.episode,
+        ret,
+        len,
+        sr,
+        sps,
+        &p.losses,
+        p.wall_s,
+    )?;
+    log.bar.set_position(p.episode);
+    log.bar.set_message(format!(
+        "{sps} steps/s  {ups:.1} updates/s  success(100) {:.0}%",
+        100.0 * sr
+    ));
+    if cfg.checkpoint_every == 0 || !p.episode.is_multiple_of(cfg.checkpoint_every) || done(p) {
+        return Ok(false);
+    }
+    save_checkpoint(&log.run_dir, td3, replay, p)?;
+    if cfg.keep_actors {
+        let dir = log.run_dir.join("actors");
+        fs::create_dir_all(&dir).map_err(io(dir.display()))?;
+        let f = dir.join(format!("ep{:08}.safetensors", p.episode));
+        write_model_at(&f, cfg, td3, p, &log.command)?;
+    }
+    if log.bar.is_hidden() {
+        eprintln!(
+            "episode {}/{}  step {}  {sps} steps/s  {ups:.1} updates/s  success(100) {:.0}%",
+            p.episode,
+            cfg.episodes,
+            p.global_step,
+            100.0 * sr
+        );
+    }
+    Ok(true)
 }
 
 /// One env step's action: the warm-up policy before `learning_starts` (random, the teacher
