@@ -631,11 +631,16 @@ impl<P: Port> Env<P> {
             .kinematics()
             .ok_or_else(|| EnvError::Vehicle("no position".into()))?;
         let d2 = derive(&k2, geom);
-        if end.is_none() {
-            end = mdp::terminal(self.task, &k2, geom, &d2);
-        }
         self.steps += 1;
-        let truncated = end.is_none() && self.steps >= self.cfg.preset.max_steps;
+        let mut truncated = false;
+        if end.is_none() {
+            let max = self.cfg.preset.max_steps;
+            match mission::standing(self.task, self.steps, max, &k2, geom, &d2) {
+                mission::Standing::Terminal(o) => end = Some(o),
+                mission::Standing::Truncated => truncated = true,
+                mission::Standing::Running => {}
+            }
+        }
         let reward_end = if truncated {
             Some(Outcome::Timeout)
         } else {

@@ -8,11 +8,12 @@
 //! - [`target_item`], [`threats`], [`geometry`]: the episode's geometry from the downloaded
 //!   mission and fence and the vehicle's first state;
 //! - [`next_mark`]: the decision clock (one decision per 500 ms of vehicle time);
+//! - [`standing`]: the termination check (terminal condition, else the step limit);
 //! - [`plan_step`]: one lockstep decision, a full period or an advance to the release substep;
 //! - [`advance`], [`reset`]: the simulator's MAV_CMD_USER_* commands;
 //! - [`impact_deadline_ms`], [`verdict`]: the wait for the impact report and the judgement.
 
-use crate::mdp::{derive, find_release, Kinematics, MissionGeom, Task};
+use crate::mdp::{derive, find_release, terminal, Derived, Kinematics, MissionGeom, Task};
 use crate::output::Outcome;
 use mavlink::dialects::ardupilotmega::*;
 use skydrop_sitl::dynamics::Airframe;
@@ -208,6 +209,36 @@ pub fn next_mark(mark_ms: u64, now_ms: u64, period_ms: u64) -> u64 {
     } else {
         // Skip the marks missed (a lost fix, a stalled link): the first one after `now_ms`.
         next + (now_ms - next) / period_ms * period_ms + period_ms
+    }
+}
+
+/// How an episode stands at a decision state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Standing {
+    /// Neither terminal nor out of steps: decide.
+    Running,
+    /// The task's terminal condition (Eq. 3, 6); `Success` in guidance is the hand-over to
+    /// aiming (aiming's success is the release, [`plan_step`] / the real-time release rule).
+    Terminal(Outcome),
+    /// `max_steps` decisions taken: a time limit, not a terminal state (the TD target
+    /// bootstraps; a flight ends `timeout`).
+    Truncated,
+}
+
+/// How the episode of `task` stands in state `k` after `steps` decisions: the one
+/// termination check of the fly loop (before each decision) and the envs (after each step).
+pub fn standing(
+    task: Task,
+    steps: u32,
+    max_steps: u32,
+    k: &Kinematics,
+    geom: &MissionGeom,
+    d: &Derived,
+) -> Standing {
+    match terminal(task, k, geom, d) {
+        Some(o) => Standing::Terminal(o),
+        None if steps >= max_steps => Standing::Truncated,
+        None => Standing::Running,
     }
 }
 
@@ -449,5 +480,44 @@ mod tests {
         assert_eq!(target_item(&m, Some(1)).map(|i| i.seq), Some(1));
         assert!(target_item(&m, Some(7)).is_none());
         assert!(target_item(&m[..2], None).is_none());
+    }
+
+    #[test]
+    fn standing_is_the_terminal_condition_then_the_step_limit() {
+        let cfg = PresetConfig::small();
+        let fall = payload::FallSummary {
+            range_m: 100.0,
+            fall_time_s: 5.0,
+        };
+        // Target 3 km north; R_tgt = 2 a_payload = 200 m; e_max = 250 m.
+        let g = MissionGeom::new(
+            &cfg,
+            [3000.0, 0.0],
+            vec![],
+            [0.0, 0.0],
+            3000.0,
+            fall,
+            [0.0; 2],
+        );
+        let at = |n: f64| Kinematics {
+            n,
+            vn: 20.0,
+            h: 100.0,
+            ..Default::default()
+        };
+        let st = |task, steps, n| standing(task, steps, 10, &at(n), &g, &derive(&at(n), &g));
+        assert_eq!(st(Task::Guidance, 3, 0.0), Standing::Running);
+        assert_eq!(st(Task::Guidance, 10, 0.0), Standing::Truncated);
+        // Inside R_tgt: the hand-over, even on the last step.
+        assert_eq!(
+            st(Task::Guidance, 10, 2850.0),
+            Standing::Terminal(Outcome::Success)
+        );
+        // Aiming: beyond e_max is a miss; inside it only the release ends the episode.
+        assert_eq!(st(Task::Aiming, 2, 2850.0), Standing::Running);
+        assert_eq!(
+            st(Task::Aiming, 2, 2000.0),
+            Standing::Terminal(Outcome::Missed)
+        );
     }
 }

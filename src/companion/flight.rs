@@ -284,17 +284,16 @@ impl Flight<'_> {
             }
             let decide = k.time_ms >= next_decision_ms;
             if decide {
-                match terminal(task, &k, &self.geom, &d) {
-                    Some(Outcome::Success) if task == Task::Guidance => {
+                let max = self.cfg.preset.max_steps;
+                match mission::standing(task, steps, max, &k, &self.geom, &d) {
+                    Standing::Terminal(Outcome::Success) if task == Task::Guidance => {
                         task = Task::Aiming;
                         steps = 0;
                     }
                     // Aiming's success is the release, found below at the physics rate.
-                    Some(Outcome::Success) | None => {}
-                    Some(o) => return End::Failed(o),
-                }
-                if steps >= self.cfg.preset.max_steps {
-                    return End::Failed(ResultOutcome::Timeout);
+                    Standing::Terminal(Outcome::Success) | Standing::Running => {}
+                    Standing::Terminal(o) => return End::Failed(o),
+                    Standing::Truncated => return End::Failed(ResultOutcome::Timeout),
                 }
                 let out = if task == Task::Guidance {
                     guidance.command(&k, &self.geom, &d)

@@ -22,9 +22,9 @@
 
 use crate::link::{LinkError, Session};
 use crate::mdp::{
-    self, derive, find_release, model_airframe, terminal, Kinematics, MissionGeom, Outcome, Task,
+    self, derive, find_release, model_airframe, Kinematics, MissionGeom, Outcome, Task,
 };
-use crate::mission::{self, Download, StepPlan};
+use crate::mission::{self, Download, Standing, StepPlan};
 use crate::output::result::{
     FlightResult, ImpactSource, Outcome as ResultOutcome, PolicyKind, Release,
 };
