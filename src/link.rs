@@ -471,15 +471,6 @@ impl Session {
         !self.rx.is_empty()
     }
 
-    /// Takes every message already queued (no waiting), so decisions use the newest fix.
-    pub async fn drain(&mut self) {
-        while !self.rx.is_empty() {
-            if self.next(Duration::from_millis(1)).await.is_none() {
-                break;
-            }
-        }
-    }
-
     /// Waits up to `wait` for the first autopilot heartbeat.
     pub async fn wait_heartbeat(&mut self, wait: Duration, what: &str) -> Result<(), LinkError> {
         let deadline = Instant::now() + wait;

@@ -318,16 +318,7 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
                     eprintln!("train: env step failed ({e}): episode dropped");
                     b.clear();
                     if let Err(e2) = reconnect(&mut envs[i], &mut p.rng) {
-                        p.wall_s = log.wall0 + log.t_start.elapsed().as_secs_f64();
-                        let ck = save_checkpoint(&run_dir, &td3, &replay, &p)?;
-                        log.bar.abandon();
-                        return Err(TrainError::Env(format!(
-                            "{}: the vehicle stopped answering ({e2}); checkpointed at episode {} ({}); continue with `skydrop train --resume {}`",
-                            cfg.env,
-                            p.episode,
-                            ck.display(),
-                            run_dir.display()
-                        )));
+                        return Err(link_dead(&cfg, &td3, &replay, &mut p, &log, e2));
                     }
                     continue;
                 }
@@ -357,15 +348,7 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
                 if let Err(e) = envs[i].reset(s) {
                     eprintln!("train: reset failed ({e})");
                     if let Err(e2) = reconnect(&mut envs[i], &mut p.rng) {
-                        let ck = save_checkpoint(&run_dir, &td3, &replay, &p)?;
-                        log.bar.abandon();
-                        return Err(TrainError::Env(format!(
-                            "{}: the vehicle stopped answering ({e2}); checkpointed at episode {} ({}); continue with `skydrop train --resume {}`",
-                            cfg.env,
-                            p.episode,
-                            ck.display(),
-                            run_dir.display()
-                        )));
+                        return Err(link_dead(&cfg, &td3, &replay, &mut p, &log, e2));
                     }
                 }
             }
@@ -483,6 +466,30 @@ fn end_episode(
         );
     }
     Ok(true)
+}
+
+/// The vehicle stopped answering and reconnecting failed: checkpoint what is finished and
+/// stop with the error that says how to continue (`--resume`).
+fn link_dead(
+    cfg: &TrainConfig,
+    td3: &Td3,
+    replay: &PrioritizedReplay,
+    p: &mut Progress,
+    log: &Log,
+    e: EnvError,
+) -> TrainError {
+    p.wall_s = log.wall0 + log.t_start.elapsed().as_secs_f64();
+    log.bar.abandon();
+    match save_checkpoint(&log.run_dir, td3, replay, p) {
+        Ok(ck) => TrainError::Env(format!(
+            "{}: the vehicle stopped answering ({e}); checkpointed at episode {} ({}); continue with `skydrop train --resume {}`",
+            cfg.env,
+            p.episode,
+            ck.display(),
+            log.run_dir.display()
+        )),
+        Err(ck) => ck,
+    }
 }
 
 /// One env step's action: the warm-up policy before `learning_starts` (random, the teacher
