@@ -14,14 +14,14 @@
 use crate::companion::{setpoint, SetpointForm};
 use crate::link::Conn;
 use crate::mdp::{
-    self, derive, model_airframe, Derived, Kinematics, MissionGeom, ObsSpec, Outcome, RewardParams,
-    Task,
+    self, derive, Derived, Kinematics, MissionGeom, ObsSpec, Outcome, RewardParams, Task,
 };
-use crate::mission::{self, command_long, Download, StepPlan, DOWNLOAD_TRIES};
+use crate::mission::{
+    self, command_long, Download, Failsafes, Mission, Next, Rules, StepPlan, DOWNLOAD_TRIES,
+};
 use crate::telemetry::{ImpactReport, Telemetry};
 use mavlink::dialects::ardupilotmega::*;
 use mavlink::MavHeader;
-use skydrop_sitl::dynamics::Airframe;
 use skydrop_sitl::fc::{FcConfig, FlightController, Outgoing};
 use skydrop_sitl::preset::{Preset, PresetConfig};
 use skydrop_sitl::scenario::{SimParams, StartKind};
@@ -272,6 +272,9 @@ pub struct EnvConfig {
     pub reward: RewardParams,
     /// Observation layout.
     pub obs_spec: ObsSpec,
+    /// The flight's failsafes (an evaluated mission flies with `fly`'s); None for training:
+    /// the MDP's terminations only.
+    pub failsafes: Option<Failsafes>,
 }
 
 impl EnvConfig {
@@ -287,6 +290,7 @@ impl EnvConfig {
             } else {
                 ObsSpec::Eq11
             },
+            failsafes: None,
         }
     }
 }
@@ -317,18 +321,13 @@ pub struct Env<P: Port> {
     pub cfg: EnvConfig,
     /// Telemetry of the current episode.
     pub tel: Telemetry,
-    /// Mission geometry of the current episode.
-    pub geom: Option<MissionGeom>,
-    /// Current task (a mission switches guidance -> aiming).
-    pub task: Task,
+    /// The mission of the current episode (geometry, task, decisions, clock): the machine
+    /// `fly` flies with.
+    mission: Option<Mission>,
     /// Kinematics of the current state.
     k: Kinematics,
     /// Derived quantities of the current state.
     d: Option<Derived>,
-    /// Steps in the current task.
-    pub steps: u32,
-    /// The companion's model airframe (release propagation).
-    af: Airframe,
     /// Observation scales of the spec.
     scales: Vec<f64>,
     /// Current observation.
@@ -362,19 +361,14 @@ impl LinkEnv {
 impl<P: Port> Env<P> {
     /// Wraps a port.
     pub fn new(port: P, cfg: EnvConfig) -> Self {
-        let af = model_airframe(&cfg.preset);
         let scales = cfg.obs_spec.scales(&cfg.preset);
-        let task = cfg.task;
         Self {
             port,
             cfg,
             tel: Telemetry::default(),
-            geom: None,
-            task,
+            mission: None,
             k: Kinematics::default(),
             d: None,
-            steps: 0,
-            af,
             scales,
             obs: Vec::with_capacity(16),
             target: (1, 1),
@@ -400,6 +394,21 @@ impl<P: Port> Env<P> {
     /// The current derived quantities.
     pub fn derived(&self) -> Option<&Derived> {
         self.d.as_ref()
+    }
+
+    /// The mission geometry of the current episode.
+    pub fn geom(&self) -> Option<&MissionGeom> {
+        self.mission.as_ref().map(|m| &m.geom)
+    }
+
+    /// The task being flown (a mission hands over guidance -> aiming).
+    pub fn task(&self) -> Task {
+        self.mission.as_ref().map_or(self.cfg.task, |m| m.task)
+    }
+
+    /// Decisions taken in the current task.
+    pub fn steps(&self) -> u32 {
+        self.mission.as_ref().map_or(0, |m| m.steps)
     }
 
     fn recv(&mut self) -> Result<MavMessage, EnvError> {
@@ -486,14 +495,15 @@ impl<P: Port> Env<P> {
     /// Starts the episode of `seed` (guidance or aiming start per the task) and returns its
     /// first observation.
     pub fn reset(&mut self, seed: u32) -> Result<&[f32], EnvError> {
-        self.task = self.cfg.task;
+        self.mission = None;
+        let task = self.cfg.task;
         // Keep home across episodes (it never moves); start the rest afresh.
         let home = self.tel.home;
         self.tel = Telemetry {
             home,
             ..Telemetry::default()
         };
-        let r = self.command_msg(mission::reset(self.target, seed, self.task == Task::Aiming))?;
+        let r = self.command_msg(mission::reset(self.target, seed, task == Task::Aiming))?;
         if r != MavResult::MAV_RESULT_ACCEPTED {
             return Err(EnvError::Vehicle(format!(
                 "reset refused: {r:?} (is it a skydrop-sitl --lockstep?)"
@@ -536,24 +546,14 @@ impl<P: Port> Env<P> {
             self.tel.airspeed,
             self.tel.wind_ne,
         );
-        self.geom = Some(geom);
-        self.steps = 0;
+        let mut rules = Rules::episode(&self.cfg.preset);
+        rules.failsafes = self.cfg.failsafes;
+        let m = Mission::new(geom, rules, Some(task), &k);
+        let d = derive(&k, &m.geom);
+        self.set_derived(k, &m.geom, d);
+        self.mission = Some(m);
         self.done = false;
-        self.set_state(k);
         Ok(&self.obs)
-    }
-
-    fn set_state(&mut self, k: Kinematics) {
-        if let Some(g) = self.geom.take() {
-            self.set_state_in(k, &g);
-            self.geom = Some(g);
-        }
-        self.k = k;
-    }
-
-    fn set_state_in(&mut self, k: Kinematics, g: &MissionGeom) {
-        let d = derive(&k, g);
-        self.set_derived(k, g, d);
     }
 
     fn set_derived(&mut self, k: Kinematics, g: &MissionGeom, d: Derived) {
@@ -562,42 +562,45 @@ impl<P: Port> Env<P> {
         self.k = k;
     }
 
-    /// Switches the task inside an episode (a mission's hand-over to aiming), with the
-    /// observation of `spec`.
-    pub fn switch_task(&mut self, task: Task, spec: ObsSpec) {
-        self.task = task;
+    /// The observation layout from the next reset (or hand-over) on.
+    pub fn set_obs_spec(&mut self, spec: ObsSpec) {
         self.cfg.obs_spec = spec;
         self.scales = spec.scales(&self.cfg.preset);
-        self.steps = 0;
-        // The hand-over continues the episode in the new task.
+    }
+
+    /// A mission's hand-over to aiming after guidance succeeded: the episode goes on in
+    /// aiming, observed with `spec`.
+    pub fn hand_over(&mut self, spec: ObsSpec) -> Result<&[f32], EnvError> {
+        self.set_obs_spec(spec);
+        let Some(mut m) = self.mission.take() else {
+            return Err(EnvError::Vehicle("hand-over before reset".into()));
+        };
+        m.hand_over();
+        let (k, d) = (self.k, derive(&self.k, &m.geom));
+        self.set_derived(k, &m.geom, d);
+        self.mission = Some(m);
         self.done = false;
-        let k = self.k;
-        self.set_state(k);
+        Ok(&self.obs)
     }
 
     /// One decision: the normalised action in [-1, 1] (N_z = N_z max * action).
     pub fn step(&mut self, action: f32) -> Result<StepOut, EnvError> {
-        // The geometry is moved out for the step (not cloned: it holds the threat list) and
+        // The mission is moved out for the step (not cloned: it holds the threat list) and
         // always put back, also when the vehicle fails.
-        let (Some(geom), Some(d)) = (self.geom.take(), self.d) else {
+        let (Some(mut m), Some(d)) = (self.mission.take(), self.d) else {
             return Err(EnvError::Vehicle("step before reset".into()));
         };
-        let r = self.step_in(action, &geom, d);
-        self.geom = Some(geom);
+        let r = self.step_in(action, &mut m, d);
+        self.mission = Some(m);
         r
     }
 
-    fn step_in(
-        &mut self,
-        action: f32,
-        geom: &MissionGeom,
-        d: Derived,
-    ) -> Result<StepOut, EnvError> {
+    fn step_in(&mut self, action: f32, m: &mut Mission, d: Derived) -> Result<StepOut, EnvError> {
         if self.done {
             return Err(EnvError::Vehicle("step after the episode ended".into()));
         }
-        let nz = mdp::action_nz(action, self.cfg.preset.nz_max);
         let k = self.k;
+        let nz = m.act(action, k.time_ms);
         let sp = setpoint(
             self.target,
             SetpointForm::Bank,
@@ -608,7 +611,7 @@ impl<P: Port> Env<P> {
         let before = self.tel.time_ms();
         let mut end = None;
         let mut release_err = None;
-        match mission::plan_step(self.task, &k, geom, nz, &self.af) {
+        match m.plan(&k) {
             StepPlan::Release {
                 substeps,
                 predicted_err,
@@ -630,15 +633,14 @@ impl<P: Port> Env<P> {
             .tel
             .kinematics()
             .ok_or_else(|| EnvError::Vehicle("no position".into()))?;
-        let d2 = derive(&k2, geom);
-        self.steps += 1;
+        let d2 = derive(&k2, &m.geom);
         let mut truncated = false;
         if end.is_none() {
-            let max = self.cfg.preset.max_steps;
-            match mission::standing(self.task, self.steps, max, &k2, geom, &d2) {
-                mission::Standing::Terminal(o) => end = Some(o),
-                mission::Standing::Truncated => truncated = true,
-                mission::Standing::Running => {}
+            // The decision state after a full period is on the next mark: Decide, or an end.
+            match m.on_fix(&k2, &d2, self.tel.breach) {
+                Next::Terminal(o) | Next::Failsafe(o, _) => end = Some(o),
+                Next::Truncated => truncated = true,
+                Next::Decide(_) | Next::Hold => {}
             }
         }
         let reward_end = if truncated {
@@ -646,8 +648,8 @@ impl<P: Port> Env<P> {
         } else {
             end
         };
-        let reward = mdp::reward(&self.cfg.reward, self.task, geom, &d, &d2, reward_end);
-        self.set_derived(k2, geom, d2);
+        let reward = mdp::reward(&self.cfg.reward, m.task, &m.geom, &d, &d2, reward_end);
+        self.set_derived(k2, &m.geom, d2);
         let terminated = end.is_some();
         self.done = terminated || truncated;
         Ok(StepOut {
@@ -666,7 +668,7 @@ impl<P: Port> Env<P> {
         if r != MavResult::MAV_RESULT_ACCEPTED {
             return Err(EnvError::Vehicle(format!("DO_GRIPPER refused: {r:?}")));
         }
-        let fall_s = self.geom.as_ref().map_or(60.0, |g| g.fall.fall_time_s);
+        let fall_s = self.geom().map_or(60.0, |g| g.fall.fall_time_s);
         let limit = mission::impact_deadline_ms(self.k.time_ms, fall_s);
         self.tel.impact = None;
         loop {
@@ -728,7 +730,7 @@ mod tests {
             loop {
                 let (k, g, d) = (
                     *env.kinematics(),
-                    env.geom.clone().expect("geom"),
+                    env.geom().cloned().expect("geom"),
                     *env.derived().expect("d"),
                 );
                 let nz = crate::expert::command(Task::Aiming, &k, &g, &d, 1.0);

@@ -4,10 +4,11 @@
 //! Episode `i` flies scenario seed `seed_base + i`. `guidance` and `aiming` start from their
 //! own starts; success is the task's success termination, a truncated episode is a failure.
 //! `mission` flies guidance from the guidance start, hands over to aiming on entering R_tgt
-//! (the same episode: [`crate::env::Env::switch_task`]), releases for real (DO_GRIPPER) when
+//! (the same episode: [`crate::env::Env::hand_over`]), releases for real (DO_GRIPPER) when
 //! the aiming policy's predicted error reaches its minimum within R_fine, steps the lockstep
 //! vehicle until it reports the impact, and succeeds iff released, no fence breach, and the
-//! reported impact error <= R_fine (as `fly`).
+//! reported impact error <= R_fine (as `fly`). A mission flies with `fly`'s failsafes at their
+//! defaults (no margins): a breach, or leaving the mission area, ends it in aiming too.
 //!
 //! The offline env splits the episodes over two std threads (each with its own env and
 //! policies), interleaved, so both cores work; a link env is one vehicle, one thread.
@@ -287,14 +288,11 @@ fn fly_episode<P: Port>(
         Task::Guidance
     };
     env.cfg.task = first;
-    env.switch_task(
-        first,
-        if first == Task::Guidance {
-            ObsSpec::Eq10
-        } else {
-            pol.aiming_spec
-        },
-    );
+    env.set_obs_spec(if first == Task::Guidance {
+        ObsSpec::Eq10
+    } else {
+        pol.aiming_spec
+    });
     env.reset(seed as u32)?;
     let nz_max = env.cfg.preset.nz_max;
     let t0 = env.kinematics().time_ms;
@@ -312,10 +310,9 @@ fn fly_episode<P: Port>(
             track.push([k.n, k.e]);
         }
         let g = env
-            .geom
-            .as_ref()
+            .geom()
             .ok_or_else(|| EnvError::Vehicle("no geometry".into()))?;
-        let slot = if env.task == Task::Guidance {
+        let slot = if env.task() == Task::Guidance {
             pol.guidance.as_mut()
         } else {
             pol.aiming.as_mut()
@@ -331,16 +328,15 @@ fn fly_episode<P: Port>(
         if let Some(d2) = env.derived() {
             min_edge = min_edge.min(d2.min_edge);
         }
-        match (c.task, env.task, out) {
+        match (c.task, env.task(), out) {
             (EvalTask::Mission, Task::Guidance, mdp::Outcome::Success) => {
-                env.switch_task(Task::Aiming, pol.aiming_spec);
+                env.hand_over(pol.aiming_spec)?;
                 continue;
             }
             (EvalTask::Mission, Task::Aiming, mdp::Outcome::Success) => {
                 let rep = env.release_and_wait()?;
                 let g = env
-                    .geom
-                    .as_ref()
+                    .geom()
                     .ok_or_else(|| EnvError::Vehicle("no geometry".into()))?;
                 let real = rep.map(|r| r.err_m);
                 let impact = rep.map(|r| [g.target[0] + r.n_m, g.target[1] + r.e_m]);
@@ -382,7 +378,7 @@ fn fly_episode<P: Port>(
         min_threat_edge_m: min_edge,
     };
     let track = keep_track.then(|| {
-        let g = env.geom.as_ref();
+        let g = env.geom();
         TrackRecord {
             episode: i,
             threats: g.map(|g| g.threats.clone()).unwrap_or_default(),
@@ -404,6 +400,12 @@ fn env_config(c: &EvalConfig) -> EnvConfig {
     };
     let mut e = EnvConfig::new(c.preset, task, RewardParams::default());
     e.sim = c.sim.clone();
+    if c.task == EvalTask::Mission {
+        e.failsafes = Some(crate::mission::Failsafes {
+            threat_margin_m: 0.0,
+            area_margin_m: 0.0,
+        });
+    }
     e
 }
 

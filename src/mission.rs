@@ -11,16 +11,20 @@
 //! - [`standing`]: the termination check (terminal condition, else the step limit);
 //! - [`plan_step`]: one lockstep decision, a full period or an advance to the release substep;
 //! - [`advance`], [`reset`]: the simulator's MAV_CMD_USER_* commands;
-//! - [`impact_deadline_ms`], [`verdict`]: the wait for the impact report and the judgement.
+//! - [`impact_deadline_ms`], [`verdict`]: the wait for the impact report and the judgement;
+//! - [`Mission`]: the state machine that puts these together, fix by fix: (state, vehicle
+//!   clock) in, [`Next`] out (hold, decide for a task, end), and the decision's N_z, the
+//!   lockstep step plan or the real-time release instant. It does no I/O and reads no clock
+//!   of its own: the drivers feed it the fixes they receive and do what it says.
 
-use crate::mdp::{derive, find_release, terminal, Derived, Kinematics, MissionGeom, Task};
+use crate::mdp::{self, derive, find_release, terminal, Derived, Kinematics, MissionGeom, Task};
 use crate::output::Outcome;
 use mavlink::dialects::ardupilotmega::*;
 use skydrop_sitl::dynamics::Airframe;
 use skydrop_sitl::geo::{units, Geodetic, Origin};
 use skydrop_sitl::payload;
 use skydrop_sitl::preset::{timing, PresetConfig};
-use skydrop_sitl::sensor::Threat;
+use skydrop_sitl::sensor::{self, Threat};
 use std::time::Duration;
 
 /// Requests per step of a download before it fails.
@@ -352,6 +356,207 @@ pub fn verdict(
     (outcome, success, impact)
 }
 
+/// The flight's own protections, checked at every fix (not part of the MDP the learner is
+/// trained on): a breach the vehicle reports or the companion sees, and the margins to the
+/// threats and the mission area's edge.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Failsafes {
+    /// Abort when closer than this to a threat's edge (m; 0 = at the edge).
+    pub threat_margin_m: f64,
+    /// Abort when closer than this to the mission area's edge (m).
+    pub area_margin_m: f64,
+}
+
+/// The rules one mission is flown by.
+#[derive(Debug, Clone)]
+pub struct Rules {
+    /// Decisions per task before a timeout (T).
+    pub max_steps: u32,
+    /// N_z max of the preset (action 1 = N_z max).
+    pub nz_max: f64,
+    /// The companion's model airframe (release propagation).
+    pub airframe: Airframe,
+    /// A flight hands over from guidance to aiming; a training episode of guidance ends at
+    /// its terminal state instead.
+    pub hand_over: bool,
+    /// The flight's failsafes; None for a training episode (the MDP's terminations only).
+    pub failsafes: Option<Failsafes>,
+}
+
+impl Rules {
+    /// The rules of `preset`: one task, no failsafes (a training episode).
+    pub fn episode(preset: &PresetConfig) -> Self {
+        Self {
+            max_steps: preset.max_steps,
+            nz_max: preset.nz_max,
+            airframe: mdp::model_airframe(preset),
+            hand_over: false,
+            failsafes: None,
+        }
+    }
+
+    /// The rules of a whole flight of `preset`: hand-over and failsafes.
+    pub fn flight(preset: &PresetConfig, failsafes: Failsafes) -> Self {
+        Self {
+            hand_over: true,
+            failsafes: Some(failsafes),
+            ..Self::episode(preset)
+        }
+    }
+}
+
+/// What the mission says to do at a fix.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Next {
+    /// Before the next decision mark: keep flying the last setpoint.
+    Hold,
+    /// A decision mark: the policy of this task commands N_z ([`Mission::act`]).
+    Decide(Task),
+    /// The task's terminal condition ([`standing`]).
+    Terminal(Outcome),
+    /// The step limit: a timeout (the TD target bootstraps through it).
+    Truncated,
+    /// A failsafe ended the flight, with what tripped it.
+    Failsafe(Outcome, String),
+}
+
+/// One mission as a state machine over the fixes it is fed: the task, the decisions taken,
+/// the decision clock and the N_z being flown. The fly loop and the envs drive it alike.
+#[derive(Debug, Clone)]
+pub struct Mission {
+    /// The episode's geometry.
+    pub geom: MissionGeom,
+    /// The rules.
+    pub rules: Rules,
+    /// The task being flown.
+    pub task: Task,
+    /// Decisions taken in the current task.
+    pub steps: u32,
+    /// The N_z being flown (the last decision's).
+    pub nz: f64,
+    /// The next decision mark (vehicle ms).
+    mark_ms: u64,
+}
+
+impl Mission {
+    /// A mission over `geom` from the state `k` (the first decision is due at once):
+    /// `task` when given, else aiming when `k` is already inside R_tgt, guidance otherwise.
+    pub fn new(geom: MissionGeom, rules: Rules, task: Option<Task>, k: &Kinematics) -> Self {
+        let task = task.unwrap_or_else(|| {
+            if derive(k, &geom).d_los <= geom.r_tgt_m {
+                Task::Aiming
+            } else {
+                Task::Guidance
+            }
+        });
+        Self {
+            geom,
+            rules,
+            task,
+            steps: 0,
+            nz: 0.0,
+            mark_ms: k.time_ms,
+        }
+    }
+
+    /// The hand-over to aiming (the same episode goes on, its step count afresh).
+    pub fn hand_over(&mut self) {
+        self.task = Task::Aiming;
+        self.steps = 0;
+    }
+
+    /// One fix `k` (with `d` = derive(k)): the failsafes, then at a decision mark the
+    /// termination check and the hand-over. `vehicle_breach`: the vehicle reported a fence
+    /// breach.
+    pub fn on_fix(&mut self, k: &Kinematics, d: &Derived, vehicle_breach: bool) -> Next {
+        if let Some(f) = self.rules.failsafes {
+            if vehicle_breach || d.inside_threat.is_some() {
+                return Next::Failsafe(Outcome::Breach, "inside a no-fly zone".into());
+            }
+            if d.min_edge < f.threat_margin_m {
+                return Next::Failsafe(
+                    Outcome::Aborted,
+                    format!(
+                        "{:.0} m from a threat edge (margin {} m)",
+                        d.min_edge, f.threat_margin_m
+                    ),
+                );
+            }
+            let g = &self.geom;
+            let to_edge = sensor::area_edge_distance(g.area_centre, g.area_half_m, [k.n, k.e]);
+            if to_edge < 0.0 {
+                return Next::Failsafe(Outcome::OutOfArea, "out of the mission area".into());
+            }
+            if to_edge < f.area_margin_m {
+                return Next::Failsafe(
+                    Outcome::Aborted,
+                    format!(
+                        "{to_edge:.0} m from the mission area's edge (margin {} m)",
+                        f.area_margin_m
+                    ),
+                );
+            }
+        }
+        if k.time_ms < self.mark_ms {
+            return Next::Hold;
+        }
+        let max = self.rules.max_steps;
+        match standing(self.task, self.steps, max, k, &self.geom, d) {
+            Standing::Terminal(Outcome::Success)
+                if self.task == Task::Guidance && self.rules.hand_over =>
+            {
+                self.hand_over();
+                Next::Decide(Task::Aiming)
+            }
+            Standing::Running => Next::Decide(self.task),
+            Standing::Terminal(o) => Next::Terminal(o),
+            Standing::Truncated => Next::Truncated,
+        }
+    }
+
+    /// The decision at vehicle time `now_ms`: the normalised action in [-1, 1] (f32, as
+    /// every env steps with); returns the N_z to fly until the next one.
+    pub fn act(&mut self, action: f32, now_ms: u64) -> f64 {
+        self.nz = mdp::action_nz(action, self.rules.nz_max);
+        self.steps += 1;
+        self.mark_ms = next_mark(self.mark_ms, now_ms, DECISION_MS);
+        self.nz
+    }
+
+    /// The next decision mark (vehicle ms).
+    pub fn mark_ms(&self) -> u64 {
+        self.mark_ms
+    }
+
+    /// The normalised action of a policy's N_z command.
+    pub fn action(&self, nz: f64) -> f32 {
+        mdp::nz_action(nz, self.rules.nz_max)
+    }
+
+    /// Lockstep: the plan of the decision period from `k` under the N_z being flown.
+    pub fn plan(&self, k: &Kinematics) -> StepPlan {
+        plan_step(self.task, k, &self.geom, self.nz, &self.rules.airframe)
+    }
+
+    /// Real time: in aiming, the release found within the next `substeps` physics steps
+    /// (about one fix interval) from `k` under the N_z being flown, as (vehicle ms to wait
+    /// before sending it, `lead_ms` early; predicted impact error).
+    pub fn release_ahead(&self, k: &Kinematics, substeps: u32, lead_ms: f64) -> Option<(f64, f64)> {
+        if self.task != Task::Aiming {
+            return None;
+        }
+        find_release(k, &self.geom, self.nz, &self.rules.airframe, substeps).map(|(j, err)| {
+            let wait = (j as f64 * timing::PHYSICS_DT_MS as f64 - lead_ms).max(0.0);
+            (wait, err)
+        })
+    }
+
+    /// A release from `k` would still land within R_fine (worth retrying).
+    pub fn release_useful(&self, k: &Kinematics) -> bool {
+        derive(k, &self.geom).impact_err <= self.geom.r_fine_m
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -518,6 +723,99 @@ mod tests {
         assert_eq!(
             st(Task::Aiming, 2, 2000.0),
             Standing::Terminal(Outcome::Missed)
+        );
+    }
+
+    #[test]
+    fn the_machine_holds_between_marks_hands_over_and_trips_failsafes() {
+        let cfg = PresetConfig::small();
+        let fall = payload::FallSummary {
+            range_m: 100.0,
+            fall_time_s: 5.0,
+        };
+        // Target 3 km north (R_tgt 200 m), a threat of 100 m radius 1 km east, area 6 km.
+        let threat = Threat {
+            n: 0.0,
+            e: 1000.0,
+            radius_m: 100.0,
+        };
+        let g = MissionGeom::new(
+            &cfg,
+            [3000.0, 0.0],
+            vec![threat],
+            [0.0, 0.0],
+            3000.0,
+            fall,
+            [0.0; 2],
+        );
+        let at = |n: f64, e: f64, t: u64| Kinematics {
+            n,
+            e,
+            vn: 20.0,
+            h: 100.0,
+            time_ms: t,
+            ..Default::default()
+        };
+        let margins = Failsafes {
+            threat_margin_m: 0.0,
+            area_margin_m: 0.0,
+        };
+        let mut m = Mission::new(
+            g.clone(),
+            Rules::flight(&cfg, margins),
+            None,
+            &at(0.0, 0.0, 0),
+        );
+        let mut fix = |m: &mut Mission, k: Kinematics| m.on_fix(&k, &derive(&k, &m.geom), false);
+        assert_eq!(m.task, Task::Guidance);
+        assert_eq!(fix(&mut m, at(0.0, 0.0, 0)), Next::Decide(Task::Guidance));
+        // Full N_z through the f32 action; the next mark 500 ms on.
+        assert_eq!(m.act(m.action(cfg.nz_max), 0), cfg.nz_max);
+        assert_eq!((m.steps, m.mark_ms()), (1, 500));
+        assert_eq!(fix(&mut m, at(10.0, 0.0, 120)), Next::Hold);
+        assert_eq!(
+            fix(&mut m, at(20.0, 0.0, 540)),
+            Next::Decide(Task::Guidance)
+        );
+        m.act(0.0, 540);
+        assert_eq!(m.mark_ms(), 1000);
+        // Inside R_tgt at a mark: the hand-over, the step count afresh.
+        assert_eq!(
+            fix(&mut m, at(2850.0, 0.0, 1000)),
+            Next::Decide(Task::Aiming)
+        );
+        assert_eq!((m.task, m.steps), (Task::Aiming, 0));
+        // Failsafes trip at any fix, marks or not: a reported breach, a threat, the area.
+        let k = at(2850.0, 0.0, 1100);
+        assert!(matches!(
+            m.on_fix(&k, &derive(&k, &m.geom), true),
+            Next::Failsafe(Outcome::Breach, _)
+        ));
+        assert!(matches!(
+            fix(&mut m, at(0.0, 1000.0, 1100)),
+            Next::Failsafe(Outcome::Breach, _)
+        ));
+        assert!(matches!(
+            fix(&mut m, at(0.0, 3100.0, 1100)),
+            Next::Failsafe(Outcome::OutOfArea, _)
+        ));
+        // A training episode (no failsafes, no hand-over): guidance ends at R_tgt, and the
+        // step limit truncates.
+        let mut e = Mission::new(
+            g,
+            Rules::episode(&cfg),
+            Some(Task::Guidance),
+            &at(0.0, 0.0, 0),
+        );
+        assert_eq!(
+            fix(&mut e, at(2850.0, 0.0, 0)),
+            Next::Terminal(Outcome::Success)
+        );
+        e.steps = cfg.max_steps;
+        assert_eq!(fix(&mut e, at(0.0, 0.0, 0)), Next::Truncated);
+        assert_eq!(
+            fix(&mut e, at(0.0, 3100.0, 0)),
+            Next::Terminal(Outcome::OutOfArea)
         );
     }
 }

@@ -170,11 +170,12 @@ impl Flight<'_> {
         )
     }
 
-    /// Sends the release and retries while it is still useful (the predicted impact error
-    /// from the newest fix still <= R_fine; a lockstep vehicle does not move meanwhile), at
-    /// most [`RELEASE_TRIES`] times. Ok once the vehicle ACCEPTED it; Err with the last
-    /// answer otherwise.
-    pub(crate) async fn release(&mut self) -> Result<(), String> {
+    /// Sends the release and retries while it is still useful (`m` says a release from the
+    /// newest fix would still land within R_fine; a lockstep vehicle does not move meanwhile),
+    /// at most [`RELEASE_TRIES`] times. Released once the vehicle ACCEPTED it (in the newest
+    /// state, else `k`), ReleaseFailed with the last answer otherwise; `predicted_err` is the
+    /// prediction at the release instant.
+    pub(crate) async fn release(&mut self, m: &Mission, k: Kinematics, predicted_err: f64) -> End {
         let (cmd, p) = self.release_command();
         // A lockstep vehicle is frozen meanwhile. A real one acks within a radio round trip:
         // wait 250 ms of vehicle time (a sped-up SITL answers on loopback at once), so the
@@ -190,21 +191,24 @@ impl Flight<'_> {
         for attempt in 0..RELEASE_TRIES {
             last = self.s.command_once(cmd, p, attempt, wait).await;
             if last == Some(MavResult::MAV_RESULT_ACCEPTED) {
-                return Ok(());
+                return End::Released {
+                    k: self.kin().unwrap_or(k),
+                    predicted_err,
+                };
             }
             eprintln!(
                 "warning: release command (try {}) answered {}",
                 attempt + 1,
                 last.map_or("nothing".to_string(), |r| format!("{r:?}"))
             );
-            let useful = self
-                .kin()
-                .is_some_and(|k| derive(&k, &self.geom).impact_err <= self.geom.r_fine_m);
-            if !useful {
+            if !self.kin().is_some_and(|k| m.release_useful(&k)) {
                 break;
             }
         }
-        Err(last.map_or("no answer".to_string(), |r| format!("{r:?}")))
+        End::ReleaseFailed {
+            predicted_err,
+            why: last.map_or("no answer".to_string(), |r| format!("{r:?}")),
+        }
     }
 
     pub(crate) fn release_command(&self) -> (MavCmd, [f32; 7]) {
@@ -220,7 +224,9 @@ impl Flight<'_> {
         }
     }
 
-    /// Guidance then aiming until release or failure.
+    /// Guidance then aiming until release or failure: the [`Mission`] machine decides at
+    /// every fix; this loop does the I/O (telemetry in, setpoints, steps and the release out)
+    /// and keeps the clocks.
     pub(crate) async fn run(
         &mut self,
         guidance: &mut dyn TaskPolicy,
@@ -231,15 +237,12 @@ impl Flight<'_> {
         };
         self.start_ms = k0.time_ms;
         self.clock0 = Some((Instant::now(), k0.time_ms));
-        let mut task = if derive(&k0, &self.geom).d_los <= self.geom.r_tgt_m {
-            Task::Aiming
-        } else {
-            Task::Guidance
+        let failsafes = Failsafes {
+            threat_margin_m: self.cfg.threat_margin_m,
+            area_margin_m: self.cfg.area_margin_m,
         };
-        let mut steps = 0u32;
-        let af = model_airframe(&self.cfg.preset);
-        let mut next_decision_ms = k0.time_ms;
-        let mut nz = 0.0;
+        let rules = Rules::flight(&self.cfg.preset, failsafes);
+        let mut m = Mission::new(self.geom.clone(), rules, None, &k0);
         let mut lost: Option<Instant> = None;
         loop {
             if self.stop.load(Ordering::SeqCst) {
@@ -249,77 +252,43 @@ impl Flight<'_> {
             let Some(k) = self.kin() else {
                 return End::Failed(ResultOutcome::Aborted);
             };
-            let d = derive(&k, &self.geom);
+            let d = derive(&k, &m.geom);
             self.min_edge = self.min_edge.min(d.min_edge);
             self.track.push(TrackPoint {
                 n: k.n,
                 e: k.e,
-                aiming: task == Task::Aiming,
+                aiming: m.task == Task::Aiming,
             });
-            // Failsafes and terminations, from telemetry.
-            if self.s.tel.breach || d.inside_threat.is_some() {
-                return End::Failed(ResultOutcome::Breach);
-            }
-            if d.min_edge < self.cfg.threat_margin_m {
-                eprintln!(
-                    "abort: {:.0} m from a threat edge (margin {} m)",
-                    d.min_edge, self.cfg.threat_margin_m
-                );
-                return End::Failed(ResultOutcome::Aborted);
-            }
-            let to_edge = skydrop_sitl::sensor::area_edge_distance(
-                self.geom.area_centre,
-                self.geom.area_half_m,
-                [k.n, k.e],
-            );
-            if to_edge < 0.0 {
-                return End::Failed(ResultOutcome::OutOfArea);
-            }
-            if to_edge < self.cfg.area_margin_m {
-                eprintln!(
-                    "abort: {to_edge:.0} m from the mission area's edge (margin {} m)",
-                    self.cfg.area_margin_m
-                );
-                return End::Failed(ResultOutcome::Aborted);
-            }
-            let decide = k.time_ms >= next_decision_ms;
-            if decide {
-                let max = self.cfg.preset.max_steps;
-                match mission::standing(task, steps, max, &k, &self.geom, &d) {
-                    Standing::Terminal(Outcome::Success) if task == Task::Guidance => {
-                        task = Task::Aiming;
-                        steps = 0;
+            let decide = match m.on_fix(&k, &d, self.s.tel.breach) {
+                Next::Hold => false,
+                Next::Decide(task) => {
+                    let out = if task == Task::Guidance {
+                        guidance.command(&k, &m.geom, &d)
+                    } else {
+                        aiming.command(&k, &m.geom, &d)
+                    };
+                    if out.replaced {
+                        eprintln!("warning: policy output non-finite or out of range: wings level");
                     }
-                    // Aiming's success is the release, found below at the physics rate.
-                    Standing::Terminal(Outcome::Success) | Standing::Running => {}
-                    Standing::Terminal(o) => return End::Failed(o),
-                    Standing::Truncated => return End::Failed(ResultOutcome::Timeout),
+                    m.act(m.action(out.nz), k.time_ms);
+                    true
                 }
-                let out = if task == Task::Guidance {
-                    guidance.command(&k, &self.geom, &d)
-                } else {
-                    aiming.command(&k, &self.geom, &d)
-                };
-                if out.replaced {
-                    eprintln!("warning: policy output non-finite or out of range: wings level");
+                Next::Terminal(o) => return End::Failed(o),
+                Next::Truncated => return End::Failed(ResultOutcome::Timeout),
+                Next::Failsafe(o, why) => {
+                    eprintln!("abort: {why}");
+                    return End::Failed(o);
                 }
-                // Through the f32 action every env steps with: the same N_z to the bit.
-                let nz_max = self.cfg.preset.nz_max;
-                nz = mdp::action_nz(mdp::nz_action(out.nz, nz_max), nz_max);
-                steps += 1;
-                next_decision_ms =
-                    mission::next_mark(next_decision_ms, k.time_ms, mission::DECISION_MS);
-            }
-            self.status(task, &k, nz, d.d_los, d.min_edge);
+            };
+            self.status(m.task, &k, m.nz, d.d_los, d.min_edge);
             let v = k.groundspeed();
+            let sp = setpoint_msg(&self.s, self.cfg.setpoint, m.nz, v, k.time_ms as u32);
             if self.lockstep {
                 // One decision period per step; a release inside it advances only to its substep.
-                let plan = mission::plan_step(task, &k, &self.geom, nz, &af);
-                let sp = setpoint_msg(&self.s, self.cfg.setpoint, nz, v, k.time_ms as u32);
                 if let StepPlan::Release {
                     substeps: j,
                     predicted_err: err,
-                } = plan
+                } = m.plan(&k)
                 {
                     if j > 0 {
                         let _ = self
@@ -333,18 +302,7 @@ impl Flight<'_> {
                             return End::Failed(ResultOutcome::LinkLost);
                         }
                     }
-                    let accepted = self.release().await;
-                    let k = self.kin().unwrap_or(k);
-                    return match accepted {
-                        Ok(()) => End::Released {
-                            k,
-                            predicted_err: err,
-                        },
-                        Err(why) => End::ReleaseFailed {
-                            predicted_err: err,
-                            why,
-                        },
-                    };
+                    return self.release(&m, k, err).await;
                 }
                 if !self.step(&sp).await {
                     // The burst never came: wait for the vehicle to come back, then re-step.
@@ -373,35 +331,20 @@ impl Flight<'_> {
                 }
             } else {
                 if decide && lost.is_none() {
-                    let sp = setpoint_msg(&self.s, self.cfg.setpoint, nz, v, k.time_ms as u32);
                     self.s.send(&sp).await;
                 }
-                if task == Task::Aiming {
-                    // Follow the predicted error until the next fix (~100 ms) at the physics
-                    // rate, and time the release on the vehicle clock (wall = vehicle / rate).
-                    if let Some((j, err)) = find_release(&k, &self.geom, nz, &af, 10) {
-                        let lead = self.cfg.release_lead_ms as f64;
-                        let vehicle_ms = (j as f64 * timing::PHYSICS_DT_MS as f64 - lead).max(0.0);
-                        let rate = self.clock_rate(&k);
-                        if vehicle_ms > 0.0 {
-                            tokio::time::sleep(Duration::from_secs_f64(vehicle_ms / 1000.0 / rate))
-                                .await;
-                        }
-                        let accepted = self.release().await;
-                        let kr = self.kin().unwrap_or(k);
-                        return match accepted {
-                            Ok(()) => End::Released {
-                                k: kr,
-                                predicted_err: err,
-                            },
-                            Err(why) => End::ReleaseFailed {
-                                predicted_err: err,
-                                why,
-                            },
-                        };
+                // Aiming: follow the predicted error until the next fix (~100 ms) at the physics
+                // rate, and time the release on the vehicle clock (wall = vehicle / rate).
+                let lead = self.cfg.release_lead_ms as f64;
+                if let Some((vehicle_ms, err)) = m.release_ahead(&k, 10, lead) {
+                    let rate = self.clock_rate(&k);
+                    if vehicle_ms > 0.0 {
+                        tokio::time::sleep(Duration::from_secs_f64(vehicle_ms / 1000.0 / rate))
+                            .await;
                     }
+                    return self.release(&m, k, err).await;
                 }
-                if let Err(o) = self.next_fix(&mut lost, next_decision_ms).await {
+                if let Err(o) = self.next_fix(&mut lost, m.mark_ms()).await {
                     return End::Failed(o);
                 }
             }

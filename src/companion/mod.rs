@@ -21,10 +21,8 @@
 #![allow(deprecated)] // MISSION_REQUEST and REQUEST_DATA_STREAM: ArduPilot still uses both.
 
 use crate::link::{LinkError, Session};
-use crate::mdp::{
-    self, derive, find_release, model_airframe, Kinematics, MissionGeom, Outcome, Task,
-};
-use crate::mission::{self, Download, Standing, StepPlan};
+use crate::mdp::{derive, Kinematics, MissionGeom, Task};
+use crate::mission::{self, Download, Failsafes, Mission, Next, Rules, StepPlan};
 use crate::output::result::{
     FlightResult, ImpactSource, Outcome as ResultOutcome, PolicyKind, Release,
 };

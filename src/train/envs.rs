@@ -38,17 +38,17 @@ impl TrainEnv {
     pub(crate) fn teacher(&self, guide: Guide, tangent_margin: f64) -> f32 {
         let (task, nz_max, k, g, d) = match self {
             TrainEnv::Offline(e) => (
-                e.task,
+                e.task(),
                 e.cfg.preset.nz_max,
                 *e.kinematics(),
-                e.geom.as_ref(),
+                e.geom(),
                 e.derived(),
             ),
             TrainEnv::Link(e, _) => (
-                e.task,
+                e.task(),
                 e.cfg.preset.nz_max,
                 *e.kinematics(),
-                e.geom.as_ref(),
+                e.geom(),
                 e.derived(),
             ),
         };
