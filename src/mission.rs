@@ -766,7 +766,7 @@ mod tests {
             None,
             &at(0.0, 0.0, 0),
         );
-        let mut fix = |m: &mut Mission, k: Kinematics| m.on_fix(&k, &derive(&k, &m.geom), false);
+        let fix = |m: &mut Mission, k: Kinematics| m.on_fix(&k, &derive(&k, &m.geom), false);
         assert_eq!(m.task, Task::Guidance);
         assert_eq!(fix(&mut m, at(0.0, 0.0, 0)), Next::Decide(Task::Guidance));
         // Full N_z through the f32 action; the next mark 500 ms on.
