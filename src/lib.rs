@@ -28,6 +28,7 @@ pub mod cli;
 pub mod companion;
 pub mod demo;
 pub mod env;
+pub mod envelope;
 pub mod eval;
 pub mod expert;
 pub mod link;

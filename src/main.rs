@@ -1,6 +1,8 @@
 //! The `skydrop` binary: see [`skydrop::cli`].
 use clap::Parser;
-use skydrop::cli::{run_average, run_demo, run_eval, run_fly, run_plot, run_train, Cli, Command};
+use skydrop::cli::{
+    run_average, run_demo, run_envelope, run_eval, run_fly, run_plot, run_train, Cli, Command,
+};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
@@ -12,7 +14,10 @@ fn main() {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    if matches!(cli.cmd, Command::Train(_) | Command::Eval(_)) {
+    if matches!(
+        cli.cmd,
+        Command::Train(_) | Command::Eval(_) | Command::Envelope(_)
+    ) {
         // At these network sizes candle's matmul is about 2x faster on one thread than on
         // two (measured: docs/hp-fast.md); eval runs its own worker per core instead.
         for var in ["RAYON_NUM_THREADS", "CANDLE_NUM_THREADS"] {
@@ -51,6 +56,9 @@ fn main() {
                     .unwrap_or(3)
             }
             Command::Eval(a) => tokio::task::spawn_blocking(move || run_eval(a))
+                .await
+                .unwrap_or(3),
+            Command::Envelope(a) => tokio::task::spawn_blocking(move || run_envelope(a))
                 .await
                 .unwrap_or(3),
             Command::Plot(a) => run_plot(a),

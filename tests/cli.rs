@@ -287,3 +287,141 @@ fn average_writes_the_mean_actor_and_its_card_and_refuses_mixed_models() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("differs"));
     assert!(!d.path().join("x.safetensors").exists());
 }
+
+#[test]
+fn envelope_flags_change_the_flight_and_are_checked() {
+    let mission = |extra: &[&str]| {
+        let o = skydrop()
+            .args([
+                "eval", "--task", "mission", "--preset", "small", "--policy", "expert",
+            ])
+            .args(["--episodes", "20", "--seed-base", "7000000"])
+            .args(extra)
+            .output()
+            .expect("runs");
+        assert_code(&o, 0);
+        let out = String::from_utf8_lossy(&o.stdout).to_string();
+        let line = out
+            .lines()
+            .find(|l| l.starts_with("real_impact_error_m"))
+            .unwrap_or_else(|| panic!("{out}"))
+            .to_string();
+        line.split_whitespace()
+            .nth(2)
+            .and_then(|v| v.parse::<f64>().ok())
+            .expect("median")
+    };
+    // 150 ms each way at ~24 m/s: the unaware expert releases about 7 m late.
+    let calm = mission(&[]);
+    let late = mission(&["--latency-ms", "150"]);
+    assert!(calm < 1.0 && late > 5.0, "{calm} vs {late}");
+    let gusty = mission(&["--gust-std", "1", "--wind-speed", "2,4"]);
+    assert!(gusty > calm, "{gusty} vs {calm}");
+    for bad in [
+        &["--wind", "1,1", "--wind-speed", "0,5"][..],
+        &["--wind-speed", "5,1"],
+        &["--latency-ms", "-3"],
+        &["--gust-std", "x"],
+        &["--gust-std", "1", "--env", "link:udpout:127.0.0.1:9"],
+    ] {
+        let o = eval_expert("2", bad);
+        assert_code(&o, 2);
+    }
+}
+
+#[test]
+fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let grid = dir.path().join("grid.toml");
+    std::fs::write(
+        &grid,
+        "wind_speed_m_s = [0, 6]\nwind_from_deg = [90]\ngust_std_m_s = [0]\nlatency_ms = [0, 150]\neta_turn = [1.0]\n",
+    )
+    .expect("grid");
+    let out = dir.path().join("env");
+    let o = skydrop()
+        .args([
+            "envelope",
+            "--preset",
+            "small",
+            "--episodes",
+            "5",
+            "--policies",
+            "expert,tangent",
+        ])
+        .arg("--grid")
+        .arg(&grid)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("runs");
+    assert_code(&o, 0);
+    let md = std::fs::read_to_string(out.join("envelope.md")).expect("md");
+    assert!(md.contains("| 6 from 90 | 0 | 150 | 1 |"), "{md}");
+    assert!(
+        md.contains("| wind m/s | gust m/s | latency ms | eta_turn | expert | tangent |"),
+        "{md}"
+    );
+    let csv = std::fs::read_to_string(out.join("envelope.csv")).expect("csv");
+    // A header and 4 cells x 2 policies.
+    assert_eq!(csv.lines().count(), 9, "{csv}");
+    assert!(csv
+        .starts_with("cell,wind_speed_m_s,wind_from_deg,gust_std_m_s,latency_ms,eta_turn,policy,"));
+    assert!(
+        std::fs::metadata(out.join("envelope.png"))
+            .expect("png")
+            .len()
+            > 10_000
+    );
+    // Cells run eta, latency, gust, then the wind: cell 2 is calm at 150 ms. Latency costs
+    // the expert precision; the rows say so.
+    let rows: Vec<Vec<String>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(str::to_string).collect())
+        .collect();
+    let impact = |cell: &str| -> f64 {
+        rows.iter()
+            .find(|r| r[0] == cell && r[6] == "expert")
+            .and_then(|r| r[12].parse().ok())
+            .expect("impact")
+    };
+    assert!(impact("2") > impact("0") + 3.0, "{csv}");
+
+    std::fs::write(
+        &grid,
+        "wind_speed_m_s = [0]\nwind_from_deg = [0]\ngust_std_m_s = [0]\neta_turn = [1]\n",
+    )
+    .expect("grid");
+    let o = skydrop()
+        .args([
+            "envelope",
+            "--preset",
+            "small",
+            "--episodes",
+            "2",
+            "--policies",
+            "expert",
+        ])
+        .arg("--grid")
+        .arg(&grid)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("runs");
+    assert_code(&o, 2);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("latency_ms"));
+    let o = skydrop()
+        .args([
+            "envelope",
+            "--preset",
+            "small",
+            "--model",
+            "/nonexistent/x-guidance.safetensors",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("runs");
+    assert_code(&o, 3);
+}

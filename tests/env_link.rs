@@ -273,3 +273,48 @@ fn tcp_equals_offline() {
     let _ = stop_tx.send(());
     let _ = rt.block_on(srv);
 }
+
+/// In gusts, with latency and a worse airframe, the link env (a lockstep SITL with those
+/// SIM_* values) still equals the offline env bit for bit.
+#[test]
+fn the_envelope_is_the_same_offline_and_over_the_link() {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let sim = SimParams {
+        eta_turn: 0.8,
+        wind_ne_m_s: [2.0, -3.0],
+        gust_std_m_s: 1.0,
+        latency_ms: 100.0,
+        ..SimParams::default()
+    };
+    let sitl = rt
+        .block_on(skydrop::demo::start_sitl(Preset::Small, sim.clone(), 0))
+        .expect("sitl");
+    for task in [Task::Guidance, Task::Aiming] {
+        let mut cfg = EnvConfig::new(Preset::Small, task, RewardParams::default());
+        cfg.sim = sim.clone();
+        let mut off = OfflineEnv::offline(cfg.clone());
+        let mut link = LinkEnv::link(&sitl.conn, cfg).expect("link env");
+        for seed in [3u32, 4242] {
+            assert_eq!(
+                off.reset(seed).expect("offline reset"),
+                link.reset(seed).expect("link reset")
+            );
+            assert_eq!(off.port.fc.latency_ms(), 100);
+            for i in 0..150u32 {
+                let a = (0.7 * (i as f32 * 0.13).sin()).clamp(-1.0, 1.0);
+                let s1 = off.step(a).expect("offline step");
+                let s2 = link.step(a).expect("link step");
+                assert_eq!(s1, s2, "{task:?} seed {seed} step {i}");
+                assert_eq!(off.obs(), link.obs(), "{task:?} seed {seed} step {i}");
+                if s1.terminated || s1.truncated {
+                    break;
+                }
+            }
+        }
+    }
+    rt.block_on(sitl.stop());
+}

@@ -18,6 +18,7 @@
 //! over the vehicle clock; only `server` touches sockets and wall time.
 pub mod atmosphere;
 pub mod dynamics;
+pub mod envelope;
 pub mod fc;
 pub mod frame;
 pub mod geo;

@@ -6,8 +6,9 @@
 //! of the local frame) is the guidance start, as a vehicle takes off from home.
 //!
 //! Draws come from ChaCha8 streams of the one seed, so adding a draw to one concern never
-//! changes another: stream 0 geometry, 1 airframe, 2 wind, 3 the aiming start. Gusts (drawn
-//! during the episode by the flight controller) use stream 4.
+//! changes another: stream 0 geometry, 1 airframe, 2 wind, 3 the aiming start, 5 the gust
+//! strength and 6 the latency (each drawn only when its range is set). Gusts (drawn during
+//! the episode by the flight controller) use stream 4.
 
 use crate::dynamics::Airframe;
 use crate::payload::{self, FallSummary};
@@ -54,6 +55,15 @@ pub struct SimParams {
     pub gust_std_m_s: f64,
     /// Correlation time of the gusts, s.
     pub gust_tau_s: f64,
+    /// If set, the gust standard deviation is drawn per episode from U[lo, hi] (replacing
+    /// `gust_std_m_s`).
+    pub gust_std_range: Option<[f64; 2]>,
+    /// Link latency, ms of vehicle time (SIM_LATENCY_MS): setpoints and releases act this
+    /// long after they arrive, and telemetry describes the state this long before it is
+    /// sent, as over a telemetry radio. Applied in whole 20 ms physics steps (rounded).
+    pub latency_ms: f64,
+    /// If set, the latency is drawn per episode from U[lo, hi] ms (replacing `latency_ms`).
+    pub latency_range_ms: Option<[f64; 2]>,
 }
 
 impl Default for SimParams {
@@ -67,6 +77,9 @@ impl Default for SimParams {
             wind_speed_range: None,
             gust_std_m_s: 0.0,
             gust_tau_s: 5.0,
+            gust_std_range: None,
+            latency_ms: 0.0,
+            latency_range_ms: None,
         }
     }
 }
@@ -115,6 +128,12 @@ pub struct Scenario {
     pub airframe: Airframe,
     /// Mean wind, NED m/s (where the air moves to).
     pub wind_ne_m_s: [f64; 2],
+    /// Gust standard deviation per axis, m/s (drawn when randomised).
+    #[serde(default)]
+    pub gust_std_m_s: f64,
+    /// Link latency, ms (drawn when randomised).
+    #[serde(default)]
+    pub latency_ms: f64,
 }
 
 /// Errors from scenario files.
@@ -241,6 +260,20 @@ fn wind_for(sim: &SimParams, seed: u64) -> [f64; 2] {
     }
 }
 
+/// The gust strength and the latency of episode `seed`: drawn from streams 5 and 6 when
+/// their ranges are set, else the fixed values.
+fn envelope_for(sim: &SimParams, seed: u64) -> (f64, f64) {
+    let gust = match sim.gust_std_range {
+        Some(r) => uniform(&mut stream(seed, 5), r),
+        None => sim.gust_std_m_s,
+    };
+    let latency = match sim.latency_range_ms {
+        Some(r) => uniform(&mut stream(seed, 6), r),
+        None => sim.latency_ms,
+    };
+    (gust.max(0.0), latency.max(0.0))
+}
+
 /// Generates the scenario of `seed` for `cfg`. Deterministic: the same inputs give the same
 /// scenario bit for bit.
 pub fn generate(
@@ -317,6 +350,7 @@ pub fn generate(
             psi: crate::geo::wrap_2pi(los - phi),
         };
     }
+    let (gust, latency) = envelope_for(sim, seed);
     Scenario {
         seed,
         preset: cfg.preset,
@@ -333,6 +367,8 @@ pub fn generate(
         e_max_m: cfg.e_max_factor * fall.range_m,
         airframe: airframe_for(cfg, sim, seed),
         wind_ne_m_s: wind_for(sim, seed),
+        gust_std_m_s: gust,
+        latency_ms: latency,
     }
 }
 
@@ -471,6 +507,7 @@ impl ScenarioFile {
                 .max((p[0] - centre[0]).abs() + 1.0)
                 .max((p[1] - centre[1]).abs() + 1.0);
         }
+        let (gust, latency) = envelope_for(sim, 0);
         Scenario {
             seed: 0,
             preset: cfg.preset,
@@ -491,6 +528,8 @@ impl ScenarioFile {
             e_max_m: cfg.e_max_factor * fall.range_m,
             airframe: airframe_for(cfg, sim, 0),
             wind_ne_m_s: self.wind_ne_m_s.unwrap_or_else(|| wind_for(sim, 0)),
+            gust_std_m_s: gust,
+            latency_ms: latency,
         }
     }
 }

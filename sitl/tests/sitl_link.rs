@@ -959,3 +959,74 @@ async fn an_unknown_command_id_is_answered_unsupported_over_udp_and_tcp() {
         );
     }
 }
+
+/// `skydrop-sitl`'s envelope flags reach the vehicle: its SIM_* parameters say so.
+#[tokio::test]
+async fn the_binarys_envelope_flags_set_the_sim_parameters() {
+    let port = {
+        let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+        s.local_addr().expect("addr").port()
+    };
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_skydrop-sitl"))
+        .args(["--preset", "small", "--lockstep", "--udpin"])
+        .arg(format!("127.0.0.1:{port}"))
+        .args([
+            "--latency-ms",
+            "100",
+            "--gust-std",
+            "0.5",
+            "--eta-turn",
+            "0.8",
+        ])
+        .args(["--wind-speed", "3,6"])
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .expect("start skydrop-sitl");
+    struct Kill(std::process::Child);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let _guard = Kill(child);
+    let mut c = Client::new(format!("127.0.0.1:{port}").parse().unwrap()).await;
+    let mut read = |name: &'static str| {
+        let m = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+            param_index: -1,
+            target_system: 1,
+            target_component: 1,
+            param_id: name.into(),
+        });
+        (m, name)
+    };
+    let mut got = Vec::new();
+    for name in [
+        "SIM_LATENCY_MS",
+        "SIM_GUST_STD",
+        "SIM_ETA_TURN",
+        "SIM_WSPD_MIN",
+        "SIM_WSPD_MAX",
+    ] {
+        let (m, name) = read(name);
+        let mut v = None;
+        // The binary may still be binding: ask again until it answers.
+        for _ in 0..50 {
+            c.send(&m).await;
+            v = c
+                .until(Duration::from_millis(200), |m| match m {
+                    MavMessage::PARAM_VALUE(p) if p.param_id.to_str().unwrap_or("") == name => {
+                        Some(p.param_value)
+                    }
+                    _ => None,
+                })
+                .await;
+            if v.is_some() {
+                break;
+            }
+        }
+        got.push(v.expect(name));
+    }
+    assert_eq!(got, vec![100.0, 0.5, 0.8, 3.0, 6.0]);
+}

@@ -1,6 +1,7 @@
 //! `skydrop eval`: its flags, the policy source they name, the evaluation and its outputs.
 
 use super::*;
+use skydrop_sitl::envelope::EnvelopeArgs;
 
 /// Which policy `eval` flies when no model is given.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -53,13 +54,9 @@ pub struct EvalArgs {
     /// Worker threads of the offline env (default: the cores, at most 2 used well here).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Offline env: the airframe's turn efficiency (1 = the ideal coordinated turn;
-    /// ArduPlane's measures 0.74).
-    #[arg(long)]
-    pub eta_turn: Option<f64>,
-    /// Offline env: constant wind N,E in m/s (the air's velocity, where it blows to).
-    #[arg(long, value_parser = parse_wind_arg, allow_hyphen_values = true)]
-    pub wind: Option<[f64; 2]>,
+    /// The offline env's flight envelope (a link SITL has its own SIM_* parameters).
+    #[command(flatten)]
+    pub envelope: EnvelopeArgs,
     /// --policy tangent: the margin round every threat, in turn radii at N_z max (default 1).
     #[arg(long)]
     pub tangent_margin: Option<f64>,
@@ -143,12 +140,11 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
         crate::train::EnvKind::Offline => None,
         crate::train::EnvKind::Link(c) => Some(c),
     };
-    if link.is_some() && (a.eta_turn.is_some() || a.wind.is_some()) {
-        return Err(CliError::usage("--eta-turn and --wind set the offline env; a link SITL has its own (SIM_ETA_TURN, SIM_WIND_N/E)"));
+    if link.is_some() && a.envelope.any() {
+        return Err(CliError::usage("--wind, --wind-speed, --eta-turn, --gust-std and --latency-ms set the offline env; a link SITL has its own (SIM_WIND_N/E, SIM_WSPD_MIN/MAX, SIM_ETA_TURN, SIM_GUST_STD, SIM_LATENCY_MS)"));
     }
-    if a.eta_turn.is_some_and(|e| !(e.is_finite() && e > 0.0)) {
-        return Err(CliError::usage("--eta-turn must be a positive number"));
-    }
+    let mut sim = skydrop_sitl::scenario::SimParams::default();
+    a.envelope.apply(&mut sim);
     let threads = a.threads.unwrap_or_else(|| {
         std::thread::available_parallelism()
             .map(|n| n.get())
@@ -165,11 +161,7 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
         threads,
         tracks: 50,
         tangent_margin: a.tangent_margin.unwrap_or(TANGENT_MARGIN_TURN_RADII),
-        sim: skydrop_sitl::scenario::SimParams {
-            eta_turn: a.eta_turn.unwrap_or(1.0),
-            wind_ne_m_s: a.wind.unwrap_or([0.0, 0.0]),
-            ..Default::default()
-        },
+        sim,
     };
     let r = crate::eval::evaluate(&c).map_err(|e| CliError::Coded {
         message: e.to_string(),

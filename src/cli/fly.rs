@@ -12,6 +12,9 @@ pub struct DemoArgs {
     /// Scenario seed (the same seed gives the same scenario in skydrop-sitl, train and eval).
     #[arg(long, default_value_t = 0)]
     pub seed: u32,
+    /// The built-in SITL's flight envelope.
+    #[command(flatten)]
+    pub envelope: skydrop_sitl::envelope::EnvelopeArgs,
 }
 
 /// `skydrop fly`.
@@ -328,7 +331,9 @@ async fn demo(a: DemoArgs) -> Result<i32, CliError> {
     let cfg = preset.config();
     let mut pol = load_policies(&a.p, &cfg).map_err(CliError::cannot)?;
     let tlog = prepare_out(&a.p.out).map_err(CliError::cannot)?;
-    let sitl = crate::demo::start_sitl(preset, SimParams::default(), a.seed)
+    let mut sim = SimParams::default();
+    a.envelope.apply(&mut sim);
+    let sitl = crate::demo::start_sitl(preset, sim, a.seed)
         .await
         .map_err(|e| CliError::cannot(format!("cannot start the SITL: {e:#}")))?;
     eprintln!(

@@ -1,9 +1,10 @@
-//! Command-line front end: `skydrop demo|fly|train|eval|plot|average` (docs/design.md
+//! Command-line front end: `skydrop demo|fly|train|eval|envelope|plot|average` (docs/design.md
 //! "Commands and files").
 //!
 //! This module holds the clap tree, the flags the commands share and [`CliError`] (every
 //! command returns one; [`report`] prints it once and gives the exit code). One module per
-//! command: [`fly`] (`fly` and `demo`), [`train`], [`eval`], [`plot`], [`average`].
+//! command: [`fly`] (`fly` and `demo`), [`train`], [`eval`], [`envelope`], [`plot`],
+//! [`average`].
 //!
 //! Exit codes of `fly` and `demo`: 0 success, 1 flown but failed, 2 usage error, 3 could not be
 //! flown (no link, no target, bad model).
@@ -24,12 +25,14 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 pub mod average;
+pub mod envelope;
 pub mod eval;
 pub mod fly;
 pub mod plot;
 pub mod train;
 
 pub use average::{run_average, AverageArgs};
+pub use envelope::{run_envelope, EnvelopeRunArgs};
 pub use eval::{run_eval, EvalArgs, EvalPolicyArg};
 pub use fly::{
     load_policies, run_demo, run_fly, summary, write_outputs, DemoArgs, FlyArgs, Policies,
@@ -84,6 +87,9 @@ pub enum Command {
     Train(TrainArgs),
     /// Monte Carlo evaluation of a policy on one task or on full missions.
     Eval(EvalArgs),
+    /// Full missions over a grid of flight conditions (wind, gusts, latency, eta_turn) for
+    /// the learned pair, the expert and the tangent guide: envelope.csv, .md, .png.
+    Envelope(EnvelopeRunArgs),
     /// Draw the figures of a run directory (training curves) or an eval directory (Monte Carlo).
     Plot(PlotArgs),
     /// Average saved actors of one task parameter by parameter (stochastic weight averaging,
@@ -163,17 +169,6 @@ impl From<PresetArg> for Preset {
             PresetArg::Paper => Preset::Paper,
             PresetArg::Small => Preset::Small,
         }
-    }
-}
-
-fn parse_wind_arg(s: &str) -> Result<[f64; 2], String> {
-    let v: Vec<&str> = s.split(',').collect();
-    match v.as_slice() {
-        [n, e] => match (n.trim().parse::<f64>(), e.trim().parse::<f64>()) {
-            (Ok(n), Ok(e)) if n.is_finite() && e.is_finite() => Ok([n, e]),
-            _ => Err(format!("`{s}`: expected N,E in m/s, e.g. 0,5")),
-        },
-        _ => Err(format!("`{s}`: expected N,E in m/s, e.g. 0,5")),
     }
 }
 

@@ -13,12 +13,12 @@ pub mod result;
 pub mod tlog;
 
 pub use plot::{
-    plot_monte_carlo, plot_training_comparison, plot_training_curves, plot_trajectory,
-    read_metrics_csv, ComparedRun, MetricsRow, MonteCarloEpisode, MonteCarloPlot, PlotError,
-    TrackPoint, TrajectoryPlot,
+    plot_envelope, plot_monte_carlo, plot_training_comparison, plot_training_curves,
+    plot_trajectory, read_metrics_csv, ComparedRun, MetricsRow, MonteCarloEpisode, MonteCarloPlot,
+    PlotError, TrackPoint, TrajectoryPlot,
 };
 pub use result::{
-    percentiles, read_episodes_csv, sha256_file, wilson_ci95, write_episodes_csv,
+    percentiles, read_episodes_csv, sha256_file, wilson_ci95, write_atomic, write_episodes_csv,
     write_json_atomic, EpisodeCsvWriter, EpisodeRow, EvalMeta, EvalSummary, FlightResult,
     ImpactSource, Outcome, OutputError, Percentiles, PolicyKind, Release,
 };

@@ -1143,6 +1143,117 @@ fn draw_comparison<DB: DrawingBackend>(
     )
 }
 
+/// Success as a colour: red at 0.5 and below, yellow at 0.9, green at 1.
+fn success_colour(s: f64) -> RGBColor {
+    let t = ((s - 0.5) / 0.5).clamp(0.0, 1.0);
+    let lerp = |a: RGBColor, b: RGBColor, u: f64| {
+        let m = |x: u8, y: u8| (x as f64 + (y as f64 - x as f64) * u).round() as u8;
+        RGBColor(m(a.0, b.0), m(a.1, b.1), m(a.2, b.2))
+    };
+    let yellow = RGBColor(250, 200, 40);
+    if t < 0.8 {
+        lerp(RGBColor(214, 60, 50), yellow, t / 0.8)
+    } else {
+        lerp(yellow, RGBColor(60, 170, 60), (t - 0.8) / 0.2)
+    }
+}
+
+/// Draws an envelope (`skydrop envelope`'s rows) into a PNG at `path`: one panel per policy,
+/// a square per cell (columns the wind, rows gust / latency / eta_turn), coloured by the
+/// success rate and labelled with it and the median real impact error.
+pub fn plot_envelope(
+    path: &Path,
+    title: &str,
+    rows: &[crate::envelope::EnvelopeRow],
+) -> Result<(), PlotError> {
+    ensure_font()?;
+    let mut policies: Vec<&str> = Vec::new();
+    let mut winds: Vec<String> = Vec::new();
+    let mut rests: Vec<String> = Vec::new();
+    for r in rows {
+        let c = r.cell();
+        if !policies.contains(&r.policy.as_str()) {
+            policies.push(&r.policy);
+        }
+        if !winds.contains(&c.wind_label()) {
+            winds.push(c.wind_label());
+        }
+        if !rests.contains(&c.rest_label()) {
+            rests.push(c.rest_label());
+        }
+    }
+    let (label_w, cell_w, cell_h, head_h, title_h) = (190i32, 92i32, 40i32, 52i32, 50i32);
+    let panel_h = head_h + cell_h * rests.len() as i32 + 16;
+    let w = (label_w + cell_w * winds.len().max(1) as i32 + 20) as u32;
+    let h = (title_h + panel_h * policies.len().max(1) as i32) as u32;
+    let root = BitMapBackend::new(path, (w.max(400), h.max(200))).into_drawing_area();
+    let draw = || -> DrawResult<(), BitMapBackend<'_>> {
+        root.fill(&WHITE)?;
+        let put = |s: &str, at: (i32, i32), size: i32, colour: RGBColor, pos: Pos| {
+            let style = TextStyle::from((FAMILY, size).into_font())
+                .color(&colour)
+                .pos(pos);
+            root.draw(&Text::new(s.to_string(), at, style))
+        };
+        let left = Pos::new(HPos::Left, VPos::Center);
+        let centre = Pos::new(HPos::Center, VPos::Center);
+        put(
+            &format!("{title}: success rate (colour, top) and median real impact error (bottom) per cell"),
+            (12, title_h / 2),
+            18,
+            TARGET,
+            left,
+        )?;
+        for (pi, p) in policies.iter().enumerate() {
+            let y0 = title_h + panel_h * pi as i32;
+            put(p, (12, y0 + 14), 17, TARGET, left)?;
+            for (wi, wl) in winds.iter().enumerate() {
+                let x = label_w + cell_w * wi as i32 + cell_w / 2;
+                put(wl, (x, y0 + head_h - 12), 12, SENSOR, centre)?;
+            }
+            for (ri, rl) in rests.iter().enumerate() {
+                let y = y0 + head_h + cell_h * ri as i32;
+                put(rl, (12, y + cell_h / 2), 12, SENSOR, left)?;
+                for (wi, wl) in winds.iter().enumerate() {
+                    let Some(r) = rows.iter().find(|r| {
+                        r.policy == *p
+                            && r.cell().wind_label() == *wl
+                            && r.cell().rest_label() == *rl
+                    }) else {
+                        continue;
+                    };
+                    let x = label_w + cell_w * wi as i32;
+                    root.draw(&Rectangle::new(
+                        [(x + 1, y + 1), (x + cell_w - 1, y + cell_h - 1)],
+                        success_colour(r.success_rate).filled(),
+                    ))?;
+                    put(
+                        &format!("{:.3}", r.success_rate),
+                        (x + cell_w / 2, y + cell_h / 2 - 8),
+                        13,
+                        TARGET,
+                        centre,
+                    )?;
+                    let imp = r
+                        .real_impact_median_m
+                        .map_or("-".to_string(), |m| format!("{m:.1} m"));
+                    put(
+                        &imp,
+                        (x + cell_w / 2, y + cell_h / 2 + 9),
+                        12,
+                        TARGET,
+                        centre,
+                    )?;
+                }
+            }
+        }
+        Ok(())
+    };
+    draw()
+        .and_then(|()| root.present())
+        .map_err(|e| draw_error(path, e))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

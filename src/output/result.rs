@@ -351,14 +351,19 @@ impl EvalSummary {
     }
 }
 
-/// Serialises `value` as pretty JSON into `path` via a temporary file in the same directory
-/// and a rename, so readers see the old file or the new one, never a torn one.
+/// Serialises `value` as pretty JSON into `path` via [`write_atomic`].
 pub fn write_json_atomic<T: Serialize + ?Sized>(path: &Path, value: &T) -> Result<(), OutputError> {
     let mut text = serde_json::to_string_pretty(value).map_err(|source| OutputError::Json {
         path: path.to_path_buf(),
         source,
     })?;
     text.push('\n');
+    write_atomic(path, text.as_bytes())
+}
+
+/// Writes `bytes` into `path` via a temporary file in the same directory and a rename, so
+/// readers see the old file or the new one, never a torn one.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), OutputError> {
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -366,7 +371,7 @@ pub fn write_json_atomic<T: Serialize + ?Sized>(path: &Path, value: &T) -> Resul
     let tmp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
     let written = (|| {
         let mut f = File::create(&tmp)?;
-        f.write_all(text.as_bytes())?;
+        f.write_all(bytes)?;
         f.sync_all()
     })();
     if let Err(e) = written {

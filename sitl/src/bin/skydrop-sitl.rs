@@ -6,6 +6,7 @@
 use anyhow::Context;
 use clap::Parser;
 use serde::Deserialize;
+use skydrop_sitl::envelope::EnvelopeArgs;
 use skydrop_sitl::fc::{default_loiter_radius, FcConfig};
 use skydrop_sitl::geo::{Geodetic, Origin};
 use skydrop_sitl::preset::Preset;
@@ -54,9 +55,9 @@ struct Cli {
     /// AMSL (m). Default ArduPilot SITL's CMAC: -35.363261,149.165230,584.
     #[arg(long, value_name = "LAT,LON,ALT", value_parser = parse_home, allow_hyphen_values = true)]
     home: Option<Geodetic>,
-    /// Mean wind as the air's velocity N,E in m/s (where it blows to; SIM_WIND_N/E).
-    #[arg(long, value_name = "N,E", value_parser = parse_wind, allow_hyphen_values = true)]
-    wind: Option<[f64; 2]>,
+    /// The flight envelope (over `--config`'s `[sim]`).
+    #[command(flatten)]
+    envelope: EnvelopeArgs,
     /// MAVLink 2 signing key, 64 hex digits: outgoing frames signed, unsigned ones ignored.
     #[arg(long, value_name = "HEX", value_parser = parse_signing_key)]
     signing_key: Option<[u8; 32]>,
@@ -132,14 +133,6 @@ fn parse_home(s: &str) -> Result<Geodetic, String> {
     })
 }
 
-fn parse_wind(s: &str) -> Result<[f64; 2], String> {
-    let w = floats::<2>(s, "N,E in m/s")?;
-    if w[0].hypot(w[1]) > 100.0 {
-        return Err(format!("'{s}': wind above 100 m/s"));
-    }
-    Ok(w)
-}
-
 /// A usage error found after parsing (files): message and exit code 2.
 fn usage_exit(msg: impl std::fmt::Display) -> ! {
     eprintln!("error: {msg}");
@@ -169,10 +162,7 @@ fn main() -> anyhow::Result<()> {
         });
         fc.sim = f.sim;
     }
-    if let Some(w) = cli.wind {
-        fc.sim.wind_ne_m_s = w;
-        fc.sim.wind_speed_range = None;
-    }
+    cli.envelope.apply(&mut fc.sim);
     fc.home = cli.home.unwrap_or(Origin::CMAC);
     fc.lockstep = cli.lockstep;
     fc.speedup = cli.speedup.unwrap_or(1.0);
@@ -185,7 +175,7 @@ fn main() -> anyhow::Result<()> {
                 fc.preset = f.preset.config();
             }
             let mut s = f.to_scenario(&fc.preset, &fc.sim, fc.home.alt_m);
-            if let Some(w) = cli.wind {
+            if let Some(w) = cli.envelope.wind {
                 s.wind_ne_m_s = w;
             }
             s

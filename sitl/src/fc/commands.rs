@@ -14,7 +14,7 @@
 use super::mission::Change;
 use super::params::{self, SetOutcome};
 use super::{
-    range_opt, statustext, Dest, FlightController, HeadingHold, Mode, Outgoing, Setpoint,
+    range_opt, statustext, Dest, FlightController, HeadingHold, Mode, Outgoing,
     MAX_ADVANCE_SUBSTEPS,
 };
 use crate::atmosphere::G0;
@@ -197,11 +197,7 @@ impl FlightController {
         } else {
             return;
         };
-        self.nav.setpoint = Some(Setpoint {
-            nz,
-            at_ms: self.time_ms(),
-        });
-        self.nav.heading = None;
+        self.arrive_setpoint(nz);
     }
 
     fn param_value(&self, i: usize) -> MavMessage {
@@ -248,7 +244,24 @@ impl FlightController {
             }
             "SIM_GUST_STD" => {
                 self.sim.gust_std_m_s = v;
+                self.wind.std = v;
                 self.refresh_gust();
+            }
+            "SIM_GUST_MIN" | "SIM_GUST_MAX" => {
+                self.sim.gust_std_range = range_opt(
+                    self.params.value("SIM_GUST_MIN"),
+                    self.params.value("SIM_GUST_MAX"),
+                );
+            }
+            "SIM_LATENCY_MS" => {
+                self.sim.latency_ms = v;
+                self.set_latency(v);
+            }
+            "SIM_LAT_MIN" | "SIM_LAT_MAX" => {
+                self.sim.latency_range_ms = range_opt(
+                    self.params.value("SIM_LAT_MIN"),
+                    self.params.value("SIM_LAT_MAX"),
+                );
             }
             "SIM_GUST_TAU" => {
                 self.sim.gust_tau_s = v;
@@ -331,8 +344,11 @@ impl FlightController {
     fn gripper(&mut self, release: bool, out: &mut Vec<Outgoing>) {
         if release {
             self.text("Gripper load releasing", out);
-            self.release_payload();
-            self.text("Gripper load released", out);
+            // With SIM_LATENCY_MS the release acts (and is announced) after the latency.
+            self.arrive_release();
+            if self.latency_ms() == 0 {
+                self.text("Gripper load released", out);
+            }
         } else {
             self.text("Gripper load grabbing", out);
             self.payload.loaded = true;

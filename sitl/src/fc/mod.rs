@@ -269,6 +269,31 @@ struct WindState {
     gust_b: f64,
     /// Gust draws (stream scenario::GUST_STREAM of the seed).
     rng: ChaCha8Rng,
+    /// This episode's gust standard deviation, m/s.
+    std: f64,
+}
+
+/// The link latency (SIM_LATENCY_MS), in whole physics steps: what arrived waits, and the
+/// telemetry reads the past.
+#[derive(Debug, Clone, Default)]
+struct Latency {
+    /// The latency in substeps (0 = none: everything acts and is reported at once).
+    substeps: u64,
+    /// Setpoints that arrived, with the substep count at which they act.
+    setpoints: std::collections::VecDeque<(u64, Setpoint)>,
+    /// A release that arrived, with the substep count at which it acts.
+    release_at: Option<u64>,
+    /// The recent past (substep count, state, wind), oldest first; its front is what the
+    /// telemetry describes.
+    history: std::collections::VecDeque<(u64, AircraftState, [f64; 2])>,
+}
+
+/// What the telemetry describes: the vehicle's state (now, or `SIM_LATENCY_MS` ago) and the
+/// wind it flew in.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Seen {
+    pub(crate) state: AircraftState,
+    pub(crate) wind: [f64; 2],
 }
 
 /// Where the vehicle is told to go: GUIDED setpoints, LOITER / CIRCLE centres, AUTO progress.
@@ -371,6 +396,8 @@ pub struct FlightController {
     streams: Streams,
     /// One-shot substep count for the next lockstep SET_ATTITUDE_TARGET.
     pending_advance: Option<u32>,
+    /// The link latency and what waits for it.
+    latency: Latency,
     /// Id of the last chunked STATUSTEXT.
     text_id: u16,
 }
@@ -529,8 +556,11 @@ impl FlightController {
             airspeed_m_s: scenario.airspeed_m_s,
             wind_ne: scenario.wind_ne_m_s,
             wind_speed_range: sim.wind_speed_range.unwrap_or([0.0, 0.0]),
-            gust_std: sim.gust_std_m_s,
+            gust_std: scenario.gust_std_m_s,
             gust_tau: sim.gust_tau_s,
+            gust_range: sim.gust_std_range.unwrap_or([0.0, 0.0]),
+            latency_ms: scenario.latency_ms,
+            latency_range: sim.latency_range_ms.unwrap_or([0.0, 0.0]),
             eta_turn: scenario.airframe.eta_turn,
             eta_range: sim.eta_turn_range.unwrap_or([0.0, 0.0]),
             tau: scenario.airframe.tau_s,
@@ -566,6 +596,7 @@ impl FlightController {
                 gust_a: 1.0,
                 gust_b: 0.0,
                 rng: ChaCha8Rng::seed_from_u64(0),
+                std: 0.0,
             },
             nav: Navigation {
                 loiter_centre: [0.0; 2],
@@ -594,6 +625,7 @@ impl FlightController {
             },
             streams: Streams::new(),
             pending_advance: None,
+            latency: Latency::default(),
             text_id: 0,
             params,
             origin,
@@ -638,6 +670,9 @@ impl FlightController {
         self.payload.falls.clear();
         self.payload.impact = None;
         self.pending_advance = None;
+        self.wind.std = s.gust_std_m_s;
+        let latency_ms = s.latency_ms;
+        self.params.put("SIM_GUST_STD", self.wind.std);
         let af = s.airframe;
         let seed = s.seed;
         let airspeed = s.airspeed_m_s;
@@ -649,6 +684,7 @@ impl FlightController {
         self.put_wind_params(wind);
         self.rebuild_airframe(af);
         self.refresh_gust();
+        self.set_latency(latency_ms);
         self.refresh_mission();
         self.refresh_fence();
         // An episode's first decision must not see a breach already inside (the start is
@@ -673,8 +709,107 @@ impl FlightController {
         self.k_course = 0.5 / af.tau_s.max(0.1);
     }
 
+    /// Sets the link latency (whole physics steps, rounded) and forgets what waited for the
+    /// old one; the telemetry's past starts now.
+    pub(crate) fn set_latency(&mut self, ms: f64) {
+        let ms = if ms.is_finite() { ms.max(0.0) } else { 0.0 };
+        self.params.put("SIM_LATENCY_MS", ms);
+        self.latency.substeps = (ms / timing::PHYSICS_DT_MS as f64).round() as u64;
+        self.latency.setpoints.clear();
+        self.latency.release_at = None;
+        self.latency.history.clear();
+        self.latency
+            .history
+            .push_back((self.substeps, self.state, self.wind_ne()));
+    }
+
+    /// The link latency in ms of vehicle time (whole physics steps).
+    pub fn latency_ms(&self) -> u64 {
+        self.latency.substeps * timing::PHYSICS_DT_MS as u64
+    }
+
+    /// What the telemetry describes now: the state `SIM_LATENCY_MS` ago (the oldest kept
+    /// right after a reset), or the present without latency.
+    pub(crate) fn seen(&self) -> Seen {
+        match self.latency.history.front() {
+            Some(&(_, state, wind)) if self.latency.substeps > 0 => Seen { state, wind },
+            _ => Seen {
+                state: self.state,
+                wind: self.wind_ne(),
+            },
+        }
+    }
+
+    /// A GUIDED setpoint that arrived now: it acts after the latency.
+    pub(crate) fn arrive_setpoint(&mut self, nz: f64) {
+        if self.latency.substeps == 0 {
+            self.nav.setpoint = Some(Setpoint {
+                nz,
+                at_ms: self.time_ms(),
+            });
+            self.nav.heading = None;
+        } else {
+            let due = self.substeps + self.latency.substeps;
+            let at_ms = due * timing::PHYSICS_DT_MS as u64;
+            self.latency
+                .setpoints
+                .push_back((due, Setpoint { nz, at_ms }));
+        }
+    }
+
+    /// A release that arrived now: at once without latency (true if a payload left), else
+    /// scheduled (true if one is on board).
+    pub(crate) fn arrive_release(&mut self) -> bool {
+        if self.latency.substeps == 0 {
+            self.release_payload()
+        } else {
+            if self.latency.release_at.is_none() {
+                self.latency.release_at = Some(self.substeps + self.latency.substeps);
+            }
+            self.payload.loaded
+        }
+    }
+
+    /// Applies what has waited out the latency (at the start of a substep).
+    fn apply_arrived(&mut self, out: &mut Vec<Outgoing>) {
+        while let Some(&(due, sp)) = self.latency.setpoints.front() {
+            if due > self.substeps {
+                break;
+            }
+            self.latency.setpoints.pop_front();
+            if self.mode == Mode::Guided {
+                self.nav.setpoint = Some(sp);
+                self.nav.heading = None;
+            }
+        }
+        if self
+            .latency
+            .release_at
+            .is_some_and(|due| due <= self.substeps)
+        {
+            self.latency.release_at = None;
+            if self.release_payload() {
+                out.push(Outgoing {
+                    msg: statustext(MavSeverity::MAV_SEVERITY_INFO, "Gripper load released"),
+                    to: Dest::All,
+                });
+            }
+        }
+    }
+
+    /// Keeps the telemetry's past: the newest state at or before `now - latency` at the front.
+    fn remember(&mut self) {
+        let wind = self.wind_ne();
+        let h = &mut self.latency.history;
+        h.push_back((self.substeps, self.state, wind));
+        let seen_at = self.substeps.saturating_sub(self.latency.substeps);
+        while h.len() > 1 && h[1].0 <= seen_at {
+            h.pop_front();
+        }
+    }
+
     fn refresh_gust(&mut self) {
-        let std = self.sim.gust_std_m_s.max(0.0);
+        let std = self.wind.std.max(0.0);
         if std > 0.0 {
             let a = (-timing::PHYSICS_DT / self.sim.gust_tau_s.max(0.1)).exp();
             self.wind.gust_a = a;
@@ -903,6 +1038,9 @@ impl FlightController {
     /// fence, payload, mission retries, and (not in lockstep) the streams that fall due.
     pub fn advance(&mut self, substeps: u32, out: &mut Vec<Outgoing>) {
         for _ in 0..substeps {
+            if self.latency.substeps > 0 {
+                self.apply_arrived(out);
+            }
             let nz_cmd = self.nz_command(out);
             if self.wind.gust_b > 0.0 {
                 self.step_gust();
@@ -910,6 +1048,9 @@ impl FlightController {
             let wind = self.wind_ne();
             self.integrator.step(&mut self.state, nz_cmd, wind);
             self.substeps += 1;
+            if self.latency.substeps > 0 {
+                self.remember();
+            }
             if self.fence.enable && !self.fence.threats.is_empty() {
                 self.check_fence(out);
             }
@@ -1175,6 +1316,9 @@ impl FlightController {
         if m != Mode::Guided {
             self.nav.setpoint = None;
             self.nav.heading = None;
+        }
+        if m != Mode::Guided || self.mode != Mode::Guided {
+            self.latency.setpoints.clear();
         }
         let changed = m != self.mode;
         self.mode = m;

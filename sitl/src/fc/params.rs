@@ -70,6 +70,12 @@ pub struct ParamDefaults {
     pub gust_std: f64,
     /// Gust correlation time, s.
     pub gust_tau: f64,
+    /// Gust standard deviation randomisation range (0, 0 = off).
+    pub gust_range: [f64; 2],
+    /// Link latency, ms.
+    pub latency_ms: f64,
+    /// Latency randomisation range, ms (0, 0 = off).
+    pub latency_range: [f64; 2],
     /// Turn efficiency.
     pub eta_turn: f64,
     /// eta_turn randomisation range (0, 0 = off).
@@ -247,6 +253,51 @@ impl Params {
                 0.1,
                 600.0,
                 "gust correlation time, s",
+            ),
+            p(
+                "SIM_GUST_MIN",
+                d.gust_range[0],
+                F32,
+                true,
+                0.0,
+                50.0,
+                "per-episode gust std range low end, m/s (MIN = MAX = 0: off)",
+            ),
+            p(
+                "SIM_GUST_MAX",
+                d.gust_range[1],
+                F32,
+                true,
+                0.0,
+                50.0,
+                "per-episode gust std range high end, m/s",
+            ),
+            p(
+                "SIM_LATENCY_MS",
+                d.latency_ms,
+                F32,
+                true,
+                0.0,
+                5000.0,
+                "link latency, ms: setpoints and releases act this late, telemetry is this old",
+            ),
+            p(
+                "SIM_LAT_MIN",
+                d.latency_range[0],
+                F32,
+                true,
+                0.0,
+                5000.0,
+                "per-episode latency range low end, ms (MIN = MAX = 0: off)",
+            ),
+            p(
+                "SIM_LAT_MAX",
+                d.latency_range[1],
+                F32,
+                true,
+                0.0,
+                5000.0,
+                "per-episode latency range high end, ms",
             ),
             p(
                 "SIM_ETA_TURN",
@@ -457,6 +508,9 @@ mod tests {
             wind_speed_range: [0.0, 0.0],
             gust_std: 0.0,
             gust_tau: 5.0,
+            gust_range: [0.0, 0.0],
+            latency_ms: 0.0,
+            latency_range: [0.0, 0.0],
             eta_turn: 1.0,
             eta_range: [0.0, 0.0],
             tau: 0.7,

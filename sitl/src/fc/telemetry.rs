@@ -264,17 +264,27 @@ impl FlightController {
         })
     }
 
+    // Position, velocity and attitude describe `seen()`: the state SIM_LATENCY_MS ago (now
+    // without latency), stamped with the time they are sent, as a radio's delay looks to
+    // the receiver.
+
     fn position(&self) -> geo::Geodetic {
+        let s = self.seen().state;
         self.origin.to_geodetic(Ned {
-            n: self.state.n,
-            e: self.state.e,
-            d: -self.state.h,
+            n: s.n,
+            e: s.e,
+            d: -s.h,
         })
+    }
+
+    fn seen_ground_velocity(&self) -> [f64; 2] {
+        let s = self.seen();
+        s.state.ground_velocity(s.wind)
     }
 
     fn gps_raw_int(&self) -> MavMessage {
         let g = self.position();
-        let v = self.ground_velocity();
+        let v = self.seen_ground_velocity();
         MavMessage::GPS_RAW_INT(GPS_RAW_INT_DATA {
             time_usec: self.time_ms() * 1000,
             lat: units::deg_to_e7(g.lat_deg),
@@ -297,40 +307,43 @@ impl FlightController {
 
     fn global_position_int(&self) -> MavMessage {
         let g = self.position();
-        let v = self.ground_velocity();
+        let v = self.seen_ground_velocity();
+        let s = self.seen().state;
         MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
             time_boot_ms: self.time_boot_ms(),
             lat: units::deg_to_e7(g.lat_deg),
             lon: units::deg_to_e7(g.lon_deg),
             alt: units::m_to_mm(g.alt_m),
-            relative_alt: units::m_to_mm(self.state.h),
+            relative_alt: units::m_to_mm(s.h),
             vx: units::m_s_to_cm_s(v[0]),
             vy: units::m_s_to_cm_s(v[1]),
             vz: 0,
-            hdg: units::rad_to_cdeg_heading(self.state.psi),
+            hdg: units::rad_to_cdeg_heading(s.psi),
         })
     }
 
     fn attitude(&self) -> MavMessage {
+        let s = self.seen().state;
         MavMessage::ATTITUDE(ATTITUDE_DATA {
             time_boot_ms: self.time_boot_ms(),
-            roll: self.state.roll() as f32,
+            roll: s.roll() as f32,
             pitch: 0.0,
-            yaw: geo::wrap_pi(self.state.psi) as f32,
+            yaw: geo::wrap_pi(s.psi) as f32,
             rollspeed: 0.0,
             pitchspeed: 0.0,
-            yawspeed: self.state.turn_rate(self.integrator.airframe.eta_turn) as f32,
+            yawspeed: s.turn_rate(self.integrator.airframe.eta_turn) as f32,
         })
     }
 
     fn vfr_hud(&self) -> MavMessage {
-        let v = self.ground_velocity();
+        let v = self.seen_ground_velocity();
+        let s = self.seen().state;
         MavMessage::VFR_HUD(VFR_HUD_DATA {
-            airspeed: self.state.airspeed as f32,
+            airspeed: s.airspeed as f32,
             groundspeed: v[0].hypot(v[1]) as f32,
-            alt: (self.origin.geo.alt_m + self.state.h) as f32,
+            alt: (self.origin.geo.alt_m + s.h) as f32,
             climb: 0.0,
-            heading: (units::rad_to_cdeg_heading(self.state.psi) / 100) as i16,
+            heading: (units::rad_to_cdeg_heading(s.psi) / 100) as i16,
             throttle: if self.armed { 60 } else { 0 },
         })
     }

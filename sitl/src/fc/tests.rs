@@ -569,3 +569,94 @@ fn auto_flies_to_the_target_and_rtl_comes_home() {
     }
     assert!(worst < 200.0, "RTL loiter within 200 m of home: {worst}");
 }
+
+#[test]
+fn latency_delays_setpoints_and_releases_and_ages_the_telemetry() {
+    // 100 ms = 5 physics steps.
+    let mut cfg = FcConfig::new(Preset::Small);
+    cfg.sim.latency_ms = 100.0;
+    let s = cfg.generate(11, StartKind::Guidance);
+    let mut f = FlightController::new(cfg.clone(), s.clone());
+    let mut out = Vec::new();
+    assert_eq!(f.latency_ms(), 100);
+    assert_eq!(f.params().value("SIM_LATENCY_MS"), 100.0);
+    // The same vehicle without latency, for the truth.
+    let mut cfg0 = cfg.clone();
+    cfg0.sim.latency_ms = 0.0;
+    let mut g = FlightController::new(cfg0, s);
+    for v in [&mut f, &mut g] {
+        cmd(v, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 15.0));
+        v.advance(10, &mut Vec::new());
+    }
+    assert_eq!(f.state(), g.state());
+    // A 30 degree left bank arrives at t: for 5 steps the latency vehicle flies on as the one
+    // that never got it, then turns.
+    bank(&mut f, -30.0, &mut out);
+    f.advance(5, &mut out);
+    g.advance(5, &mut out);
+    assert_eq!(f.state(), g.state(), "the setpoint acts only after 100 ms");
+    f.advance(1, &mut out);
+    g.advance(1, &mut out);
+    assert!(
+        f.state().nz < g.state().nz,
+        "{:?} {:?}",
+        f.state(),
+        g.state()
+    );
+    // Telemetry describes the state 100 ms ago, stamped with the time it is sent.
+    let before = *f.state();
+    let t_sent = f.time_boot_ms();
+    f.advance(5, &mut out);
+    match f.message(33) {
+        Some(MavMessage::GLOBAL_POSITION_INT(p)) => {
+            let seen = f.origin().to_ned(geo::Geodetic {
+                lat_deg: geo::units::e7_to_deg(p.lat),
+                lon_deg: geo::units::e7_to_deg(p.lon),
+                alt_m: f.origin().geo.alt_m,
+            });
+            assert!((seen.n - before.n).abs() < 0.02 && (seen.e - before.e).abs() < 0.02);
+            assert!((seen.n - f.state().n).abs() + (seen.e - f.state().e).abs() > 1.5);
+            assert_eq!(p.time_boot_ms, t_sent + 100);
+        }
+        m => panic!("{m:?}"),
+    }
+    match f.message(30) {
+        Some(MavMessage::ATTITUDE(a)) => assert_eq!(a.roll, before.roll() as f32),
+        m => panic!("{m:?}"),
+    }
+    // A release is acked at once and acts 100 ms later, with the state then.
+    let (r, o) = cmd(&mut f, MavCmd::MAV_CMD_DO_GRIPPER, p2(1.0, 0.0));
+    assert_eq!(r, MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(texts(&o), vec!["Gripper load releasing"]);
+    assert!(f.payload_loaded());
+    out.clear();
+    f.advance(5, &mut out);
+    assert!(f.payload_loaded(), "still on board at +80 ms");
+    f.advance(1, &mut out);
+    assert!(!f.payload_loaded());
+    assert!(texts(&out).contains(&"Gripper load released".to_string()));
+}
+
+#[test]
+fn gust_strength_and_latency_ranges_are_drawn_per_seed() {
+    let mut cfg = FcConfig::new(Preset::Small);
+    cfg.sim.gust_std_range = Some([0.0, 2.0]);
+    cfg.sim.latency_range_ms = Some([0.0, 150.0]);
+    let a = cfg.generate(5, StartKind::Guidance);
+    let b = cfg.generate(6, StartKind::Guidance);
+    assert_eq!(a, cfg.generate(5, StartKind::Guidance));
+    assert!(a.gust_std_m_s != b.gust_std_m_s && a.latency_ms != b.latency_ms);
+    assert!((0.0..2.0).contains(&a.gust_std_m_s) && (0.0..150.0).contains(&a.latency_ms));
+    // The ranges draw from their own streams: the rest of the scenario is unchanged.
+    let plain = FcConfig::new(Preset::Small).generate(5, StartKind::Guidance);
+    assert_eq!(
+        (a.target, a.threats.clone(), a.wind_ne_m_s),
+        (plain.target, plain.threats, plain.wind_ne_m_s)
+    );
+    let f = FlightController::new(cfg, a.clone());
+    assert_eq!(
+        f.params().value("SIM_GUST_STD") as f32,
+        a.gust_std_m_s as f32
+    );
+    assert_eq!(f.latency_ms(), (a.latency_ms / 20.0).round() as u64 * 20);
+}

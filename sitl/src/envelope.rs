@@ -1,0 +1,177 @@
+//! The flight-envelope flags every command shares (`skydrop-sitl`, `skydrop eval`,
+//! `skydrop demo`): wind, per-episode wind speed, turn efficiency, gusts and link latency,
+//! parsed and checked once and applied to [`SimParams`] (the `[sim]` table of the configs).
+
+use crate::scenario::SimParams;
+
+/// `--wind`, `--wind-speed`, `--eta-turn`, `--gust-std`, `--latency-ms`.
+#[derive(Debug, Clone, Default, PartialEq, clap::Args)]
+pub struct EnvelopeArgs {
+    /// Mean wind as the air's velocity N,E in m/s (where it blows to; SIM_WIND_N/E).
+    #[arg(long, value_name = "N,E", value_parser = parse_wind, allow_hyphen_values = true,
+          conflicts_with = "wind_speed")]
+    pub wind: Option<[f64; 2]>,
+    /// Per-episode wind: speed drawn from U[MIN, MAX] m/s, direction uniform
+    /// (SIM_WSPD_MIN/MAX; the scenario seed draws it).
+    #[arg(long, value_name = "MIN,MAX", value_parser = parse_speed_range)]
+    pub wind_speed: Option<[f64; 2]>,
+    /// Turn efficiency: achieved turn rate / (g N_z / V) (SIM_ETA_TURN; 1 = the ideal
+    /// coordinated turn, ArduPlane measures 0.74).
+    #[arg(long, value_name = "X", value_parser = parse_eta)]
+    pub eta_turn: Option<f64>,
+    /// Gust standard deviation per axis, m/s (SIM_GUST_STD; Gauss-Markov with correlation
+    /// time SIM_GUST_TAU, 5 s).
+    #[arg(long, value_name = "S", value_parser = parse_gust)]
+    pub gust_std: Option<f64>,
+    /// Link latency, ms of vehicle time (SIM_LATENCY_MS): setpoints and releases act this
+    /// late, telemetry describes the state this long ago (whole 20 ms steps).
+    #[arg(long, value_name = "L", value_parser = parse_latency)]
+    pub latency_ms: Option<f64>,
+}
+
+impl EnvelopeArgs {
+    /// True when any flag was given.
+    pub fn any(&self) -> bool {
+        *self != Self::default()
+    }
+
+    /// Sets the given flags' fields of `sim` (a fixed value replaces its range).
+    pub fn apply(&self, sim: &mut SimParams) {
+        if let Some(w) = self.wind {
+            sim.wind_ne_m_s = w;
+            sim.wind_speed_range = None;
+        }
+        if let Some(r) = self.wind_speed {
+            sim.wind_speed_range = Some(r);
+        }
+        if let Some(e) = self.eta_turn {
+            sim.eta_turn = e;
+            sim.eta_turn_range = None;
+        }
+        if let Some(g) = self.gust_std {
+            sim.gust_std_m_s = g;
+            sim.gust_std_range = None;
+        }
+        if let Some(l) = self.latency_ms {
+            sim.latency_ms = l;
+            sim.latency_range_ms = None;
+        }
+    }
+
+    /// The flags as `skydrop` arguments (to pass them on to another command).
+    pub fn to_args(&self) -> Vec<String> {
+        let mut v = Vec::new();
+        if let Some(w) = self.wind {
+            v.push(format!("--wind={},{}", w[0], w[1]));
+        }
+        if let Some(r) = self.wind_speed {
+            v.push(format!("--wind-speed={},{}", r[0], r[1]));
+        }
+        if let Some(e) = self.eta_turn {
+            v.push(format!("--eta-turn={e}"));
+        }
+        if let Some(g) = self.gust_std {
+            v.push(format!("--gust-std={g}"));
+        }
+        if let Some(l) = self.latency_ms {
+            v.push(format!("--latency-ms={l}"));
+        }
+        v
+    }
+}
+
+fn pair(s: &str, what: &str) -> Result<[f64; 2], String> {
+    let v: Vec<&str> = s.split(',').collect();
+    match v.as_slice() {
+        [a, b] => match (a.trim().parse::<f64>(), b.trim().parse::<f64>()) {
+            (Ok(a), Ok(b)) if a.is_finite() && b.is_finite() => Ok([a, b]),
+            _ => Err(format!("`{s}`: expected {what}")),
+        },
+        _ => Err(format!("`{s}`: expected {what}")),
+    }
+}
+
+fn number(s: &str, what: &str, lo: f64, hi: f64) -> Result<f64, String> {
+    match s.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && (lo..=hi).contains(&v) => Ok(v),
+        _ => Err(format!("`{s}`: expected {what} in [{lo}, {hi}]")),
+    }
+}
+
+/// `N,E` in m/s, at most 100 m/s.
+pub fn parse_wind(s: &str) -> Result<[f64; 2], String> {
+    let w = pair(s, "N,E in m/s, e.g. 0,5")?;
+    if w[0].hypot(w[1]) > 100.0 {
+        return Err(format!("`{s}`: wind above 100 m/s"));
+    }
+    Ok(w)
+}
+
+/// `MIN,MAX` in m/s, 0 <= MIN <= MAX <= 100.
+pub fn parse_speed_range(s: &str) -> Result<[f64; 2], String> {
+    let r = pair(s, "MIN,MAX in m/s, e.g. 0,15")?;
+    if !(0.0 <= r[0] && r[0] <= r[1] && r[1] <= 100.0) {
+        return Err(format!("`{s}`: need 0 <= MIN <= MAX <= 100 m/s"));
+    }
+    Ok(r)
+}
+
+fn parse_eta(s: &str) -> Result<f64, String> {
+    number(s, "a turn efficiency", 0.05, 2.0)
+}
+
+fn parse_gust(s: &str) -> Result<f64, String> {
+    number(s, "a gust std in m/s", 0.0, 50.0)
+}
+
+fn parse_latency(s: &str) -> Result<f64, String> {
+    number(s, "a latency in ms", 0.0, 5000.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flags_set_their_fields_and_replace_ranges() {
+        let a = EnvelopeArgs {
+            wind_speed: Some([0.0, 15.0]),
+            eta_turn: Some(0.74),
+            gust_std: Some(2.0),
+            latency_ms: Some(150.0),
+            ..Default::default()
+        };
+        let mut sim = SimParams {
+            eta_turn_range: Some([0.6, 1.0]),
+            latency_range_ms: Some([0.0, 100.0]),
+            ..Default::default()
+        };
+        a.apply(&mut sim);
+        assert_eq!(sim.wind_speed_range, Some([0.0, 15.0]));
+        assert_eq!((sim.eta_turn, sim.eta_turn_range), (0.74, None));
+        assert_eq!(sim.gust_std_m_s, 2.0);
+        assert_eq!((sim.latency_ms, sim.latency_range_ms), (150.0, None));
+        assert!(a.any() && !EnvelopeArgs::default().any());
+        assert_eq!(
+            a.to_args(),
+            [
+                "--wind-speed=0,15",
+                "--eta-turn=0.74",
+                "--gust-std=2",
+                "--latency-ms=150"
+            ]
+        );
+    }
+
+    #[test]
+    fn bad_values_are_refused_with_the_expected_form() {
+        assert!(parse_wind("3").unwrap_err().contains("N,E"));
+        assert!(parse_wind("80,80").unwrap_err().contains("100"));
+        assert!(parse_speed_range("10,5").is_err());
+        assert!(parse_speed_range("-1,5").is_err());
+        assert!(parse_eta("0").is_err());
+        assert!(parse_gust("nan").is_err());
+        assert!(parse_latency("-5").is_err());
+        assert_eq!(parse_latency("150"), Ok(150.0));
+    }
+}

@@ -1,0 +1,177 @@
+//! `skydrop envelope`: full missions over a grid of flight conditions for the shipped (or
+//! given) learned pair, the expert and the tangent guide ([`crate::envelope`]).
+
+use super::*;
+use crate::envelope::{self, EnvelopeConfig, EnvelopePolicy, Grid};
+
+/// A policy of the envelope.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum EnvelopePolicyArg {
+    /// The learned pair (the shipped models, or --model).
+    Learned,
+    /// The hand-written expert.
+    Expert,
+    /// The tangent guide with the expert's aiming.
+    Tangent,
+}
+
+/// `skydrop envelope`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EnvelopeRunArgs {
+    /// Scenario preset.
+    #[arg(long, value_enum, default_value = "paper")]
+    pub preset: PresetArg,
+    /// Missions per cell and policy (the same seeds in every cell).
+    #[arg(long, default_value_t = 100)]
+    pub episodes: u64,
+    /// Scenario seed of mission 0 (7,000,000 and up are never used by training).
+    #[arg(long, default_value_t = 7_000_000)]
+    pub seed_base: u64,
+    /// The grid (TOML: wind_speed_m_s, wind_from_deg, gust_std_m_s, latency_ms, eta_turn,
+    /// each a list); default: the preset's documented grid (72 cells).
+    #[arg(long, value_name = "FILE.toml")]
+    pub grid: Option<PathBuf>,
+    /// Which policies, in column order.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "learned,expert,tangent"
+    )]
+    pub policies: Vec<EnvelopePolicyArg>,
+    /// Guidance model of the learned pair (the aiming model is the same name with `aiming`);
+    /// default: the preset's shipped pair.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Output directory: envelope.csv, envelope.md, envelope.png (default
+    /// runs/envelope-<preset>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Worker threads of each evaluation (default: the cores, at most 2 used well here).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// `skydrop envelope` (blocking).
+pub fn run_envelope(a: EnvelopeRunArgs) -> i32 {
+    report(run(a))
+}
+
+fn learned_pair(a: &EnvelopeRunArgs, preset: Preset) -> Result<EnvelopePolicy, CliError> {
+    let (g, am) = match &a.model {
+        Some(m) => {
+            let name = m.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+            if !name.contains("guidance") {
+                return Err(CliError::usage(
+                    "--model names the guidance model: a file named *guidance* (the aiming model is the same name with aiming)",
+                ));
+            }
+            (
+                m.clone(),
+                m.with_file_name(name.replace("guidance", "aiming")),
+            )
+        }
+        None => (
+            default_model_path(preset, Task::Guidance),
+            default_model_path(preset, Task::Aiming),
+        ),
+    };
+    let missing: Vec<String> = [&g, &am]
+        .iter()
+        .filter(|p| !p.exists() || !crate::eval::card_exists(p))
+        .map(|p| p.display().to_string())
+        .collect();
+    if !missing.is_empty() {
+        return Err(CliError::cannot(format!(
+            "the learned pair's model(s) {} are absent (give --model, or leave `learned` out of --policies)",
+            missing.join(", ")
+        )));
+    }
+    Ok(EnvelopePolicy::learned(&g, &am))
+}
+
+fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
+    let preset: Preset = a.preset.into();
+    if a.episodes == 0 {
+        return Err(CliError::usage("--episodes must be at least 1"));
+    }
+    if a.policies.is_empty() {
+        return Err(CliError::usage("--policies: name at least one"));
+    }
+    if a.model.is_some() && !a.policies.contains(&EnvelopePolicyArg::Learned) {
+        return Err(CliError::usage("--model is for the `learned` policy"));
+    }
+    let grid = match &a.grid {
+        Some(p) => Grid::load(p).map_err(CliError::usage)?,
+        None => Grid::default_for(preset),
+    };
+    let mut policies = Vec::new();
+    for p in &a.policies {
+        let pol = match p {
+            EnvelopePolicyArg::Learned => learned_pair(&a, preset)?,
+            EnvelopePolicyArg::Expert => EnvelopePolicy::guide(Guide::Expert),
+            EnvelopePolicyArg::Tangent => EnvelopePolicy::guide(Guide::Tangent),
+        };
+        if !policies.contains(&pol) {
+            policies.push(pol);
+        }
+    }
+    let threads = a.threads.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+            .min(2)
+    });
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/envelope-{preset}")));
+    let c = EnvelopeConfig {
+        preset,
+        policies,
+        grid,
+        episodes: a.episodes,
+        seed_base: a.seed_base,
+        threads,
+    };
+    let cells = c.grid.cells().len();
+    eprintln!(
+        "envelope: preset {preset}, {cells} cells x {} policies x {} missions (seeds {}..)",
+        c.policies.len(),
+        c.episodes,
+        c.seed_base
+    );
+    let t0 = std::time::Instant::now();
+    let rows = envelope::run(&c, |i, n, r| {
+        let c = r.cell();
+        eprintln!(
+            "[{i:>4}/{n}] {:<8} {:<12} {:<24} success {:.3}  impact {}",
+            r.policy,
+            c.wind_label(),
+            c.rest_label(),
+            r.success_rate,
+            r.real_impact_median_m
+                .map_or("-".to_string(), |m| format!("{m:.2} m"))
+        );
+    })
+    .map_err(|e| CliError::Coded {
+        message: e.to_string(),
+        code: e.exit_code(),
+    })?;
+    let files = envelope::write_outputs(&out, preset, &rows).map_err(CliError::cannot)?;
+    print!(
+        "{}",
+        envelope::markdown(preset, preset.config().r_fine_m, &rows)
+    );
+    eprintln!(
+        "envelope: {} rows in {:.1} s; wrote {}",
+        rows.len(),
+        t0.elapsed().as_secs_f64(),
+        files
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(0)
+}

@@ -1,0 +1,579 @@
+//! `skydrop envelope`: full missions over a grid of flight conditions (wind speed x
+//! direction, gusts, latency, turn efficiency) for several policies, on the same seeds in
+//! every cell, so a reader sees where each policy works.
+//!
+//! A cell is one combination of the grid's values ([`Grid`]); a wind speed of 0 is one cell
+//! whatever the directions. Each (cell, policy) is a `skydrop eval --task mission` of the
+//! same `episodes` seeds from `seed_base`. Outputs: `envelope.csv` (a row per cell and
+//! policy), `envelope.md` (the table, with the bar of the learned policy against the expert
+//! per cell) and `envelope.png` (a panel per policy: success as colour, median real impact
+//! error as text, per cell).
+
+use crate::eval::{evaluate, EvalConfig, EvalError, EvalTask, PolicySource};
+use crate::expert::{Guide, TANGENT_MARGIN_TURN_RADII};
+use crate::output::{self, Outcome};
+use serde::{Deserialize, Serialize};
+use skydrop_sitl::fc::params::wind_ne_from;
+use skydrop_sitl::preset::Preset;
+use skydrop_sitl::scenario::SimParams;
+use std::path::{Path, PathBuf};
+
+/// The grid: every combination of the values is a cell (`--grid FILE.toml` has these five
+/// keys, each a non-empty list).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Grid {
+    /// Mean wind speeds, m/s (0 is one calm cell).
+    pub wind_speed_m_s: Vec<f64>,
+    /// Directions the wind blows FROM, degrees (as SIM_WIND_DIR).
+    pub wind_from_deg: Vec<f64>,
+    /// Gust standard deviations per axis, m/s (SIM_GUST_STD).
+    pub gust_std_m_s: Vec<f64>,
+    /// Link latencies, ms (SIM_LATENCY_MS).
+    pub latency_ms: Vec<f64>,
+    /// Turn efficiencies (SIM_ETA_TURN).
+    pub eta_turn: Vec<f64>,
+}
+
+impl Grid {
+    /// The documented default of a preset: wind 0 / half / the envelope's top (15 m/s paper,
+    /// 8 m/s small) from the four quarters, gusts 0 and the top (2 m/s paper, 1 m/s small),
+    /// latency 0 and 150 ms, eta_turn 0.6 and 1.0: 9 x 2 x 2 x 2 = 72 cells.
+    pub fn default_for(preset: Preset) -> Self {
+        let (wind, gust) = match preset {
+            Preset::Paper => (15.0, 2.0),
+            Preset::Small => (8.0, 1.0),
+        };
+        Self {
+            wind_speed_m_s: vec![0.0, wind / 2.0, wind],
+            wind_from_deg: vec![0.0, 90.0, 180.0, 270.0],
+            gust_std_m_s: vec![0.0, gust],
+            latency_ms: vec![0.0, 150.0],
+            eta_turn: vec![0.6, 1.0],
+        }
+    }
+
+    /// Reads and checks a grid file.
+    pub fn load(path: &Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("cannot read grid file {}: {e}", path.display()))?;
+        let g: Grid = toml::from_str(&text)
+            .map_err(|e| format!("grid file {}: {}", path.display(), e.message()))?;
+        g.check()
+            .map_err(|e| format!("grid file {}: {e}", path.display()))?;
+        Ok(g)
+    }
+
+    /// Every list non-empty, every value finite and in its range.
+    pub fn check(&self) -> Result<(), String> {
+        let lists: [(&str, &Vec<f64>, f64, f64); 5] = [
+            ("wind_speed_m_s", &self.wind_speed_m_s, 0.0, 100.0),
+            ("wind_from_deg", &self.wind_from_deg, 0.0, 360.0),
+            ("gust_std_m_s", &self.gust_std_m_s, 0.0, 50.0),
+            ("latency_ms", &self.latency_ms, 0.0, 5000.0),
+            ("eta_turn", &self.eta_turn, 0.05, 2.0),
+        ];
+        for (name, v, lo, hi) in lists {
+            if v.is_empty() {
+                return Err(format!("field `{name}`: give at least one value"));
+            }
+            if let Some(x) = v
+                .iter()
+                .find(|x| !(x.is_finite() && (lo..=hi).contains(*x)))
+            {
+                return Err(format!("field `{name}`: {x} is outside [{lo}, {hi}]"));
+            }
+        }
+        Ok(())
+    }
+
+    /// The cells, in order: eta_turn, latency, gust, then the wind (calm first).
+    pub fn cells(&self) -> Vec<Cell> {
+        let mut winds: Vec<(f64, f64)> = Vec::new();
+        for &s in &self.wind_speed_m_s {
+            for &d in &self.wind_from_deg {
+                let w = if s == 0.0 { (0.0, 0.0) } else { (s, d) };
+                if !winds.contains(&w) {
+                    winds.push(w);
+                }
+            }
+        }
+        let mut out = Vec::new();
+        for &eta in &self.eta_turn {
+            for &lat in &self.latency_ms {
+                for &gust in &self.gust_std_m_s {
+                    for &(s, d) in &winds {
+                        out.push(Cell {
+                            wind_speed_m_s: s,
+                            wind_from_deg: d,
+                            gust_std_m_s: gust,
+                            latency_ms: lat,
+                            eta_turn: eta,
+                        });
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+/// One flight condition.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Cell {
+    /// Mean wind speed, m/s.
+    pub wind_speed_m_s: f64,
+    /// Direction the wind blows from, degrees.
+    pub wind_from_deg: f64,
+    /// Gust standard deviation, m/s.
+    pub gust_std_m_s: f64,
+    /// Link latency, ms.
+    pub latency_ms: f64,
+    /// Turn efficiency.
+    pub eta_turn: f64,
+}
+
+impl Cell {
+    /// The simulator parameters of the cell.
+    pub fn sim(&self) -> SimParams {
+        SimParams {
+            eta_turn: self.eta_turn,
+            wind_ne_m_s: wind_ne_from(self.wind_speed_m_s, self.wind_from_deg),
+            gust_std_m_s: self.gust_std_m_s,
+            latency_ms: self.latency_ms,
+            ..SimParams::default()
+        }
+    }
+
+    /// The wind as text: `calm` or `8 from 90`.
+    pub fn wind_label(&self) -> String {
+        if self.wind_speed_m_s == 0.0 {
+            "calm".into()
+        } else {
+            format!("{} from {}", self.wind_speed_m_s, self.wind_from_deg)
+        }
+    }
+
+    /// The rest of the condition as text: `gust 1, 150 ms, eta 0.6`.
+    pub fn rest_label(&self) -> String {
+        format!(
+            "gust {}, {} ms, eta {}",
+            self.gust_std_m_s, self.latency_ms, self.eta_turn
+        )
+    }
+}
+
+/// A policy of the envelope.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvelopePolicy {
+    /// Its name in the outputs (`learned`, `expert`, `tangent`).
+    pub name: String,
+    /// What flies.
+    pub source: PolicySource,
+}
+
+impl EnvelopePolicy {
+    /// The learned pair of guidance model `g` (aiming = the same name with `aiming`).
+    pub fn learned(guidance: &Path, aiming: &Path) -> Self {
+        Self {
+            name: "learned".into(),
+            source: PolicySource::Pair(guidance.to_path_buf(), aiming.to_path_buf()),
+        }
+    }
+
+    /// A hand-written law.
+    pub fn guide(g: Guide) -> Self {
+        Self {
+            name: g.name().into(),
+            source: PolicySource::Expert(g),
+        }
+    }
+}
+
+/// An envelope run's settings.
+#[derive(Debug, Clone)]
+pub struct EnvelopeConfig {
+    /// Preset.
+    pub preset: Preset,
+    /// The policies, in column order.
+    pub policies: Vec<EnvelopePolicy>,
+    /// The grid.
+    pub grid: Grid,
+    /// Missions per (cell, policy).
+    pub episodes: u64,
+    /// Seed of mission 0 in every cell.
+    pub seed_base: u64,
+    /// Worker threads of each evaluation.
+    pub threads: usize,
+}
+
+/// One (cell, policy) result: a row of `envelope.csv`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvelopeRow {
+    /// Cell index (the order of [`Grid::cells`]).
+    pub cell: usize,
+    /// Mean wind speed, m/s.
+    pub wind_speed_m_s: f64,
+    /// Direction the wind blows from, degrees.
+    pub wind_from_deg: f64,
+    /// Gust standard deviation, m/s.
+    pub gust_std_m_s: f64,
+    /// Link latency, ms.
+    pub latency_ms: f64,
+    /// Turn efficiency.
+    pub eta_turn: f64,
+    /// Policy name.
+    pub policy: String,
+    /// Missions flown.
+    pub episodes: u64,
+    /// Seed of mission 0.
+    pub seed_base: u64,
+    /// Successes / missions.
+    pub success_rate: f64,
+    /// Wilson 95 % interval, low end.
+    pub success_ci_lo: f64,
+    /// Wilson 95 % interval, high end.
+    pub success_ci_hi: f64,
+    /// Median real (SITL-reported) impact error over the released missions, m.
+    pub real_impact_median_m: Option<f64>,
+    /// 90th percentile of the real impact error, m.
+    pub real_impact_p90_m: Option<f64>,
+    /// Median flight time (to the release, or the end), s.
+    pub flight_time_median_s: Option<f64>,
+    /// Missions ended `timeout`.
+    pub timeouts: u64,
+    /// Missions ended `breach`.
+    pub breaches: u64,
+    /// Missions ended `missed` (released outside R_fine, or beyond e_max).
+    pub missed: u64,
+    /// Missions ended `out_of_area`.
+    pub out_of_area: u64,
+    /// Other failures.
+    pub other_failures: u64,
+}
+
+impl EnvelopeRow {
+    /// The cell of the row.
+    pub fn cell(&self) -> Cell {
+        Cell {
+            wind_speed_m_s: self.wind_speed_m_s,
+            wind_from_deg: self.wind_from_deg,
+            gust_std_m_s: self.gust_std_m_s,
+            latency_ms: self.latency_ms,
+            eta_turn: self.eta_turn,
+        }
+    }
+}
+
+/// Flies the envelope; `progress` is told each (cell, policy) row as it is done.
+pub fn run(
+    c: &EnvelopeConfig,
+    mut progress: impl FnMut(usize, usize, &EnvelopeRow),
+) -> Result<Vec<EnvelopeRow>, EvalError> {
+    let cells = c.grid.cells();
+    let total = cells.len() * c.policies.len();
+    let mut rows = Vec::with_capacity(total);
+    for (i, cell) in cells.iter().enumerate() {
+        for p in &c.policies {
+            let e = evaluate(&EvalConfig {
+                task: EvalTask::Mission,
+                preset: c.preset,
+                policy: p.source.clone(),
+                episodes: c.episodes,
+                seed_base: c.seed_base,
+                link: None,
+                threads: c.threads,
+                tracks: 0,
+                tangent_margin: TANGENT_MARGIN_TURN_RADII,
+                sim: cell.sim(),
+            })?;
+            let s = &e.summary;
+            let count = |o: Outcome| s.failures.get(&o).copied().unwrap_or(0);
+            let named = count(Outcome::Timeout)
+                + count(Outcome::Breach)
+                + count(Outcome::Missed)
+                + count(Outcome::OutOfArea);
+            let failed: u64 = s.failures.values().sum();
+            let real = s.real_impact_error_m.as_ref();
+            let row = EnvelopeRow {
+                cell: i,
+                wind_speed_m_s: cell.wind_speed_m_s,
+                wind_from_deg: cell.wind_from_deg,
+                gust_std_m_s: cell.gust_std_m_s,
+                latency_ms: cell.latency_ms,
+                eta_turn: cell.eta_turn,
+                policy: p.name.clone(),
+                episodes: s.episodes,
+                seed_base: s.seed_base,
+                success_rate: s.success_rate,
+                success_ci_lo: s.success_ci95[0],
+                success_ci_hi: s.success_ci95[1],
+                real_impact_median_m: real.and_then(|p| p.median),
+                real_impact_p90_m: real.and_then(|p| p.p90),
+                flight_time_median_s: s.flight_time_s.median,
+                timeouts: count(Outcome::Timeout),
+                breaches: count(Outcome::Breach),
+                missed: count(Outcome::Missed),
+                out_of_area: count(Outcome::OutOfArea),
+                other_failures: failed - named,
+            };
+            progress(rows.len() + 1, total, &row);
+            rows.push(row);
+        }
+    }
+    Ok(rows)
+}
+
+/// The bar of issue 15 for a learned row against the expert's in the same cell: success >=
+/// the expert's - 1 point and >= 0.97 where the expert reaches 0.98; median real impact
+/// error <= max(2 x the expert's, R_fine / 10).
+pub fn meets_bar(learned: &EnvelopeRow, expert: &EnvelopeRow, r_fine_m: f64) -> bool {
+    let s_ok = learned.success_rate >= expert.success_rate - 0.01
+        && (expert.success_rate < 0.98 || learned.success_rate >= 0.97);
+    let i_ok = match (learned.real_impact_median_m, expert.real_impact_median_m) {
+        (Some(l), Some(e)) => l <= (2.0 * e).max(r_fine_m / 10.0),
+        (Some(l), None) => l <= r_fine_m / 10.0,
+        (None, None) => true,
+        (None, Some(_)) => false,
+    };
+    s_ok && i_ok
+}
+
+/// Writes `envelope.csv` (through tmp + rename).
+pub fn write_csv(path: &Path, rows: &[EnvelopeRow]) -> Result<(), String> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    for r in rows {
+        w.serialize(r)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    let bytes = w
+        .into_inner()
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    output::write_atomic(path, &bytes).map_err(|e| e.to_string())
+}
+
+/// Reads an `envelope.csv` back (`skydrop plot` and the README table).
+pub fn read_csv(path: &Path) -> Result<Vec<EnvelopeRow>, String> {
+    let mut r = csv::Reader::from_path(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    r.deserialize()
+        .enumerate()
+        .map(|(i, row)| row.map_err(|e| format!("{}:{}: {e}", path.display(), i + 2)))
+        .collect()
+}
+
+fn fmt_cell(r: Option<&EnvelopeRow>) -> String {
+    match r {
+        Some(r) => format!(
+            "{:.3} · {}",
+            r.success_rate,
+            r.real_impact_median_m
+                .map_or("-".to_string(), |m| format!("{m:.1} m"))
+        ),
+        None => "-".into(),
+    }
+}
+
+/// `envelope.md`: per cell, each policy's success and median real impact error, and whether
+/// the learned policy meets the bar against the expert there.
+pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
+    let mut policies: Vec<&str> = Vec::new();
+    for r in rows {
+        if !policies.contains(&r.policy.as_str()) {
+            policies.push(&r.policy);
+        }
+    }
+    let ncell = rows.iter().map(|r| r.cell + 1).max().unwrap_or(0);
+    let (episodes, seed) = rows.first().map_or((0, 0), |r| (r.episodes, r.seed_base));
+    let find = |cell: usize, p: &str| rows.iter().find(|r| r.cell == cell && r.policy == p);
+    let bar = policies.contains(&"learned") && policies.contains(&"expert");
+    let mut t = format!(
+        "Full missions, preset {preset}, {episodes} per cell and policy (seeds {seed}..{}), \
+         the same seeds in every cell. Each entry: success rate · median real impact error.\n",
+        seed + episodes.saturating_sub(1)
+    );
+    if bar {
+        t.push_str(&format!(
+            "`bar`: learned success >= expert - 0.01 (and >= 0.97 where the expert reaches \
+             0.98), and learned median impact <= max(2 x expert, R_fine / 10 = {:.1} m).\n",
+            r_fine_m / 10.0
+        ));
+    }
+    t.push('\n');
+    t.push_str("| wind m/s | gust m/s | latency ms | eta_turn |");
+    for p in &policies {
+        t.push_str(&format!(" {p} |"));
+    }
+    if bar {
+        t.push_str(" bar |");
+    }
+    t.push_str("\n|---|---|---|---|");
+    for _ in &policies {
+        t.push_str("---|");
+    }
+    if bar {
+        t.push_str("---|");
+    }
+    t.push('\n');
+    let mut met = 0;
+    for cell in 0..ncell {
+        let Some(c) = rows.iter().find(|r| r.cell == cell).map(|r| r.cell()) else {
+            continue;
+        };
+        t.push_str(&format!(
+            "| {} | {} | {} | {} |",
+            c.wind_label(),
+            c.gust_std_m_s,
+            c.latency_ms,
+            c.eta_turn
+        ));
+        for p in &policies {
+            t.push_str(&format!(" {} |", fmt_cell(find(cell, p))));
+        }
+        if bar {
+            let ok = match (find(cell, "learned"), find(cell, "expert")) {
+                (Some(l), Some(e)) => meets_bar(l, e, r_fine_m),
+                _ => false,
+            };
+            met += ok as usize;
+            t.push_str(if ok { " yes |" } else { " no |" });
+        }
+        t.push('\n');
+    }
+    t.push('\n');
+    for p in &policies {
+        let mine: Vec<&EnvelopeRow> = rows.iter().filter(|r| r.policy == *p).collect();
+        let worst = mine
+            .iter()
+            .min_by(|a, b| a.success_rate.total_cmp(&b.success_rate));
+        if let Some(w) = worst {
+            t.push_str(&format!(
+                "- {p}: lowest success {:.3} ({}, {}).\n",
+                w.success_rate,
+                w.cell().wind_label(),
+                w.cell().rest_label()
+            ));
+        }
+    }
+    if bar {
+        t.push_str(&format!(
+            "- learned meets the bar in {met} of {ncell} cells.\n"
+        ));
+    }
+    t
+}
+
+/// The outputs of an envelope run in `dir`: `envelope.csv`, `envelope.md`, `envelope.png`.
+pub fn write_outputs(
+    dir: &Path,
+    preset: Preset,
+    rows: &[EnvelopeRow],
+) -> Result<Vec<PathBuf>, String> {
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let csv = dir.join("envelope.csv");
+    write_csv(&csv, rows)?;
+    let md = dir.join("envelope.md");
+    let r_fine = preset.config().r_fine_m;
+    output::write_atomic(&md, markdown(preset, r_fine, rows).as_bytes())
+        .map_err(|e| e.to_string())?;
+    let png = dir.join("envelope.png");
+    output::plot_envelope(&png, &format!("{preset} envelope"), rows).map_err(|e| e.to_string())?;
+    Ok(vec![csv, md, png])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_calm_wind_is_one_cell_and_the_order_is_documented() {
+        let g = Grid::default_for(Preset::Small);
+        let cells = g.cells();
+        assert_eq!(cells.len(), 72);
+        assert_eq!(cells[0].wind_label(), "calm");
+        assert_eq!(cells[1].wind_label(), "4 from 0");
+        assert_eq!(cells[0].rest_label(), "gust 0, 0 ms, eta 0.6");
+        assert_eq!(
+            cells.last().map(|c| c.rest_label()).as_deref(),
+            Some("gust 1, 150 ms, eta 1")
+        );
+        // A wind from the north blows to the south.
+        let w = cells[1].sim().wind_ne_m_s;
+        assert!((w[0] + 4.0).abs() < 1e-9 && w[1].abs() < 1e-9, "{w:?}");
+    }
+
+    #[test]
+    fn bad_grids_name_the_field() {
+        let mut g = Grid::default_for(Preset::Paper);
+        g.latency_ms.clear();
+        assert!(g.check().unwrap_err().contains("latency_ms"));
+        let mut g = Grid::default_for(Preset::Paper);
+        g.eta_turn.push(f64::NAN);
+        assert!(g.check().unwrap_err().contains("eta_turn"));
+        let dir = tempfile::tempdir().expect("tmp");
+        let p = dir.path().join("g.toml");
+        std::fs::write(
+            &p,
+            "wind_speed_m_s = [0]\nwind_from_deg = [0]\ngust_std_m_s = [0]\neta_turn = [1]\n",
+        )
+        .expect("write");
+        assert!(Grid::load(&p).unwrap_err().contains("latency_ms"));
+        std::fs::write(&p, "wind_speed_m_s = [0]\nwind_from_deg = [0]\ngust_std_m_s = [0]\nlatency_ms = [0]\neta_turn = [1]\nwindspeed = [3]\n").expect("write");
+        assert!(Grid::load(&p).unwrap_err().contains("windspeed"));
+    }
+
+    fn row(policy: &str, success: f64, impact: Option<f64>) -> EnvelopeRow {
+        EnvelopeRow {
+            cell: 0,
+            wind_speed_m_s: 0.0,
+            wind_from_deg: 0.0,
+            gust_std_m_s: 0.0,
+            latency_ms: 0.0,
+            eta_turn: 1.0,
+            policy: policy.into(),
+            episodes: 100,
+            seed_base: 7_000_000,
+            success_rate: success,
+            success_ci_lo: 0.0,
+            success_ci_hi: 1.0,
+            real_impact_median_m: impact,
+            real_impact_p90_m: impact,
+            flight_time_median_s: Some(100.0),
+            timeouts: 0,
+            breaches: 0,
+            missed: 0,
+            out_of_area: 0,
+            other_failures: 0,
+        }
+    }
+
+    #[test]
+    fn the_bar_is_success_within_a_point_and_an_aim_twice_the_experts() {
+        let e = row("expert", 0.99, Some(0.5));
+        // R_fine 10 m: the impact allowance is max(1.0, 1.0) m.
+        assert!(meets_bar(&row("learned", 0.98, Some(0.9)), &e, 10.0));
+        assert!(!meets_bar(&row("learned", 0.979, Some(0.9)), &e, 10.0));
+        assert!(!meets_bar(&row("learned", 1.0, Some(1.1)), &e, 10.0));
+        // Where the expert is at 0.98 or more, 0.97 is the floor.
+        let e2 = row("expert", 0.975, Some(3.0));
+        assert!(meets_bar(&row("learned", 0.966, Some(6.0)), &e2, 10.0));
+        let md = markdown(
+            Preset::Small,
+            10.0,
+            &[row("learned", 0.98, Some(0.9)), e.clone()],
+        );
+        assert!(
+            md.contains("| calm | 0 | 0 | 1 | 0.980 · 0.9 m | 0.990 · 0.5 m | yes |"),
+            "{md}"
+        );
+        assert!(md.contains("learned meets the bar in 1 of 1 cells"));
+    }
+
+    #[test]
+    fn the_csv_round_trips() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let p = dir.path().join("envelope.csv");
+        let rows = vec![row("learned", 0.5, None), row("expert", 1.0, Some(0.25))];
+        write_csv(&p, &rows).expect("write");
+        assert_eq!(read_csv(&p).expect("read"), rows);
+    }
+}
