@@ -992,7 +992,7 @@ async fn the_binarys_envelope_flags_set_the_sim_parameters() {
     }
     let _guard = Kill(child);
     let mut c = Client::new(format!("127.0.0.1:{port}").parse().unwrap()).await;
-    let mut read = |name: &'static str| {
+    let read = |name: &'static str| {
         let m = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
             param_index: -1,
             target_system: 1,

@@ -14,8 +14,8 @@ pub mod tlog;
 
 pub use plot::{
     plot_envelope, plot_monte_carlo, plot_training_comparison, plot_training_curves,
-    plot_trajectory, read_metrics_csv, ComparedRun, MetricsRow, MonteCarloEpisode, MonteCarloPlot,
-    PlotError, TrackPoint, TrajectoryPlot,
+    plot_trajectory, read_metrics_csv, render_trajectory_rgb, ComparedRun, MetricsRow,
+    MonteCarloEpisode, MonteCarloPlot, PlotError, TrackPoint, TrajectoryPlot,
 };
 pub use result::{
     percentiles, read_episodes_csv, sha256_file, wilson_ci95, write_atomic, write_episodes_csv,

@@ -1029,6 +1029,24 @@ pub fn plot_trajectory(path: &Path, p: &TrajectoryPlot) -> Result<(), PlotError>
         .map_err(|e| draw_error(path, e))
 }
 
+/// Draws one flight as [`plot_trajectory`] does into a `width` x `height` RGB buffer (row-major,
+/// 3 bytes per pixel): Gymnasium's `rgb_array` render.
+pub fn render_trajectory_rgb(
+    p: &TrajectoryPlot,
+    width: u32,
+    height: u32,
+) -> Result<Vec<u8>, PlotError> {
+    ensure_font()?;
+    let mut buf = vec![0u8; width as usize * height as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
+        draw_trajectory(&root, p)
+            .and_then(|()| root.present())
+            .map_err(|e| draw_error(Path::new("<rgb_array>"), e))?;
+    }
+    Ok(buf)
+}
+
 /// Draws many episodes on one 1000 x 1000 map at `path`: tracks thin, green for success and
 /// red for failure; threats faint so overlaps show where they concentrate.
 pub fn plot_monte_carlo(path: &Path, p: &MonteCarloPlot) -> Result<(), PlotError> {

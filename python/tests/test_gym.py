@@ -1,0 +1,219 @@
+"""The skydrop package: Gymnasium registration and API, determinism, the vector envs, the
+mission env, a link env, rendering, bad input, and export to `skydrop eval`."""
+
+import json
+import struct
+import subprocess
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import skydrop
+import skydrop.gym
+from skydrop.gym import SkydropEnv, SkydropVectorEnv
+
+IDS = [f"skydrop/{p}{t}-v0" for p in ("Small", "Paper") for t in ("Guidance", "Aiming", "Mission")]
+
+
+def actions(n, scale=0.7):
+    return [np.array([scale * np.sin(0.13 * i)], dtype=np.float32) for i in range(n)]
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_every_id_passes_gymnasiums_env_checker(env_id):
+    env = gym.make(env_id, render_mode="rgb_array")
+    with warnings.catch_warnings():
+        # Unbounded Box observations (the card's scales keep them about in [-1, 1]).
+        warnings.simplefilter("ignore", UserWarning)
+        check_env(env.unwrapped)
+    assert env.action_space == gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    assert env.observation_space.dtype == np.float32
+
+
+def test_a_seed_is_a_scenario_and_episodes_replay_exactly():
+    env = gym.make("skydrop/SmallGuidance-v0")
+    o1, info = env.reset(seed=7_000_005)
+    assert info["scenario_seed"] == 7_000_005 and o1.dtype == np.float32 and o1.shape == (11,)
+    run1 = [env.step(a)[:4] for a in actions(40)]
+    o2, _ = env.reset(seed=7_000_005)
+    run2 = [env.step(a)[:4] for a in actions(40)]
+    assert np.array_equal(o1, o2)
+    for (a, b) in zip(run1, run2):
+        assert np.array_equal(a[0], b[0]) and a[1:] == b[1:]
+    o3, _ = env.reset(seed=7_000_006)
+    assert not np.array_equal(o1, o3)
+    # Without a seed: training scenarios from np_random, reproducible from the first seed.
+    env.reset(seed=3)
+    s1 = [env.reset()[1]["scenario_seed"] for _ in range(3)]
+    env.reset(seed=3)
+    s2 = [env.reset()[1]["scenario_seed"] for _ in range(3)]
+    assert s1 == s2 and all(0 <= s < 7_000_000 for s in s1)
+
+
+def test_episodes_end_terminated_or_truncated_with_the_outcome_and_the_physics_in_info():
+    env = SkydropEnv("small", "aiming", reward="sparse")
+    ok = 0
+    for seed in range(7_000_000, 7_000_010):
+        env.reset(seed=seed)
+        for _ in range(2000):
+            obs, r, term, trunc, info = env.step(env.expert_action())
+            if term or trunc:
+                break
+        assert term != trunc
+        if info["outcome"] == "success":
+            ok += 1
+            assert term and r == 1.0 and 0.0 <= info["release_error_m"] <= 10.0
+        else:
+            # The expert's aiming circles without capturing from some starts: a time limit.
+            assert info["outcome"] == "timeout" and trunc and r == 0.0
+        for k in ("d_los_m", "predicted_impact_error_m", "time_s", "n_m", "e_m", "h_m", "task"):
+            assert k in info
+    assert ok >= 8
+    # A policy that never turns in guidance runs out of steps or area: an ending either way.
+    env = SkydropEnv("small", "guidance")
+    env.reset(seed=11)
+    n = 0
+    while True:
+        _, _, term, trunc, info = env.step(np.array([0.0], dtype=np.float32))
+        n += 1
+        if term or trunc:
+            break
+    assert info["outcome"] in ("timeout", "out_of_area", "breach", "success")
+    assert trunc == (info["outcome"] == "timeout") and n <= env._env.max_steps
+
+
+def test_the_mission_env_flies_guidance_hand_over_aiming_and_the_real_impact():
+    env = gym.make("skydrop/SmallMission-v0", render_mode="rgb_array")
+    obs, _ = env.reset(seed=7_000_005)
+    u = env.unwrapped
+    assert obs.shape == (1 + 11 + 7,) and obs[0] == 0.0
+    phases, handed = [], False
+    while True:
+        obs, r, term, trunc, info = env.step(u.expert_action())
+        phases.append(obs[0])
+        handed |= info.get("handed_over", False)
+        if term or trunc:
+            break
+    assert handed and phases[-1] == 1.0 and phases[0] == 0.0
+    assert info["success"] is True and info["outcome"] == "success"
+    assert info["real_impact_error_m"] < 1.0  # the expert aims to ~0.1 m on small
+    img = env.render()
+    assert img.shape == (1000, 1400, 3) and img.dtype == np.uint8 and img.std() > 10
+
+
+def test_the_native_vector_env_equals_single_envs_and_autoresets():
+    n = 6
+    venv = gym.make_vec("skydrop/SmallAiming-v0", num_envs=n, vectorization_mode="vector_entry_point")
+    assert isinstance(venv.unwrapped, SkydropVectorEnv)
+    obs, info = venv.reset(seed=100)
+    singles = [SkydropEnv("small", "aiming") for _ in range(n)]
+    sobs = [e.reset(seed=100 + i)[0] for i, e in enumerate(singles)]
+    assert np.array_equal(obs, np.stack(sobs))
+    ended = np.zeros(n, dtype=bool)
+    restarted = 0
+    for t in range(300):
+        a = np.array([[0.5 * np.sin(0.1 * t + i)] for i in range(n)], dtype=np.float32)
+        prev_ended = ended.copy()
+        obs, rew, term, trunc, infos = venv.step(a)
+        for i, e in enumerate(singles):
+            if prev_ended[i]:
+                restarted += 1
+                assert rew[i] == 0.0 and not term[i] and not trunc[i]
+                continue
+            if e is None:
+                continue
+            o, r, te, tr, _ = e.step(a[i])
+            assert np.array_equal(obs[i], o) and rew[i] == r and term[i] == te and trunc[i] == tr
+            if te or tr:
+                singles[i] = None
+        ended = term | trunc
+        if ended.any():
+            assert infos["_outcome"][ended].all()
+    assert restarted > 0, "some aiming episode ended and was reset"
+    # SyncVectorEnv of the registered env works as well.
+    sync = gym.vector.SyncVectorEnv([lambda: gym.make("skydrop/SmallGuidance-v0") for _ in range(3)])
+    o, _ = sync.reset(seed=1)
+    o2, r, te, tr, _ = sync.step(np.zeros((3, 1), dtype=np.float32))
+    assert o.shape == (3, 11) and r.shape == (3,)
+
+
+def test_a_link_env_over_a_lockstep_sitl_equals_the_offline_env(lockstep_sitl):
+    off = SkydropEnv("small", "guidance")
+    link = SkydropEnv("small", "guidance", link=lockstep_sitl)
+    for seed in (3, 4242):
+        assert np.array_equal(off.reset(seed=seed)[0], link.reset(seed=seed)[0])
+        for a in actions(60):
+            x, y = off.step(a), link.step(a)
+            assert np.array_equal(x[0], y[0]) and x[1:4] == y[1:4]
+            if x[2] or x[3]:
+                break
+
+
+def test_bad_input_is_a_clear_error():
+    with pytest.raises(ValueError, match="preset"):
+        SkydropEnv("large", "guidance")
+    with pytest.raises(ValueError, match="task"):
+        SkydropEnv("small", "landing")
+    with pytest.raises(ValueError, match="windspeed"):
+        SkydropEnv("small", "guidance", sim={"windspeed": 3})
+    with pytest.raises(ValueError, match="obs_spec"):
+        SkydropEnv("small", "guidance", obs_spec="eq11")
+    with pytest.raises(ValueError, match="reward"):
+        SkydropEnv("small", "guidance", reward="dense")
+    env = SkydropEnv("small", "guidance")
+    with pytest.raises(RuntimeError, match="before reset"):
+        env.step(np.zeros(1, dtype=np.float32))
+    env.reset(seed=1)
+    with pytest.raises(ValueError, match="one value"):
+        env.step(np.zeros(2, dtype=np.float32))
+    with pytest.raises(ValueError, match="32-bit"):
+        env.reset(seed=2**40)
+    with pytest.raises(RuntimeError):
+        SkydropEnv("small", "guidance", link="udpout:127.0.0.1:9").reset(seed=1)
+
+
+def read_safetensors(path):
+    raw = open(path, "rb").read()
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8:8 + n])
+    out = {}
+    for name, meta in header.items():
+        if name == "__metadata__":
+            continue
+        lo, hi = meta["data_offsets"]
+        assert meta["dtype"] == "F32"
+        out[name] = np.frombuffer(raw[8 + n + lo:8 + n + hi], dtype="<f4").reshape(meta["shape"])
+    return out
+
+
+def test_an_exported_actor_is_what_skydrop_eval_flies(tmp_path, skydrop_bin):
+    # The shipped small guidance actor, read as plain arrays and exported again from Python:
+    # `skydrop eval` must fly the copy exactly as it flies the original.
+    root = skydrop_bin.parents[2]
+    original = root / "models" / "small-guidance.safetensors"
+    t = read_safetensors(original)
+    layers = [(t[f"actor.l{i}.weight"], t[f"actor.l{i}.bias"]) for i in range(len(t) // 2)]
+    copy = tmp_path / "py-guidance.safetensors"
+    card = skydrop.export(layers, copy, preset="small", task="guidance", obs_spec="eq10",
+                          training={"library": "numpy", "note": "a copy of the shipped actor"})
+    assert json.load(open(card))["actor_layers"] == [11, 64, 128, 128, 1]
+
+    def evaluate(model):
+        out = subprocess.run(
+            [str(skydrop_bin), "eval", "--task", "guidance", "--preset", "small", "--model", str(model),
+             "--episodes", "20", "--seed-base", "7000000", "--json", str(tmp_path / "e.json")],
+            capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        e = json.load(open(tmp_path / "e.json"))
+        return e["success_rate"], e["flight_time_s"]
+
+    assert evaluate(copy) == evaluate(original)
+    # The wrong shapes never reach the disk.
+    with pytest.raises(ValueError, match="inputs"):
+        skydrop.export(layers, tmp_path / "bad.safetensors", preset="small", task="aiming")
+    assert not (tmp_path / "bad.safetensors").exists()
+    with pytest.raises(ValueError, match="outputs"):
+        skydrop.export(layers[:-1], tmp_path / "bad.safetensors", preset="small", task="guidance")
