@@ -73,7 +73,8 @@ pub struct ModelCard {
     pub action: ActionCard,
     /// Actor layer widths from input to output.
     pub actor_layers: Vec<usize>,
-    /// Hidden activation (`tanh`).
+    /// Hidden activation: `tanh` (skydrop's actors: tanh after every layer) or `relu` (ReLU
+    /// hidden layers and a tanh output, as Stable-Baselines3's TD3 and SAC actors).
     pub activation: String,
     /// Reward it was trained with.
     #[serde(default)]
@@ -183,9 +184,9 @@ impl ModelCard {
                 self.action.scale, preset.nz_max
             ));
         }
-        if self.activation != "tanh" {
+        if self.activation != "tanh" && self.activation != "relu" {
             return bad(format!(
-                "activation `{}` is not supported (tanh)",
+                "activation `{}` is not supported (tanh, or relu hidden layers with a tanh output)",
                 self.activation
             ));
         }
@@ -293,10 +294,13 @@ impl ModelPolicy {
         let card_path = ModelCard::path_for(model);
         let card = ModelCard::load(&card_path)?;
         card.check(&card_path, preset, task)?;
-        let actor = Actor::load(model, &card.net_shape()).map_err(|e| PolicyError::Weights {
-            path: model.into(),
-            message: e.to_string(),
-        })?;
+        let actor =
+            Actor::load_with_hidden(model, &card.net_shape(), &card.activation).map_err(|e| {
+                PolicyError::Weights {
+                    path: model.into(),
+                    message: e.to_string(),
+                }
+            })?;
         Ok(Self {
             card,
             actor,

@@ -655,8 +655,10 @@ impl VecEnv {
 /// card beside it (`path` with `.json`), then loads both back as `skydrop eval` does; returns
 /// the card path. `weights[i]` is layer i's `[out, in]` matrix (float32), `biases[i]` its
 /// `[out]` vector; the first layer takes the obs spec's values, the last gives 1 (N_z).
+/// `activation`: `tanh` after every layer (skydrop's actors) or `relu` hidden layers with a
+/// tanh output (Stable-Baselines3's TD3 / SAC actors).
 #[pyfunction]
-#[pyo3(signature = (path, preset, task, obs_spec, weights, biases, reward=None, training_json=None))]
+#[pyo3(signature = (path, preset, task, obs_spec, weights, biases, reward=None, training_json=None, activation="tanh"))]
 #[allow(clippy::too_many_arguments)]
 fn export_actor(
     path: &str,
@@ -667,7 +669,13 @@ fn export_actor(
     biases: Vec<PyReadonlyArray1<'_, f32>>,
     reward: Option<String>,
     training_json: Option<&str>,
+    activation: &str,
 ) -> PyResult<String> {
+    if activation != "tanh" && activation != "relu" {
+        return Err(value_err(format!(
+            "activation `{activation}`: tanh (after every layer) or relu (hidden layers; the output is tanh)"
+        )));
+    }
     let preset = parse_preset(preset)?;
     let task = parse_task(task)?;
     let spec = parse_spec(obs_spec)?;
@@ -734,7 +742,7 @@ fn export_actor(
             scale: pc.nz_max,
         },
         actor_layers: layers,
-        activation: "tanh".into(),
+        activation: activation.into(),
         reward,
         hp: serde_json::json!({"name": "external"}),
         training,
@@ -759,11 +767,58 @@ fn export_actor(
     Ok(card_path.display().to_string())
 }
 
+/// A skydrop model (safetensors + card) as `skydrop eval` loads it: `policy(obs) -> action`.
+#[pyclass(module = "skydrop._skydrop")]
+pub struct Policy {
+    actor: skydrop::td3::Actor,
+    card: ModelCard,
+}
+
+#[pymethods]
+impl Policy {
+    /// Loads `path` and its card (`path` with `.json`), checked as `skydrop eval` checks them.
+    #[new]
+    fn new(path: &str) -> PyResult<Self> {
+        let model = Path::new(path);
+        let card_path = ModelCard::path_for(model);
+        let card = ModelCard::load(&card_path).map_err(value_err)?;
+        card.check(&card_path, &card.preset.config(), card.task)
+            .map_err(value_err)?;
+        let actor =
+            skydrop::td3::Actor::load_with_hidden(model, &card.net_shape(), &card.activation)
+                .map_err(value_err)?;
+        Ok(Self { actor, card })
+    }
+
+    /// The normalised action (float32, shape (1,)) for one observation of the card's spec.
+    fn __call__<'py>(
+        &self,
+        py: Python<'py>,
+        obs: PyReadonlyArray1<'py, f32>,
+    ) -> PyResult<Bound<'py, PyArray1<f32>>> {
+        let a = self.actor.forward(obs.as_slice()?).map_err(value_err)?;
+        Ok(PyArray1::from_vec(py, a))
+    }
+
+    /// The model card as JSON.
+    #[getter]
+    fn card_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.card).map_err(value_err)
+    }
+
+    /// The observation spec the actor takes.
+    #[getter]
+    fn obs_spec(&self) -> String {
+        self.card.obs.spec.name().into()
+    }
+}
+
 /// The package's native module.
 #[pymodule]
 fn _skydrop(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Env>()?;
     m.add_class::<VecEnv>()?;
+    m.add_class::<Policy>()?;
     m.add_function(wrap_pyfunction!(export_actor, m)?)?;
     Ok(())
 }

@@ -217,3 +217,45 @@ def test_an_exported_actor_is_what_skydrop_eval_flies(tmp_path, skydrop_bin):
     assert not (tmp_path / "bad.safetensors").exists()
     with pytest.raises(ValueError, match="outputs"):
         skydrop.export(layers[:-1], tmp_path / "bad.safetensors", preset="small", task="guidance")
+
+
+def test_a_shipped_model_flies_from_python_as_in_skydrop(skydrop_bin):
+    root = skydrop_bin.parents[2]
+    pol = skydrop.Policy(str(root / "models" / "small-aiming.safetensors"))
+    assert pol.obs_spec == "eq11+impact"
+    env = SkydropEnv("small", "aiming", obs_spec=pol.obs_spec)
+    ok = 0
+    for seed in range(7_000_000, 7_000_020):
+        obs, _ = env.reset(seed=seed)
+        while True:
+            obs, r, term, trunc, info = env.step(pol(obs))
+            if term or trunc:
+                break
+        ok += info["outcome"] == "success"
+    card = json.loads(pol.card_json)
+    # The card's own evaluation says 0.99+ on 1000 seeds: 20 should almost all succeed.
+    assert card["task"] == "aiming" and ok >= 18, ok
+
+
+def test_relu_actors_as_stable_baselines3_builds_them_fly_in_skydrop(tmp_path, skydrop_bin):
+    rng = np.random.default_rng(0)
+    sizes = [11, 32, 16, 1]
+    layers = [(rng.normal(0, 0.3, (o, i)).astype(np.float32), rng.normal(0, 0.1, o).astype(np.float32))
+              for i, o in zip(sizes[:-1], sizes[1:])]
+    path = tmp_path / "relu-guidance.safetensors"
+    skydrop.export(layers, path, preset="small", task="guidance", activation="relu")
+    assert json.load(open(path.with_suffix(".json")))["activation"] == "relu"
+    pol = skydrop.Policy(str(path))
+    obs = rng.normal(0, 0.5, 11).astype(np.float32)
+    x = obs.astype(np.float64)
+    for i, (w, b) in enumerate(layers):
+        x = w.astype(np.float64) @ x + b
+        x = np.tanh(x) if i == len(layers) - 1 else np.maximum(x, 0.0)
+    assert abs(float(pol(obs)[0]) - x[0]) < 1e-5
+    out = subprocess.run(
+        [str(skydrop_bin), "eval", "--task", "guidance", "--preset", "small", "--model", str(path),
+         "--episodes", "2", "--seed-base", "7000000"], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    with pytest.raises(ValueError, match="activation"):
+        skydrop.export(layers, tmp_path / "x-guidance.safetensors", preset="small", task="guidance",
+                       activation="gelu")

@@ -43,6 +43,36 @@ impl Actor {
         Ok(actor)
     }
 
+    /// [`Self::load`] for an actor whose hidden layers use `hidden` (`tanh`, skydrop's own, or
+    /// `relu`, e.g. Stable-Baselines3's TD3 / SAC actors); the output layer is tanh either
+    /// way (the action is in [-1, 1]).
+    pub fn load_with_hidden(
+        path: impl AsRef<Path>,
+        shape: &NetShape,
+        hidden: &str,
+    ) -> Result<Self> {
+        let act = match hidden {
+            "tanh" => Act::Tanh,
+            "relu" => Act::Relu,
+            other => {
+                return Err(Td3Error::Config(format!(
+                    "activation `{other}` is not supported (tanh, relu)"
+                )))
+            }
+        };
+        let path = path.as_ref();
+        let mut actor = Actor::new(shape.clone(), 0)?;
+        let last = actor.net.layers.len().saturating_sub(1);
+        for (i, l) in actor.net.layers.iter_mut().enumerate() {
+            l.act = if i == last { Act::Tanh } else { act };
+        }
+        actor
+            .net
+            .load_tensors(path, read_safetensors(path)?, true)?;
+        actor.fast.refresh(&actor.net)?;
+        Ok(actor)
+    }
+
     /// Writes the actor as safetensors (`actor.l<i>.weight` `[out, in]`, `.bias` `[out]`).
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
         write_safetensors(path.as_ref(), &self.net.tensors(true)?)

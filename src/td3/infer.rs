@@ -21,6 +21,8 @@ pub(crate) struct DenseF32 {
     pub(crate) rest: Vec<f32>,
     /// `[out]` biases.
     pub(crate) bias: Vec<f32>,
+    /// Activation after the layer (the candle layer's).
+    pub(crate) act: Act,
 }
 
 impl DenseF32 {
@@ -32,6 +34,7 @@ impl DenseF32 {
         let nblk = out / BLK;
         self.out = out;
         self.inp = inp;
+        self.act = layer.act;
         self.packed.clear();
         self.packed.resize(nblk * inp * BLK, 0.0);
         for blk in 0..nblk {
@@ -48,7 +51,7 @@ impl DenseF32 {
         Ok(())
     }
 
-    /// `y = tanh(W x + b)`.
+    /// `y = act(W x + b)`.
     pub(crate) fn forward(&self, x: &[f32], y: &mut [f32]) {
         let nblk = self.out / BLK;
         let (yb, yr) = y.split_at_mut(nblk * BLK);
@@ -74,7 +77,7 @@ impl DenseF32 {
         for (yj, b) in y.iter_mut().zip(&self.bias) {
             *yj += b;
         }
-        apply_act(Act::Tanh, y);
+        apply_act(self.act, y);
     }
 }
 
@@ -132,7 +135,7 @@ unsafe fn packed_avx2(packed: &[f32], inp: usize, x: &[f32], y: &mut [f32]) {
 }
 
 /// The actor as plain f32 arrays for batch-1 decisions (no tensor allocation, AVX2/FMA when
-/// the CPU has them). Same layers and activation (tanh) as the candle actor.
+/// the CPU has them). Same layers and activations as the candle actor.
 #[derive(Debug, Clone, Default)]
 pub struct ActorF32 {
     /// The layers, input first.

@@ -5,10 +5,11 @@
 use super::*;
 
 /// Activation after a linear layer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub(crate) enum Act {
     Linear,
     Relu,
+    #[default]
     Tanh,
 }
 
