@@ -275,6 +275,8 @@ pub struct EnvConfig {
     /// The flight's failsafes (an evaluated mission flies with `fly`'s); None for training:
     /// the MDP's terminations only.
     pub failsafes: Option<Failsafes>,
+    /// Release this many ms before the predicted instant (`fly --release-lead-ms`).
+    pub release_lead_ms: f64,
 }
 
 impl EnvConfig {
@@ -291,6 +293,7 @@ impl EnvConfig {
                 ObsSpec::Eq11
             },
             failsafes: None,
+            release_lead_ms: 0.0,
         }
     }
 }
@@ -548,6 +551,7 @@ impl<P: Port> Env<P> {
         );
         let mut rules = Rules::episode(&self.cfg.preset);
         rules.failsafes = self.cfg.failsafes;
+        rules.release_lead_ms = self.cfg.release_lead_ms;
         let m = Mission::new(geom, rules, Some(task), &k);
         let d = derive(&k, &m.geom);
         self.set_derived(k, &m.geom, d);

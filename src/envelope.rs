@@ -286,6 +286,7 @@ pub fn run(
                 tracks: 0,
                 tangent_margin: TANGENT_MARGIN_TURN_RADII,
                 sim: cell.sim(),
+                release_lead_ms: 0.0,
             })?;
             let s = &e.summary;
             let count = |o: Outcome| s.failures.get(&o).copied().unwrap_or(0);

@@ -88,6 +88,8 @@ pub struct EvalConfig {
     /// Simulator parameters of the offline env (e.g. eta_turn 0.74 for ArduPlane's airframe,
     /// a wind); a link SITL has its own.
     pub sim: skydrop_sitl::scenario::SimParams,
+    /// Release this many ms before the predicted instant (`--release-lead-ms`, as `fly`).
+    pub release_lead_ms: f64,
 }
 
 /// Errors of an evaluation (all exit 3 but [`EvalError::Usage`]).
@@ -400,6 +402,7 @@ fn env_config(c: &EvalConfig) -> EnvConfig {
     };
     let mut e = EnvConfig::new(c.preset, task, RewardParams::default());
     e.sim = c.sim.clone();
+    e.release_lead_ms = c.release_lead_ms;
     if c.task == EvalTask::Mission {
         e.failsafes = Some(crate::mission::Failsafes {
             threat_margin_m: 0.0,

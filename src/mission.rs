@@ -381,6 +381,9 @@ pub struct Rules {
     pub hand_over: bool,
     /// The flight's failsafes; None for a training episode (the MDP's terminations only).
     pub failsafes: Option<Failsafes>,
+    /// Send the release this many ms of vehicle time before the predicted instant (the
+    /// link's and the release mechanism's latency); 0 = at the instant.
+    pub release_lead_ms: f64,
 }
 
 impl Rules {
@@ -392,6 +395,7 @@ impl Rules {
             airframe: mdp::model_airframe(preset),
             hand_over: false,
             failsafes: None,
+            release_lead_ms: 0.0,
         }
     }
 
@@ -533,20 +537,45 @@ impl Mission {
         mdp::nz_action(nz, self.rules.nz_max)
     }
 
-    /// Lockstep: the plan of the decision period from `k` under the N_z being flown.
+    /// The release lead in whole physics steps.
+    fn lead_steps(&self) -> u32 {
+        let ms = self.rules.release_lead_ms;
+        if ms.is_finite() && ms > 0.0 {
+            (ms / timing::PHYSICS_DT_MS as f64).round() as u32
+        } else {
+            0
+        }
+    }
+
+    /// Lockstep: the plan of the decision period from `k` under the N_z being flown. With a
+    /// release lead, the instant is looked for that much further ahead and the release
+    /// planned that much earlier (at once when the lead reaches past now).
     pub fn plan(&self, k: &Kinematics) -> StepPlan {
-        plan_step(self.task, k, &self.geom, self.nz, &self.rules.airframe)
+        let lead = self.lead_steps();
+        if lead == 0 || self.task != Task::Aiming {
+            return plan_step(self.task, k, &self.geom, self.nz, &self.rules.airframe);
+        }
+        let period = timing::SUBSTEPS_PER_DECISION;
+        match find_release(k, &self.geom, self.nz, &self.rules.airframe, period + lead) {
+            Some((j, predicted_err)) if j < period + lead => StepPlan::Release {
+                substeps: j.saturating_sub(lead),
+                predicted_err,
+            },
+            _ => StepPlan::Full,
+        }
     }
 
     /// Real time: in aiming, the release found within the next `substeps` physics steps
-    /// (about one fix interval) from `k` under the N_z being flown, as (vehicle ms to wait
-    /// before sending it, `lead_ms` early; predicted impact error).
-    pub fn release_ahead(&self, k: &Kinematics, substeps: u32, lead_ms: f64) -> Option<(f64, f64)> {
+    /// (about one fix interval) plus the release lead from `k` under the N_z being flown, as
+    /// (vehicle ms to wait before sending it, the lead early; predicted impact error).
+    pub fn release_ahead(&self, k: &Kinematics, substeps: u32) -> Option<(f64, f64)> {
         if self.task != Task::Aiming {
             return None;
         }
-        find_release(k, &self.geom, self.nz, &self.rules.airframe, substeps).map(|(j, err)| {
-            let wait = (j as f64 * timing::PHYSICS_DT_MS as f64 - lead_ms).max(0.0);
+        let lead = self.lead_steps();
+        let af = &self.rules.airframe;
+        find_release(k, &self.geom, self.nz, af, substeps + lead).map(|(j, err)| {
+            let wait = (j.saturating_sub(lead) * timing::PHYSICS_DT_MS) as f64;
             (wait, err)
         })
     }

@@ -315,6 +315,9 @@ fn envelope_flags_change_the_flight_and_are_checked() {
     let calm = mission(&[]);
     let late = mission(&["--latency-ms", "150"]);
     assert!(calm < 1.0 && late > 5.0, "{calm} vs {late}");
+    // Releasing 2L early (`fly --release-lead-ms`) gives the precision back.
+    let led = mission(&["--latency-ms", "150", "--release-lead-ms", "300"]);
+    assert!(led < 1.5, "{led} vs {late}");
     let gusty = mission(&["--gust-std", "1", "--wind-speed", "2,4"]);
     assert!(gusty > calm, "{gusty} vs {calm}");
     for bad in [

@@ -97,6 +97,7 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
             tracks: 1,
             tangent_margin: 1.0,
             sim,
+            release_lead_ms: 0.0,
         })
         .expect("evaluated");
         let row = &e.rows[0];

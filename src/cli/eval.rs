@@ -57,6 +57,9 @@ pub struct EvalArgs {
     /// The offline env's flight envelope (a link SITL has its own SIM_* parameters).
     #[command(flatten)]
     pub envelope: EnvelopeArgs,
+    /// Release this many ms before the predicted instant (as `fly`: link and gripper latency).
+    #[arg(long, default_value_t = 0)]
+    pub release_lead_ms: u32,
     /// --policy tangent: the margin round every threat, in turn radii at N_z max (default 1).
     #[arg(long)]
     pub tangent_margin: Option<f64>,
@@ -162,6 +165,7 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
         tracks: 50,
         tangent_margin: a.tangent_margin.unwrap_or(TANGENT_MARGIN_TURN_RADII),
         sim,
+        release_lead_ms: a.release_lead_ms as f64,
     };
     let r = crate::eval::evaluate(&c).map_err(|e| CliError::Coded {
         message: e.to_string(),

@@ -15,6 +15,9 @@ pub struct DemoArgs {
     /// The built-in SITL's flight envelope.
     #[command(flatten)]
     pub envelope: skydrop_sitl::envelope::EnvelopeArgs,
+    /// Release this many ms before the predicted instant (as `fly`; e.g. 2x --latency-ms).
+    #[arg(long, default_value_t = 0)]
+    pub release_lead_ms: u32,
 }
 
 /// `skydrop fly`.
@@ -342,6 +345,7 @@ async fn demo(a: DemoArgs) -> Result<i32, CliError> {
     );
     let mut fc = fly_config(&a.p, &pol, cfg);
     fc.seed = Some(a.seed as u64);
+    fc.release_lead_ms = a.release_lead_ms;
     let conn = Conn::parse(&sitl.conn).map_err(CliError::cannot)?;
     let s = Session::open(&conn, 255, 191, None, tlog)
         .await

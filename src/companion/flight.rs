@@ -241,7 +241,8 @@ impl Flight<'_> {
             threat_margin_m: self.cfg.threat_margin_m,
             area_margin_m: self.cfg.area_margin_m,
         };
-        let rules = Rules::flight(&self.cfg.preset, failsafes);
+        let mut rules = Rules::flight(&self.cfg.preset, failsafes);
+        rules.release_lead_ms = self.cfg.release_lead_ms as f64;
         let mut m = Mission::new(self.geom.clone(), rules, None, &k0);
         let mut lost: Option<Instant> = None;
         loop {
@@ -335,8 +336,7 @@ impl Flight<'_> {
                 }
                 // Aiming: follow the predicted error until the next fix (~100 ms) at the physics
                 // rate, and time the release on the vehicle clock (wall = vehicle / rate).
-                let lead = self.cfg.release_lead_ms as f64;
-                if let Some((vehicle_ms, err)) = m.release_ahead(&k, 10, lead) {
+                if let Some((vehicle_ms, err)) = m.release_ahead(&k, 10) {
                     let rate = self.clock_rate(&k);
                     if vehicle_ms > 0.0 {
                         tokio::time::sleep(Duration::from_secs_f64(vehicle_ms / 1000.0 / rate))
