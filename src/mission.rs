@@ -9,7 +9,6 @@
 //!   mission and fence and the vehicle's first state;
 //! - [`next_mark`]: the decision clock (one decision per 500 ms of vehicle time);
 //! - [`standing`]: the termination check (terminal condition, else the step limit);
-//! - [`plan_step`]: one lockstep decision, a full period or an advance to the release substep;
 //! - [`advance`], [`reset`]: the simulator's MAV_CMD_USER_* commands;
 //! - [`impact_deadline_ms`], [`verdict`]: the wait for the impact report and the judgement;
 //! - [`Mission`]: the state machine that puts these together, fix by fix: (state, vehicle
@@ -222,7 +221,7 @@ pub enum Standing {
     /// Neither terminal nor out of steps: decide.
     Running,
     /// The task's terminal condition (Eq. 3, 6); `Success` in guidance is the hand-over to
-    /// aiming (aiming's success is the release, [`plan_step`] / the real-time release rule).
+    /// aiming (aiming's success is the release, [`Mission::plan`] / [`Mission::release_ahead`]).
     Terminal(Outcome),
     /// `max_steps` decisions taken: a time limit, not a terminal state (the TD target
     /// bootstraps; a flight ends `timeout`).
@@ -254,27 +253,6 @@ pub enum StepPlan {
     /// Release inside this period: advance `substeps` (0 = now) under the setpoint, then
     /// release; `predicted_err` is the predicted impact error at that substep.
     Release { substeps: u32, predicted_err: f64 },
-}
-
-/// Plans one lockstep decision under the commanded `nz` (the release instant is followed at
-/// the physics rate only in aiming, [`find_release`]).
-pub fn plan_step(
-    task: Task,
-    k: &Kinematics,
-    geom: &MissionGeom,
-    nz: f64,
-    airframe: &Airframe,
-) -> StepPlan {
-    if task != Task::Aiming {
-        return StepPlan::Full;
-    }
-    match find_release(k, geom, nz, airframe, timing::SUBSTEPS_PER_DECISION) {
-        Some((substeps, predicted_err)) => StepPlan::Release {
-            substeps,
-            predicted_err,
-        },
-        None => StepPlan::Full,
-    }
 }
 
 /// Simulator command: reset an episode from a seed (skydrop-sitl).
@@ -547,37 +525,36 @@ impl Mission {
         }
     }
 
-    /// Lockstep: the plan of the decision period from `k` under the N_z being flown. With a
-    /// release lead, the instant is looked for that much further ahead and the release
-    /// planned that much earlier (at once when the lead reaches past now).
-    pub fn plan(&self, k: &Kinematics) -> StepPlan {
-        let lead = self.lead_steps();
-        if lead == 0 || self.task != Task::Aiming {
-            return plan_step(self.task, k, &self.geom, self.nz, &self.rules.airframe);
-        }
-        let period = timing::SUBSTEPS_PER_DECISION;
-        match find_release(k, &self.geom, self.nz, &self.rules.airframe, period + lead) {
-            Some((j, predicted_err)) if j < period + lead => StepPlan::Release {
-                substeps: j.saturating_sub(lead),
-                predicted_err,
-            },
-            _ => StepPlan::Full,
-        }
-    }
-
-    /// Real time: in aiming, the release found within the next `substeps` physics steps
-    /// (about one fix interval) plus the release lead from `k` under the N_z being flown, as
-    /// (vehicle ms to wait before sending it, the lead early; predicted impact error).
-    pub fn release_ahead(&self, k: &Kinematics, substeps: u32) -> Option<(f64, f64)> {
+    /// In aiming, the release within the next `window` physics steps from `k` under the N_z
+    /// being flown, as (physics steps from now to send it, predicted impact error). With a
+    /// release lead the instant is looked for that much further ahead and sent that much
+    /// earlier (at once when the lead reaches past now).
+    fn release_within(&self, k: &Kinematics, window: u32) -> Option<(u32, f64)> {
         if self.task != Task::Aiming {
             return None;
         }
         let lead = self.lead_steps();
         let af = &self.rules.airframe;
-        find_release(k, &self.geom, self.nz, af, substeps + lead).map(|(j, err)| {
-            let wait = (j.saturating_sub(lead) * timing::PHYSICS_DT_MS) as f64;
-            (wait, err)
-        })
+        find_release(k, &self.geom, self.nz, af, window + lead)
+            .map(|(j, err)| (j.saturating_sub(lead), err))
+    }
+
+    /// Lockstep: the plan of the decision period from `k` under the N_z being flown.
+    pub fn plan(&self, k: &Kinematics) -> StepPlan {
+        match self.release_within(k, timing::SUBSTEPS_PER_DECISION) {
+            Some((substeps, predicted_err)) => StepPlan::Release {
+                substeps,
+                predicted_err,
+            },
+            None => StepPlan::Full,
+        }
+    }
+
+    /// Real time: the release found within the next `substeps` physics steps (about one fix
+    /// interval), as (vehicle ms to wait before sending it; predicted impact error).
+    pub fn release_ahead(&self, k: &Kinematics, substeps: u32) -> Option<(f64, f64)> {
+        self.release_within(k, substeps)
+            .map(|(j, err)| ((j * timing::PHYSICS_DT_MS) as f64, err))
     }
 
     /// A release from `k` would still land within R_fine (worth retrying).

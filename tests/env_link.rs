@@ -223,6 +223,24 @@ fn the_link_env_over_tcp_equals_offline_whatever_the_segmentation() {
     }
 }
 
+/// Flies episode `seed` in both envs with a fixed action sequence (at most `steps`): the same
+/// first observation, then the same step results and observations to the end.
+fn same_episode(off: &mut OfflineEnv, link: &mut LinkEnv, seed: u32, steps: u32, what: &str) {
+    let o1 = off.reset(seed).expect("offline reset").to_vec();
+    let o2 = link.reset(seed).expect("link reset").to_vec();
+    assert_eq!(o1, o2, "{what} seed {seed}: first observation");
+    for i in 0..steps {
+        let a = (0.7 * (i as f32 * 0.13).sin()).clamp(-1.0, 1.0);
+        let s1 = off.step(a).expect("offline step");
+        let s2 = link.step(a).expect("link step");
+        assert_eq!(s1, s2, "{what} seed {seed} step {i}");
+        assert_eq!(off.obs(), link.obs(), "{what} seed {seed} step {i}");
+        if s1.terminated || s1.truncated {
+            break;
+        }
+    }
+}
+
 fn tcp_equals_offline() {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
@@ -255,19 +273,7 @@ fn tcp_equals_offline() {
             LinkEnv::link(&format!("tcp:{}", chopping_proxy(tcp)), cfg).expect("link env")
         };
         for seed in [3u32, 11] {
-            let o1 = off.reset(seed).expect("offline reset").to_vec();
-            let o2 = link.reset(seed).expect("link reset").to_vec();
-            assert_eq!(o1, o2, "{task:?} seed {seed}: first observation");
-            for i in 0..120u32 {
-                let a = (0.7 * (i as f32 * 0.13).sin()).clamp(-1.0, 1.0);
-                let s1 = off.step(a).expect("offline step");
-                let s2 = link.step(a).expect("link step");
-                assert_eq!(s1, s2, "{task:?} seed {seed} step {i}");
-                assert_eq!(off.obs(), link.obs(), "{task:?} seed {seed} step {i}");
-                if s1.terminated || s1.truncated {
-                    break;
-                }
-            }
+            same_episode(&mut off, &mut link, seed, 120, &format!("{task:?}"));
         }
     }
     let _ = stop_tx.send(());
@@ -299,21 +305,8 @@ fn the_envelope_is_the_same_offline_and_over_the_link() {
         let mut off = OfflineEnv::offline(cfg.clone());
         let mut link = LinkEnv::link(&sitl.conn, cfg).expect("link env");
         for seed in [3u32, 4242] {
-            assert_eq!(
-                off.reset(seed).expect("offline reset"),
-                link.reset(seed).expect("link reset")
-            );
+            same_episode(&mut off, &mut link, seed, 150, &format!("{task:?}"));
             assert_eq!(off.port.fc.latency_ms(), 100);
-            for i in 0..150u32 {
-                let a = (0.7 * (i as f32 * 0.13).sin()).clamp(-1.0, 1.0);
-                let s1 = off.step(a).expect("offline step");
-                let s2 = link.step(a).expect("link step");
-                assert_eq!(s1, s2, "{task:?} seed {seed} step {i}");
-                assert_eq!(off.obs(), link.obs(), "{task:?} seed {seed} step {i}");
-                if s1.terminated || s1.truncated {
-                    break;
-                }
-            }
         }
     }
     rt.block_on(sitl.stop());
