@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The README's test command: sets up what the tests need beyond cargo (a Python venv with
-# pymavlink for the real-peer test, Gymnasium and pytest for the Python package), checks
+# pymavlink for the real-peer test, Gymnasium, pytest and Ray for the Python package), checks
 # formatting and lints, builds the Python package into the venv, then runs the whole
 # workspace's tests and the package's pytest suite. Everything builds in the release
 # profile, so after the quick start's `cargo build --release` the tests and the package
@@ -10,12 +10,13 @@ cd "$(dirname "$0")/.."
 PYMAVLINK_VERSION=2.4.49
 GYMNASIUM_VERSION=1.4.0
 PYTEST_VERSION=8.3.5
+RAY_VERSION=2.61.0
 if [ ! -x .venv/bin/python ]; then
     python3 -m venv .venv
 fi
-if ! .venv/bin/python -c "import pymavlink, gymnasium, pytest" 2>/dev/null; then
+if ! .venv/bin/python -c "import pymavlink, gymnasium, pytest, ray" 2>/dev/null; then
     .venv/bin/pip install -q "pymavlink==${PYMAVLINK_VERSION}" "gymnasium==${GYMNASIUM_VERSION}" \
-        "pytest==${PYTEST_VERSION}"
+        "pytest==${PYTEST_VERSION}" "ray==${RAY_VERSION}"
 fi
 export SKYDROP_PYTHON="$PWD/.venv/bin/python"
 export SKYDROP_BIN_DIR="$PWD/target/release"

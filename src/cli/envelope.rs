@@ -41,8 +41,14 @@ pub struct EnvelopeRunArgs {
     pub policies: Vec<EnvelopePolicyArg>,
     /// Guidance model of the learned pair (the aiming model is the same name with `aiming`);
     /// default: the preset's shipped pair.
-    #[arg(long)]
+    #[arg(long, conflicts_with_all = ["guidance_model", "aiming_model"])]
     pub model: Option<PathBuf>,
+    /// Guidance model of the learned pair, any file name (default: the shipped one).
+    #[arg(long)]
+    pub guidance_model: Option<PathBuf>,
+    /// Aiming model of the learned pair, any file name (default: the shipped one).
+    #[arg(long)]
+    pub aiming_model: Option<PathBuf>,
     /// Output directory: envelope.csv, envelope.md, envelope.png (default
     /// runs/envelope-<preset>).
     #[arg(long)]
@@ -72,8 +78,12 @@ fn learned_pair(a: &EnvelopeRunArgs, preset: Preset) -> Result<EnvelopePolicy, C
             )
         }
         None => (
-            default_model_path(preset, Task::Guidance),
-            default_model_path(preset, Task::Aiming),
+            a.guidance_model
+                .clone()
+                .unwrap_or_else(|| default_model_path(preset, Task::Guidance)),
+            a.aiming_model
+                .clone()
+                .unwrap_or_else(|| default_model_path(preset, Task::Aiming)),
         ),
     };
     let missing: Vec<String> = [&g, &am]
@@ -83,7 +93,7 @@ fn learned_pair(a: &EnvelopeRunArgs, preset: Preset) -> Result<EnvelopePolicy, C
         .collect();
     if !missing.is_empty() {
         return Err(CliError::cannot(format!(
-            "the learned pair's model(s) {} are absent (give --model, or leave `learned` out of --policies)",
+            "the learned pair's model(s) {} are absent (give --model or --guidance-model / --aiming-model, or leave `learned` out of --policies)",
             missing.join(", ")
         )));
     }
@@ -98,8 +108,11 @@ fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
     if a.policies.is_empty() {
         return Err(CliError::usage("--policies: name at least one"));
     }
-    if a.model.is_some() && !a.policies.contains(&EnvelopePolicyArg::Learned) {
-        return Err(CliError::usage("--model is for the `learned` policy"));
+    let any_model = a.model.is_some() || a.guidance_model.is_some() || a.aiming_model.is_some();
+    if any_model && !a.policies.contains(&EnvelopePolicyArg::Learned) {
+        return Err(CliError::usage(
+            "--model, --guidance-model and --aiming-model are for the `learned` policy",
+        ));
     }
     let grid = match &a.grid {
         Some(p) => Grid::load(p).map_err(CliError::usage)?,
