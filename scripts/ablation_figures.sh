@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The figures of EXPERIMENTS.md section 3 from runs/ablation (scripts/ablation.sh):
+# The figures of EXPERIMENTS.md section 3 from runs/ablation (`python -m skydrop.sweep sweeps/ablation.toml --out runs/ablation`):
 # training curves per preset/task/hp (every reward and seed in one figure, seeds sharing a
 # colour) and the Monte Carlo tracks of the base and advice runs of seed 1.
 set -euo pipefail

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Markdown tables of the reward ablation (scripts/ablation.sh): one row per run, then the
+"""Markdown tables of the reward ablation (sweeps/ablation.toml): one row per run, then the
 mean over seeds per configuration. Reads RUN/metrics.csv, RUN/actor.json and RUN/eval.json.
 Standard library only.  python3 scripts/ablation_table.py [runs/ablation]"""
 import csv

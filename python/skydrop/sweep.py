@@ -951,4 +951,7 @@ if __name__ == "__main__":
     # Run from the importable module, so that Ray's workers find `execute` and `RunFailed`.
     from skydrop.sweep import main as _main
 
-    sys.exit(_main())
+    try:
+        sys.exit(_main())
+    except BrokenPipeError:  # e.g. --dry-run | head
+        sys.exit(0)
