@@ -811,6 +811,19 @@ def _only(spec, only):
         raise SpecError(f"--only {' '.join(only)}: no run of the spec matches")
 
 
+def _reachable(address):
+    """HOST:PORT and ray://HOST:PORT answer a TCP connect within 10 s (Ray itself keeps
+    retrying an address that does not answer for minutes)."""
+    hp = address[len("ray://"):] if address.startswith("ray://") else address
+    if hp == "auto" or ":" not in hp:
+        return
+    host, port = hp.rsplit(":", 1)
+    try:
+        socket.create_connection((host, int(port)), timeout=10).close()
+    except (OSError, ValueError) as e:
+        raise ConnectionError(f"nothing answers at {hp} ({e})") from None
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(
         prog="python -m skydrop.sweep",
@@ -904,12 +917,18 @@ def main(argv=None):
             print("error: Ray is not installed (pip install 'ray>=2.9'), or run with --local",
                   file=sys.stderr)
             return 2
-        if a.address:
-            ray.init(address=a.address, log_to_driver=False)
-        elif os.environ.get("RAY_ADDRESS"):
-            ray.init(log_to_driver=False)
-        else:
-            ray.init(num_cpus=a.num_cpus, include_dashboard=False, log_to_driver=False)
+        try:
+            if a.address:
+                _reachable(a.address)
+                ray.init(address=a.address, log_to_driver=False)
+            elif os.environ.get("RAY_ADDRESS"):
+                ray.init(log_to_driver=False)
+            else:
+                ray.init(num_cpus=a.num_cpus, include_dashboard=False, log_to_driver=False)
+        except Exception as e:  # Ray raises ConnectionError, RuntimeError, ValueError ...
+            where = a.address or os.environ.get("RAY_ADDRESS") or "a local Ray"
+            print(f"error: cannot start or reach Ray ({where}): {e}", file=sys.stderr)
+            return 3
         cpus = int(ray.cluster_resources().get("CPU", 0))
         mode = f"Ray ({cpus} CPUs)"
         task = ray.remote(execute).options(num_cpus=spec.threads, max_retries=spec.retries,

@@ -7,6 +7,7 @@ import json
 import os
 import pathlib
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -305,3 +306,36 @@ seeds = [1]
         "--preset", "paper", "--env", "offline", "--episodes", "100", "--task", "aiming",
         "--hp", "fast", "--reward", "advice", "--seed", "1"]
     assert s.axis_keys == ["task", "hp", "reward", "seed"]
+
+
+def test_a_failing_run_is_exit_1_and_the_others_are_tabled(tmp_path, skydrop_bin):
+    (tmp_path / "tiny.toml").write_text(TINY)
+    spec = tmp_path / "fail.toml"
+    # Run "run6" trains over a link where nothing answers (port 9, discard).
+    spec.write_text("""
+[sweep]
+retries = 0
+name = "run{checkpoint_every}"
+[base]
+config = "tiny.toml"
+episodes = 5
+[axes]
+checkpoint_every = [5, 6]
+[[rule]]
+when = { checkpoint_every = 6 }
+set = { env = "link:udpout:127.0.0.1:9" }
+""")
+    env = {**os.environ, "SKYDROP": str(skydrop_bin)}
+    p = run_sweep(spec, tmp_path / "out", "--local", env=env)
+    assert p.returncode == 1, p.stderr
+    assert "run6 failed" in p.stderr and "logs/run6.log" in p.stderr, p.stderr
+    rows = list(csv.DictReader(open(tmp_path / "out" / "results.csv")))
+    assert [r["run"] for r in rows] == ["run5"]
+    assert "stopped answering" in (tmp_path / "out" / "logs" / "run6.log").read_text()
+    # Ray that cannot be reached: exit 3, with the address.
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    p = run_sweep(spec, tmp_path / "out2", "--address", f"127.0.0.1:{port}", env=env)
+    assert p.returncode == 3 and f"127.0.0.1:{port}" in p.stderr, p.stderr
