@@ -3,8 +3,9 @@
 //! update + priority update, the way the trainer runs it.
 //!
 //! `cargo bench --bench td3_update` runs itself once per thread count (1 and 2) as a child
-//! process with `RAYON_NUM_THREADS` / `CANDLE_NUM_THREADS` set before candle starts, and
-//! prints medians over repetitions:
+//! process (`skydrop::td3::set_update_threads(N)`, as `skydrop train --threads N`: with 2 the
+//! two critics of the pair run on two threads; candle's own threading stays at 1, as in
+//! `train`), and prints medians over repetitions:
 //! - amortised: the mean over a multiple of `policy_delay` (10) updates, actor every 10th;
 //! - actor every update (`policy_delay = 1`);
 //! - the batch-1 actor forward through candle and through the f32 path.
@@ -91,6 +92,7 @@ fn time_us(n: usize, mut f: impl FnMut()) -> f64 {
 }
 
 fn run(threads: usize) {
+    skydrop::td3::set_update_threads(threads);
     let cfg = Td3Config::paper();
     let shape = NetShape::new(&cfg, OBS, ACT);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -141,8 +143,10 @@ fn main() {
     for threads in [1usize, 2] {
         let out = Command::new(&exe)
             .args(["--threads", &threads.to_string()])
-            .env("RAYON_NUM_THREADS", threads.to_string())
-            .env("CANDLE_NUM_THREADS", threads.to_string())
+            // candle's own matmul threading stays off (slower at these sizes, as `train` runs
+            // it); the update's threads are skydrop's: the two critics on two threads.
+            .env("RAYON_NUM_THREADS", "1")
+            .env("CANDLE_NUM_THREADS", "1")
             .output()
             .unwrap_or_else(|e| panic!("spawn: {e}"));
         let text = String::from_utf8_lossy(&out.stdout);

@@ -52,10 +52,23 @@ pub struct TrainArgs {
     /// Environments stepped together (offline only).
     #[arg(long)]
     pub num_envs: Option<usize>,
+    /// Threads of the update (default: the machine's cores). With 2 or more the two critics
+    /// run on two threads; the run's results are the same bits at any N.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=256))]
+    pub threads: Option<u64>,
 }
 
 /// `skydrop train` (blocking; `stop` is set by Ctrl-C).
 pub fn run_train(a: TrainArgs, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> i32 {
+    let threads = a.threads.map_or_else(
+        || {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        },
+        |n| n as usize,
+    );
+    crate::td3::set_update_threads(threads);
     let flags = TrainFlags {
         task: a.task.map(Into::into),
         preset: a.preset.map(Into::into),

@@ -61,6 +61,7 @@ mod actor;
 mod infer;
 mod kernels;
 mod net;
+mod pair;
 
 use actor::*;
 pub use actor::{average_actors, Actor};
@@ -68,6 +69,8 @@ pub use infer::ActorF32;
 use kernels::*;
 pub use kernels::{fast_tanh, gaussian};
 use net::*;
+use pair::pmm;
+pub use pair::{set_update_threads, update_threads};
 
 /// Errors of the TD3 networks and their files.
 #[derive(Debug, thiserror::Error)]

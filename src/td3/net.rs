@@ -72,7 +72,7 @@ impl Layer {
     /// `act(x W^T + b)` for `x: [n, B, in]` -> `[n, B, out]`.
     pub(crate) fn forward(&self, x: &Tensor, n: usize) -> Result<Tensor> {
         let (w, b) = self.narrowed(n)?;
-        let z = x.matmul(&w.t()?)?;
+        let z = pmm(x, &w.t()?)?;
         z.inplace_op2(&b, &BiasAct(self.act))?;
         Ok(z)
     }
@@ -225,9 +225,9 @@ impl Net {
         let mut g = g_out;
         for (k, layer) in self.layers.iter().enumerate().rev() {
             grads[2 * k + 1] = mask_and_sum(&g, Some(&acts[k + 1]), layer.act, true)?;
-            grads[2 * k] = Some(g.t()?.matmul(&acts[k])?);
+            grads[2 * k] = Some(pmm(&g.t()?, &acts[k])?);
             if k > 0 {
-                g = g.matmul(&layer.w)?;
+                g = pmm(&g, &layer.w)?;
             }
         }
         Ok(grads.into_iter().flatten().collect())
@@ -286,9 +286,9 @@ impl Net {
             grads[2 * li + 1] = mask_and_sum(&g, y, act, weights)?;
             let (w, _) = layer.narrowed(n)?;
             if weights {
-                grads[2 * li] = Some(g.t()?.matmul(&hs[li - 2])?);
+                grads[2 * li] = Some(pmm(&g.t()?, &hs[li - 2])?);
             }
-            g = g.matmul(&w)?;
+            g = pmm(&g, &w)?;
         }
         // g = dL/dh0 with h0 = [relu(s Ws + bs), relu(a Wa + ba)]: one mask for both halves.
         let sums = mask_and_sum(&g, Some(&hs[0]), l[0].act, weights)?;
@@ -296,8 +296,8 @@ impl Net {
         let gs = g.narrow(2, 0, ci)?;
         let ga = g.narrow(2, ci, l[1].out_dim())?;
         if weights {
-            grads[0] = Some(gs.t()?.matmul(s)?);
-            grads[2] = Some(ga.t()?.matmul(a)?);
+            grads[0] = Some(pmm(&gs.t()?, s)?);
+            grads[2] = Some(pmm(&ga.t()?, a)?);
             if let Some(sums) = sums {
                 grads[1] = Some(sums.narrow(1, 0, ci)?.contiguous()?);
                 grads[3] = Some(sums.narrow(1, ci, l[1].out_dim())?.contiguous()?);
@@ -305,7 +305,7 @@ impl Net {
         }
         let input_grad = if input {
             let (wa, _) = l[1].narrowed(n)?;
-            Some(ga.matmul(&wa)?)
+            Some(pmm(&ga, &wa)?)
         } else {
             None
         };

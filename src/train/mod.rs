@@ -250,13 +250,14 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
         return Ok(summary(&p, &td3, false));
     }
     eprintln!(
-        "train: {} {} reward {} hp {} env {} seed {} -> {}\n  td3: {:?}",
+        "train: {} {} reward {} hp {} env {} seed {} threads {} -> {}\n  td3: {:?}",
         cfg.preset,
         cfg.task.name(),
         reward_name(cfg.reward.kind),
         cfg.hp.name(),
         cfg.env,
         cfg.seed,
+        crate::td3::update_threads(),
         run_dir.display(),
         cfg.td3
     );

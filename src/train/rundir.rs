@@ -448,6 +448,7 @@ pub(crate) fn write_model_at(
         "actor_updates": td3.actor_updates(),
         "wall_time_s": p.wall_s,
         "machine": machine(),
+        "threads": crate::td3::update_threads(),
     });
     if cfg.max_wall_s > 0.0 {
         training["max_wall_s"] = serde_json::json!(cfg.max_wall_s);

@@ -1,0 +1,342 @@
+//! The update's matmuls on two threads.
+//!
+//! Every critic matmul is `[2, m, k] x [2, k, n]`: two independent gemms. candle runs them one
+//! after the other (its own threading splits each small gemm and was slower than one thread at
+//! these sizes). [`pmm`] makes the same `gemm` calls candle makes, with the same strides and no
+//! inner threading, and with two update threads runs the second copy on a helper thread while
+//! the caller runs the first; a single copy (the actor, critic 1 in the actor's step) is split
+//! into two halves of its rows instead. Each output element is computed by the same code in the
+//! same order either way, so an update gives the same bits at 1 and at 2 threads, and the same
+//! as candle's own matmul (checked in the tests below and by a whole training run).
+//!
+//! The helper spins for a few hundred microseconds after each job before it parks: the next
+//! matmul comes tens of microseconds later, and a parked thread's wake-up cost about as much
+//! as the split saved (measured with a rayon pool: 1.3x on one pair matmul, 1.05x on an update).
+
+use super::*;
+use candle_core::{CustomOp2, Shape};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::OnceLock;
+
+static THREADS: AtomicUsize = AtomicUsize::new(1);
+
+/// Threads of the TD3 update: 1 runs everything on the caller's thread; 2 or more run the two
+/// critics of the pair on two threads (more are not used). Results do not depend on it.
+pub fn set_update_threads(n: usize) {
+    THREADS.store(n.max(1), Ordering::Relaxed);
+}
+
+/// The threads [`set_update_threads`] set (default 1).
+pub fn update_threads() -> usize {
+    THREADS.load(Ordering::Relaxed)
+}
+
+/// The helper thread: it spins for a while after each job, so that the next critic matmul
+/// (tens of microseconds later) starts at once instead of after a wake-up, then parks.
+struct Helper {
+    /// The posted job (lifetime erased; [`join2`] waits for it before returning).
+    job: std::sync::Mutex<Option<Job>>,
+    /// IDLE, POSTED, DONE or FAILED.
+    state: std::sync::atomic::AtomicU8,
+    /// The helper is parked (or about to be): a poster must unpark it.
+    parked: std::sync::atomic::AtomicBool,
+    thread: OnceLock<std::thread::Thread>,
+    /// One caller at a time (tests run several updates at once; the others go sequential).
+    busy: std::sync::Mutex<()>,
+}
+
+/// A posted closure, its lifetime erased.
+struct Job(*mut (dyn FnMut() + Send));
+// SAFETY: the closure is Send; the pointer is only dereferenced by the helper while the
+// poster waits in `join2`.
+unsafe impl Send for Job {}
+
+const IDLE: u8 = 0;
+const POSTED: u8 = 1;
+const DONE: u8 = 2;
+const FAILED: u8 = 3;
+/// How long the helper spins for the next job before it parks.
+const SPIN: std::time::Duration = std::time::Duration::from_micros(300);
+
+fn helper() -> Option<&'static Helper> {
+    static HELPER: OnceLock<Option<&'static Helper>> = OnceLock::new();
+    *HELPER.get_or_init(|| {
+        let h: &'static Helper = Box::leak(Box::new(Helper {
+            job: std::sync::Mutex::new(None),
+            state: std::sync::atomic::AtomicU8::new(IDLE),
+            parked: std::sync::atomic::AtomicBool::new(false),
+            thread: OnceLock::new(),
+            busy: std::sync::Mutex::new(()),
+        }));
+        let t = std::thread::Builder::new()
+            .name("skydrop-critic-2".into())
+            .spawn(move || helper_loop(h))
+            .ok()?;
+        let _ = h.thread.set(t.thread().clone());
+        Some(h)
+    })
+}
+
+fn helper_loop(h: &'static Helper) {
+    loop {
+        let t0 = std::time::Instant::now();
+        let mut n = 0u32;
+        while h.state.load(Ordering::Acquire) != POSTED {
+            n = n.wrapping_add(1);
+            if n.is_multiple_of(256) && t0.elapsed() > SPIN {
+                h.parked.store(true, Ordering::SeqCst);
+                if h.state.load(Ordering::SeqCst) != POSTED {
+                    std::thread::park();
+                }
+                h.parked.store(false, Ordering::SeqCst);
+            } else {
+                std::hint::spin_loop();
+            }
+        }
+        let job = h.job.lock().ok().and_then(|mut j| j.take());
+        let ok = job.is_some_and(|Job(f)| {
+            // SAFETY: the poster keeps the closure alive until it sees DONE or FAILED.
+            let f = unsafe { &mut *f };
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).is_ok()
+        });
+        h.state
+            .store(if ok { DONE } else { FAILED }, Ordering::Release);
+    }
+}
+
+/// Runs `a` and `b`; with two update threads `b` runs on the helper meanwhile.
+pub(crate) fn join2<A, B>(a: A, b: B)
+where
+    A: FnOnce() + Send,
+    B: FnOnce() + Send,
+{
+    let Some(h) = (update_threads() >= 2).then(helper).flatten() else {
+        a();
+        b();
+        return;
+    };
+    let Ok(_guard) = h.busy.try_lock() else {
+        a();
+        b();
+        return;
+    };
+    let mut b = Some(b);
+    let mut call = move || {
+        if let Some(b) = b.take() {
+            b()
+        }
+    };
+    let f: &mut (dyn FnMut() + Send + '_) = &mut call;
+    // SAFETY: only the lifetime is erased; this function does not return (nor unwind) before
+    // the helper reports DONE or FAILED, so `call` outlives every use of the pointer.
+    let f: *mut (dyn FnMut() + Send + 'static) = unsafe { std::mem::transmute(f) };
+    if let Ok(mut j) = h.job.lock() {
+        *j = Some(Job(f));
+    }
+    h.state.store(POSTED, Ordering::SeqCst);
+    if h.parked.load(Ordering::SeqCst) {
+        if let Some(t) = h.thread.get() {
+            t.unpark();
+        }
+    }
+    let ra = std::panic::catch_unwind(std::panic::AssertUnwindSafe(a));
+    let mut st = h.state.load(Ordering::Acquire);
+    while st == POSTED {
+        std::hint::spin_loop();
+        st = h.state.load(Ordering::Acquire);
+    }
+    h.state.store(IDLE, Ordering::Release);
+    if let Err(p) = ra {
+        std::panic::resume_unwind(p);
+    }
+    assert!(st == DONE, "the critic helper thread's job panicked");
+}
+
+/// A single copy's rows are split over the two threads only from this many per half.
+const MIN_ROWS: usize = 32;
+
+/// `[c, m, k] x [c, k, n] -> [c, m, n]` for any strides, one gemm per copy (see the module).
+struct PairMatmul;
+
+/// One copy's gemm: `dst[m, n] = a[m, k] b[k, n]` with the operands' (row, column) strides.
+#[allow(clippy::too_many_arguments)]
+fn gemm_one(
+    dst: &mut [f32],
+    a: &[f32],
+    (a_rs, a_cs): (usize, usize),
+    b: &[f32],
+    (b_rs, b_cs): (usize, usize),
+    m: usize,
+    n: usize,
+    k: usize,
+) {
+    debug_assert_eq!(dst.len(), m * n);
+    // SAFETY: the caller checked that every (row, column) the strides reach lies inside `a`
+    // and `b`, and `dst` holds m * n contiguous elements written row-major.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.as_ptr(),
+            a_cs as isize,
+            a_rs as isize,
+            b.as_ptr(),
+            b_cs as isize,
+            b_rs as isize,
+            0.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// The last element index `dims` / `strides` reach (from the start offset), +1.
+fn reach(dims: &[usize], strides: &[usize]) -> usize {
+    if dims.contains(&0) {
+        return 0;
+    }
+    1 + dims
+        .iter()
+        .zip(strides)
+        .map(|(d, s)| (d - 1) * s)
+        .sum::<usize>()
+}
+
+impl CustomOp2 for PairMatmul {
+    fn name(&self) -> &'static str {
+        "pair-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(a), CpuStorage::F32(b)) = (s1, s2) else {
+            return Err(candle_core::Error::Msg("pair-matmul: f32 only".into()));
+        };
+        let (da, db) = (l1.dims(), l2.dims());
+        if da.len() != 3 || db.len() != 3 || da[0] != db[0] || da[2] != db[1] {
+            return Err(candle_core::Error::Msg(format!(
+                "pair-matmul: shapes {da:?} x {db:?}"
+            )));
+        }
+        let (c, m, k, n) = (da[0], da[1], da[2], db[2]);
+        let (sa, sb) = (l1.stride(), l2.stride());
+        let a = &a[l1.start_offset()..];
+        let b = &b[l2.start_offset()..];
+        if reach(da, sa) > a.len() || reach(db, sb) > b.len() {
+            return Err(candle_core::Error::Msg(
+                "pair-matmul: a layout reaches past its storage".into(),
+            ));
+        }
+        let mut dst = vec![0.0f32; c * m * n];
+        if m * n > 0 {
+            let copy = |i: usize, d: &mut [f32]| {
+                let ai = &a[(i * sa[0]).min(a.len())..];
+                let bi = &b[(i * sb[0]).min(b.len())..];
+                if k == 0 {
+                    d.fill(0.0);
+                } else {
+                    gemm_one(d, ai, (sa[1], sa[2]), bi, (sb[1], sb[2]), m, n, k);
+                }
+            };
+            if c == 2 {
+                let (d0, d1) = dst.split_at_mut(m * n);
+                join2(|| copy(0, d0), || copy(1, d1));
+            } else if c == 1 && m >= 2 * MIN_ROWS && k > 0 {
+                // One copy (the actor, or critic 1 in the actor's step): two halves of its rows.
+                let h = m / 2;
+                let (d0, d1) = dst.split_at_mut(h * n);
+                let a1 = &a[(h * sa[1]).min(a.len())..];
+                join2(
+                    || gemm_one(d0, a, (sa[1], sa[2]), b, (sb[1], sb[2]), h, n, k),
+                    || gemm_one(d1, a1, (sa[1], sa[2]), b, (sb[1], sb[2]), m - h, n, k),
+                );
+            } else {
+                for (i, d) in dst.chunks_exact_mut(m * n).enumerate() {
+                    copy(i, d);
+                }
+            }
+        }
+        Ok((CpuStorage::F32(dst), Shape::from((c, m, n))))
+    }
+}
+
+/// `a x b` for `[c, m, k]` and `[c, k, n]` tensors: the pair's two gemms on two threads when
+/// the update has them; any other shape goes to candle's matmul.
+pub(crate) fn pmm(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if a.rank() == 3 && b.rank() == 3 && a.dims()[0] <= 2 && a.dtype() == DType::F32 {
+        Ok(a.apply_op2_no_bwd(b, &PairMatmul)?)
+    } else {
+        Ok(a.matmul(b)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pair_matmul_is_candles_matmul_to_the_bit_at_one_and_two_threads() {
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut t = |d: &[usize]| {
+            let v: Vec<f32> = (0..d.iter().product::<usize>())
+                .map(|_| rng.random_range(-1.0f32..1.0))
+                .collect();
+            Tensor::from_vec(v, d, &Device::Cpu).expect("tensor")
+        };
+        // x W^T (a transposed view), g^T h (a transposed lhs), g W, and the n = 1 output layer.
+        let x = t(&[2, 128, 64]);
+        let w = t(&[2, 96, 64]);
+        let g = t(&[2, 128, 96]);
+        let wo = t(&[2, 1, 96]);
+        let cases: Vec<(Tensor, Tensor)> = vec![
+            (x.clone(), w.t().expect("t")),
+            (g.t().expect("t"), x.clone()),
+            (g.clone(), w.clone()),
+            (g.clone(), wo.t().expect("t")),
+            (x.narrow(2, 8, 40).expect("narrow"), t(&[2, 40, 7])),
+            // One copy, split by rows: the actor's layers and critic 1 alone (odd rows too).
+            (
+                x.narrow(0, 0, 1).expect("n"),
+                w.narrow(0, 0, 1).expect("n").t().expect("t"),
+            ),
+            (
+                g.narrow(0, 0, 1).expect("n").t().expect("t"),
+                x.narrow(0, 0, 1).expect("n"),
+            ),
+            (t(&[1, 127, 33]), t(&[1, 33, 5])),
+            (t(&[1, 3, 33]), t(&[1, 33, 5])),
+        ];
+        for threads in [1, 2] {
+            set_update_threads(threads);
+            for (a, b) in &cases {
+                let want = a.matmul(b).expect("candle");
+                let got = pmm(a, b).expect("pair");
+                assert_eq!(got.dims(), want.dims());
+                let (w, g) = (host(&want).expect("w"), host(&got).expect("g"));
+                assert!(
+                    w.iter().zip(&g).all(|(p, q)| p.to_bits() == q.to_bits()),
+                    "pair matmul differs from candle's at {threads} threads: {:?} x {:?}",
+                    a.dims(),
+                    b.dims()
+                );
+            }
+        }
+        set_update_threads(1);
+        // Shapes that are not a pair are refused, not misread.
+        let bad = t(&[2, 3, 4]).apply_op2_no_bwd(&t(&[2, 5, 6]), &PairMatmul);
+        assert!(bad.is_err());
+    }
+}
