@@ -8,7 +8,7 @@ The spec (README "Sweeps"; ``scripts/ablation.toml`` is a full one)::
 
     [sweep]
     command = "train"          # train (default) | eval | envelope: the command of each run
-    threads = 1                # cores per run: Ray's num_cpus, and the run's threads
+    threads = 1                # cores per run: Ray's num_cpus, and the run's --threads
     retries = 3                # a failed or lost run is tried again this many times
     name = "{task}-{reward}-s{seed}"   # run directory name (str.format over the run's flags)
 
