@@ -56,7 +56,6 @@ import fcntl
 import io
 import itertools
 import json
-import math
 import os
 import re
 import shutil
