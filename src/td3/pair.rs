@@ -318,6 +318,10 @@ mod tests {
             ),
             (t(&[1, 127, 33]), t(&[1, 33, 5])),
             (t(&[1, 3, 33]), t(&[1, 33, 5])),
+            // Table 2/3 widths (k = 256) and a deeper reduction (k = 1024, several k blocks).
+            (t(&[1, 128, 256]), t(&[1, 256, 256])),
+            (t(&[2, 128, 256]), t(&[2, 256, 256])),
+            (t(&[1, 256, 1024]), t(&[1, 1024, 64])),
         ];
         for threads in [1, 2] {
             set_update_threads(threads);
