@@ -862,7 +862,11 @@ def main(argv=None):
             print(f"{r.name}: skydrop {spec.command} {' '.join(argv_of(r.flags))}")
         return 0
     out = os.path.abspath(a.out)
-    os.makedirs(out, exist_ok=True)
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:
+        print(f"error: --out {a.out}: cannot make the directory ({e.strerror})", file=sys.stderr)
+        return 2
     work = out
     if a.copy_back:
         work = os.path.join(os.path.expanduser("~"), ".cache", "skydrop-sweep",

@@ -339,3 +339,14 @@ set = { env = "link:udpout:127.0.0.1:9" }
     s.close()
     p = run_sweep(spec, tmp_path / "out2", "--address", f"127.0.0.1:{port}", env=env)
     assert p.returncode == 3 and f"127.0.0.1:{port}" in p.stderr, p.stderr
+
+
+def test_an_unusable_out_or_missing_spec_is_exit_2(tmp_path, skydrop_bin):
+    spec = write_spec(tmp_path)
+    env = {**os.environ, "SKYDROP": str(skydrop_bin)}
+    afile = tmp_path / "a-file"
+    afile.write_text("")
+    p = run_sweep(spec, afile, "--local", env=env)
+    assert p.returncode == 2 and "--out" in p.stderr, p.stderr
+    p = run_sweep(tmp_path / "missing.toml", tmp_path / "o", "--local", env=env)
+    assert p.returncode == 2 and "cannot read it" in p.stderr, p.stderr
