@@ -11,32 +11,7 @@ fn skydrop() -> Command {
 }
 
 /// Tiny networks and warm-up so that a run of a few hundred steps learns for real.
-const TINY: &str = r#"
-task = "aiming"
-preset = "small"
-env = "offline"
-hp = "fast"
-seed = 7
-checkpoint_every = 2
-warmup = "random"
-
-[reward]
-kind = "advice"
-
-[td3]
-batch_size = 16
-buffer_size = 5000
-learning_starts = 40
-# beta constant: runs planned for different totals then sample alike (exact-resume checks)
-per_beta0 = 1.0
-train_every = 1
-actor_input = 8
-actor_hidden_width = 16
-actor_hidden_layers = 1
-critic_input = 8
-critic_hidden_width = 16
-critic_hidden_layers = 1
-"#;
+const TINY: &str = include_str!("fixtures/tiny_train.toml");
 
 fn write_cfg(dir: &Path, text: &str) -> PathBuf {
     let p = dir.join("cfg.toml");

@@ -502,7 +502,7 @@ def execute(job):
     os.makedirs(os.path.join(work, ".sweep"), exist_ok=True)
     os.makedirs(os.path.join(work, "logs"), exist_ok=True)
     threads = str(job["threads"])
-    env = {**os.environ, "RAYON_NUM_THREADS": threads, "CANDLE_NUM_THREADS": threads}
+    env = None  # the children inherit this environment
     binary, cmd, flags = job["binary"], job["command"], job["flags"]
     steps = []
     lock_path = os.path.join(work, ".sweep", job["name"] + ".lock")
@@ -513,77 +513,59 @@ def execute(job):
         with open(os.path.join(work, "logs", job["name"] + ".log"), "a") as log:
             log.write(f"# attempt on {socket.gethostname()} pid {os.getpid()} at "
                       f"{time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+
+            def run(*argv):
+                _run([binary, *argv], log, env, lock_fd)
+
+            def eval_step(fl):
+                if _json_ok(os.path.join(d, "eval.json")):
+                    steps.append("eval skipped")
+                    return
+
+                def make(tmp):
+                    os.makedirs(tmp)
+                    run("eval", *argv_of(fl), "--threads", threads, "--json",
+                        os.path.join(tmp, "eval.json"), "--out", tmp)
+                _atomic_dir(os.path.join(d, "eval"), make)
+                os.replace(os.path.join(d, "eval", "eval.json"), os.path.join(d, "eval.json"))
+                steps.append("eval")
+
+            def envelope_step(fl):
+                if os.path.isfile(os.path.join(d, "envelope", "envelope.csv")):
+                    steps.append("envelope skipped")
+                    return
+                _atomic_dir(os.path.join(d, "envelope"), lambda tmp: run(
+                    "envelope", *argv_of(fl), "--threads", threads, "--out", tmp))
+                steps.append("envelope")
+
             if cmd == "train":
+                tflag = ["--threads", threads] if job["train_threads"] else []
                 if trained(d):
                     steps.append("train skipped (finished)")
                 elif _has_checkpoint(d):
                     budget = {k: flags[k] for k in ("episodes", "total_steps", "max_wall_s")
                               if k in flags}
-                    tflag = ["--threads", threads] if job["train_threads"] else []
-                    _run([binary, "train", "--resume", d, *argv_of(budget), *tflag], log, env,
-                         lock_fd)
+                    run("train", "--resume", d, *argv_of(budget), *tflag)
                     steps.append("train resumed")
                 else:
                     shutil.rmtree(d, ignore_errors=True)
-                    tflag = ["--threads", threads] if job["train_threads"] else []
-                    _run([binary, "train", *argv_of(flags), *tflag, "--out", d], log, env, lock_fd)
+                    run("train", *argv_of(flags), *tflag, "--out", d)
                     steps.append("train")
                 if not trained(d):
                     raise RunFailed(f"train of {job['name']} exited 0 without actor.safetensors "
                                     f"and actor.json")
                 card = _card(d)
                 actor = os.path.join(d, "actor.safetensors")
-                ev = job.get("eval")
-                if ev is not None:
-                    if _json_ok(os.path.join(d, "eval.json")):
-                        steps.append("eval skipped")
-                    else:
-                        fl = {"task": card["task"], "preset": card["preset"],
-                              **_eval_models(card["task"], actor, ev), **ev}
-
-                        def make(tmp, fl=fl):
-                            os.makedirs(tmp)
-                            _run([binary, "eval", *argv_of(fl), "--threads", threads, "--json",
-                                  os.path.join(tmp, "eval.json"), "--out", tmp], log, env,
-                                 lock_fd)
-                        _atomic_dir(os.path.join(d, "eval"), make)
-                        os.replace(os.path.join(d, "eval", "eval.json"),
-                                   os.path.join(d, "eval.json"))
-                        steps.append("eval")
-                envl = job.get("envelope")
-                if envl is not None:
-                    if os.path.isfile(os.path.join(d, "envelope", "envelope.csv")):
-                        steps.append("envelope skipped")
-                    else:
-                        fl = {"preset": card["preset"], f"{card['task']}_model": actor, **envl}
-
-                        def make(tmp, fl=fl):
-                            _run([binary, "envelope", *argv_of(fl), "--threads", threads,
-                                  "--out", tmp], log, env, lock_fd)
-                        _atomic_dir(os.path.join(d, "envelope"), make)
-                        steps.append("envelope")
-            elif cmd == "eval":
-                os.makedirs(d, exist_ok=True)
-                if _json_ok(os.path.join(d, "eval.json")):
-                    steps.append("eval skipped")
-                else:
-                    def make(tmp):
-                        os.makedirs(tmp)
-                        _run([binary, "eval", *argv_of(flags), "--threads", threads, "--json",
-                              os.path.join(tmp, "eval.json"), "--out", tmp], log, env, lock_fd)
-                    _atomic_dir(os.path.join(d, "eval"), make)
-                    os.replace(os.path.join(d, "eval", "eval.json"), os.path.join(d, "eval.json"))
-                    steps.append("eval")
+                if job.get("eval") is not None:
+                    ev = job["eval"]
+                    eval_step({"task": card["task"], "preset": card["preset"],
+                               **_eval_models(card["task"], actor, ev), **ev})
+                if job.get("envelope") is not None:
+                    envelope_step({"preset": card["preset"], f"{card['task']}_model": actor,
+                                   **job["envelope"]})
             else:
                 os.makedirs(d, exist_ok=True)
-                if os.path.isfile(os.path.join(d, "envelope", "envelope.csv")):
-                    steps.append("envelope skipped")
-                else:
-                    def make(tmp):
-                        _run([binary, "envelope", *argv_of(flags), "--threads", threads,
-                              "--out", tmp], log, env, lock_fd)
-                    _atomic_dir(os.path.join(d, "envelope"), make)
-                    steps.append("envelope")
+                (eval_step if cmd == "eval" else envelope_step)(flags)
             log.write(f"# done: {', '.join(steps)} in {time.time() - t0:.1f} s\n")
     finally:
         os.close(lock_fd)

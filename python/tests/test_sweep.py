@@ -16,32 +16,11 @@ import pytest
 
 from skydrop import sweep
 
-# Tiny networks (tests/train.rs's TINY): a run of a few hundred steps learns for real, in
+# Tiny networks (tests/train.rs's fixture): a run of a few hundred steps learns for real, in
 # well under a second per 30 episodes.
-TINY = """
-task = "aiming"
-preset = "small"
-env = "offline"
-hp = "fast"
-seed = 7
-checkpoint_every = 5
-warmup = "random"
-
-[reward]
-kind = "advice"
-
-[td3]
-batch_size = 16
-buffer_size = 5000
-learning_starts = 40
-train_every = 1
-actor_input = 8
-actor_hidden_width = 16
-actor_hidden_layers = 1
-critic_input = 8
-critic_hidden_width = 16
-critic_hidden_layers = 1
-"""
+TINY = (pathlib.Path(__file__).resolve().parents[2] / "tests" / "fixtures" / "tiny_train.toml"
+        ).read_text().replace("checkpoint_every = 2", "checkpoint_every = 5")
+assert "checkpoint_every = 5" in TINY
 
 SPEC = """
 [sweep]
