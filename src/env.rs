@@ -311,6 +311,9 @@ pub struct StepOut {
     pub outcome: Option<Outcome>,
     /// Aiming: the predicted impact error at release.
     pub release_err: Option<f64>,
+    /// Aiming with a precision bonus on the real impact: the SITL's impact report of this
+    /// release (None: not released, or no report came).
+    pub impact: Option<ImpactReport>,
 }
 
 /// How long the learner waits for the vehicle before calling the link dead.
@@ -339,6 +342,9 @@ pub struct Env<P: Port> {
     target: (u8, u8),
     /// Episode over.
     done: bool,
+    /// The episode's payload is released and its fall waited for (the precision bonus on
+    /// the real impact): the report, so [`Env::release_and_wait`] does not release twice.
+    fallen: Option<Option<ImpactReport>>,
 }
 
 /// The offline environment.
@@ -376,6 +382,7 @@ impl<P: Port> Env<P> {
             obs: Vec::with_capacity(16),
             target: (1, 1),
             done: true,
+            fallen: None,
         }
     }
 
@@ -499,6 +506,7 @@ impl<P: Port> Env<P> {
     /// first observation.
     pub fn reset(&mut self, seed: u32) -> Result<&[f32], EnvError> {
         self.mission = None;
+        self.fallen = None;
         let task = self.cfg.task;
         // Keep home across episodes (it never moves); start the rest afresh.
         let home = self.tel.home;
@@ -596,7 +604,20 @@ impl<P: Port> Env<P> {
         };
         let r = self.step_in(action, &mut m, d);
         self.mission = Some(m);
-        r
+        let mut out = r?;
+        let p = self.cfg.reward;
+        if out.release_err.is_some()
+            && p.precision != 0.0
+            && p.precision_error == mdp::PrecisionError::Real
+        {
+            let rep = self.release_and_wait()?;
+            self.fallen = Some(rep);
+            out.impact = rep;
+            if let (Some(r), Some(g)) = (rep, self.geom()) {
+                out.reward += mdp::precision_bonus(&p, g, r.err_m);
+            }
+        }
+        Ok(out)
     }
 
     fn step_in(&mut self, action: f32, m: &mut Mission, d: Derived) -> Result<StepOut, EnvError> {
@@ -652,7 +673,12 @@ impl<P: Port> Env<P> {
         } else {
             end
         };
-        let reward = mdp::reward(&self.cfg.reward, m.task, &m.geom, &d, &d2, reward_end);
+        let mut reward = mdp::reward(&self.cfg.reward, m.task, &m.geom, &d, &d2, reward_end);
+        if let Some(e) = release_err {
+            if self.cfg.reward.precision_error == mdp::PrecisionError::Predicted {
+                reward += mdp::precision_bonus(&self.cfg.reward, &m.geom, e);
+            }
+        }
         self.set_derived(k2, &m.geom, d2);
         let terminated = end.is_some();
         self.done = terminated || truncated;
@@ -662,12 +688,17 @@ impl<P: Port> Env<P> {
             truncated,
             outcome: reward_end,
             release_err,
+            impact: None,
         })
     }
 
     /// Full missions: releases the payload now (DO_GRIPPER) and steps the lockstep vehicle
     /// until it reports the impact (at most fall time + 5 s of vehicle time).
     pub fn release_and_wait(&mut self) -> Result<Option<ImpactReport>, EnvError> {
+        if let Some(rep) = self.fallen {
+            // Released and waited for by the step (the precision bonus on the real impact).
+            return Ok(rep);
+        }
         let r = self.command(MavCmd::MAV_CMD_DO_GRIPPER, [1.0, 0.0, 0.0])?;
         if r != MavResult::MAV_RESULT_ACCEPTED {
             return Err(EnvError::Vehicle(format!("DO_GRIPPER refused: {r:?}")));
@@ -750,5 +781,72 @@ mod tests {
             }
         }
         assert!(ok >= 18, "{ok}/20");
+    }
+
+    /// Flies one aiming episode of `seed` with the expert; returns the releasing step.
+    fn expert_release(env: &mut OfflineEnv, seed: u32) -> Option<StepOut> {
+        env.reset(seed).expect("reset");
+        loop {
+            let (k, g, d) = (
+                *env.kinematics(),
+                env.geom().cloned().expect("geom"),
+                *env.derived().expect("d"),
+            );
+            let nz = crate::expert::command(Task::Aiming, &k, &g, &d, 1.0);
+            let s = env.step(nz as f32).expect("step");
+            if s.terminated || s.truncated {
+                return (s.outcome == Some(Outcome::Success)).then_some(s);
+            }
+        }
+    }
+
+    #[test]
+    fn the_precision_bonus_pays_for_the_predicted_or_the_real_impact() {
+        let sparse = RewardParams {
+            kind: mdp::RewardKind::Sparse,
+            ..Default::default()
+        };
+        let with = |precision, precision_error| RewardParams {
+            precision,
+            precision_error,
+            ..sparse
+        };
+        let mut plain = OfflineEnv::offline(EnvConfig::new(Preset::Small, Task::Aiming, sparse));
+        let mut pred = OfflineEnv::offline(EnvConfig::new(
+            Preset::Small,
+            Task::Aiming,
+            with(2.0, mdp::PrecisionError::Predicted),
+        ));
+        let mut real = OfflineEnv::offline(EnvConfig::new(
+            Preset::Small,
+            Task::Aiming,
+            with(2.0, mdp::PrecisionError::Real),
+        ));
+        let mut checked = 0;
+        for seed in 0..6u32 {
+            let (Some(a), Some(b), Some(c)) = (
+                expert_release(&mut plain, seed),
+                expert_release(&mut pred, seed),
+                expert_release(&mut real, seed),
+            ) else {
+                continue;
+            };
+            // The same flight in all three: only the reward of the release differs.
+            assert_eq!(a.release_err, b.release_err);
+            assert_eq!(a.release_err, c.release_err);
+            assert_eq!(a.reward, 1.0);
+            let e = b.release_err.expect("released");
+            assert!((b.reward - (1.0 + 2.0 * (1.0 - e / 10.0))).abs() < 1e-9);
+            // Real: the step waited for the SITL's impact report and paid for it.
+            assert!(a.impact.is_none() && b.impact.is_none());
+            let rep = c.impact.expect("the SITL reported the impact");
+            let bonus = 2.0 * (1.0 - rep.err_m / 10.0).clamp(0.0, 1.0);
+            assert!((c.reward - (1.0 + bonus)).abs() < 1e-9, "{c:?}");
+            assert!(rep.err_m < 10.0, "a calm expert release lands within R_fine");
+            // A later release_and_wait (the mission's) returns that report, releasing nothing.
+            assert_eq!(real.release_and_wait().expect("report"), Some(rep));
+            checked += 1;
+        }
+        assert!(checked >= 4, "{checked}/6 episodes released in all three");
     }
 }

@@ -51,6 +51,11 @@ pub enum ObsSpec {
     /// Aiming, Eq. 11 plus the predicted impact error's along/cross-track parts (9 values).
     #[serde(rename = "eq11+impact")]
     Eq11Impact,
+    /// Aiming, `eq11+impact` plus the same two parts at the precision scale,
+    /// `tanh(part / R_fine)` (11 values): a metre is 0.1 there, where the linear parts
+    /// (scale e_max) make it 0.002, too fine a step for a network to aim by.
+    #[serde(rename = "eq11+impact+fine")]
+    Eq11ImpactFine,
 }
 
 impl ObsSpec {
@@ -61,6 +66,7 @@ impl ObsSpec {
             ObsSpec::Eq10Width => 14,
             ObsSpec::Eq11 => 7,
             ObsSpec::Eq11Impact => 9,
+            ObsSpec::Eq11ImpactFine => 11,
         }
     }
     /// The spec's name as written in model cards.
@@ -70,13 +76,14 @@ impl ObsSpec {
             ObsSpec::Eq10Width => "eq10+width",
             ObsSpec::Eq11 => "eq11",
             ObsSpec::Eq11Impact => "eq11+impact",
+            ObsSpec::Eq11ImpactFine => "eq11+impact+fine",
         }
     }
     /// The task the spec belongs to.
     pub fn task(self) -> Task {
         match self {
             ObsSpec::Eq10 | ObsSpec::Eq10Width => Task::Guidance,
-            ObsSpec::Eq11 | ObsSpec::Eq11Impact => Task::Aiming,
+            ObsSpec::Eq11 | ObsSpec::Eq11Impact | ObsSpec::Eq11ImpactFine => Task::Aiming,
         }
     }
     /// Value names in order.
@@ -120,6 +127,11 @@ impl ObsSpec {
                 "impact_along",
                 "impact_cross",
             ],
+            ObsSpec::Eq11ImpactFine => {
+                let mut n = ObsSpec::Eq11Impact.names();
+                n.extend(["impact_along_fine", "impact_cross_fine"]);
+                n
+            }
         }
     }
     /// The fixed scales (value / scale is about in [-1, 1]) for `preset`.
@@ -153,6 +165,11 @@ impl ObsSpec {
             }
             ObsSpec::Eq11 => vec![v, h, nz, e, PI, PI / 2.0, a],
             ObsSpec::Eq11Impact => vec![v, h, nz, e, PI, PI / 2.0, a, e, e],
+            ObsSpec::Eq11ImpactFine => {
+                let mut s = ObsSpec::Eq11Impact.scales(preset);
+                s.extend([preset.r_fine_m; 2]);
+                s
+            }
         }
     }
 }
@@ -263,6 +280,28 @@ impl MissionGeom {
         g.area_centre = s.area_centre;
         g
     }
+
+    /// `fly --impact-model live`: the episode constants follow the vehicle at fix `k`: the
+    /// wind becomes `wind_ne` (the newest WIND) and the still-air fall is recomputed for the
+    /// air speed |v - wind| and the height now (an autopilot's VFR_HUD airspeed may be EAS,
+    /// its early wind estimate off, its height and speed vary in turns). For a light-drag
+    /// payload the predicted impact then stays near release + v t_fall whatever the wind
+    /// estimate's error, where a cached fall adds (its airspeed's error) x t_fall.
+    pub fn follow(
+        &mut self,
+        k: &Kinematics,
+        wind_ne: [f64; 2],
+        preset: &PresetConfig,
+        home_alt_amsl_m: f64,
+    ) {
+        let air = (k.vn - wind_ne[0]).hypot(k.ve - wind_ne[1]);
+        if !(air.is_finite() && k.h.is_finite() && k.h > 0.0) {
+            return;
+        }
+        self.wind_ne = wind_ne;
+        self.fall = skydrop_sitl::payload::still_air_fall(air, k.h, &preset.payload, home_alt_amsl_m);
+    }
+
     /// a_payload, m.
     pub fn a_payload(&self) -> f64 {
         self.fall.range_m
@@ -369,7 +408,7 @@ pub fn observation(
                 );
             }
         }
-        ObsSpec::Eq11 | ObsSpec::Eq11Impact => {
+        ObsSpec::Eq11 | ObsSpec::Eq11Impact | ObsSpec::Eq11ImpactFine => {
             let theta = (k.h / d.d_los.max(1e-6)).atan();
             let raw = [
                 v,
@@ -382,12 +421,21 @@ pub fn observation(
                 d.impact_along,
                 d.impact_cross,
             ];
+            let linear = spec.dim().min(raw.len());
             out.extend(
-                raw[..spec.dim()]
+                raw[..linear]
                     .iter()
                     .zip(scales)
                     .map(|(x, s)| (x / s) as f32),
             );
+            if spec == ObsSpec::Eq11ImpactFine {
+                out.extend(
+                    raw[raw.len() - 2..]
+                        .iter()
+                        .zip(&scales[linear..])
+                        .map(|(x, s)| (x / s).tanh() as f32),
+                );
+            }
         }
     }
 }
@@ -462,6 +510,25 @@ pub struct RewardParams {
     pub potential_scale: f64,
     /// lambda_adv.
     pub lambda_adv: f64,
+    /// Aiming precision weight w (our deviation from the paper, whose sparse reward pays the
+    /// same for any release within R_fine): a success released with impact error e earns
+    /// w (1 - e / R_fine) more. 0 (the default) is the paper's reward.
+    pub precision: f64,
+    /// Which impact error the precision bonus pays for.
+    pub precision_error: PrecisionError,
+}
+
+/// The impact error a precision bonus is computed from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PrecisionError {
+    /// The companion's prediction at the release instant (what it aimed at).
+    #[default]
+    Predicted,
+    /// The payload's real impact, reported by the SITL after the fall: the release acts
+    /// on the true state (latency, gusts and the airframe included), so the bonus pays for
+    /// where the payload lands. The step that releases also waits for the impact.
+    Real,
 }
 
 impl Default for RewardParams {
@@ -471,8 +538,21 @@ impl Default for RewardParams {
             gamma: 0.99,
             potential_scale: 1.0,
             lambda_adv: 0.01,
+            precision: 0.0,
+            precision_error: PrecisionError::Predicted,
         }
     }
+}
+
+/// The aiming precision bonus of a release with impact error `err_m` (predicted or real, as
+/// [`RewardParams::precision_error`] says) ([`RewardParams::precision`]): w (1 - e / R_fine),
+/// 0 at the R_fine edge and beyond, w on the target. It is added to a success's reward
+/// whatever the reward kind.
+pub fn precision_bonus(p: &RewardParams, m: &MissionGeom, err_m: f64) -> f64 {
+    if p.precision == 0.0 {
+        return 0.0;
+    }
+    p.precision * (1.0 - err_m / m.r_fine_m).clamp(0.0, 1.0)
 }
 
 /// The potential Phi(s) (Eq. 20-23 guidance, Eq. 26-27 aiming), before potential_scale.
@@ -676,6 +756,23 @@ mod tests {
         assert_eq!(o.len(), 9);
         // theta_los = atan(150/3000) = 0.04996 rad, / (pi/2).
         assert!((o[5] as f64 - 0.049958 / (PI / 2.0)).abs() < 1e-5);
+        // Flying north, 110 m short of the target and 4 m east of it: the payload lands
+        // 100 m ahead, so X_tgt - X_payload is 10 m along and the target 4 m to the left
+        // (cross = -4 m). Fine parts: tanh(10 / 10), tanh(-4 / 10).
+        let k = north(2890.0, 4.0);
+        let d = derive(&k, &m);
+        let sc = ObsSpec::Eq11ImpactFine.scales(&cfg);
+        assert_eq!(sc[9..], [10.0, 10.0]);
+        observation(ObsSpec::Eq11ImpactFine, &sc, &k, &m, &d, &mut o);
+        assert_eq!(o.len(), 11);
+        let e = sc[7];
+        assert!((o[7] as f64 - 10.0 / e).abs() < 1e-6 && (o[8] as f64 + 4.0 / e).abs() < 1e-6);
+        assert!((o[9] as f64 - 1f64.tanh()).abs() < 1e-6);
+        assert!((o[10] as f64 - (-0.4f64).tanh()).abs() < 1e-6);
+        assert_eq!(
+            ObsSpec::Eq11ImpactFine.names()[9..],
+            ["impact_along_fine", "impact_cross_fine"]
+        );
     }
 
     #[test]
@@ -801,6 +898,23 @@ mod tests {
         // Flying away (d_los grows): R_dagger = 0.5, penalty 0.01 * -0.5.
         let r = reward(&adv, Task::Guidance, &m, &d2, &d1, None);
         assert!((r - (0.99 * phi1 - phi2 - 0.005)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn precision_pays_for_the_aim_inside_r_fine() {
+        let m = geom();
+        assert_eq!(m.r_fine_m, 10.0);
+        let off = RewardParams::default();
+        assert_eq!(precision_bonus(&off, &m, 0.5), 0.0);
+        let p = RewardParams {
+            precision: 2.0,
+            ..Default::default()
+        };
+        // w (1 - e / R_fine): 2 on the target, 2 * (1 - 2.5 / 10) = 1.5 at 2.5 m, 0 at R_fine.
+        assert_eq!(precision_bonus(&p, &m, 0.0), 2.0);
+        assert!((precision_bonus(&p, &m, 2.5) - 1.5).abs() < 1e-12);
+        assert_eq!(precision_bonus(&p, &m, 10.0), 0.0);
+        assert_eq!(precision_bonus(&p, &m, 12.0), 0.0);
     }
 
     #[test]

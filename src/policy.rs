@@ -43,7 +43,7 @@ pub enum PolicyError {
 /// Observation part of a model card.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ObsCard {
-    /// The spec (`eq10`, `eq11`, `eq11+impact`).
+    /// The spec (`eq10`, `eq10+width`, `eq11`, `eq11+impact`, `eq11+impact+fine`).
     pub spec: ObsSpec,
     /// Value names in order.
     pub names: Vec<String>,

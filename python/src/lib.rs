@@ -5,6 +5,8 @@
 //!   for one task (guidance, aiming) or a whole mission (guidance, hand-over, aiming,
 //!   release, the payload falling in the SITL);
 //! - [`VecEnv`]: N offline envs stepped in one call with the GIL released;
+//! - [`payload_fall`]: the SITL's ballistic model, to judge a release afterwards (from
+//!   `result.json`'s release state) against an autopilot that does not drop a payload;
 //! - [`export_actor`]: a Python-trained actor as safetensors + model card that `skydrop eval`
 //!   and `skydrop fly` load (checked by loading it back).
 
@@ -49,12 +51,12 @@ fn parse_task(s: &str) -> PyResult<Task> {
 fn parse_spec(s: &str) -> PyResult<ObsSpec> {
     serde_json::from_value(serde_json::Value::String(s.into())).map_err(|_| {
         value_err(format!(
-            "unknown obs_spec '{s}' (expected eq10, eq10+width, eq11 or eq11+impact)"
+            "unknown obs_spec '{s}' (expected eq10, eq10+width, eq11, eq11+impact or eq11+impact+fine)"
         ))
     })
 }
 
-/// `reward`: a JSON object of RewardParams fields (`kind`, `potential_scale`, `lambda_adv`,
+/// `reward`: a JSON object of RewardParams fields (`kind`, `potential_scale`, `lambda_adv`, `precision`,
 /// `gamma`).
 fn parse_reward(json: &str) -> PyResult<RewardParams> {
     serde_json::from_str(json).map_err(|e| value_err(format!("reward: {e}")))
@@ -813,6 +815,42 @@ impl Policy {
     }
 }
 
+/// The SITL's payload fall (`skydrop_sitl::payload::fall`: point mass, ISA density at the
+/// payload's altitude AMSL, RK4 at 0.05 s, cut at flat ground at home's height) of a release
+/// at `pos_ned` (m from home, down negative above it) with ground velocity `vel_ned` (m/s) in
+/// the uniform wind `wind_ne` (m/s, where the air moves to), with the preset's payload;
+/// `home_alt_amsl_m` is home's altitude above mean sea level. Returns the impact
+/// `(north_m, east_m, fall_time_s)`.
+#[pyfunction]
+#[pyo3(signature = (preset, pos_ned, vel_ned, wind_ne=(0.0, 0.0), home_alt_amsl_m=0.0))]
+fn payload_fall(
+    preset: &str,
+    pos_ned: (f64, f64, f64),
+    vel_ned: (f64, f64, f64),
+    wind_ne: (f64, f64),
+    home_alt_amsl_m: f64,
+) -> PyResult<(f64, f64, f64)> {
+    let cfg = parse_preset(preset)?.config();
+    let all = [
+        pos_ned.0, pos_ned.1, pos_ned.2, vel_ned.0, vel_ned.1, vel_ned.2, wind_ne.0, wind_ne.1,
+        home_alt_amsl_m,
+    ];
+    if all.iter().any(|v| !v.is_finite()) {
+        return Err(value_err("payload_fall: every value must be finite"));
+    }
+    let imp = skydrop_sitl::payload::fall(
+        skydrop_sitl::payload::FallState {
+            pos: [pos_ned.0, pos_ned.1, pos_ned.2],
+            vel: [vel_ned.0, vel_ned.1, vel_ned.2],
+        },
+        [wind_ne.0, wind_ne.1],
+        &cfg.payload,
+        home_alt_amsl_m,
+        None,
+    );
+    Ok((imp.n, imp.e, imp.fall_time_s))
+}
+
 /// The package's native module.
 #[pymodule]
 fn _skydrop(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -820,5 +858,6 @@ fn _skydrop(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<VecEnv>()?;
     m.add_class::<Policy>()?;
     m.add_function(wrap_pyfunction!(export_actor, m)?)?;
+    m.add_function(wrap_pyfunction!(payload_fall, m)?)?;
     Ok(())
 }

@@ -222,7 +222,7 @@ def test_an_exported_actor_is_what_skydrop_eval_flies(tmp_path, skydrop_bin):
 def test_a_shipped_model_flies_from_python_as_in_skydrop(skydrop_bin):
     root = skydrop_bin.parents[2]
     pol = skydrop.Policy(str(root / "models" / "small-aiming.safetensors"))
-    assert pol.obs_spec == "eq11+impact"
+    assert pol.obs_spec == "eq11+impact+fine"
     env = SkydropEnv("small", "aiming", obs_spec=pol.obs_spec)
     ok = 0
     for seed in range(7_000_000, 7_000_020):
@@ -259,3 +259,26 @@ def test_relu_actors_as_stable_baselines3_builds_them_fly_in_skydrop(tmp_path, s
     with pytest.raises(ValueError, match="activation"):
         skydrop.export(layers, tmp_path / "x-guidance.safetensors", preset="small", task="guidance",
                        activation="gelu")
+
+
+def test_payload_fall_is_the_sitls_ballistic_model():
+    # A level release from 150 m at 22 m/s in still air: the drag-free fall takes
+    # sqrt(2 h / g) = 5.53 s and goes 121.7 m; drag makes it slower and shorter.
+    n, e, t = skydrop.payload_fall("small", (0.0, 0.0, -150.0), (22.0, 0.0, 0.0))
+    assert e == 0.0
+    assert 0.8 * 121.7 < n < 121.7 and 5.53 < t < 6.5
+    # Home's altitude AMSL thins the air: a little longer.
+    n_high, _, _ = skydrop.payload_fall("small", (0.0, 0.0, -150.0), (22.0, 0.0, 0.0),
+                                        home_alt_amsl_m=584.0)
+    assert n < n_high < 121.7
+    # A 5 m/s wind towards the east drifts it east; a release sinking at 2 m/s falls sooner.
+    _, e_wind, _ = skydrop.payload_fall("small", (0.0, 0.0, -150.0), (22.0, 0.0, 0.0), (0.0, 5.0))
+    assert 0.5 * 5.0 * t < e_wind < 5.0 * t
+    _, _, t_sink = skydrop.payload_fall("small", (0.0, 0.0, -150.0), (22.0, 0.0, 2.0))
+    assert t_sink < t
+    # On the ground already: lands where it is.
+    assert skydrop.payload_fall("small", (3.0, 4.0, 0.0), (22.0, 0.0, 0.0)) == (3.0, 4.0, 0.0)
+    with pytest.raises(ValueError, match="finite"):
+        skydrop.payload_fall("small", (0.0, 0.0, float("nan")), (22.0, 0.0, 0.0))
+    with pytest.raises(ValueError):
+        skydrop.payload_fall("huge", (0.0, 0.0, -150.0), (22.0, 0.0, 0.0))

@@ -47,6 +47,12 @@ pub struct FlyArgs {
     /// Release this many ms before the predicted instant (link and gripper latency).
     #[arg(long, default_value_t = 0)]
     pub release_lead_ms: u32,
+    /// Impact predictor: `cached` (the fall and wind read once at the start, as training and
+    /// eval use) or `live` (the fall recomputed on every fix from the air speed |v - wind|
+    /// and the height, the wind from the newest WIND: for a real autopilot, e.g. ArduPlane,
+    /// whose VFR_HUD airspeed is EAS and whose wind estimate settles in flight).
+    #[arg(long, value_enum, default_value = "cached")]
+    pub impact_model: ImpactModelArg,
     /// Own MAVLink system id.
     #[arg(long, default_value_t = 255)]
     pub sysid: u8,
@@ -287,6 +293,7 @@ async fn fly(a: FlyArgs) -> Result<i32, CliError> {
     };
     fc.release = a.release;
     fc.release_lead_ms = a.release_lead_ms;
+    fc.live_impact = a.impact_model == ImpactModelArg::Live;
     fc.threat_margin_m = a.threat_margin;
     fc.area_margin_m = a.area_margin;
     fc.link_timeout = Duration::from_secs_f64(a.link_timeout.max(1.0));

@@ -76,6 +76,15 @@ pub enum SetpointArg {
     YawRate,
 }
 
+/// `fly --impact-model`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ImpactModelArg {
+    /// The fall and wind read once at the start (as training and eval).
+    Cached,
+    /// The fall recomputed on every fix from the air speed and height, the newest wind.
+    Live,
+}
+
 /// Subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {

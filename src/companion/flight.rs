@@ -253,6 +253,11 @@ impl Flight<'_> {
             let Some(k) = self.kin() else {
                 return End::Failed(ResultOutcome::Aborted);
             };
+            if self.cfg.live_impact {
+                m.geom.follow(&k, self.s.tel.wind_ne, &self.cfg.preset, self.home.geo.alt_m);
+                self.geom.wind_ne = m.geom.wind_ne;
+                self.geom.fall = m.geom.fall;
+            }
             let d = derive(&k, &m.geom);
             self.min_edge = self.min_edge.min(d.min_edge);
             self.track.push(TrackPoint {
@@ -380,6 +385,11 @@ pub(crate) async fn finish(
                 alt_m: k.h,
                 groundspeed_m_s: k.groundspeed(),
                 time_s: k.time_ms.saturating_sub(f.start_ms) as f64 / 1000.0,
+                n_m: k.n,
+                e_m: k.e,
+                vn_m_s: k.vn,
+                ve_m_s: k.ve,
+                vd_m_s: f.s.tel.fix.map_or(0.0, |x| f64::from(x.vz) / 100.0),
             });
             let imp = payload::fall(
                 FallState {

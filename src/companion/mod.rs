@@ -105,6 +105,10 @@ pub struct FlyConfig {
     pub release: ReleaseMethod,
     /// Release this much earlier than the predicted instant (latency), ms.
     pub release_lead_ms: u32,
+    /// `live`: the impact predictor follows the vehicle (the fall recomputed on every fix
+    /// from the air speed |v - wind| and the height, the wind from the newest WIND) instead
+    /// of the episode constants cached at the start, as the envs and training use.
+    pub live_impact: bool,
     /// Abort when closer than this to a threat's edge, m.
     pub threat_margin_m: f64,
     /// Abort when closer than this to the mission area's edge, m (outside: out_of_area).
@@ -131,6 +135,7 @@ impl FlyConfig {
             setpoint: SetpointForm::Bank,
             release: ReleaseMethod::Gripper,
             release_lead_ms: 0,
+            live_impact: false,
             threat_margin_m: 0.0,
             area_margin_m: 0.0,
             link_timeout: Duration::from_secs(30),

@@ -143,6 +143,23 @@ pub struct Release {
     pub groundspeed_m_s: f64,
     /// Flight time at release, s since the policy took control.
     pub time_s: f64,
+    /// Metres north of home at release (the companion's local frame): with the velocity and
+    /// `alt_m` the whole release state, so the fall can be judged afterwards with any wind
+    /// (against an autopilot that does not simulate the payload, such as ArduPlane SITL).
+    #[serde(default)]
+    pub n_m: f64,
+    /// Metres east of home at release.
+    #[serde(default)]
+    pub e_m: f64,
+    /// Ground velocity north at release, m/s.
+    #[serde(default)]
+    pub vn_m_s: f64,
+    /// Ground velocity east at release, m/s.
+    #[serde(default)]
+    pub ve_m_s: f64,
+    /// Ground velocity down at release, m/s (GLOBAL_POSITION_INT vz of the newest fix).
+    #[serde(default)]
+    pub vd_m_s: f64,
 }
 
 /// `result.json` of `fly` and `demo`.
@@ -529,6 +546,11 @@ mod tests {
                 alt_m: 150.0,
                 groundspeed_m_s: 22.0,
                 time_s: 200.0,
+                n_m: 2950.0,
+                e_m: 980.0,
+                vn_m_s: 21.0,
+                ve_m_s: 6.5,
+                vd_m_s: -0.2,
             }),
             min_threat_edge_m: 84.0,
         }
@@ -557,7 +579,18 @@ mod tests {
         );
         assert_eq!(
             keys(&v["release"]),
-            sorted(&["lat", "lon", "alt_m", "groundspeed_m_s", "time_s"])
+            sorted(&[
+                "lat",
+                "lon",
+                "alt_m",
+                "groundspeed_m_s",
+                "time_s",
+                "n_m",
+                "e_m",
+                "vn_m_s",
+                "ve_m_s",
+                "vd_m_s"
+            ])
         );
         assert_eq!(v["outcome"], "success");
         assert_eq!(v["impact_error_source"], "vehicle");

@@ -81,7 +81,7 @@ pub struct TrainConfig {
     pub obs_spec: Option<ObsSpec>,
     /// Start from this run's (or checkpoint directory's) networks: the paper's transfer.
     pub init: Option<PathBuf>,
-    /// Reward: `kind` (sparse, base, advice), `potential_scale`, `lambda_adv`; its `gamma`
+    /// Reward: `kind` (sparse, base, advice), `potential_scale`, `lambda_adv`, `precision`; its `gamma`
     /// is always the learner's `td3.gamma`.
     pub reward: RewardParams,
     /// Simulator parameters of the offline env (eta_turn / tau and their per-episode

@@ -1,0 +1,224 @@
+#!/usr/bin/env python3
+"""Flies skydrop missions against a real ArduPlane SITL and judges each drop (issue 15,
+section 3; EXPERIMENTS.md section 9). ArduPlane is built outside the repo by
+../shared/arduplane/build.sh; this script only drives its rig.sh and `skydrop fly`.
+
+For every mission file x wind x policy: starts ArduPlane SITL instance I with rig.sh (armed,
+GUIDED loiter at the mission's alt_m), sets SIM_WIND_SPD / SIM_WIND_DIR (SIM_WIND_T 1: the
+same wind at every height, SIM_WIND_TURB 0) over SERIAL1, runs
+`skydrop fly --connect tcp:127.0.0.1:5760+10I --preset small --mission FILE`, stops the SITL,
+and judges the release: ArduPlane does not drop a payload, so the impact is computed from the
+release state in result.json (position, ground velocity with its vertical part, height above
+home) with the SITL's own ballistic model (skydrop.payload_fall) in the wind that was set.
+A flight succeeds when the vehicle ACCEPTED the release, no fence was breached, and that
+judged impact is within R_fine (10 m) of the target.
+
+  .venv/bin/python scripts/arduplane_flights.py --out runs/arduplane \
+      [--missions 'missions/ap*.toml'] [--winds 0,5] [--wind-from 270] \
+      [--policies model,expert] [--speedup 4] [--instance 0] [--rig PATH] [--skydrop PATH]
+      [--fly-args '--impact-model live']
+
+Writes OUT/<mission>-w<speed>-<policy>/ (fly's result.json, flight.tlog, trajectory.png, and
+fly.log / rig.log), OUT/flights.csv (one row per flight) and OUT/flights.md (the table).
+A flight already judged (its row in flights.csv) is not flown again. Needs pymavlink and the
+skydrop package in the Python that runs it (scripts/test.sh's .venv has both) and an
+ArduPlane SITL (ARDUPLANE_HOME, default ~/arduplane)."""
+import argparse
+import csv
+import glob
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+
+os.environ.setdefault("MAVLINK20", "1")
+
+HOME_ALT_AMSL = 584.0  # rig.sh's home (CMAC), as ARDUPLANE_HOME_LOC's default
+R_FINE = 10.0
+FIELDS = ["mission", "wind_m_s", "wind_from_deg", "policy", "outcome", "released", "breach",
+          "success", "judged_impact_error_m", "predicted_impact_error_m", "flight_time_s",
+          "min_threat_edge_m", "release_alt_m", "release_groundspeed_m_s", "release_vd_m_s",
+          "fall_time_s"]
+
+
+def wind_ne(speed, from_deg):
+    """SIM_WIND_DIR is where the wind blows from; skydrop's wind is where the air moves to."""
+    a = math.radians(from_deg)
+    return (-speed * math.cos(a), -speed * math.sin(a))
+
+
+def set_wind(port, speed, from_deg, timeout=20.0):
+    from pymavlink import mavutil
+    c = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=253,
+                                   source_component=190, autoreconnect=False)
+    if c.wait_heartbeat(timeout=timeout) is None:
+        raise RuntimeError(f"no HEARTBEAT on tcp {port}")
+    want = {"SIM_WIND_SPD": speed, "SIM_WIND_DIR": from_deg, "SIM_WIND_T": 1.0,
+            "SIM_WIND_TURB": 0.0}
+    for name, value in want.items():
+        end = time.monotonic() + timeout
+        while True:
+            if time.monotonic() > end:
+                raise RuntimeError(f"{name} was not set")
+            c.param_set_send(name, value)
+            m = c.recv_match(type="PARAM_VALUE", blocking=True, timeout=1.0)
+            if m is not None and m.param_id == name and abs(m.param_value - value) < 1e-3:
+                break
+    c.close()
+
+
+def judge(res, target, wind):
+    import skydrop
+    r = res.get("release")
+    if not r:
+        return None, None
+    imp = skydrop.payload_fall("small", (r["n_m"], r["e_m"], -r["alt_m"]),
+                               (r["vn_m_s"], r["ve_m_s"], r["vd_m_s"]), wind, HOME_ALT_AMSL)
+    return math.hypot(imp[0] - target[0], imp[1] - target[1]), imp[2]
+
+
+def kill(pid):
+    try:
+        os.kill(pid, signal.SIGTERM)
+        for _ in range(20):
+            time.sleep(0.1)
+            os.kill(pid, 0)
+        os.kill(pid, signal.SIGKILL)
+    except OSError:
+        pass
+
+
+def fly_one(a, mission, speed, policy, d):
+    spec = tomllib.load(open(mission, "rb"))
+    os.makedirs(d, exist_ok=True)
+    port0, port1 = 5760 + 10 * a.instance, 5762 + 10 * a.instance
+    rig = subprocess.run([a.rig, "-I", str(a.instance), "-a", str(spec["alt_m"]), "-s",
+                          str(a.speedup)], capture_output=True, text=True)
+    open(os.path.join(d, "rig.log"), "w").write(rig.stdout + rig.stderr)
+    pid = None
+    for line in rig.stdout.splitlines():
+        if line.startswith("ARDUPLANE_PID="):
+            pid = int(line.split("=", 1)[1])
+        elif line.startswith("started arduplane pid") and pid is None:
+            pid = int(line.split()[3])
+    if rig.returncode != 0:
+        if pid:
+            kill(pid)
+        raise RuntimeError(f"rig.sh failed: {rig.stdout.strip().splitlines()[-1:]}")
+    try:
+        set_wind(port1, speed, a.wind_from)
+        cmd = [a.skydrop, "fly", "--connect", f"tcp:127.0.0.1:{port0}", "--preset", "small",
+               "--mission", mission, "--out", d]
+        if policy != "model":
+            cmd += ["--policy", policy]
+        cmd += a.fly_args.split()
+        with open(os.path.join(d, "fly.log"), "w") as log:
+            p = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT,
+                               timeout=60 + 900 / a.speedup)
+        log_rc = p.returncode
+    finally:
+        kill(pid)
+    path = os.path.join(d, "result.json")
+    if not os.path.exists(path):
+        raise RuntimeError(f"fly exited {log_rc} without result.json (see {d}/fly.log)")
+    res = json.load(open(path))
+    target = (spec["target"]["n"], spec["target"]["e"])
+    err, fall_t = judge(res, target, wind_ne(speed, a.wind_from))
+    rel = res.get("release") or {}
+    released = res["outcome"] not in ("release_failed",) and bool(rel)
+    breach = res["outcome"] == "breach" or (res.get("min_threat_edge_m") or 1e9) < 0
+    ok = released and not breach and err is not None and err <= R_FINE
+    return {"mission": os.path.basename(mission).removesuffix(".toml"), "wind_m_s": speed,
+            "wind_from_deg": a.wind_from, "policy": policy, "outcome": res["outcome"],
+            "released": released, "breach": breach, "success": ok,
+            "judged_impact_error_m": err, "predicted_impact_error_m":
+            res.get("predicted_impact_error_m"), "flight_time_s": res.get("flight_time_s"),
+            "min_threat_edge_m": res.get("min_threat_edge_m"), "release_alt_m": rel.get("alt_m"),
+            "release_groundspeed_m_s": rel.get("groundspeed_m_s"),
+            "release_vd_m_s": rel.get("vd_m_s"), "fall_time_s": fall_t}
+
+
+def fmt(v, nd=2):
+    return "" if v is None or v == "" else (f"{float(v):.{nd}f}")
+
+
+def table(rows):
+    out = ["| wind m/s | policy | flights | success | breaches | median judged impact error | "
+           "median predicted | median flight time s |", "|---|---|---|---|---|---|---|---|"]
+    keys = sorted({(float(r["wind_m_s"]), r["policy"]) for r in rows})
+    for w, pol in keys:
+        rs = [r for r in rows if float(r["wind_m_s"]) == w and r["policy"] == pol]
+        med = lambda k: fmt(sorted(float(r[k]) for r in rs if r[k] not in ("", None))[
+            len([r for r in rs if r[k] not in ("", None)]) // 2]) if any(
+            r[k] not in ("", None) for r in rs) else ""
+        succ = sum(str(r["success"]) == "True" for r in rs)
+        br = sum(str(r["breach"]) == "True" for r in rs)
+        out.append(f"| {w:g} | {pol} | {len(rs)} | {succ}/{len(rs)} | {br} | "
+                   f"{med('judged_impact_error_m')} m | {med('predicted_impact_error_m')} m | "
+                   f"{med('flight_time_s')} |")
+    out += ["", "| mission | wind | policy | outcome | judged impact m | predicted m | "
+            "flight s | min threat edge m |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['mission']} | {float(r['wind_m_s']):g} | {r['policy']} | {r['outcome']} "
+                   f"| {fmt(r['judged_impact_error_m'])} | {fmt(r['predicted_impact_error_m'])} "
+                   f"| {fmt(r['flight_time_s'], 1)} | {fmt(r['min_threat_edge_m'], 0)} |")
+    return "\n".join(out) + "\n"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--missions", default="missions/ap*.toml")
+    ap.add_argument("--winds", default="0,5")
+    ap.add_argument("--wind-from", type=float, default=270.0)
+    ap.add_argument("--policies", default="model,expert")
+    ap.add_argument("--speedup", type=float, default=4.0)
+    ap.add_argument("--instance", type=int, default=0)
+    ap.add_argument("--rig", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
+                                                  "..", "..", "shared", "arduplane", "rig.sh"))
+    ap.add_argument("--skydrop", default="target/release/skydrop")
+    ap.add_argument("--fly-args", default="", help="more `skydrop fly` flags, e.g. "
+                    "'--impact-model live'")
+    a = ap.parse_args()
+    missions = sorted(glob.glob(a.missions))
+    if not missions:
+        sys.exit(f"error: --missions {a.missions} matches no file")
+    if not os.path.exists(a.rig):
+        sys.exit(f"error: --rig {a.rig} not found")
+    os.makedirs(a.out, exist_ok=True)
+    csv_path = os.path.join(a.out, "flights.csv")
+    rows = list(csv.DictReader(open(csv_path))) if os.path.exists(csv_path) else []
+    done = {(r["mission"], float(r["wind_m_s"]), r["policy"]) for r in rows}
+    for w in [float(x) for x in a.winds.split(",")]:
+        for m in missions:
+            for pol in a.policies.split(","):
+                name = os.path.basename(m).removesuffix(".toml")
+                if (name, w, pol) in done:
+                    continue
+                d = os.path.join(a.out, f"{name}-w{w:g}-{pol}")
+                t0 = time.monotonic()
+                try:
+                    row = fly_one(a, m, w, pol, d)
+                except Exception as e:  # one flight's failure is reported, the rest fly
+                    print(f"{name} wind {w:g} {pol}: FAILED to fly: {e}", flush=True)
+                    continue
+                rows.append(row)
+                with open(csv_path + ".part", "w", newline="") as f:
+                    wr = csv.DictWriter(f, fieldnames=FIELDS)
+                    wr.writeheader()
+                    wr.writerows(rows)
+                os.replace(csv_path + ".part", csv_path)
+                print(f"{name} wind {w:g} {pol}: {row['outcome']} judged "
+                      f"{fmt(row['judged_impact_error_m'])} m, predicted "
+                      f"{fmt(row['predicted_impact_error_m'])} m ({time.monotonic() - t0:.0f} s)",
+                      flush=True)
+    open(os.path.join(a.out, "flights.md"), "w").write(table(rows))
+    print(table(rows))
+
+
+if __name__ == "__main__":
+    main()
