@@ -16,7 +16,7 @@ judged impact is within R_fine (10 m) of the target.
   .venv/bin/python scripts/arduplane_flights.py --out runs/arduplane \
       [--missions 'missions/ap*.toml'] [--winds 0,5] [--wind-from 270] \
       [--policies model,expert] [--speedup 4] [--instance 0] [--rig PATH] [--skydrop PATH]
-      [--fly-args '--impact-model live']
+      [--fly-args '--impact-model live'] [--sitl skydrop --sitl-args '--eta-turn 0.755']
 
 Writes OUT/<mission>-w<speed>-<policy>/ (fly's result.json, flight.tlog, trajectory.png, and
 fly.log / rig.log), OUT/flights.csv (one row per flight) and OUT/flights.md (the table).
@@ -42,7 +42,7 @@ R_FINE = 10.0
 FIELDS = ["mission", "wind_m_s", "wind_from_deg", "policy", "outcome", "released", "breach",
           "success", "judged_impact_error_m", "predicted_impact_error_m", "flight_time_s",
           "min_threat_edge_m", "release_alt_m", "release_groundspeed_m_s", "release_vd_m_s",
-          "fall_time_s"]
+          "fall_time_s", "reported_impact_error_m"]
 
 
 def wind_ne(speed, from_deg):
@@ -92,9 +92,44 @@ def kill(pid):
         pass
 
 
+def free_port():
+    import socket
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def fly_skydrop_sitl(a, mission, speed, policy, d):
+    """The same flight against skydrop-sitl (lockstep, the mission file as its scenario, the
+    airframe of --sitl-args), for comparison: its own impact report is in result.json."""
+    w = wind_ne(speed, a.wind_from)
+    port = free_port()
+    sitl = subprocess.Popen([a.skydrop + "-sitl", "--preset", "small", "--scenario", mission,
+                             "--lockstep", "--udpin", f"127.0.0.1:{port}", "--tcp", "127.0.0.1:0",
+                             "--out", f"udp:127.0.0.1:{free_port()}",
+                             f"--wind={w[0]},{w[1]}", "--home",
+                             f"-35.363261,149.165230,{HOME_ALT_AMSL}"] + a.sitl_args.split(),
+                            stdout=open(os.path.join(d, "sitl.log"), "w"), stderr=subprocess.STDOUT)
+    try:
+        time.sleep(0.5)
+        cmd = [a.skydrop, "fly", "--connect", f"udpout:127.0.0.1:{port}", "--preset", "small",
+               "--out", d]
+        if policy != "model":
+            cmd += ["--policy", policy]
+        cmd += a.fly_args.split()
+        with open(os.path.join(d, "fly.log"), "w") as log:
+            return subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, timeout=300).returncode
+    finally:
+        sitl.terminate()
+        sitl.wait(timeout=10)
+
+
 def fly_one(a, mission, speed, policy, d):
     spec = tomllib.load(open(mission, "rb"))
     os.makedirs(d, exist_ok=True)
+    if a.sitl == "skydrop":
+        log_rc = fly_skydrop_sitl(a, mission, speed, policy, d)
+        return judged_row(a, d, spec, mission, speed, policy, log_rc)
     port0, port1 = 5760 + 10 * a.instance, 5762 + 10 * a.instance
     rig = subprocess.run([a.rig, "-I", str(a.instance), "-a", str(spec["alt_m"]), "-s",
                           str(a.speedup)], capture_output=True, text=True)
@@ -122,6 +157,10 @@ def fly_one(a, mission, speed, policy, d):
         log_rc = p.returncode
     finally:
         kill(pid)
+    return judged_row(a, d, spec, mission, speed, policy, log_rc)
+
+
+def judged_row(a, d, spec, mission, speed, policy, log_rc):
     path = os.path.join(d, "result.json")
     if not os.path.exists(path):
         raise RuntimeError(f"fly exited {log_rc} without result.json (see {d}/fly.log)")
@@ -139,7 +178,8 @@ def fly_one(a, mission, speed, policy, d):
             res.get("predicted_impact_error_m"), "flight_time_s": res.get("flight_time_s"),
             "min_threat_edge_m": res.get("min_threat_edge_m"), "release_alt_m": rel.get("alt_m"),
             "release_groundspeed_m_s": rel.get("groundspeed_m_s"),
-            "release_vd_m_s": rel.get("vd_m_s"), "fall_time_s": fall_t}
+            "release_vd_m_s": rel.get("vd_m_s"), "fall_time_s": fall_t,
+            "reported_impact_error_m": res.get("reported_impact_error_m")}
 
 
 def fmt(v, nd=2):
@@ -181,13 +221,18 @@ def main():
     ap.add_argument("--rig", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
                                                   "..", "..", "shared", "arduplane", "rig.sh"))
     ap.add_argument("--skydrop", default="target/release/skydrop")
+    ap.add_argument("--sitl", choices=["arduplane", "skydrop"], default="arduplane",
+                    help="fly against ArduPlane SITL (rig.sh) or, to compare, skydrop-sitl "
+                         "--lockstep with the mission as its scenario")
+    ap.add_argument("--sitl-args", default="", help="skydrop-sitl flags, e.g. "
+                    "'--eta-turn 0.755 --tau-s 0.51' (the airframe ArduPlane measured)")
     ap.add_argument("--fly-args", default="", help="more `skydrop fly` flags, e.g. "
                     "'--impact-model live'")
     a = ap.parse_args()
     missions = sorted(glob.glob(a.missions))
     if not missions:
         sys.exit(f"error: --missions {a.missions} matches no file")
-    if not os.path.exists(a.rig):
+    if a.sitl == "arduplane" and not os.path.exists(a.rig):
         sys.exit(f"error: --rig {a.rig} not found")
     os.makedirs(a.out, exist_ok=True)
     csv_path = os.path.join(a.out, "flights.csv")

@@ -10,7 +10,7 @@ scripts/arduplane_flights.py writes) and prints, pooled over the flights:
 - turn efficiency eta: the course rate (GLOBAL_POSITION_INT vx, vy) over g N_z / V, least
   squares through the origin on samples with |N_z| > 0.1 (skydrop-sitl: psi_dot = eta g N_z / V);
 - height and airspeed in turns: the mean change of relative_alt (m) and VFR_HUD airspeed (m/s)
-  per unit |N_z|, against wings level.
+  per unit |N_z|, against the same flight's wings-level mean (and the wings-level spread).
 
   .venv/bin/python scripts/arduplane_response.py runs/arduplane/*/ [--json OUT.json]
 
@@ -67,24 +67,30 @@ def cmd_at(cmd, t, dead):
 
 
 def lag_fit(flights, dead):
+    """Least squares of the exact discrete first-order step a1 - a0 = (c - a0)(1 - e^(-dt/tau))
+    over samples of the median interval dt (10 Hz from ArduPlane, 2 Hz from a lockstep SITL)."""
+    dts = sorted(t1 - t0 for att, _, _, _ in flights for (t0, _), (t1, _) in zip(att, att[1:]))
+    if not dts:
+        return None
+    dt0 = dts[len(dts) // 2]
     sxx = sxy = syy = 0.0
     n = 0
     for att, _, _, cmd in flights:
         for (t0, a0), (t1, a1) in zip(att, att[1:]):
-            dt = t1 - t0
             c = cmd_at(cmd, t0, dead)
-            if c is None or not (0.0 < dt < 0.5):
+            if c is None or abs((t1 - t0) - dt0) > 0.2 * dt0:
                 continue
-            x, y = c - a0, (a1 - a0) / dt
+            x, y = c - a0, a1 - a0
             sxx += x * x
             sxy += x * y
             syy += y * y
             n += 1
     if n < 10 or sxx == 0.0:
         return None
-    k = sxy / sxx  # 1 / tau
+    k = sxy / sxx  # 1 - e^(-dt/tau)
     resid = syy - k * sxy
-    return (1.0 / k if k > 0 else float("inf")), resid / n, n
+    tau = -dt0 / math.log(1.0 - k) if 0.0 < k < 1.0 else float("inf")
+    return tau, resid / n, n
 
 
 def main():
@@ -107,12 +113,12 @@ def main():
     # Turn efficiency: course rate against g N_z / V.
     sxx = sxy = 0.0
     n_eta = 0
-    lvl_h, lvl_v, turn = [], [], []
+    lvl_h, turn = [], []
     for att, pos, hud, _ in flights:
         ai = 0
         for (t0, vx0, vy0, h0), (t1, vx1, vy1, h1) in zip(pos, pos[1:]):
             dt = t1 - t0
-            if not (0.0 < dt < 0.5):
+            if not (0.0 < dt <= 0.6):
                 continue
             c0, c1 = math.atan2(vy0, vx0), math.atan2(vy1, vx1)
             rate = math.remainder(c1 - c0, 2 * math.pi) / dt
@@ -128,6 +134,7 @@ def main():
                 sxy += x * rate
                 n_eta += 1
         hi = 0
+        samples = []
         for (t, _, _, h) in pos:
             while hi + 1 < len(hud) and hud[hi + 1][0] <= t:
                 hi += 1
@@ -143,10 +150,13 @@ def main():
             j = lo if j is None else j
             if not att or not hud:
                 continue
-            nz = abs(att[j][1])
-            (lvl_h if nz < 0.05 else turn).append((nz, h, hud[hi][1]))
-            if nz < 0.05:
-                lvl_v.append(hud[hi][1])
+            samples.append((abs(att[j][1]), h, hud[hi][1]))
+        level = [x for x in samples if x[0] < 0.05]
+        if level:
+            h0 = sum(x[1] for x in level) / len(level)
+            v0 = sum(x[2] for x in level) / len(level)
+            lvl_h += [(0.0, x[1] - h0, x[2] - v0, x[1], x[2]) for x in level]
+            turn += [(x[0], x[1] - h0, x[2] - v0) for x in samples if x[0] >= 0.05]
     out = {"flights": len(flights)}
     if best:
         out["bank_lag_tau_s"] = best[1]
@@ -156,13 +166,12 @@ def main():
         out["turn_efficiency_eta"] = sxy / sxx
         out["turn_samples"] = n_eta
     if lvl_h and turn:
-        h0 = sum(x[1] for x in lvl_h) / len(lvl_h)
-        v0 = sum(x[2] for x in lvl_h) / len(lvl_h)
         snz = sum(x[0] for x in turn)
-        out["height_change_per_nz_m"] = sum(x[1] - h0 for x in turn) / snz
-        out["airspeed_change_per_nz_m_s"] = sum(x[2] - v0 for x in turn) / snz
-        out["level_height_m"] = h0
-        out["level_airspeed_m_s"] = v0
+        # Against each flight's own wings-level mean.
+        out["height_change_per_nz_m"] = sum(x[1] for x in turn) / snz
+        out["airspeed_change_per_nz_m_s"] = sum(x[2] for x in turn) / snz
+        out["level_height_sd_m"] = math.sqrt(sum(x[1] ** 2 for x in lvl_h) / len(lvl_h))
+        out["level_airspeed_sd_m_s"] = math.sqrt(sum(x[2] ** 2 for x in lvl_h) / len(lvl_h))
         out["turn_samples_mean_nz"] = snz / len(turn)
     print(json.dumps(out, indent=1))
     if a.json:

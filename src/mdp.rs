@@ -918,6 +918,35 @@ mod tests {
     }
 
     #[test]
+    fn a_live_geometry_follows_the_air_speed_height_and_wind() {
+        let cfg = PresetConfig::small();
+        let mut m = geom();
+        let k = Kinematics {
+            vn: 22.0,
+            ve: 0.0,
+            h: 140.0,
+            ..north(1000.0, 0.0)
+        };
+        m.follow(&k, [0.0, 2.0], &cfg, 584.0);
+        assert_eq!(m.wind_ne, [0.0, 2.0]);
+        // Air speed |(22, 0) - (0, 2)| = 22.09 m/s, from 140 m.
+        let want = skydrop_sitl::payload::still_air_fall(
+            22f64.hypot(2.0),
+            140.0,
+            &cfg.payload,
+            584.0,
+        );
+        assert_eq!(m.fall, want);
+        assert!(m.fall.range_m > 100.0 && m.fall.range_m < 22.1 * m.fall.fall_time_s);
+        // A fix on the ground or with no speed leaves the constants alone.
+        let before = m.clone();
+        m.follow(&Kinematics { h: 0.0, ..k }, [5.0, 5.0], &cfg, 584.0);
+        m.follow(&Kinematics { vn: f64::NAN, ..k }, [5.0, 5.0], &cfg, 584.0);
+        assert_eq!(m.wind_ne, before.wind_ne);
+        assert_eq!(m.fall, before.fall);
+    }
+
+    #[test]
     fn pbrs_telescopes_over_an_episode() {
         // Sum_t gamma^t F_t = gamma^T Phi(s_T) - Phi(s_0), with Phi(s_T) = 0 when terminated.
         let m = geom();

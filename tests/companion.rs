@@ -752,3 +752,47 @@ async fn ctrl_c_ends_fly_aborted_with_result_json_and_the_vehicle_in_loiter() {
     let _ = stop_tx.send(());
     let _ = srv.await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_release_state_in_result_json_judges_the_impact_the_sitl_reports() {
+    // In a 5 m/s cross wind, with the live impact predictor: the release state written to
+    // result.json (position, ground velocity, height) fed to the SITL's own ballistic model
+    // lands where the SITL says the payload landed. This is how flights against ArduPlane,
+    // which drops nothing, are judged (scripts/arduplane_flights.py).
+    let sim = SimParams {
+        wind_ne_m_s: [0.0, 5.0],
+        ..SimParams::default()
+    };
+    let sitl = skydrop::demo::start_sitl(Preset::Small, sim, 4)
+        .await
+        .expect("sitl");
+    let conn = Conn::parse(&sitl.conn).expect("conn");
+    let s = Session::open(&conn, 255, 191, None, None)
+        .await
+        .expect("open");
+    let pc = Preset::Small.config();
+    let (mut g, mut a) = experts(&pc);
+    let mut c = cfg(pc.clone(), 4);
+    c.live_impact = true;
+    let r = fly(s, &c, Some(true), &mut g, &mut a).await.expect("flown");
+    sitl.stop().await;
+    assert!(r.result.success, "{:?}", r.result);
+    let rel = r.result.release.expect("released");
+    assert_eq!((rel.n_m, rel.e_m), r.release_ne.map(|p| (p[0], p[1])).unwrap());
+    assert!((rel.groundspeed_m_s - rel.vn_m_s.hypot(rel.ve_m_s)).abs() < 1e-9);
+    assert_eq!(rel.vd_m_s, 0.0, "skydrop-sitl flies level");
+    let home = skydrop_sitl::FcConfig::new(Preset::Small).home;
+    let imp = skydrop_sitl::payload::fall(
+        skydrop_sitl::payload::FallState {
+            pos: [rel.n_m, rel.e_m, -rel.alt_m],
+            vel: [rel.vn_m_s, rel.ve_m_s, rel.vd_m_s],
+        },
+        [0.0, 5.0],
+        &pc.payload,
+        home.alt_m,
+        None,
+    );
+    let rep = r.impact_ne.expect("the SITL reported the impact");
+    let miss = (imp.n - rep[0]).hypot(imp.e - rep[1]);
+    assert!(miss < 0.5, "judged {imp:?} vs reported {rep:?}: {miss} m apart");
+}

@@ -1,10 +1,10 @@
 //! The flight-envelope flags every command shares (`skydrop-sitl`, `skydrop eval`,
-//! `skydrop demo`): wind, per-episode wind speed, turn efficiency, gusts and link latency,
+//! `skydrop demo`): wind, per-episode wind speed, turn efficiency, bank lag, gusts and link latency,
 //! parsed and checked once and applied to [`SimParams`] (the `[sim]` table of the configs).
 
 use crate::scenario::SimParams;
 
-/// `--wind`, `--wind-speed`, `--eta-turn`, `--gust-std`, `--latency-ms`.
+/// `--wind`, `--wind-speed`, `--eta-turn`, `--tau-s`, `--gust-std`, `--latency-ms`.
 #[derive(Debug, Clone, Default, PartialEq, clap::Args)]
 pub struct EnvelopeArgs {
     /// Mean wind as the air's velocity N,E in m/s (where it blows to; SIM_WIND_N/E).
@@ -19,6 +19,11 @@ pub struct EnvelopeArgs {
     /// coordinated turn, ArduPlane measures 0.74).
     #[arg(long, value_name = "X", value_parser = parse_eta)]
     pub eta_turn: Option<f64>,
+    /// Bank (N_z) response lag, s: the first-order time constant of the inner loop
+    /// (SIM_TAU; the preset's tau by default: 0.7 s small, 0.5 s paper; ArduPlane's measures
+    /// about 0.5 s after a 0.12 s dead time).
+    #[arg(long, value_name = "S", value_parser = parse_tau)]
+    pub tau_s: Option<f64>,
     /// Gust standard deviation per axis, m/s (SIM_GUST_STD; Gauss-Markov with correlation
     /// time SIM_GUST_TAU, 5 s).
     #[arg(long, value_name = "S", value_parser = parse_gust)]
@@ -48,6 +53,10 @@ impl EnvelopeArgs {
             sim.eta_turn = e;
             sim.eta_turn_range = None;
         }
+        if let Some(t) = self.tau_s {
+            sim.tau_s = Some(t);
+            sim.tau_range = None;
+        }
         if let Some(g) = self.gust_std {
             sim.gust_std_m_s = g;
             sim.gust_std_range = None;
@@ -69,6 +78,9 @@ impl EnvelopeArgs {
         }
         if let Some(e) = self.eta_turn {
             v.push(format!("--eta-turn={e}"));
+        }
+        if let Some(t) = self.tau_s {
+            v.push(format!("--tau-s={t}"));
         }
         if let Some(g) = self.gust_std {
             v.push(format!("--gust-std={g}"));
@@ -95,6 +107,15 @@ fn number(s: &str, what: &str, lo: f64, hi: f64) -> Result<f64, String> {
     match s.trim().parse::<f64>() {
         Ok(v) if v.is_finite() && (lo..=hi).contains(&v) => Ok(v),
         _ => Err(format!("`{s}`: expected {what} in [{lo}, {hi}]")),
+    }
+}
+
+/// A bank lag in seconds, (0, 10].
+pub fn parse_tau(s: &str) -> Result<f64, String> {
+    match number(s, "a lag in seconds", 0.0, 10.0) {
+        Ok(t) if t > 0.0 => Ok(t),
+        Ok(_) => Err(format!("`{s}`: expected a lag in seconds in (0, 10]")),
+        Err(e) => Err(e),
     }
 }
 
@@ -137,18 +158,21 @@ mod tests {
         let a = EnvelopeArgs {
             wind_speed: Some([0.0, 15.0]),
             eta_turn: Some(0.74),
+            tau_s: Some(0.51),
             gust_std: Some(2.0),
             latency_ms: Some(150.0),
             ..Default::default()
         };
         let mut sim = SimParams {
             eta_turn_range: Some([0.6, 1.0]),
+            tau_range: Some([0.4, 0.9]),
             latency_range_ms: Some([0.0, 100.0]),
             ..Default::default()
         };
         a.apply(&mut sim);
         assert_eq!(sim.wind_speed_range, Some([0.0, 15.0]));
         assert_eq!((sim.eta_turn, sim.eta_turn_range), (0.74, None));
+        assert_eq!((sim.tau_s, sim.tau_range), (Some(0.51), None));
         assert_eq!(sim.gust_std_m_s, 2.0);
         assert_eq!((sim.latency_ms, sim.latency_range_ms), (150.0, None));
         assert!(a.any() && !EnvelopeArgs::default().any());
@@ -157,6 +181,7 @@ mod tests {
             [
                 "--wind-speed=0,15",
                 "--eta-turn=0.74",
+                "--tau-s=0.51",
                 "--gust-std=2",
                 "--latency-ms=150"
             ]
@@ -172,6 +197,9 @@ mod tests {
         assert!(parse_eta("0").is_err());
         assert!(parse_gust("nan").is_err());
         assert!(parse_latency("-5").is_err());
+        assert!(parse_tau("0").unwrap_err().contains("seconds"));
+        assert!(parse_tau("inf").is_err());
+        assert_eq!(parse_tau("0.51"), Ok(0.51));
         assert_eq!(parse_latency("150"), Ok(150.0));
     }
 }
