@@ -842,7 +842,10 @@ mod tests {
             let rep = c.impact.expect("the SITL reported the impact");
             let bonus = 2.0 * (1.0 - rep.err_m / 10.0).clamp(0.0, 1.0);
             assert!((c.reward - (1.0 + bonus)).abs() < 1e-9, "{c:?}");
-            assert!(rep.err_m < 10.0, "a calm expert release lands within R_fine");
+            assert!(
+                rep.err_m < 10.0,
+                "a calm expert release lands within R_fine"
+            );
             // A later release_and_wait (the mission's) returns that report, releasing nothing.
             assert_eq!(real.release_and_wait().expect("report"), Some(rep));
             checked += 1;

@@ -283,8 +283,9 @@ impl MissionGeom {
 
     /// `fly --impact-model live`: the episode constants follow the vehicle at fix `k`: the
     /// wind becomes `wind_ne` (the newest WIND) and the still-air fall is recomputed for the
-    /// air speed |v - wind| and the height now (an autopilot's VFR_HUD airspeed may be EAS,
-    /// its early wind estimate off, its height and speed vary in turns). For a light-drag
+    /// air speed |v - wind| and the height now (an autopilot's VFR_HUD airspeed may read
+    /// below the true airspeed, its early wind estimate be off, its height and speed vary).
+    /// For a light-drag
     /// payload the predicted impact then stays near release + v t_fall whatever the wind
     /// estimate's error, where a cached fall adds (its airspeed's error) x t_fall.
     pub fn follow(
@@ -299,7 +300,8 @@ impl MissionGeom {
             return;
         }
         self.wind_ne = wind_ne;
-        self.fall = skydrop_sitl::payload::still_air_fall(air, k.h, &preset.payload, home_alt_amsl_m);
+        self.fall =
+            skydrop_sitl::payload::still_air_fall(air, k.h, &preset.payload, home_alt_amsl_m);
     }
 
     /// a_payload, m.
@@ -930,12 +932,8 @@ mod tests {
         m.follow(&k, [0.0, 2.0], &cfg, 584.0);
         assert_eq!(m.wind_ne, [0.0, 2.0]);
         // Air speed |(22, 0) - (0, 2)| = 22.09 m/s, from 140 m.
-        let want = skydrop_sitl::payload::still_air_fall(
-            22f64.hypot(2.0),
-            140.0,
-            &cfg.payload,
-            584.0,
-        );
+        let want =
+            skydrop_sitl::payload::still_air_fall(22f64.hypot(2.0), 140.0, &cfg.payload, 584.0);
         assert_eq!(m.fall, want);
         assert!(m.fall.range_m > 100.0 && m.fall.range_m < 22.1 * m.fall.fall_time_s);
         // A fix on the ground or with no speed leaves the constants alone.

@@ -778,7 +778,10 @@ async fn the_release_state_in_result_json_judges_the_impact_the_sitl_reports() {
     sitl.stop().await;
     assert!(r.result.success, "{:?}", r.result);
     let rel = r.result.release.expect("released");
-    assert_eq!((rel.n_m, rel.e_m), r.release_ne.map(|p| (p[0], p[1])).unwrap());
+    assert_eq!(
+        (rel.n_m, rel.e_m),
+        r.release_ne.map(|p| (p[0], p[1])).unwrap()
+    );
     assert!((rel.groundspeed_m_s - rel.vn_m_s.hypot(rel.ve_m_s)).abs() < 1e-9);
     assert_eq!(rel.vd_m_s, 0.0, "skydrop-sitl flies level");
     let home = skydrop_sitl::FcConfig::new(Preset::Small).home;
@@ -794,5 +797,8 @@ async fn the_release_state_in_result_json_judges_the_impact_the_sitl_reports() {
     );
     let rep = r.impact_ne.expect("the SITL reported the impact");
     let miss = (imp.n - rep[0]).hypot(imp.e - rep[1]);
-    assert!(miss < 0.5, "judged {imp:?} vs reported {rep:?}: {miss} m apart");
+    assert!(
+        miss < 0.5,
+        "judged {imp:?} vs reported {rep:?}: {miss} m apart"
+    );
 }

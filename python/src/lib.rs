@@ -832,7 +832,14 @@ fn payload_fall(
 ) -> PyResult<(f64, f64, f64)> {
     let cfg = parse_preset(preset)?.config();
     let all = [
-        pos_ned.0, pos_ned.1, pos_ned.2, vel_ned.0, vel_ned.1, vel_ned.2, wind_ne.0, wind_ne.1,
+        pos_ned.0,
+        pos_ned.1,
+        pos_ned.2,
+        vel_ned.0,
+        vel_ned.1,
+        vel_ned.2,
+        wind_ne.0,
+        wind_ne.1,
         home_alt_amsl_m,
     ];
     if all.iter().any(|v| !v.is_finite()) {

@@ -50,7 +50,8 @@ pub struct FlyArgs {
     /// Impact predictor: `cached` (the fall and wind read once at the start, as training and
     /// eval use) or `live` (the fall recomputed on every fix from the air speed |v - wind|
     /// and the height, the wind from the newest WIND: for a real autopilot, e.g. ArduPlane,
-    /// whose VFR_HUD airspeed is EAS and whose wind estimate settles in flight).
+    /// whose VFR_HUD airspeed reads below the true airspeed and whose wind estimate settles
+    /// in flight).
     #[arg(long, value_enum, default_value = "cached")]
     pub impact_model: ImpactModelArg,
     /// Own MAVLink system id.

@@ -254,7 +254,12 @@ impl Flight<'_> {
                 return End::Failed(ResultOutcome::Aborted);
             };
             if self.cfg.live_impact {
-                m.geom.follow(&k, self.s.tel.wind_ne, &self.cfg.preset, self.home.geo.alt_m);
+                m.geom.follow(
+                    &k,
+                    self.s.tel.wind_ne,
+                    &self.cfg.preset,
+                    self.home.geo.alt_m,
+                );
                 self.geom.wind_ne = m.geom.wind_ne;
                 self.geom.fall = m.geom.fall;
             }

@@ -12,6 +12,10 @@
 //! The helper spins for a few hundred microseconds after each job before it parks: the next
 //! matmul comes tens of microseconds later, and a parked thread's wake-up cost about as much
 //! as the split saved (measured with a rayon pool: 1.3x on one pair matmul, 1.05x on an update).
+//! A job the helper has not started by the time the caller finished its own half is taken
+//! back and run by the caller: on a machine whose other core is busy the helper may wait a
+//! whole time slice for the CPU: next to a C++ build, small aiming training made 56 updates/s
+//! at 2 threads against 160-240 at 1 before this.
 
 use super::*;
 use candle_core::{CustomOp2, Shape};
@@ -36,7 +40,7 @@ pub fn update_threads() -> usize {
 struct Helper {
     /// The posted job (lifetime erased; [`join2`] waits for it before returning).
     job: std::sync::Mutex<Option<Job>>,
-    /// IDLE, POSTED, DONE or FAILED.
+    /// IDLE, POSTED, RUNNING, DONE or FAILED.
     state: std::sync::atomic::AtomicU8,
     /// The helper is parked (or about to be): a poster must unpark it.
     parked: std::sync::atomic::AtomicBool,
@@ -55,6 +59,8 @@ const IDLE: u8 = 0;
 const POSTED: u8 = 1;
 const DONE: u8 = 2;
 const FAILED: u8 = 3;
+/// Taken by the helper, or by the poster itself when the helper had not started it.
+const RUNNING: u8 = 4;
 /// How long the helper spins for the next job before it parks.
 const SPIN: std::time::Duration = std::time::Duration::from_micros(300);
 
@@ -92,6 +98,12 @@ fn helper_loop(h: &'static Helper) {
             } else {
                 std::hint::spin_loop();
             }
+        }
+        if h.state
+            .compare_exchange(POSTED, RUNNING, Ordering::AcqRel, Ordering::Acquire)
+            .is_err()
+        {
+            continue; // the poster ran it itself
         }
         let job = h.job.lock().ok().and_then(|mut j| j.take());
         let ok = job.is_some_and(|Job(f)| {
@@ -140,8 +152,29 @@ where
         }
     }
     let ra = std::panic::catch_unwind(std::panic::AssertUnwindSafe(a));
-    let mut st = h.state.load(Ordering::Acquire);
-    while st == POSTED {
+    // A helper that has not started `b` yet (descheduled on a busy machine, or still waking
+    // up) loses it: the poster runs it itself rather than wait for a time slice. Either way
+    // `b` is the same computation, so the bits do not depend on who ran it.
+    let mut st = if h
+        .state
+        .compare_exchange(POSTED, RUNNING, Ordering::AcqRel, Ordering::Acquire)
+        .is_ok()
+    {
+        let job = h.job.lock().ok().and_then(|mut j| j.take());
+        let ok = job.is_some_and(|Job(f)| {
+            // SAFETY: `call` is alive (this frame); the helper will not touch it now.
+            let f = unsafe { &mut *f };
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).is_ok()
+        });
+        if ok {
+            DONE
+        } else {
+            FAILED
+        }
+    } else {
+        h.state.load(Ordering::Acquire)
+    };
+    while st == RUNNING {
         std::hint::spin_loop();
         st = h.state.load(Ordering::Acquire);
     }
