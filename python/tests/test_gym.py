@@ -271,9 +271,11 @@ def test_payload_fall_is_the_sitls_ballistic_model():
     n_high, _, _ = skydrop.payload_fall("small", (0.0, 0.0, -150.0), (22.0, 0.0, 0.0),
                                         home_alt_amsl_m=584.0)
     assert n < n_high < 121.7
-    # A 5 m/s wind towards the east drifts it east; a release sinking at 2 m/s falls sooner.
+    # A 5 m/s wind towards the east drifts it east, but less than the air moves in the fall:
+    # it leaves with the ground velocity, and drag only slowly gives it the air's.
     _, e_wind, _ = skydrop.payload_fall("small", (0.0, 0.0, -150.0), (22.0, 0.0, 0.0), (0.0, 5.0))
-    assert 0.5 * 5.0 * t < e_wind < 5.0 * t
+    assert 1.0 < e_wind < 0.5 * 5.0 * t
+    # A release sinking at 2 m/s falls sooner.
     _, _, t_sink = skydrop.payload_fall("small", (0.0, 0.0, -150.0), (22.0, 0.0, 2.0))
     assert t_sink < t
     # On the ground already: lands where it is.

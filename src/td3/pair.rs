@@ -14,8 +14,10 @@
 //! as the split saved (measured with a rayon pool: 1.3x on one pair matmul, 1.05x on an update).
 //! A job the helper has not started by the time the caller finished its own half is taken
 //! back and run by the caller: on a machine whose other core is busy the helper may wait a
-//! whole time slice for the CPU: next to a C++ build, small aiming training made 56 updates/s
-//! at 2 threads against 160-240 at 1 before this.
+//! whole time slice for the CPU. With one core kept busy (`yes > /dev/null`), 400 episodes of
+//! small aiming (models/train/small-aiming-g99.toml) took 35.2 s at 2 threads against 10.8 s
+//! at 1 before this, 14.8 s against 9.1 s after it (idle machine: 6.4-8.1 s at 2 threads, as
+//! before); the same actor bits in all four.
 
 use super::*;
 use candle_core::{CustomOp2, Shape};
