@@ -192,9 +192,9 @@ def table(rows):
     keys = sorted({(float(r["wind_m_s"]), r["policy"]) for r in rows})
     for w, pol in keys:
         rs = [r for r in rows if float(r["wind_m_s"]) == w and r["policy"] == pol]
-        med = lambda k: fmt(sorted(float(r[k]) for r in rs if r[k] not in ("", None))[
-            len([r for r in rs if r[k] not in ("", None)]) // 2]) if any(
-            r[k] not in ("", None) for r in rs) else ""
+        def med(k):
+            v = [float(r[k]) for r in rs if r[k] not in ("", None)]
+            return fmt(sorted(v)[len(v) // 2]) if v else ""
         succ = sum(str(r["success"]) == "True" for r in rs)
         br = sum(str(r["breach"]) == "True" for r in rs)
         out.append(f"| {w:g} | {pol} | {len(rs)} | {succ}/{len(rs)} | {br} | "

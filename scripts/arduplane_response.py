@@ -16,6 +16,7 @@ scripts/arduplane_flights.py writes) and prints, pooled over the flights:
 
 Needs pymavlink. Only the policy's own flight is used (from its first setpoint to the release)."""
 import argparse
+import bisect
 import glob
 import json
 import math
@@ -52,18 +53,11 @@ def read(path):
     return att, pos, hud, cmd
 
 
-def cmd_at(cmd, t, dead):
-    """The commanded N_z in force at vehicle time t - dead (the newest setpoint before it)."""
-    lo, hi = 0, len(cmd) - 1
-    if not cmd or cmd[0][0] > t - dead:
-        return None
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if cmd[mid][0] <= t - dead:
-            lo = mid
-        else:
-            hi = mid - 1
-    return cmd[lo][1]
+def cmd_at(cmd, cmd_t, t, dead):
+    """The commanded N_z in force at vehicle time t - dead (the newest setpoint before it);
+    `cmd_t` holds the setpoints' times."""
+    i = bisect.bisect_right(cmd_t, t - dead)
+    return cmd[i - 1][1] if i else None
 
 
 def lag_fit(flights, dead):
@@ -76,8 +70,9 @@ def lag_fit(flights, dead):
     sxx = sxy = syy = 0.0
     n = 0
     for att, _, _, cmd in flights:
+        cmd_t = [c[0] for c in cmd]
         for (t0, a0), (t1, a1) in zip(att, att[1:]):
-            c = cmd_at(cmd, t0, dead)
+            c = cmd_at(cmd, cmd_t, t0, dead)
             if c is None or abs((t1 - t0) - dt0) > 0.2 * dt0:
                 continue
             x, y = c - a0, a1 - a0
@@ -135,21 +130,14 @@ def main():
                 n_eta += 1
         hi = 0
         samples = []
+        att_t = [x[0] for x in att]
         for (t, _, _, h) in pos:
             while hi + 1 < len(hud) and hud[hi + 1][0] <= t:
                 hi += 1
-            j = min(range(len(att)), key=lambda i: abs(att[i][0] - t)) if len(att) < 50 else None
-            # nearest attitude sample (att is time-ordered: bisect)
-            lo, up = 0, len(att) - 1
-            while lo < up:
-                mid = (lo + up) // 2
-                if att[mid][0] < t:
-                    lo = mid + 1
-                else:
-                    up = mid
-            j = lo if j is None else j
             if not att or not hud:
                 continue
+            # the first attitude sample at or after t (the last one past the end)
+            j = min(bisect.bisect_left(att_t, t), len(att) - 1)
             samples.append((abs(att[j][1]), h, hud[hi][1]))
         level = [x for x in samples if x[0] < 0.05]
         if level:

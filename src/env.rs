@@ -759,27 +759,10 @@ mod tests {
     fn aiming_with_the_expert_releases_within_r_fine() {
         let cfg = EnvConfig::new(Preset::Small, Task::Aiming, RewardParams::default());
         let mut env = OfflineEnv::offline(cfg);
-        let mut ok = 0;
-        for seed in 0..20u32 {
-            env.reset(seed).expect("reset");
-            loop {
-                let (k, g, d) = (
-                    *env.kinematics(),
-                    env.geom().cloned().expect("geom"),
-                    *env.derived().expect("d"),
-                );
-                let nz = crate::expert::command(Task::Aiming, &k, &g, &d, 1.0);
-                let s = env.step(nz as f32).expect("step");
-                if s.terminated || s.truncated {
-                    if s.outcome == Some(Outcome::Success)
-                        && s.release_err.is_some_and(|e| e <= 10.0)
-                    {
-                        ok += 1;
-                    }
-                    break;
-                }
-            }
-        }
+        let ok = (0..20u32)
+            .filter_map(|seed| expert_release(&mut env, seed))
+            .filter(|s| s.release_err.is_some_and(|e| e <= 10.0))
+            .count();
         assert!(ok >= 18, "{ok}/20");
     }
 

@@ -49,18 +49,25 @@ fn spawn(
 }
 
 async fn demo_flight(preset: Preset, seed: u32) -> skydrop::companion::FlightReport {
-    let sitl = skydrop::demo::start_sitl(preset, SimParams::default(), seed)
+    let c = cfg(preset.config(), seed as u64);
+    expert_flight(SimParams::default(), seed, &c).await
+}
+
+/// The experts fly `c` against the demo's lockstep SITL with `sim`, scenario `seed`.
+async fn expert_flight(
+    sim: SimParams,
+    seed: u32,
+    c: &FlyConfig,
+) -> skydrop::companion::FlightReport {
+    let sitl = skydrop::demo::start_sitl(c.preset.preset, sim, seed)
         .await
         .expect("sitl");
     let conn = Conn::parse(&sitl.conn).expect("conn");
     let s = Session::open(&conn, 255, 191, None, None)
         .await
         .expect("open");
-    let pc = preset.config();
-    let (mut g, mut a) = experts(&pc);
-    let r = fly(s, &cfg(pc, seed as u64), Some(true), &mut g, &mut a)
-        .await
-        .expect("flown");
+    let (mut g, mut a) = experts(&c.preset);
+    let r = fly(s, c, Some(true), &mut g, &mut a).await.expect("flown");
     sitl.stop().await;
     r
 }
@@ -763,19 +770,10 @@ async fn the_release_state_in_result_json_judges_the_impact_the_sitl_reports() {
         wind_ne_m_s: [0.0, 5.0],
         ..SimParams::default()
     };
-    let sitl = skydrop::demo::start_sitl(Preset::Small, sim, 4)
-        .await
-        .expect("sitl");
-    let conn = Conn::parse(&sitl.conn).expect("conn");
-    let s = Session::open(&conn, 255, 191, None, None)
-        .await
-        .expect("open");
     let pc = Preset::Small.config();
-    let (mut g, mut a) = experts(&pc);
     let mut c = cfg(pc.clone(), 4);
     c.live_impact = true;
-    let r = fly(s, &c, Some(true), &mut g, &mut a).await.expect("flown");
-    sitl.stop().await;
+    let r = expert_flight(sim, 4, &c).await;
     assert!(r.result.success, "{:?}", r.result);
     let rel = r.result.release.expect("released");
     assert_eq!(

@@ -107,14 +107,24 @@ fn helper_loop(h: &'static Helper) {
         {
             continue; // the poster ran it itself
         }
-        let job = h.job.lock().ok().and_then(|mut j| j.take());
-        let ok = job.is_some_and(|Job(f)| {
-            // SAFETY: the poster keeps the closure alive until it sees DONE or FAILED.
-            let f = unsafe { &mut *f };
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).is_ok()
-        });
-        h.state
-            .store(if ok { DONE } else { FAILED }, Ordering::Release);
+        h.state.store(run_posted(h), Ordering::Release);
+    }
+}
+
+/// Runs the posted job (the caller won the POSTED -> RUNNING exchange): DONE, or FAILED if
+/// it panicked.
+fn run_posted(h: &Helper) -> u8 {
+    let job = h.job.lock().ok().and_then(|mut j| j.take());
+    let ok = job.is_some_and(|Job(f)| {
+        // SAFETY: the poster keeps the closure alive until it sees DONE or FAILED, and only
+        // the winner of the exchange to RUNNING dereferences it.
+        let f = unsafe { &mut *f };
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).is_ok()
+    });
+    if ok {
+        DONE
+    } else {
+        FAILED
     }
 }
 
@@ -162,17 +172,7 @@ where
         .compare_exchange(POSTED, RUNNING, Ordering::AcqRel, Ordering::Acquire)
         .is_ok()
     {
-        let job = h.job.lock().ok().and_then(|mut j| j.take());
-        let ok = job.is_some_and(|Job(f)| {
-            // SAFETY: `call` is alive (this frame); the helper will not touch it now.
-            let f = unsafe { &mut *f };
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).is_ok()
-        });
-        if ok {
-            DONE
-        } else {
-            FAILED
-        }
+        run_posted(h)
     } else {
         h.state.load(Ordering::Acquire)
     };
