@@ -18,7 +18,7 @@ sizes and settings (actor and critic 64 -> 128 -> 128, lr 3e-4, batch 128, tau 0
 0.998 guidance / 0.95 aiming, learning starts 2,000 / 10,000, one update per 2 env steps,
 policy delay 2; ReLU, SB3's activation for both nets; random warm-up, not skydrop's expert).
 Writes `OUT/<algo>-<net>-<task>-s<seed>/` (the actor + card, `train.csv` of episodes, the
-eval JSON), then `OUT/results.csv` and `OUT/results.md`.
+eval JSON), then `OUT/results.csv` and `OUT/results.md` over every finished run under OUT.
 """
 
 import argparse
@@ -172,7 +172,6 @@ def main():
     p.add_argument("--out", default="runs/sb3")
     p.add_argument("--skydrop", default=os.environ.get("SKYDROP_BIN", ROOT / "target" / "release" / "skydrop"))
     args = p.parse_args()
-    rows = []
     # Seeds outermost: an interrupted sweep (re-run it: finished runs are skipped) has whole
     # seeds of every configuration.
     for seed in [int(s) for s in args.seeds.split(",")]:
@@ -181,8 +180,10 @@ def main():
                 for net in args.nets.split(","):
                     s = run(args, algo, net, task, seed)
                     print(json.dumps(s), flush=True)
-                    rows.append(s)
+    # The tables cover every finished run under OUT, this invocation's and earlier ones.
     out = pathlib.Path(args.out)
+    rows = [json.load(open(f)) for f in sorted(out.glob("*/summary.json"))]
+    rows.sort(key=lambda s: (s["task"], s["algo"], s["net"], s["seed"]))
     keys = list(rows[0])
     with open(out / "results.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)

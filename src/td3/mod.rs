@@ -58,6 +58,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 mod actor;
+mod heap;
 mod infer;
 mod kernels;
 mod net;
@@ -65,6 +66,7 @@ mod pair;
 
 use actor::*;
 pub use actor::{average_actors, Actor};
+pub use heap::keep_heap;
 pub use infer::ActorF32;
 use kernels::*;
 pub use kernels::{fast_tanh, gaussian};
@@ -372,6 +374,7 @@ const CKPT_FILES: [&str; 6] = [
 impl Td3 {
     /// Fresh networks from `seed` (targets start as copies of the online networks).
     pub fn new(cfg: Td3Config, shape: NetShape, seed: u64) -> Result<Self> {
+        keep_heap();
         cfg.validate()?;
         shape.validate()?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);

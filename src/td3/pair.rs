@@ -194,9 +194,14 @@ const MIN_ROWS: usize = 32;
 struct PairMatmul;
 
 /// One copy's gemm: `dst[m, n] = a[m, k] b[k, n]` with the operands' (row, column) strides.
+/// `dst` may be uninitialised: gemm only writes it (no `read_dst`), and `k == 0` zeroes it.
+///
+/// # Safety
+/// `dst` is valid for writes of m * n elements, written row-major, and no one else touches
+/// them during the call; every (row, column) the strides reach lies inside `a` and `b`.
 #[allow(clippy::too_many_arguments)]
-fn gemm_one(
-    dst: &mut [f32],
+unsafe fn gemm_one(
+    dst: *mut f32,
     a: &[f32],
     (a_rs, a_cs): (usize, usize),
     b: &[f32],
@@ -205,15 +210,18 @@ fn gemm_one(
     n: usize,
     k: usize,
 ) {
-    debug_assert_eq!(dst.len(), m * n);
-    // SAFETY: the caller checked that every (row, column) the strides reach lies inside `a`
-    // and `b`, and `dst` holds m * n contiguous elements written row-major.
+    if k == 0 {
+        // SAFETY: the caller's contract (m * n writable elements).
+        unsafe { std::ptr::write_bytes(dst, 0, m * n) };
+        return;
+    }
+    // SAFETY: the caller's contract, as above.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst,
             1,
             n as isize,
             false,
@@ -230,6 +238,20 @@ fn gemm_one(
             false,
             gemm::Parallelism::None,
         )
+    }
+}
+
+/// A destination pointer handed to the other thread (each thread writes its own rows).
+#[derive(Clone, Copy)]
+struct Dst(*mut f32);
+// SAFETY: the two threads write disjoint ranges, and `join2` returns only after both finished.
+unsafe impl Send for Dst {}
+unsafe impl Sync for Dst {}
+
+impl Dst {
+    /// The pointer (a method, so that a closure captures the whole `Dst`, which is Send).
+    fn ptr(self) -> *mut f32 {
+        self.0
     }
 }
 
@@ -275,35 +297,44 @@ impl CustomOp2 for PairMatmul {
                 "pair-matmul: a layout reaches past its storage".into(),
             ));
         }
-        let mut dst = vec![0.0f32; c * m * n];
+        // Not zeroed: every element is written by exactly one gemm below (zeroing it first cost
+        // 2.3 % of an update's profile, and the update got 5 % faster without it).
+        let len = c * m * n;
+        let mut dst: Vec<f32> = Vec::with_capacity(len);
+        let out = Dst(dst.spare_capacity_mut().as_mut_ptr().cast::<f32>());
+        // SAFETY (all the gemm_one calls below): `out` has room for c * m * n elements; each
+        // call writes its own m * n (or half-row) block, the blocks are disjoint and cover all
+        // of it, and the strides were checked against the storage above.
         if m * n > 0 {
-            let copy = |i: usize, d: &mut [f32]| {
+            let copy = |i: usize, d: Dst| {
                 let ai = &a[(i * sa[0]).min(a.len())..];
                 let bi = &b[(i * sb[0]).min(b.len())..];
-                if k == 0 {
-                    d.fill(0.0);
-                } else {
-                    gemm_one(d, ai, (sa[1], sa[2]), bi, (sb[1], sb[2]), m, n, k);
-                }
+                unsafe { gemm_one(d.ptr(), ai, (sa[1], sa[2]), bi, (sb[1], sb[2]), m, n, k) };
             };
             if c == 2 {
-                let (d0, d1) = dst.split_at_mut(m * n);
-                join2(|| copy(0, d0), || copy(1, d1));
+                let d1 = Dst(unsafe { out.ptr().add(m * n) });
+                join2(|| copy(0, out), || copy(1, d1));
             } else if c == 1 && m >= 2 * MIN_ROWS && k > 0 {
                 // One copy (the actor, or critic 1 in the actor's step): two halves of its rows.
                 let h = m / 2;
-                let (d0, d1) = dst.split_at_mut(h * n);
+                let d1 = Dst(unsafe { out.ptr().add(h * n) });
                 let a1 = &a[(h * sa[1]).min(a.len())..];
                 join2(
-                    || gemm_one(d0, a, (sa[1], sa[2]), b, (sb[1], sb[2]), h, n, k),
-                    || gemm_one(d1, a1, (sa[1], sa[2]), b, (sb[1], sb[2]), m - h, n, k),
+                    || unsafe {
+                        gemm_one(out.ptr(), a, (sa[1], sa[2]), b, (sb[1], sb[2]), h, n, k)
+                    },
+                    || unsafe {
+                        gemm_one(d1.ptr(), a1, (sa[1], sa[2]), b, (sb[1], sb[2]), m - h, n, k)
+                    },
                 );
             } else {
-                for (i, d) in dst.chunks_exact_mut(m * n).enumerate() {
-                    copy(i, d);
+                for i in 0..c {
+                    copy(i, Dst(unsafe { out.ptr().add(i * m * n) }));
                 }
             }
         }
+        // SAFETY: every one of the `len` elements was written above (len is 0 if m * n is).
+        unsafe { dst.set_len(len) };
         Ok((CpuStorage::F32(dst), Shape::from((c, m, n))))
     }
 }
