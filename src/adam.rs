@@ -267,11 +267,26 @@ impl InplaceOp2 for AdamOp<'_> {
         }
         let (b1, b2) = (self.beta1, self.beta2);
         let (c1, c2) = (1.0 - b1, 1.0 - b2);
-        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-            *m = b1 * *m + c1 * g;
-            *v = b2 * *v + c2 * g * g;
-            let denom = v.sqrt() * self.inv_sqrt_bc2 + self.eps;
-            *p -= self.step_size * *m / denom;
+        let (inv_sqrt_bc2, eps, step_size) = (self.inv_sqrt_bc2, self.eps, self.step_size);
+        let (m, v): (&mut [f32], &mut [f32]) = (&mut m[..], &mut v[..]);
+        let kernel = |p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]| {
+            for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                *m = b1 * *m + c1 * g;
+                *v = b2 * *v + c2 * g * g;
+                let denom = v.sqrt() * inv_sqrt_bc2 + eps;
+                *p -= step_size * *m / denom;
+            }
+        };
+        // Elementwise, so two halves on the update's two threads give the same bits.
+        if p.len() >= crate::td3::SPLIT_ELEMS {
+            let h = p.len() / 2;
+            let (p0, p1) = p.split_at_mut(h);
+            let (g0, g1) = g.split_at(h);
+            let (m0, m1) = m.split_at_mut(h);
+            let (v0, v1) = v.split_at_mut(h);
+            crate::td3::join2(|| kernel(p0, g0, m0, v0), || kernel(p1, g1, m1, v1));
+        } else {
+            kernel(p, g, m, v);
         }
         Ok(())
     }
@@ -280,6 +295,67 @@ impl InplaceOp2 for AdamOp<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_large_tensor_steps_as_its_pieces_do() {
+        // 20,001 elements take the split path (two halves, on two threads at 2); the same
+        // values as 21 small tensors take the plain one: the same bits after three steps.
+        let _lock = crate::td3::TEST_THREADS
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        let n = 20_001usize;
+        let p0: Vec<f32> = (0..n)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) / 25.0)
+            .collect();
+        let grads: Vec<Vec<f32>> = (0..3)
+            .map(|s| {
+                (0..n)
+                    .map(|i| (((i + s) * 53 % 97) as f32 - 48.0) / 30.0)
+                    .collect()
+            })
+            .collect();
+        let cfg = AdamConfig::default();
+        for threads in [1, 2] {
+            crate::td3::set_update_threads(threads);
+            let mut big = Adam::new(cfg, &[("w".into(), n)]);
+            let p = Tensor::from_slice(&p0, n, &Device::Cpu).unwrap();
+            let chunks: Vec<(usize, usize)> = (0..n)
+                .step_by(1000)
+                .map(|a| (a, (a + 1000).min(n)))
+                .collect();
+            let names: Vec<(String, usize)> = chunks
+                .iter()
+                .map(|&(a, b)| (format!("w{a}"), b - a))
+                .collect();
+            let mut small = Adam::new(cfg, &names);
+            let pieces: Vec<Tensor> = chunks
+                .iter()
+                .map(|&(a, b)| Tensor::from_slice(&p0[a..b], b - a, &Device::Cpu).unwrap())
+                .collect();
+            for g in &grads {
+                big.step(&[&p], &[Tensor::from_slice(g, n, &Device::Cpu).unwrap()])
+                    .unwrap();
+                let gs: Vec<Tensor> = chunks
+                    .iter()
+                    .map(|&(a, b)| Tensor::from_slice(&g[a..b], b - a, &Device::Cpu).unwrap())
+                    .collect();
+                small.step(&pieces.iter().collect::<Vec<_>>(), &gs).unwrap();
+            }
+            let want: Vec<u32> = pieces
+                .iter()
+                .flat_map(|t| t.to_vec1::<f32>().unwrap())
+                .map(f32::to_bits)
+                .collect();
+            let got: Vec<u32> = p
+                .to_vec1::<f32>()
+                .unwrap()
+                .into_iter()
+                .map(f32::to_bits)
+                .collect();
+            assert_eq!(got, want, "{threads} threads");
+        }
+        crate::td3::set_update_threads(1);
+    }
 
     #[test]
     fn adam_two_steps_match_hand_values() {

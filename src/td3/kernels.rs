@@ -56,12 +56,24 @@ impl InplaceOp2 for BiasAct {
         if out == 0 || b.len() != c * out || z.len() % (c * out) != 0 {
             return Err(candle_core::Error::Msg("bias-act: shape mismatch".into()));
         }
-        let per_copy = z.len() / c;
-        for (zc, bc) in z.chunks_exact_mut(per_copy).zip(b.chunks_exact(out)) {
-            for row in zc.chunks_exact_mut(out) {
+        let rows_per_copy = z.len() / (c * out);
+        let act = self.0;
+        // Rows `first..` of all copies' rows, in place.
+        let kernel = |z: &mut [f32], first: usize| {
+            for (i, row) in z.chunks_exact_mut(out).enumerate() {
+                let copy = (first + i) / rows_per_copy.max(1);
+                let bc = &b[copy * out..(copy + 1) * out];
                 row.iter_mut().zip(bc).for_each(|(x, &bb)| *x += bb);
-                apply_act(self.0, row);
+                apply_act(act, row);
             }
+        };
+        // Row by row, so two halves on the update's two threads give the same bits.
+        if z.len() >= SPLIT_ELEMS {
+            let h = z.len() / out / 2;
+            let (z0, z1) = z.split_at_mut(h * out);
+            join2(|| kernel(z0, 0), || kernel(z1, h));
+        } else {
+            kernel(z, 0);
         }
         Ok(())
     }
@@ -199,9 +211,19 @@ impl InplaceOp2 for SoftUpdate {
             ));
         }
         let tau = self.0;
-        t.iter_mut()
-            .zip(o)
-            .for_each(|(t, &o)| *t = tau * o + (1.0 - tau) * *t);
+        let kernel = |t: &mut [f32], o: &[f32]| {
+            t.iter_mut()
+                .zip(o)
+                .for_each(|(t, &o)| *t = tau * o + (1.0 - tau) * *t);
+        };
+        if t.len() >= SPLIT_ELEMS {
+            let h = t.len() / 2;
+            let (t0, t1) = t.split_at_mut(h);
+            let (o0, o1) = o.split_at(h);
+            join2(|| kernel(t0, o0), || kernel(t1, o1));
+        } else {
+            kernel(t, o);
+        }
         Ok(())
     }
 }

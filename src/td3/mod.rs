@@ -72,6 +72,9 @@ use kernels::*;
 pub use kernels::{fast_tanh, gaussian};
 use net::*;
 use pair::pmm;
+#[cfg(test)]
+pub(crate) use pair::TEST_THREADS;
+pub(crate) use pair::{join2, SPLIT_ELEMS};
 pub use pair::{set_update_threads, update_threads};
 
 /// Errors of the TD3 networks and their files.
@@ -1070,6 +1073,76 @@ mod tests {
             td3.update(&random_batch(shape, 8, u), &mut rng).unwrap();
         }
         td3
+    }
+
+    #[test]
+    fn split_elementwise_kernels_match_a_plain_loop() {
+        // Sizes past SPLIT_ELEMS (two halves, on two threads at 2), odd rows per copy, so the
+        // halves meet inside a copy: bias + activation and the soft update against a plain loop.
+        let _lock = pair::TEST_THREADS.lock().unwrap_or_else(|e| e.into_inner());
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let (c, rows, out) = (2usize, 101usize, 96usize);
+        let mut v =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-3.0..3.0)).collect() };
+        let (z0, b, o) = (v(c * rows * out), v(c * out), v(c * rows * out));
+        for threads in [1, 2] {
+            set_update_threads(threads);
+            for act in [Act::Relu, Act::Tanh, Act::Linear] {
+                let z = Tensor::from_slice(&z0, (c, rows, out), &Device::Cpu).unwrap();
+                let bt = Tensor::from_slice(&b, (c, out), &Device::Cpu).unwrap();
+                z.inplace_op2(&bt, &BiasAct(act)).unwrap();
+                let got = host(&z).unwrap();
+                for (i, &g) in got.iter().enumerate() {
+                    let (copy, col) = (i / (rows * out), i % out);
+                    let mut want = [z0[i] + b[copy * out + col]];
+                    apply_act(act, &mut want);
+                    assert_eq!(g.to_bits(), want[0].to_bits(), "{act:?} element {i}");
+                }
+            }
+            let t = Tensor::from_slice(&z0, z0.len(), &Device::Cpu).unwrap();
+            let on = Tensor::from_slice(&o, o.len(), &Device::Cpu).unwrap();
+            t.inplace_op2(&on, &SoftUpdate(0.005)).unwrap();
+            let got = host(&t).unwrap();
+            for (i, &g) in got.iter().enumerate() {
+                assert_eq!(
+                    g.to_bits(),
+                    (0.005 * o[i] + (1.0 - 0.005) * z0[i]).to_bits()
+                );
+            }
+        }
+        set_update_threads(1);
+    }
+
+    #[test]
+    fn updates_give_the_same_bits_at_one_and_two_threads() {
+        // Wide enough that every split runs: pair gemms, a single network's rows (batch 128),
+        // and the elementwise kernels (Adam, soft update, bias + activation: >= 8192 elements).
+        let shape = NetShape {
+            obs_dim: 11,
+            action_dim: 1,
+            actor_input: 64,
+            actor_hidden: vec![128, 128],
+            critic_input: 64,
+            critic_hidden: vec![128, 128],
+        };
+        let _lock = pair::TEST_THREADS.lock().unwrap_or_else(|e| e.into_inner());
+        let mut runs = Vec::new();
+        for threads in [1, 2] {
+            set_update_threads(threads);
+            let cfg = Td3Config {
+                policy_delay: 2,
+                ..Td3Config::paper()
+            };
+            let mut td3 = Td3::new(cfg, shape.clone(), 5).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(8);
+            let stats: Vec<UpdateStats> = (0..6)
+                .map(|u| td3.update(&random_batch(&shape, 128, u), &mut rng).unwrap())
+                .collect();
+            let nets = [&td3.actor_target, &td3.critic, &td3.critic_target].map(values);
+            runs.push((stats, nets, td3.act(&[0.1; 11]).unwrap()));
+        }
+        set_update_threads(1);
+        assert_eq!(runs[0], runs[1]);
     }
 
     #[test]

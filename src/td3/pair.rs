@@ -26,6 +26,10 @@ use std::sync::OnceLock;
 
 static THREADS: AtomicUsize = AtomicUsize::new(1);
 
+/// Tests that set the update threads hold this, so that one does not undo another's setting.
+#[cfg(test)]
+pub(crate) static TEST_THREADS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// Threads of the TD3 update: 1 runs everything on the caller's thread; 2 or more run the two
 /// critics of the pair on two threads (more are not used). Results do not depend on it.
 pub fn set_update_threads(n: usize) {
@@ -186,6 +190,10 @@ where
     }
     assert!(st == DONE, "the critic helper thread's job panicked");
 }
+
+/// Elementwise kernels (Adam, soft updates, bias + activation) split their elements over the
+/// two threads from this many (below it the hand-over costs about what the split saves).
+pub(crate) const SPLIT_ELEMS: usize = 8192;
 
 /// A single copy's rows are split over the two threads only from this many per half.
 const MIN_ROWS: usize = 32;
@@ -355,6 +363,7 @@ mod tests {
 
     #[test]
     fn pair_matmul_is_candles_matmul_to_the_bit_at_one_and_two_threads() {
+        let _lock = TEST_THREADS.lock().unwrap_or_else(|e| e.into_inner());
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let mut t = |d: &[usize]| {
             let v: Vec<f32> = (0..d.iter().product::<usize>())
