@@ -104,6 +104,10 @@ def callback(progress):
             for info, done in zip(self.locals["infos"], self.locals["dones"]):
                 if done:
                     progress.on_episode(self.num_timesteps, info.get("outcome"))
+            if self.num_timesteps % 10_000 == 0 and progress.rows:
+                ep, _, _, rate, wall = progress.rows[-1]
+                print(f"  {self.num_timesteps} steps, episode {ep}, rolling success {rate:.2f}, {wall:.0f} s",
+                      file=sys.stderr, flush=True)
             return True
 
     return CB()

@@ -5,7 +5,8 @@
 //! these sizes). [`pmm`] makes the same `gemm` calls candle makes, with the same strides and no
 //! inner threading, and with two update threads runs the second copy on a helper thread while
 //! the caller runs the first; a single copy (the actor, critic 1 in the actor's step) is split
-//! into two halves of its rows instead. Each output element is computed by the same code in the
+//! into two halves of its rows instead. The elementwise kernels (Adam, the soft updates, bias +
+//! activation) split their elements into two halves through the same [`join2`]. Each output element is computed by the same code in the
 //! same order either way, so an update gives the same bits at 1 and at 2 threads, and the same
 //! as candle's own matmul (checked in the tests below and by a whole training run).
 //!
