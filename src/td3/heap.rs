@@ -13,7 +13,7 @@
 
 /// Sets glibc's malloc thresholds once per process (no-op elsewhere). [`super::Td3::new`]
 /// calls it; the memory a process keeps is its peak, as PyTorch's caching allocator does.
-pub fn keep_heap() {
+pub(crate) fn keep_heap() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
         static ONCE: std::sync::Once = std::sync::Once::new();

@@ -66,7 +66,7 @@ mod pair;
 
 use actor::*;
 pub use actor::{average_actors, Actor};
-pub use heap::keep_heap;
+use heap::keep_heap;
 pub use infer::ActorF32;
 use kernels::*;
 pub use kernels::{fast_tanh, gaussian};

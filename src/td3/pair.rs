@@ -6,9 +6,10 @@
 //! inner threading, and with two update threads runs the second copy on a helper thread while
 //! the caller runs the first; a single copy (the actor, critic 1 in the actor's step) is split
 //! into two halves of its rows instead. The elementwise kernels (Adam, the soft updates, bias +
-//! activation) split their elements into two halves through the same [`join2`]. Each output element is computed by the same code in the
-//! same order either way, so an update gives the same bits at 1 and at 2 threads, and the same
-//! as candle's own matmul (checked in the tests below and by a whole training run).
+//! activation) split their elements into two halves through the same [`join2`]. Each output
+//! element is computed by the same code in the same order either way, so an update gives the
+//! same bits at 1 and at 2 threads, and the same as candle's own matmul (checked in the tests
+//! below and by a whole training run).
 //!
 //! The helper spins for a few hundred microseconds after each job before it parks: the next
 //! matmul comes tens of microseconds later, and a parked thread's wake-up cost about as much
@@ -323,7 +324,7 @@ impl CustomOp2 for PairMatmul {
             if c == 2 {
                 let d1 = Dst(unsafe { out.ptr().add(m * n) });
                 join2(|| copy(0, out), || copy(1, d1));
-            } else if c == 1 && m >= 2 * MIN_ROWS && k > 0 {
+            } else if c == 1 && m >= 2 * MIN_ROWS {
                 // One copy (the actor, or critic 1 in the actor's step): two halves of its rows.
                 let h = m / 2;
                 let d1 = Dst(unsafe { out.ptr().add(h * n) });
