@@ -205,6 +205,42 @@ pub struct EnvelopeConfig {
     pub seed_base: u64,
     /// Worker threads of each evaluation.
     pub threads: usize,
+    /// The companion's release lead in every cell.
+    pub release_lead: ReleaseLead,
+}
+
+/// The release lead the companion flies each cell with (`--release-lead-ms`, as `fly`'s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ReleaseLead {
+    /// The same lead in every cell, ms (0: none, the default).
+    Fixed(f64),
+    /// Twice the cell's latency: the companion set up for the link it flies, as a user sets
+    /// `fly --release-lead-ms` from the link's measured round trip. Telemetry L old and a
+    /// release acting L late put the release 2 L late.
+    Auto,
+}
+
+impl ReleaseLead {
+    /// The lead in a cell of `latency_ms`.
+    pub fn ms(self, latency_ms: f64) -> f64 {
+        match self {
+            ReleaseLead::Fixed(ms) => ms,
+            ReleaseLead::Auto => 2.0 * latency_ms,
+        }
+    }
+
+    /// Parses `auto` or a whole number of ms.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        if s.trim().eq_ignore_ascii_case("auto") {
+            return Ok(ReleaseLead::Auto);
+        }
+        match s.trim().parse::<u32>() {
+            Ok(ms) => Ok(ReleaseLead::Fixed(ms as f64)),
+            Err(_) => Err(format!(
+                "`{s}`: the release lead is `auto` (twice each cell's latency) or whole ms (0 and up)"
+            )),
+        }
+    }
 }
 
 /// One (cell, policy) result: a row of `envelope.csv`.
@@ -250,6 +286,9 @@ pub struct EnvelopeRow {
     pub out_of_area: u64,
     /// Other failures.
     pub other_failures: u64,
+    /// The companion's release lead in this cell, ms (absent in files written before it: 0).
+    #[serde(default)]
+    pub release_lead_ms: f64,
 }
 
 impl EnvelopeRow {
@@ -274,6 +313,7 @@ pub fn run(
     let total = cells.len() * c.policies.len();
     let mut rows = Vec::with_capacity(total);
     for (i, cell) in cells.iter().enumerate() {
+        let lead_ms = c.release_lead.ms(cell.latency_ms);
         for p in &c.policies {
             let e = evaluate(&EvalConfig {
                 task: EvalTask::Mission,
@@ -286,7 +326,7 @@ pub fn run(
                 tracks: 0,
                 tangent_margin: TANGENT_MARGIN_TURN_RADII,
                 sim: cell.sim(),
-                release_lead_ms: 0.0,
+                release_lead_ms: lead_ms,
             })?;
             let s = &e.summary;
             let count = |o: Outcome| s.failures.get(&o).copied().unwrap_or(0);
@@ -317,6 +357,7 @@ pub fn run(
                 missed: count(Outcome::Missed),
                 out_of_area: count(Outcome::OutOfArea),
                 other_failures: failed - named,
+                release_lead_ms: lead_ms,
             };
             progress(rows.len() + 1, total, &row);
             rows.push(row);
@@ -362,6 +403,32 @@ pub fn read_csv(path: &Path) -> Result<Vec<EnvelopeRow>, String> {
         .collect()
 }
 
+/// The markdown's line on the release lead, when any row flew one.
+fn lead_note(rows: &[EnvelopeRow]) -> Option<String> {
+    if rows.iter().all(|r| r.release_lead_ms == 0.0) {
+        return None;
+    }
+    if rows
+        .iter()
+        .all(|r| (r.release_lead_ms - 2.0 * r.latency_ms).abs() < 1e-9)
+    {
+        return Some(
+            "The companion releases twice each cell's latency early (`--release-lead-ms auto`).\n"
+                .into(),
+        );
+    }
+    let first = rows[0].release_lead_ms;
+    if rows.iter().all(|r| r.release_lead_ms == first) {
+        return Some(format!(
+            "The companion releases {first} ms early in every cell (`--release-lead-ms {first}`).\n"
+        ));
+    }
+    Some(
+        "The companion's release lead differs between cells (envelope.csv's `release_lead_ms`).\n"
+            .into(),
+    )
+}
+
 fn fmt_cell(r: Option<&EnvelopeRow>) -> String {
     match r {
         Some(r) => format!(
@@ -392,6 +459,9 @@ pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
          the same seeds in every cell. Each entry: success rate · median real impact error.\n",
         seed + episodes.saturating_sub(1)
     );
+    if let Some(l) = lead_note(rows) {
+        t.push_str(&l);
+    }
     if bar {
         t.push_str(&format!(
             "`bar`: learned success >= expert - 0.01 (and >= 0.97 where the expert reaches \
@@ -544,7 +614,51 @@ mod tests {
             missed: 0,
             out_of_area: 0,
             other_failures: 0,
+            release_lead_ms: 0.0,
         }
+    }
+
+    #[test]
+    fn the_release_lead_is_fixed_or_twice_the_latency() {
+        assert_eq!(ReleaseLead::parse("auto"), Ok(ReleaseLead::Auto));
+        assert_eq!(ReleaseLead::parse("AUTO"), Ok(ReleaseLead::Auto));
+        assert_eq!(ReleaseLead::parse("120"), Ok(ReleaseLead::Fixed(120.0)));
+        for bad in ["", "-5", "1.5", "soon"] {
+            let e = ReleaseLead::parse(bad).unwrap_err();
+            assert!(e.contains("auto") && e.contains(bad), "{e}");
+        }
+        assert_eq!(ReleaseLead::Auto.ms(150.0), 300.0);
+        assert_eq!(ReleaseLead::Auto.ms(0.0), 0.0);
+        assert_eq!(ReleaseLead::Fixed(40.0).ms(150.0), 40.0);
+        // The markdown says which lead flew.
+        let mut a = row("learned", 1.0, Some(0.5));
+        a.latency_ms = 150.0;
+        a.release_lead_ms = 300.0;
+        assert!(markdown(Preset::Small, 10.0, std::slice::from_ref(&a))
+            .contains("twice each cell's latency early (`--release-lead-ms auto`)"));
+        a.release_lead_ms = 40.0;
+        assert!(markdown(Preset::Small, 10.0, std::slice::from_ref(&a))
+            .contains("40 ms early in every cell"));
+        assert!(!markdown(Preset::Small, 10.0, &[row("learned", 1.0, None)]).contains("early"));
+    }
+
+    #[test]
+    fn a_csv_written_before_the_release_lead_reads_as_no_lead() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let p = dir.path().join("envelope.csv");
+        let rows = vec![row("expert", 1.0, Some(0.25))];
+        write_csv(&p, &rows).expect("write");
+        let text = std::fs::read_to_string(&p).expect("read");
+        let old: String = text
+            .lines()
+            .map(|l| l.rsplit_once(',').expect("a comma").0.to_string() + "\n")
+            .collect();
+        assert!(
+            old.starts_with("cell,") && !old.contains("release_lead_ms"),
+            "{old}"
+        );
+        std::fs::write(&p, old).expect("write");
+        assert_eq!(read_csv(&p).expect("read"), rows);
     }
 
     #[test]

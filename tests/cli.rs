@@ -391,6 +391,48 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
     };
     assert!(impact("2") > impact("0") + 3.0, "{csv}");
 
+    // `--release-lead-ms auto` releases twice each cell's latency early: the precision
+    // comes back, and the rows and the table say what flew.
+    std::fs::write(
+        &grid,
+        "wind_speed_m_s = [0]\nwind_from_deg = [0]\ngust_std_m_s = [0]\nlatency_ms = [0, 150]\neta_turn = [1.0]\n",
+    )
+    .expect("grid");
+    let led = dir.path().join("led");
+    let o = skydrop()
+        .args(["envelope", "--preset", "small", "--episodes", "5"])
+        .args(["--policies", "expert", "--release-lead-ms", "auto"])
+        .arg("--grid")
+        .arg(&grid)
+        .arg("--out")
+        .arg(&led)
+        .output()
+        .expect("runs");
+    assert_code(&o, 0);
+    let csv = std::fs::read_to_string(led.join("envelope.csv")).expect("csv");
+    let header: Vec<&str> = csv.lines().next().expect("header").split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
+    let (lead, imp) = (col("release_lead_ms"), col("real_impact_median_m"));
+    let rows: Vec<Vec<&str>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert_eq!(rows.len(), 2, "{csv}");
+    assert_eq!((rows[0][lead], rows[1][lead]), ("0.0", "300.0"), "{csv}");
+    let led_impact: f64 = rows[1][imp].parse().expect("impact");
+    assert!(led_impact < 1.5 && led_impact < impact("2") - 3.0, "{csv}");
+    let md = std::fs::read_to_string(led.join("envelope.md")).expect("md");
+    assert!(md.contains("`--release-lead-ms auto`"), "{md}");
+    let o = skydrop()
+        .args(["envelope", "--preset", "small", "--release-lead-ms", "soon"])
+        .arg("--out")
+        .arg(&led)
+        .output()
+        .expect("runs");
+    assert_code(&o, 2);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("auto"));
+
     std::fs::write(
         &grid,
         "wind_speed_m_s = [0]\nwind_from_deg = [0]\ngust_std_m_s = [0]\neta_turn = [1]\n",

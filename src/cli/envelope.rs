@@ -2,7 +2,7 @@
 //! given) learned pair, the expert and the tangent guide ([`crate::envelope`]).
 
 use super::*;
-use crate::envelope::{self, EnvelopeConfig, EnvelopePolicy, Grid};
+use crate::envelope::{self, EnvelopeConfig, EnvelopePolicy, Grid, ReleaseLead};
 
 /// A policy of the envelope.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -56,6 +56,11 @@ pub struct EnvelopeRunArgs {
     /// Worker threads of each evaluation (default: the cores, at most 2 used well here).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Release this many ms before the predicted instant in every cell (as `fly`'s), or
+    /// `auto`: twice each cell's latency (telemetry L old and a release acting L late put an
+    /// unled release 2 L late).
+    #[arg(long, value_name = "MS|auto", default_value = "0", value_parser = ReleaseLead::parse)]
+    pub release_lead_ms: ReleaseLead,
 }
 
 /// `skydrop envelope` (blocking).
@@ -146,6 +151,7 @@ fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
         episodes: a.episodes,
         seed_base: a.seed_base,
         threads,
+        release_lead: a.release_lead_ms,
     };
     let cells = c.grid.cells().len();
     eprintln!(
