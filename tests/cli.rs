@@ -1,5 +1,6 @@
 //! The `skydrop` binary as a user runs it: exit codes, outputs, clear errors.
 
+use std::path::Path;
 use std::process::Command;
 
 fn skydrop() -> Command {
@@ -332,6 +333,16 @@ fn envelope_flags_change_the_flight_and_are_checked() {
     }
 }
 
+/// `skydrop envelope --preset small ARGS [--grid GRID] --out OUT`.
+fn envelope(args: &[&str], grid: Option<&Path>, out: &Path) -> std::process::Output {
+    let mut c = skydrop();
+    c.args(["envelope", "--preset", "small"]).args(args);
+    if let Some(g) = grid {
+        c.arg("--grid").arg(g);
+    }
+    c.arg("--out").arg(out).output().expect("runs")
+}
+
 #[test]
 fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
     let dir = tempfile::tempdir().expect("tmp");
@@ -342,22 +353,11 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
     )
     .expect("grid");
     let out = dir.path().join("env");
-    let o = skydrop()
-        .args([
-            "envelope",
-            "--preset",
-            "small",
-            "--episodes",
-            "5",
-            "--policies",
-            "expert,tangent",
-        ])
-        .arg("--grid")
-        .arg(&grid)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .expect("runs");
+    let o = envelope(
+        &["--episodes", "5", "--policies", "expert,tangent"],
+        Some(&grid),
+        &out,
+    );
     assert_code(&o, 0);
     let md = std::fs::read_to_string(out.join("envelope.md")).expect("md");
     assert!(md.contains("| 6 from 90 | 0 | 150 | 1 |"), "{md}");
@@ -399,15 +399,18 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
     )
     .expect("grid");
     let led = dir.path().join("led");
-    let o = skydrop()
-        .args(["envelope", "--preset", "small", "--episodes", "5"])
-        .args(["--policies", "expert", "--release-lead-ms", "auto"])
-        .arg("--grid")
-        .arg(&grid)
-        .arg("--out")
-        .arg(&led)
-        .output()
-        .expect("runs");
+    let o = envelope(
+        &[
+            "--episodes",
+            "5",
+            "--policies",
+            "expert",
+            "--release-lead-ms",
+            "auto",
+        ],
+        Some(&grid),
+        &led,
+    );
     assert_code(&o, 0);
     let csv = std::fs::read_to_string(led.join("envelope.csv")).expect("csv");
     let header: Vec<&str> = csv.lines().next().expect("header").split(',').collect();
@@ -424,12 +427,7 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
     assert!(led_impact < 1.5 && led_impact < impact("2") - 3.0, "{csv}");
     let md = std::fs::read_to_string(led.join("envelope.md")).expect("md");
     assert!(md.contains("`--release-lead-ms auto`"), "{md}");
-    let o = skydrop()
-        .args(["envelope", "--preset", "small", "--release-lead-ms", "soon"])
-        .arg("--out")
-        .arg(&led)
-        .output()
-        .expect("runs");
+    let o = envelope(&["--release-lead-ms", "soon"], None, &led);
     assert_code(&o, 2);
     assert!(String::from_utf8_lossy(&o.stderr).contains("auto"));
 
@@ -438,35 +436,17 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
         "wind_speed_m_s = [0]\nwind_from_deg = [0]\ngust_std_m_s = [0]\neta_turn = [1]\n",
     )
     .expect("grid");
-    let o = skydrop()
-        .args([
-            "envelope",
-            "--preset",
-            "small",
-            "--episodes",
-            "2",
-            "--policies",
-            "expert",
-        ])
-        .arg("--grid")
-        .arg(&grid)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .expect("runs");
+    let o = envelope(
+        &["--episodes", "2", "--policies", "expert"],
+        Some(&grid),
+        &out,
+    );
     assert_code(&o, 2);
     assert!(String::from_utf8_lossy(&o.stderr).contains("latency_ms"));
-    let o = skydrop()
-        .args([
-            "envelope",
-            "--preset",
-            "small",
-            "--model",
-            "/nonexistent/x-guidance.safetensors",
-        ])
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .expect("runs");
+    let o = envelope(
+        &["--model", "/nonexistent/x-guidance.safetensors"],
+        None,
+        &out,
+    );
     assert_code(&o, 3);
 }
