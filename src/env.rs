@@ -277,6 +277,10 @@ pub struct EnvConfig {
     pub failsafes: Option<Failsafes>,
     /// Release this many ms before the predicted instant (`fly --release-lead-ms`).
     pub release_lead_ms: f64,
+    /// The link latency the companion compensates, ms (`fly --link-latency-ms`; 0 = none):
+    /// observations, rewards and the release are of the state predicted for when the
+    /// action acts ([`Mission::seen`]).
+    pub link_latency_ms: f64,
 }
 
 impl EnvConfig {
@@ -294,6 +298,7 @@ impl EnvConfig {
             },
             failsafes: None,
             release_lead_ms: 0.0,
+            link_latency_ms: 0.0,
         }
     }
 }
@@ -332,6 +337,9 @@ pub struct Env<P: Port> {
     mission: Option<Mission>,
     /// Kinematics of the current state.
     k: Kinematics,
+    /// The telemetry's kinematics (`k` is the state predicted from it under a compensated
+    /// link latency, else the same).
+    k_tel: Kinematics,
     /// Derived quantities of the current state.
     d: Option<Derived>,
     /// Observation scales of the spec.
@@ -377,6 +385,7 @@ impl<P: Port> Env<P> {
             tel: Telemetry::default(),
             mission: None,
             k: Kinematics::default(),
+            k_tel: Kinematics::default(),
             d: None,
             scales,
             obs: Vec::with_capacity(16),
@@ -396,9 +405,25 @@ impl<P: Port> Env<P> {
         &self.obs
     }
 
-    /// The current kinematics.
+    /// The current kinematics: the state the next action acts from (the telemetry's, or
+    /// under a compensated link latency the one predicted from it).
     pub fn kinematics(&self) -> &Kinematics {
         &self.k
+    }
+
+    /// The current kinematics as the telemetry reported them (where the vehicle was).
+    pub fn telemetry_kinematics(&self) -> &Kinematics {
+        &self.k_tel
+    }
+
+    /// The nearest threat edge of the state the telemetry reported, m (what a flight's
+    /// `min_threat_edge_m` is made of); None before a reset.
+    pub fn telemetry_min_edge(&self) -> Option<f64> {
+        let d = self.d.as_ref()?;
+        if self.k_tel == self.k {
+            return Some(d.min_edge);
+        }
+        Some(derive(&self.k_tel, &self.mission.as_ref()?.geom).min_edge)
     }
 
     /// The current derived quantities.
@@ -560,7 +585,10 @@ impl<P: Port> Env<P> {
         let mut rules = Rules::episode(&self.cfg.preset);
         rules.failsafes = self.cfg.failsafes;
         rules.release_lead_ms = self.cfg.release_lead_ms;
+        rules.link_latency_ms = self.cfg.link_latency_ms;
         let m = Mission::new(geom, rules, Some(task), &k);
+        self.k_tel = k;
+        let k = m.seen(&k);
         let d = derive(&k, &m.geom);
         self.set_derived(k, &m.geom, d);
         self.mission = Some(m);
@@ -654,10 +682,11 @@ impl<P: Port> Env<P> {
                 self.wait_burst(before)?;
             }
         }
-        let k2 = self
+        self.k_tel = self
             .tel
             .kinematics()
             .ok_or_else(|| EnvError::Vehicle("no position".into()))?;
+        let k2 = m.seen(&self.k_tel);
         let d2 = derive(&k2, &m.geom);
         let mut truncated = false;
         if end.is_none() {

@@ -205,39 +205,42 @@ pub struct EnvelopeConfig {
     pub seed_base: u64,
     /// Worker threads of each evaluation.
     pub threads: usize,
-    /// The companion's release lead in every cell.
-    pub release_lead: ReleaseLead,
+    /// The companion's release lead in every cell (`auto`: twice the cell's latency).
+    pub release_lead: CellMs,
+    /// The link latency the companion compensates in every cell (`auto`: the cell's).
+    pub link_latency: CellMs,
 }
 
-/// The release lead the companion flies each cell with (`--release-lead-ms`, as `fly`'s).
+/// A per-cell setting of the companion given as fixed ms or `auto` (derived from the cell's
+/// latency): `--release-lead-ms` and `--link-latency-ms`.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum ReleaseLead {
-    /// The same lead in every cell, ms (0: none, the default).
+pub enum CellMs {
+    /// The same value in every cell, ms (0: none, the default).
     Fixed(f64),
-    /// Twice the cell's latency: the companion set up for the link it flies, as a user sets
-    /// `fly --release-lead-ms` from the link's measured round trip. Telemetry L old and a
-    /// release acting L late put the release 2 L late.
+    /// Set from each cell's latency, as a user sets `fly` up from the link's measured latency:
+    /// a release lead of twice it (telemetry L old and a release acting L late put an unled
+    /// release 2 L late), a compensated link latency of it.
     Auto,
 }
 
-impl ReleaseLead {
-    /// The lead in a cell of `latency_ms`.
-    pub fn ms(self, latency_ms: f64) -> f64 {
+impl CellMs {
+    /// The value in a cell, `auto_ms` being what `auto` reads there.
+    pub fn ms(self, auto_ms: f64) -> f64 {
         match self {
-            ReleaseLead::Fixed(ms) => ms,
-            ReleaseLead::Auto => 2.0 * latency_ms,
+            CellMs::Fixed(ms) => ms,
+            CellMs::Auto => auto_ms,
         }
     }
 
     /// Parses `auto` or a whole number of ms.
     pub fn parse(s: &str) -> Result<Self, String> {
         if s.trim().eq_ignore_ascii_case("auto") {
-            return Ok(ReleaseLead::Auto);
+            return Ok(CellMs::Auto);
         }
         match s.trim().parse::<u32>() {
-            Ok(ms) => Ok(ReleaseLead::Fixed(ms as f64)),
+            Ok(ms) => Ok(CellMs::Fixed(ms as f64)),
             Err(_) => Err(format!(
-                "`{s}`: the release lead is `auto` (twice each cell's latency) or whole ms (0 and up)"
+                "`{s}`: `auto` (from each cell's latency) or whole ms (0 and up)"
             )),
         }
     }
@@ -289,6 +292,10 @@ pub struct EnvelopeRow {
     /// The companion's release lead in this cell, ms (absent in files written before it: 0).
     #[serde(default)]
     pub release_lead_ms: f64,
+    /// The link latency the companion compensated in this cell, ms (absent in files written
+    /// before it: 0).
+    #[serde(default)]
+    pub link_latency_ms: f64,
 }
 
 impl EnvelopeRow {
@@ -313,7 +320,8 @@ pub fn run(
     let total = cells.len() * c.policies.len();
     let mut rows = Vec::with_capacity(total);
     for (i, cell) in cells.iter().enumerate() {
-        let lead_ms = c.release_lead.ms(cell.latency_ms);
+        let lead_ms = c.release_lead.ms(2.0 * cell.latency_ms);
+        let link_ms = c.link_latency.ms(cell.latency_ms);
         for p in &c.policies {
             let e = evaluate(&EvalConfig {
                 task: EvalTask::Mission,
@@ -327,6 +335,7 @@ pub fn run(
                 tangent_margin: TANGENT_MARGIN_TURN_RADII,
                 sim: cell.sim(),
                 release_lead_ms: lead_ms,
+                link_latency_ms: link_ms,
             })?;
             let s = &e.summary;
             let count = |o: Outcome| s.failures.get(&o).copied().unwrap_or(0);
@@ -358,6 +367,7 @@ pub fn run(
                 out_of_area: count(Outcome::OutOfArea),
                 other_failures: failed - named,
                 release_lead_ms: lead_ms,
+                link_latency_ms: link_ms,
             };
             progress(rows.len() + 1, total, &row);
             rows.push(row);
@@ -403,30 +413,54 @@ pub fn read_csv(path: &Path) -> Result<Vec<EnvelopeRow>, String> {
         .collect()
 }
 
-/// The markdown's line on the release lead, when any row flew one.
-fn lead_note(rows: &[EnvelopeRow]) -> Option<String> {
-    if rows.iter().all(|r| r.release_lead_ms == 0.0) {
+/// The markdown's line on one per-cell companion setting, when any row flew it: `get` reads it
+/// from a row, `auto` is its `auto` value in a row, `flag` its flag; `all_auto` and `fixed`
+/// phrase it (`fixed` is given the ms).
+fn setting_note(
+    rows: &[EnvelopeRow],
+    get: impl Fn(&EnvelopeRow) -> f64,
+    auto: impl Fn(&EnvelopeRow) -> f64,
+    flag: &str,
+    all_auto: &str,
+    fixed: impl Fn(f64) -> String,
+) -> Option<String> {
+    if rows.iter().all(|r| get(r) == 0.0) {
         return None;
     }
-    if rows
-        .iter()
-        .all(|r| (r.release_lead_ms - 2.0 * r.latency_ms).abs() < 1e-9)
-    {
-        return Some(
-            "The companion releases twice each cell's latency early (`--release-lead-ms auto`).\n"
-                .into(),
-        );
+    if rows.iter().all(|r| (get(r) - auto(r)).abs() < 1e-9) {
+        return Some(format!("{all_auto} (`{flag} auto`).\n"));
     }
-    let first = rows[0].release_lead_ms;
-    if rows.iter().all(|r| r.release_lead_ms == first) {
-        return Some(format!(
-            "The companion releases {first} ms early in every cell (`--release-lead-ms {first}`).\n"
-        ));
+    let first = get(&rows[0]);
+    if rows.iter().all(|r| get(r) == first) {
+        return Some(format!("{} (`{flag} {first}`).\n", fixed(first)));
     }
-    Some(
-        "The companion's release lead differs between cells (envelope.csv's `release_lead_ms`).\n"
-            .into(),
-    )
+    Some(format!(
+        "The companion's `{flag}` differs between cells (envelope.csv's `{}`).\n",
+        flag.trim_start_matches('-').replace('-', "_")
+    ))
+}
+
+/// The markdown's lines on the release lead and the compensated link latency, when any row
+/// flew them.
+fn companion_notes(rows: &[EnvelopeRow]) -> String {
+    let lead = setting_note(
+        rows,
+        |r| r.release_lead_ms,
+        |r| 2.0 * r.latency_ms,
+        "--release-lead-ms",
+        "The companion releases twice each cell's latency early",
+        |ms| format!("The companion releases {ms} ms early in every cell"),
+    );
+    let link = setting_note(
+        rows,
+        |r| r.link_latency_ms,
+        |r| r.latency_ms,
+        "--link-latency-ms",
+        "The companion compensates each cell's latency: it decides, and times the release, \
+         from the state predicted for when a command acts",
+        |ms| format!("The companion compensates a {ms} ms link latency in every cell"),
+    );
+    lead.into_iter().chain(link).collect()
 }
 
 fn fmt_cell(r: Option<&EnvelopeRow>) -> String {
@@ -459,9 +493,7 @@ pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
          the same seeds in every cell. Each entry: success rate · median real impact error.\n",
         seed + episodes.saturating_sub(1)
     );
-    if let Some(l) = lead_note(rows) {
-        t.push_str(&l);
-    }
+    t.push_str(&companion_notes(rows));
     if bar {
         t.push_str(&format!(
             "`bar`: learned success >= expert - 0.01 (and >= 0.97 where the expert reaches \
@@ -615,21 +647,21 @@ mod tests {
             out_of_area: 0,
             other_failures: 0,
             release_lead_ms: 0.0,
+            link_latency_ms: 0.0,
         }
     }
 
     #[test]
     fn the_release_lead_is_fixed_or_twice_the_latency() {
-        assert_eq!(ReleaseLead::parse("auto"), Ok(ReleaseLead::Auto));
-        assert_eq!(ReleaseLead::parse("AUTO"), Ok(ReleaseLead::Auto));
-        assert_eq!(ReleaseLead::parse("120"), Ok(ReleaseLead::Fixed(120.0)));
+        assert_eq!(CellMs::parse("auto"), Ok(CellMs::Auto));
+        assert_eq!(CellMs::parse("AUTO"), Ok(CellMs::Auto));
+        assert_eq!(CellMs::parse("120"), Ok(CellMs::Fixed(120.0)));
         for bad in ["", "-5", "1.5", "soon"] {
-            let e = ReleaseLead::parse(bad).unwrap_err();
+            let e = CellMs::parse(bad).unwrap_err();
             assert!(e.contains("auto") && e.contains(bad), "{e}");
         }
-        assert_eq!(ReleaseLead::Auto.ms(150.0), 300.0);
-        assert_eq!(ReleaseLead::Auto.ms(0.0), 0.0);
-        assert_eq!(ReleaseLead::Fixed(40.0).ms(150.0), 40.0);
+        assert_eq!(CellMs::Auto.ms(300.0), 300.0);
+        assert_eq!(CellMs::Fixed(40.0).ms(300.0), 40.0);
         // The markdown says which lead flew.
         let mut a = row("learned", 1.0, Some(0.5));
         a.latency_ms = 150.0;
@@ -640,6 +672,19 @@ mod tests {
         assert!(markdown(Preset::Small, 10.0, std::slice::from_ref(&a))
             .contains("40 ms early in every cell"));
         assert!(!markdown(Preset::Small, 10.0, &[row("learned", 1.0, None)]).contains("early"));
+        // And which link latency it compensated.
+        a.link_latency_ms = 150.0;
+        let md = markdown(Preset::Small, 10.0, std::slice::from_ref(&a));
+        assert!(md.contains("40 ms early") && md.contains("compensates each cell's latency"));
+        assert!(md.contains("(`--link-latency-ms auto`)"), "{md}");
+        a.link_latency_ms = 100.0;
+        assert!(markdown(Preset::Small, 10.0, std::slice::from_ref(&a))
+            .contains("a 100 ms link latency in every cell (`--link-latency-ms 100`)"));
+        let mut b = a.clone();
+        b.link_latency_ms = 60.0;
+        assert!(markdown(Preset::Small, 10.0, &[a, b]).contains(
+            "`--link-latency-ms` differs between cells (envelope.csv's `link_latency_ms`)"
+        ));
     }
 
     #[test]
@@ -649,16 +694,17 @@ mod tests {
         let rows = vec![row("expert", 1.0, Some(0.25))];
         write_csv(&p, &rows).expect("write");
         let text = std::fs::read_to_string(&p).expect("read");
-        let old: String = text
-            .lines()
-            .map(|l| l.rsplit_once(',').expect("a comma").0.to_string() + "\n")
-            .collect();
-        assert!(
-            old.starts_with("cell,") && !old.contains("release_lead_ms"),
-            "{old}"
-        );
-        std::fs::write(&p, old).expect("write");
-        assert_eq!(read_csv(&p).expect("read"), rows);
+        // Without the link latency column, then without the release lead's too.
+        let mut old = text.clone();
+        for gone in ["link_latency_ms", "release_lead_ms"] {
+            old = old
+                .lines()
+                .map(|l| l.rsplit_once(',').expect("a comma").0.to_string() + "\n")
+                .collect();
+            assert!(old.starts_with("cell,") && !old.contains(gone), "{old}");
+            std::fs::write(&p, &old).expect("write");
+            assert_eq!(read_csv(&p).expect("read"), rows);
+        }
     }
 
     #[test]

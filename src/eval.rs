@@ -90,6 +90,8 @@ pub struct EvalConfig {
     pub sim: skydrop_sitl::scenario::SimParams,
     /// Release this many ms before the predicted instant (`--release-lead-ms`, as `fly`).
     pub release_lead_ms: f64,
+    /// The link latency the companion compensates, ms (`--link-latency-ms`, as `fly`).
+    pub link_latency_ms: f64,
 }
 
 /// Errors of an evaluation (all exit 3 but [`EvalError::Usage`]).
@@ -307,9 +309,10 @@ fn fly_episode<P: Port>(
             *env.derived()
                 .ok_or_else(|| EnvError::Vehicle("no state".into()))?,
         );
-        min_edge = min_edge.min(d.min_edge);
+        let seen = *env.telemetry_kinematics();
+        min_edge = min_edge.min(env.telemetry_min_edge().unwrap_or(d.min_edge));
         if keep_track {
-            track.push([k.n, k.e]);
+            track.push([seen.n, seen.e]);
         }
         let g = env
             .geom()
@@ -327,8 +330,8 @@ fn fly_episode<P: Port>(
             continue;
         }
         let out = s.outcome.unwrap_or(mdp::Outcome::Timeout);
-        if let Some(d2) = env.derived() {
-            min_edge = min_edge.min(d2.min_edge);
+        if let Some(e) = env.telemetry_min_edge() {
+            min_edge = min_edge.min(e);
         }
         match (c.task, env.task(), out) {
             (EvalTask::Mission, Task::Guidance, mdp::Outcome::Success) => {
@@ -362,7 +365,7 @@ fn fly_episode<P: Port>(
             _ => break (out, None, None, None),
         }
     };
-    let k = *env.kinematics();
+    let k = *env.telemetry_kinematics();
     if keep_track {
         track.push([k.n, k.e]);
     }
@@ -403,6 +406,7 @@ fn env_config(c: &EvalConfig) -> EnvConfig {
     let mut e = EnvConfig::new(c.preset, task, RewardParams::default());
     e.sim = c.sim.clone();
     e.release_lead_ms = c.release_lead_ms;
+    e.link_latency_ms = c.link_latency_ms;
     if c.task == EvalTask::Mission {
         e.failsafes = Some(crate::mission::Failsafes {
             threat_margin_m: 0.0,

@@ -676,6 +676,46 @@ pub fn find_release(
     None
 }
 
+/// The state `steps` physics steps after `k`, flown with the companion's model airframe under
+/// the N_z `nz_at(j)` at step `j`, in the wind `wind_ne` (height held; the clock kept at
+/// `k`'s). Over a latent link this is where the vehicle will be when a command sent now acts:
+/// the telemetry is the link's latency old, the commands still in flight are known, and what
+/// is sent now acts one latency late.
+pub fn propagate(
+    k: &Kinematics,
+    wind_ne: [f64; 2],
+    nz_at: impl Fn(u32) -> f64,
+    airframe: &Airframe,
+    steps: u32,
+) -> Kinematics {
+    if steps == 0 {
+        return *k;
+    }
+    let air = [k.vn - wind_ne[0], k.ve - wind_ne[1]];
+    let mut s = AircraftState {
+        n: k.n,
+        e: k.e,
+        h: k.h,
+        psi: air[1].atan2(air[0]),
+        nz: k.nz,
+        airspeed: air[0].hypot(air[1]),
+    };
+    let it = Integrator::new(*airframe, skydrop_sitl::preset::timing::PHYSICS_DT);
+    for j in 0..steps {
+        it.step(&mut s, nz_at(j), wind_ne);
+    }
+    let v = s.ground_velocity(wind_ne);
+    Kinematics {
+        n: s.n,
+        e: s.e,
+        vn: v[0],
+        ve: v[1],
+        h: s.h,
+        nz: s.nz,
+        time_ms: k.time_ms,
+    }
+}
+
 /// The companion's model of the airframe: ideal turn (eta 1) and the preset's lag.
 pub fn model_airframe(cfg: &PresetConfig) -> Airframe {
     Airframe {
@@ -720,6 +760,36 @@ mod tests {
             nz: 0.0,
             time_ms: 0,
         }
+    }
+
+    #[test]
+    fn propagation_flies_the_model_airframe_by_hand() {
+        let af = model_airframe(&PresetConfig::small());
+        let k = Kinematics {
+            n: 5.0,
+            e: -3.0,
+            vn: 20.0,
+            ve: 0.0,
+            h: 150.0,
+            nz: 0.0,
+            time_ms: 700,
+        };
+        assert_eq!(propagate(&k, [0.0; 2], |_| 1.0, &af, 0), k);
+        // Wings level for 10 steps of 20 ms: 4 m north. In a 3 m/s wind east the air
+        // velocity is (20, -3) m/s, flown on: the ground track stays north.
+        let p = propagate(&k, [0.0, 3.0], |_| 0.0, &af, 10);
+        assert!(
+            (p.n - 9.0).abs() < 1e-9 && (p.e + 3.0).abs() < 1e-9,
+            "{p:?}"
+        );
+        assert!((p.vn - 20.0).abs() < 1e-9 && p.ve.abs() < 1e-9);
+        assert_eq!((p.h, p.time_ms), (150.0, 700));
+        // A turn command: the achieved N_z lags toward it (first order, tau 0.7 s) and the
+        // track bends right (east).
+        let p = propagate(&k, [0.0; 2], |_| 1.0, &af, 10);
+        let lag = 1.0 - (-0.2f64 / 0.7).exp();
+        assert!((p.nz - lag).abs() < 1e-9, "{} vs {lag}", p.nz);
+        assert!(p.ve > 0.0 && p.e > k.e && (p.vn.hypot(p.ve) - 20.0).abs() < 1e-9);
     }
 
     #[test]

@@ -24,6 +24,7 @@ use skydrop_sitl::geo::{units, Geodetic, Origin};
 use skydrop_sitl::payload;
 use skydrop_sitl::preset::{timing, PresetConfig};
 use skydrop_sitl::sensor::{self, Threat};
+use std::collections::VecDeque;
 use std::time::Duration;
 
 /// Requests per step of a download before it fails.
@@ -362,6 +363,11 @@ pub struct Rules {
     /// Send the release this many ms of vehicle time before the predicted instant (the
     /// link's and the release mechanism's latency); 0 = at the instant.
     pub release_lead_ms: f64,
+    /// The link's latency as the companion knows it, ms (one way; whole physics steps): the
+    /// telemetry is this old and what is sent acts this late. The policies then decide, and the
+    /// release is timed, from the state predicted for when a command sent now acts
+    /// ([`Mission::seen`]); 0 = none (decide on the telemetry as it comes).
+    pub link_latency_ms: f64,
 }
 
 impl Rules {
@@ -374,6 +380,7 @@ impl Rules {
             hand_over: false,
             failsafes: None,
             release_lead_ms: 0.0,
+            link_latency_ms: 0.0,
         }
     }
 
@@ -402,6 +409,19 @@ pub enum Next {
     Failsafe(Outcome, String),
 }
 
+/// How many recent commands a mission keeps (3.2 s of decisions: longer than any link
+/// latency it compensates).
+const SENT_KEPT: usize = 32;
+
+/// Whole physics steps of `ms` (rounded; 0 for a negative or non-finite value).
+fn steps_of(ms: f64) -> u32 {
+    if ms.is_finite() && ms > 0.0 {
+        (ms / timing::PHYSICS_DT_MS as f64).round().min(1e5) as u32
+    } else {
+        0
+    }
+}
+
 /// One mission as a state machine over the fixes it is fed: the task, the decisions taken,
 /// the decision clock and the N_z being flown. The fly loop and the envs drive it alike.
 #[derive(Debug, Clone)]
@@ -418,6 +438,9 @@ pub struct Mission {
     pub nz: f64,
     /// The next decision mark (vehicle ms).
     mark_ms: u64,
+    /// The recent commands as (vehicle ms sent, N_z), oldest first: over a latent link the
+    /// vehicle is still flying them when the next decision is taken.
+    sent: VecDeque<(u64, f64)>,
 }
 
 impl Mission {
@@ -438,6 +461,7 @@ impl Mission {
             steps: 0,
             nz: 0.0,
             mark_ms: k.time_ms,
+            sent: VecDeque::new(),
         }
     }
 
@@ -500,6 +524,10 @@ impl Mission {
     /// every env steps with); returns the N_z to fly until the next one.
     pub fn act(&mut self, action: f32, now_ms: u64) -> f64 {
         self.nz = mdp::action_nz(action, self.rules.nz_max);
+        if self.sent.len() == SENT_KEPT {
+            self.sent.pop_front();
+        }
+        self.sent.push_back((now_ms, self.nz));
         self.steps += 1;
         self.mark_ms = next_mark(self.mark_ms, now_ms, DECISION_MS);
         self.nz
@@ -515,14 +543,33 @@ impl Mission {
         mdp::nz_action(nz, self.rules.nz_max)
     }
 
+    /// The link latency in whole physics steps (as SIM_LATENCY_MS rounds it).
+    pub fn link_latency_steps(&self) -> u32 {
+        steps_of(self.rules.link_latency_ms)
+    }
+
+    /// The state a decision at `k` acts from: with a link latency L, `k` propagated 2L (the
+    /// telemetry is L old and a command sent now acts L late) under the commands sent from 2L
+    /// ago on (physics step `j` flies the last one sent at or before `now - 2L + j`; before the
+    /// first one sent, the N_z `k` reports). Without a latency, `k` itself.
+    pub fn seen(&self, k: &Kinematics) -> Kinematics {
+        let steps = 2 * self.link_latency_steps();
+        if steps == 0 {
+            return *k;
+        }
+        let dt = u64::from(timing::PHYSICS_DT_MS);
+        let from = k.time_ms.checked_sub(u64::from(steps) * dt);
+        let nz_at = |j: u32| {
+            from.map(|t| t + u64::from(j) * dt)
+                .and_then(|t| self.sent.iter().rev().find(|(ms, _)| *ms <= t))
+                .map_or(k.nz, |&(_, nz)| nz)
+        };
+        mdp::propagate(k, self.geom.wind_ne, nz_at, &self.rules.airframe, steps)
+    }
+
     /// The release lead in whole physics steps.
     fn lead_steps(&self) -> u32 {
-        let ms = self.rules.release_lead_ms;
-        if ms.is_finite() && ms > 0.0 {
-            (ms / timing::PHYSICS_DT_MS as f64).round() as u32
-        } else {
-            0
-        }
+        steps_of(self.rules.release_lead_ms)
     }
 
     /// In aiming, the release within the next `window` physics steps from `k` under the N_z
@@ -823,5 +870,46 @@ mod tests {
             fix(&mut e, at(0.0, 3100.0, 0)),
             Next::Terminal(Outcome::OutOfArea)
         );
+    }
+
+    #[test]
+    fn a_compensated_latency_sees_the_state_a_command_acts_from() {
+        let cfg = PresetConfig::small();
+        let fall = payload::FallSummary {
+            range_m: 100.0,
+            fall_time_s: 5.0,
+        };
+        let wind = [1.0, -2.0];
+        let g = MissionGeom::new(&cfg, [3000.0, 0.0], vec![], [0.0, 0.0], 3000.0, fall, wind);
+        let k = |t| Kinematics {
+            n: 10.0,
+            vn: 20.0,
+            ve: 1.0,
+            h: 100.0,
+            nz: 0.2,
+            time_ms: t,
+            ..Default::default()
+        };
+        let mut rules = Rules::episode(&cfg);
+        let mut m = Mission::new(g.clone(), rules.clone(), Some(Task::Aiming), &k(0));
+        // No latency: the telemetry itself.
+        assert_eq!(m.seen(&k(0)), k(0));
+        // 100 ms (5 physics steps) each way: 10 steps ahead, each flying the command sent
+        // 200 ms before it; before any, the N_z the telemetry reports.
+        rules.link_latency_ms = 100.0;
+        m = Mission::new(g.clone(), rules, Some(Task::Aiming), &k(0));
+        assert_eq!(m.link_latency_steps(), 5);
+        let af = m.rules.airframe;
+        let ahead = |nz_at: &dyn Fn(u32) -> f64, t| mdp::propagate(&k(t), wind, nz_at, &af, 10);
+        assert_eq!(m.seen(&k(0)), ahead(&|_| 0.2, 0));
+        m.act(m.action(0.5), 0);
+        m.act(m.action(-0.5), 100);
+        let seen = m.seen(&k(200));
+        // Steps 0-4 (from 0 ms) fly the command of 0 ms, steps 5-9 the one of 100 ms.
+        assert_eq!(seen, ahead(&|j| if j < 5 { 0.5 } else { -0.5 }, 200));
+        assert_ne!(seen, ahead(&|_| -0.5, 200));
+        assert_eq!(seen.time_ms, 200, "the clock is the telemetry's");
+        // 400 ms on, only the newer command is in flight.
+        assert_eq!(m.seen(&k(400)), ahead(&|_| -0.5, 400));
     }
 }

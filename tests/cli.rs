@@ -319,12 +319,18 @@ fn envelope_flags_change_the_flight_and_are_checked() {
     // Releasing 2L early (`fly --release-lead-ms`) gives the precision back.
     let led = mission(&["--latency-ms", "150", "--release-lead-ms", "300"]);
     assert!(led < 1.5, "{led} vs {late}");
+    // Compensating the latency (`--link-latency-ms`: decide and release from the state
+    // predicted for when a command acts) gives the calm-day aim back, where a lead alone
+    // cannot (it still steers from state 150 ms old).
+    let comp = mission(&["--latency-ms", "150", "--link-latency-ms", "150"]);
+    assert!(comp < led && comp < calm + 0.1, "{comp} vs {led}, {calm}");
     let gusty = mission(&["--gust-std", "1", "--wind-speed", "2,4"]);
     assert!(gusty > calm, "{gusty} vs {calm}");
     for bad in [
         &["--wind", "1,1", "--wind-speed", "0,5"][..],
         &["--wind-speed", "5,1"],
         &["--latency-ms", "-3"],
+        &["--link-latency-ms", "-3"],
         &["--gust-std", "x"],
         &["--gust-std", "1", "--env", "link:udpout:127.0.0.1:9"],
     ] {

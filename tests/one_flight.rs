@@ -34,19 +34,23 @@ fn fly_cfg(preset: Preset, seed: u64) -> FlyConfig {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
     let cases = [
-        (Preset::Small, true, [0.0, 0.0], 7_000_005u32),
-        (Preset::Small, true, [3.0, -4.0], 7_000_011),
-        (Preset::Small, false, [0.0, 0.0], 7_000_005),
-        (Preset::Small, false, [3.0, -4.0], 7_000_011),
-        (Preset::Paper, false, [3.0, -4.0], 7_000_011),
+        (Preset::Small, true, [0.0, 0.0], 7_000_005u32, 0),
+        (Preset::Small, true, [3.0, -4.0], 7_000_011, 0),
+        (Preset::Small, false, [0.0, 0.0], 7_000_005, 0),
+        (Preset::Small, false, [3.0, -4.0], 7_000_011, 0),
+        (Preset::Paper, false, [3.0, -4.0], 7_000_011, 0),
+        // A 100 ms link, compensated by the companion (--link-latency-ms).
+        (Preset::Small, true, [3.0, -4.0], 7_000_011, 100),
     ];
-    for (preset, learned, wind, seed) in cases {
+    for (preset, learned, wind, seed, latency) in cases {
         let pc = preset.config();
         let sim = SimParams {
             wind_ne_m_s: wind,
+            latency_ms: latency as f64,
             ..SimParams::default()
         };
-        let what = format!("{preset:?} learned {learned} wind {wind:?} seed {seed}");
+        let what =
+            format!("{preset:?} learned {learned} wind {wind:?} seed {seed} latency {latency}");
         let sitl = skydrop::demo::start_sitl(preset, sim.clone(), seed)
             .await
             .expect("sitl");
@@ -72,15 +76,13 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
                 Box::new(ExpertPolicy::expert(Task::Aiming, pc.nz_max)),
             )
         };
-        let r = fly(
-            s,
-            &fly_cfg(preset, seed as u64),
-            Some(true),
-            g.as_mut(),
-            a.as_mut(),
-        )
-        .await
-        .expect("flown");
+        let fc = FlyConfig {
+            link_latency_ms: latency,
+            ..fly_cfg(preset, seed as u64)
+        };
+        let r = fly(s, &fc, Some(true), g.as_mut(), a.as_mut())
+            .await
+            .expect("flown");
         sitl.stop().await;
         let e = evaluate(&EvalConfig {
             task: EvalTask::Mission,
@@ -98,6 +100,7 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
             tangent_margin: 1.0,
             sim,
             release_lead_ms: 0.0,
+            link_latency_ms: latency as f64,
         })
         .expect("evaluated");
         let row = &e.rows[0];

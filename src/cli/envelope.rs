@@ -2,7 +2,7 @@
 //! given) learned pair, the expert and the tangent guide ([`crate::envelope`]).
 
 use super::*;
-use crate::envelope::{self, EnvelopeConfig, EnvelopePolicy, Grid, ReleaseLead};
+use crate::envelope::{self, CellMs, EnvelopeConfig, EnvelopePolicy, Grid};
 
 /// A policy of the envelope.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -59,8 +59,13 @@ pub struct EnvelopeRunArgs {
     /// Release this many ms before the predicted instant in every cell (as `fly`'s), or
     /// `auto`: twice each cell's latency (telemetry L old and a release acting L late put an
     /// unled release 2 L late).
-    #[arg(long, value_name = "MS|auto", default_value = "0", value_parser = ReleaseLead::parse)]
-    pub release_lead_ms: ReleaseLead,
+    #[arg(long, value_name = "MS|auto", default_value = "0", value_parser = CellMs::parse)]
+    pub release_lead_ms: CellMs,
+    /// Compensate a link latency of this many ms in every cell (as `fly`'s), or `auto`: each
+    /// cell's latency (the companion set up for the link it flies: it decides, and times the
+    /// release, from the state predicted for when a command acts).
+    #[arg(long, value_name = "MS|auto", default_value = "0", value_parser = CellMs::parse)]
+    pub link_latency_ms: CellMs,
 }
 
 /// `skydrop envelope` (blocking).
@@ -152,6 +157,7 @@ fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
         seed_base: a.seed_base,
         threads,
         release_lead: a.release_lead_ms,
+        link_latency: a.link_latency_ms,
     };
     let cells = c.grid.cells().len();
     eprintln!(

@@ -60,6 +60,11 @@ pub struct EvalArgs {
     /// Release this many ms before the predicted instant (as `fly`: link and gripper latency).
     #[arg(long, default_value_t = 0)]
     pub release_lead_ms: u32,
+    /// Compensate a link latency of this many ms (as `fly --link-latency-ms`; e.g. the
+    /// --latency-ms flown): decide and time the release from the state predicted for when a
+    /// command acts.
+    #[arg(long, default_value_t = 0)]
+    pub link_latency_ms: u32,
     /// --policy tangent: the margin round every threat, in turn radii at N_z max (default 1).
     #[arg(long)]
     pub tangent_margin: Option<f64>,
@@ -166,6 +171,7 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
         tangent_margin: a.tangent_margin.unwrap_or(TANGENT_MARGIN_TURN_RADII),
         sim,
         release_lead_ms: a.release_lead_ms as f64,
+        link_latency_ms: a.link_latency_ms as f64,
     };
     let r = crate::eval::evaluate(&c).map_err(|e| CliError::Coded {
         message: e.to_string(),

@@ -18,6 +18,9 @@ pub struct DemoArgs {
     /// Release this many ms before the predicted instant (as `fly`; e.g. 2x --latency-ms).
     #[arg(long, default_value_t = 0)]
     pub release_lead_ms: u32,
+    /// Compensate a link latency of this many ms (as `fly`; e.g. the --latency-ms flown).
+    #[arg(long, default_value_t = 0)]
+    pub link_latency_ms: u32,
 }
 
 /// `skydrop fly`.
@@ -44,9 +47,16 @@ pub struct FlyArgs {
     /// Release: `gripper` (MAV_CMD_DO_GRIPPER) or `servo:N:PWM` (MAV_CMD_DO_SET_SERVO).
     #[arg(long, default_value = "gripper", value_parser = parse_release)]
     pub release: ReleaseMethod,
-    /// Release this many ms before the predicted instant (link and gripper latency).
+    /// Release this many ms before the predicted instant (link and gripper latency; with
+    /// --link-latency-ms, the gripper's alone).
     #[arg(long, default_value_t = 0)]
     pub release_lead_ms: u32,
+    /// The link's one-way latency, ms (telemetry this old, setpoints and the release acting
+    /// this late, e.g. a telemetry radio's): the policies decide, and the release is timed,
+    /// from the state predicted for when a command sent now acts, under the commands still in
+    /// flight. 0 = decide on the telemetry as it comes.
+    #[arg(long, default_value_t = 0)]
+    pub link_latency_ms: u32,
     /// Impact predictor: `cached` (the fall and wind read once at the start, as training and
     /// eval use) or `live` (the fall recomputed on every fix from the air speed |v - wind|
     /// and the height, the wind from the newest WIND: for a real autopilot, e.g. ArduPlane,
@@ -294,6 +304,7 @@ async fn fly(a: FlyArgs) -> Result<i32, CliError> {
     };
     fc.release = a.release;
     fc.release_lead_ms = a.release_lead_ms;
+    fc.link_latency_ms = a.link_latency_ms;
     fc.live_impact = a.impact_model == ImpactModelArg::Live;
     fc.threat_margin_m = a.threat_margin;
     fc.area_margin_m = a.area_margin;
@@ -354,6 +365,7 @@ async fn demo(a: DemoArgs) -> Result<i32, CliError> {
     let mut fc = fly_config(&a.p, &pol, cfg);
     fc.seed = Some(a.seed as u64);
     fc.release_lead_ms = a.release_lead_ms;
+    fc.link_latency_ms = a.link_latency_ms;
     let conn = Conn::parse(&sitl.conn).map_err(CliError::cannot)?;
     let s = Session::open(&conn, 255, 191, None, tlog)
         .await

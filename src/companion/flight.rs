@@ -243,6 +243,7 @@ impl Flight<'_> {
         };
         let mut rules = Rules::flight(&self.cfg.preset, failsafes);
         rules.release_lead_ms = self.cfg.release_lead_ms as f64;
+        rules.link_latency_ms = self.cfg.link_latency_ms as f64;
         let mut m = Mission::new(self.geom.clone(), rules, None, &k0);
         let mut lost: Option<Instant> = None;
         loop {
@@ -263,13 +264,22 @@ impl Flight<'_> {
                 self.geom.wind_ne = m.geom.wind_ne;
                 self.geom.fall = m.geom.fall;
             }
-            let d = derive(&k, &m.geom);
-            self.min_edge = self.min_edge.min(d.min_edge);
             self.track.push(TrackPoint {
                 n: k.n,
                 e: k.e,
                 aiming: m.task == Task::Aiming,
             });
+            // Over a latent link (--link-latency-ms) the decisions are of the state the next
+            // command acts from; the track stays what the telemetry said.
+            let seen = m.seen(&k);
+            let d = derive(&seen, &m.geom);
+            let edge = if seen == k {
+                d.min_edge
+            } else {
+                derive(&k, &m.geom).min_edge
+            };
+            self.min_edge = self.min_edge.min(edge);
+            let k = seen;
             let decide = match m.on_fix(&k, &d, self.s.tel.breach) {
                 Next::Hold => false,
                 Next::Decide(task) => {

@@ -105,6 +105,10 @@ pub struct FlyConfig {
     pub release: ReleaseMethod,
     /// Release this much earlier than the predicted instant (latency), ms.
     pub release_lead_ms: u32,
+    /// The link's one-way latency to compensate, ms (telemetry this old, commands acting this
+    /// late): the policies decide, and the release is timed, from the state predicted for when
+    /// a command sent now acts. 0 = none.
+    pub link_latency_ms: u32,
     /// `live`: the impact predictor follows the vehicle (the fall recomputed on every fix
     /// from the air speed |v - wind| and the height, the wind from the newest WIND) instead
     /// of the episode constants cached at the start, as the envs and training use.
@@ -135,6 +139,7 @@ impl FlyConfig {
             setpoint: SetpointForm::Bank,
             release: ReleaseMethod::Gripper,
             release_lead_ms: 0,
+            link_latency_ms: 0,
             live_impact: false,
             threat_margin_m: 0.0,
             area_margin_m: 0.0,
