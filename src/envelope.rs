@@ -246,6 +246,13 @@ impl CellMs {
     }
 }
 
+/// `--release-lead-ms auto` in a cell of `latency_ms`: twice the latency the SITL flies
+/// (SIM_LATENCY_MS in whole 20 ms steps, rounded: 150 ms is 160).
+pub fn auto_release_lead_ms(latency_ms: f64) -> f64 {
+    let dt = skydrop_sitl::preset::timing::PHYSICS_DT_MS as f64;
+    2.0 * (latency_ms.max(0.0) / dt).round() * dt
+}
+
 /// One (cell, policy) result: a row of `envelope.csv`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EnvelopeRow {
@@ -320,7 +327,7 @@ pub fn run(
     let total = cells.len() * c.policies.len();
     let mut rows = Vec::with_capacity(total);
     for (i, cell) in cells.iter().enumerate() {
-        let lead_ms = c.release_lead.ms(2.0 * cell.latency_ms);
+        let lead_ms = c.release_lead.ms(auto_release_lead_ms(cell.latency_ms));
         let link_ms = c.link_latency.ms(cell.latency_ms);
         for p in &c.policies {
             let e = evaluate(&EvalConfig {
@@ -446,7 +453,7 @@ fn companion_notes(rows: &[EnvelopeRow]) -> String {
     let lead = setting_note(
         rows,
         |r| r.release_lead_ms,
-        |r| 2.0 * r.latency_ms,
+        |r| auto_release_lead_ms(r.latency_ms),
         "--release-lead-ms",
         "The companion releases twice each cell's latency early",
         |ms| format!("The companion releases {ms} ms early in every cell"),
@@ -665,7 +672,11 @@ mod tests {
         // The markdown says which lead flew.
         let mut a = row("learned", 1.0, Some(0.5));
         a.latency_ms = 150.0;
-        a.release_lead_ms = 300.0;
+        // Twice the latency flown: 150 ms runs as 8 steps of 20 ms.
+        assert_eq!(auto_release_lead_ms(150.0), 320.0);
+        assert_eq!(auto_release_lead_ms(100.0), 200.0);
+        assert_eq!(auto_release_lead_ms(0.0), 0.0);
+        a.release_lead_ms = 320.0;
         assert!(markdown(Preset::Small, 10.0, std::slice::from_ref(&a))
             .contains("twice each cell's latency early (`--release-lead-ms auto`)"));
         a.release_lead_ms = 40.0;

@@ -428,14 +428,49 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
         .map(|l| l.split(',').collect())
         .collect();
     assert_eq!(rows.len(), 2, "{csv}");
-    assert_eq!((rows[0][lead], rows[1][lead]), ("0.0", "300.0"), "{csv}");
+    // Twice the 160 ms the SITL flies (150 ms in whole 20 ms steps).
+    assert_eq!((rows[0][lead], rows[1][lead]), ("0.0", "320.0"), "{csv}");
     let led_impact: f64 = rows[1][imp].parse().expect("impact");
     assert!(led_impact < 1.5 && led_impact < impact("2") - 3.0, "{csv}");
     let md = std::fs::read_to_string(led.join("envelope.md")).expect("md");
     assert!(md.contains("`--release-lead-ms auto`"), "{md}");
-    let o = envelope(&["--release-lead-ms", "soon"], None, &led);
-    assert_code(&o, 2);
-    assert!(String::from_utf8_lossy(&o.stderr).contains("auto"));
+    // `--link-latency-ms auto` compensates each cell's latency: the aim is the calm cell's.
+    let comp = dir.path().join("comp");
+    let o = envelope(
+        &[
+            "--episodes",
+            "5",
+            "--policies",
+            "expert",
+            "--link-latency-ms",
+            "auto",
+        ],
+        Some(&grid),
+        &comp,
+    );
+    assert_code(&o, 0);
+    let csv = std::fs::read_to_string(comp.join("envelope.csv")).expect("csv");
+    let link = col("link_latency_ms");
+    let rows: Vec<Vec<&str>> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert_eq!((rows[0][link], rows[1][link]), ("0.0", "150.0"), "{csv}");
+    assert_eq!((rows[0][lead], rows[1][lead]), ("0.0", "0.0"), "{csv}");
+    let calm: f64 = rows[0][imp].parse().expect("impact");
+    let compensated: f64 = rows[1][imp].parse().expect("impact");
+    assert!(
+        compensated < led_impact && compensated < calm + 0.2,
+        "{csv}"
+    );
+    let md = std::fs::read_to_string(comp.join("envelope.md")).expect("md");
+    assert!(md.contains("`--link-latency-ms auto`"), "{md}");
+    for bad in ["--release-lead-ms", "--link-latency-ms"] {
+        let o = envelope(&[bad, "soon"], None, &led);
+        assert_code(&o, 2);
+        assert!(String::from_utf8_lossy(&o.stderr).contains("auto"));
+    }
 
     std::fs::write(
         &grid,

@@ -58,7 +58,7 @@ pub struct EnvelopeRunArgs {
     pub threads: Option<usize>,
     /// Release this many ms before the predicted instant in every cell (as `fly`'s), or
     /// `auto`: twice each cell's latency (telemetry L old and a release acting L late put an
-    /// unled release 2 L late).
+    /// unled release 2 L late; L in the SITL's whole 20 ms steps).
     #[arg(long, value_name = "MS|auto", default_value = "0", value_parser = CellMs::parse)]
     pub release_lead_ms: CellMs,
     /// Compensate a link latency of this many ms in every cell (as `fly`'s), or `auto`: each
