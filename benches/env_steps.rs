@@ -38,18 +38,7 @@ fn pure(preset: Preset, n: u64) -> f64 {
         nz: 0.0,
         airspeed: sc.airspeed_m_s,
     };
-    let kin = |s: &AircraftState| {
-        let v = s.ground_velocity(geom.wind_ne);
-        Kinematics {
-            n: s.n,
-            e: s.e,
-            vn: v[0],
-            ve: v[1],
-            h: s.h,
-            nz: s.nz,
-            time_ms: 0,
-        }
-    };
+    let kin = |s: &AircraftState| Kinematics::of_state(s, geom.wind_ne, 0);
     let mut s = fresh();
     let mut d = mdp::derive(&kin(&s), &geom);
     let mut acc = 0.0;

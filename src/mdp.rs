@@ -203,6 +203,34 @@ pub struct Kinematics {
 }
 
 impl Kinematics {
+    /// What the vehicle in state `s` in the wind `wind_ne` reports at `time_ms`.
+    pub fn of_state(s: &AircraftState, wind_ne: [f64; 2], time_ms: u64) -> Self {
+        let v = s.ground_velocity(wind_ne);
+        Kinematics {
+            n: s.n,
+            e: s.e,
+            vn: v[0],
+            ve: v[1],
+            h: s.h,
+            nz: s.nz,
+            time_ms,
+        }
+    }
+
+    /// The aircraft state these kinematics describe in the wind `wind_ne` (heading and air
+    /// speed from the air velocity, ground velocity - wind).
+    pub fn air_state(&self, wind_ne: [f64; 2]) -> AircraftState {
+        let air = [self.vn - wind_ne[0], self.ve - wind_ne[1]];
+        AircraftState {
+            n: self.n,
+            e: self.e,
+            h: self.h,
+            psi: air[1].atan2(air[0]),
+            nz: self.nz,
+            airspeed: air[0].hypot(air[1]),
+        }
+    }
+
     /// Groundspeed v, m/s.
     pub fn groundspeed(&self) -> f64 {
         self.vn.hypot(self.ve)
@@ -649,15 +677,7 @@ pub fn find_release(
     airframe: &Airframe,
     substeps: u32,
 ) -> Option<(u32, f64)> {
-    let air = [k.vn - m.wind_ne[0], k.ve - m.wind_ne[1]];
-    let mut s = AircraftState {
-        n: k.n,
-        e: k.e,
-        h: k.h,
-        psi: air[1].atan2(air[0]),
-        nz: k.nz,
-        airspeed: air[0].hypot(air[1]),
-    };
+    let mut s = k.air_state(m.wind_ne);
     let it = Integrator::new(*airframe, skydrop_sitl::preset::timing::PHYSICS_DT);
     let err_of = |s: &AircraftState| {
         let v = s.ground_velocity(m.wind_ne);
@@ -691,29 +711,12 @@ pub fn propagate(
     if steps == 0 {
         return *k;
     }
-    let air = [k.vn - wind_ne[0], k.ve - wind_ne[1]];
-    let mut s = AircraftState {
-        n: k.n,
-        e: k.e,
-        h: k.h,
-        psi: air[1].atan2(air[0]),
-        nz: k.nz,
-        airspeed: air[0].hypot(air[1]),
-    };
+    let mut s = k.air_state(wind_ne);
     let it = Integrator::new(*airframe, skydrop_sitl::preset::timing::PHYSICS_DT);
     for j in 0..steps {
         it.step(&mut s, nz_at(j), wind_ne);
     }
-    let v = s.ground_velocity(wind_ne);
-    Kinematics {
-        n: s.n,
-        e: s.e,
-        vn: v[0],
-        ve: v[1],
-        h: s.h,
-        nz: s.nz,
-        time_ms: k.time_ms,
-    }
+    Kinematics::of_state(&s, wind_ne, k.time_ms)
 }
 
 /// The companion's model of the airframe: ideal turn (eta 1) and the preset's lag.

@@ -404,29 +404,24 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
         "wind_speed_m_s = [0]\nwind_from_deg = [0]\ngust_std_m_s = [0]\nlatency_ms = [0, 150]\neta_turn = [1.0]\n",
     )
     .expect("grid");
+    // Five expert missions per cell with `FLAG auto`, into OUT: envelope.csv's text.
+    let expert_auto = |flag: &str, out: &Path| {
+        let args = ["--episodes", "5", "--policies", "expert", flag, "auto"];
+        assert_code(&envelope(&args, Some(&grid), out), 0);
+        std::fs::read_to_string(out.join("envelope.csv")).expect("csv")
+    };
+    fn rows_of(csv: &str) -> Vec<Vec<&str>> {
+        csv.lines()
+            .skip(1)
+            .map(|l| l.split(',').collect())
+            .collect()
+    }
     let led = dir.path().join("led");
-    let o = envelope(
-        &[
-            "--episodes",
-            "5",
-            "--policies",
-            "expert",
-            "--release-lead-ms",
-            "auto",
-        ],
-        Some(&grid),
-        &led,
-    );
-    assert_code(&o, 0);
-    let csv = std::fs::read_to_string(led.join("envelope.csv")).expect("csv");
+    let csv = expert_auto("--release-lead-ms", &led);
     let header: Vec<&str> = csv.lines().next().expect("header").split(',').collect();
     let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
     let (lead, imp) = (col("release_lead_ms"), col("real_impact_median_m"));
-    let rows: Vec<Vec<&str>> = csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').collect())
-        .collect();
+    let rows = rows_of(&csv);
     assert_eq!(rows.len(), 2, "{csv}");
     // Twice the 160 ms the SITL flies (150 ms in whole 20 ms steps).
     assert_eq!((rows[0][lead], rows[1][lead]), ("0.0", "320.0"), "{csv}");
@@ -436,26 +431,9 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
     assert!(md.contains("`--release-lead-ms auto`"), "{md}");
     // `--link-latency-ms auto` compensates each cell's latency: the aim is the calm cell's.
     let comp = dir.path().join("comp");
-    let o = envelope(
-        &[
-            "--episodes",
-            "5",
-            "--policies",
-            "expert",
-            "--link-latency-ms",
-            "auto",
-        ],
-        Some(&grid),
-        &comp,
-    );
-    assert_code(&o, 0);
-    let csv = std::fs::read_to_string(comp.join("envelope.csv")).expect("csv");
+    let csv = expert_auto("--link-latency-ms", &comp);
     let link = col("link_latency_ms");
-    let rows: Vec<Vec<&str>> = csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').collect())
-        .collect();
+    let rows = rows_of(&csv);
     assert_eq!((rows[0][link], rows[1][link]), ("0.0", "150.0"), "{csv}");
     assert_eq!((rows[0][lead], rows[1][lead]), ("0.0", "0.0"), "{csv}");
     let calm: f64 = rows[0][imp].parse().expect("impact");
