@@ -259,6 +259,27 @@ impl Port for SocketPort {
     }
 }
 
+/// The companion's impact predictor (`--impact-model`; `train`'s `impact_model`).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum ImpactModel {
+    /// The fall and wind read once at the start (as training and eval).
+    #[default]
+    Cached,
+    /// The fall recomputed on every fix from the air speed and height, the newest wind.
+    Live,
+}
+
 /// Configuration of an environment.
 #[derive(Debug, Clone)]
 pub struct EnvConfig {
@@ -281,6 +302,10 @@ pub struct EnvConfig {
     /// observations, rewards and the release are of the state predicted for when the
     /// action acts ([`Mission::seen`]).
     pub link_latency_ms: f64,
+    /// The impact predictor follows the vehicle (`fly --impact-model live`): on every fix
+    /// the wind becomes the newest WIND (mean and gust) and the still-air fall is recomputed
+    /// ([`MissionGeom::follow`]); false: both read once at the reset.
+    pub live_impact: bool,
 }
 
 impl EnvConfig {
@@ -299,6 +324,7 @@ impl EnvConfig {
             failsafes: None,
             release_lead_ms: 0.0,
             link_latency_ms: 0.0,
+            live_impact: false,
         }
     }
 }
@@ -486,10 +512,8 @@ impl<P: Port> Env<P> {
     fn wait_burst(&mut self, before: Option<u64>) -> Result<(), EnvError> {
         loop {
             self.recv()?;
-            if let (Some(f), Some(r)) = (self.tel.time_ms(), self.tel.roll_time_ms) {
-                if r == f && before.is_none_or(|b| f > b) {
-                    break;
-                }
+            if self.tel.burst_complete(before) {
+                break;
             }
         }
         while let Some(m) = self.port.try_recv() {
@@ -548,6 +572,7 @@ impl<P: Port> Env<P> {
         // The burst after the ack: forget any fix read before it.
         self.tel.fix = None;
         self.tel.roll_time_ms = None;
+        self.tel.wind_time_ms = None;
         self.wait_burst(None)?;
         if self.tel.home.is_none() {
             self.command(MavCmd::MAV_CMD_REQUEST_MESSAGE, [242.0, 0.0, 0.0])?;
@@ -586,7 +611,8 @@ impl<P: Port> Env<P> {
         rules.failsafes = self.cfg.failsafes;
         rules.release_lead_ms = self.cfg.release_lead_ms;
         rules.link_latency_ms = self.cfg.link_latency_ms;
-        let m = Mission::new(geom, rules, Some(task), &k);
+        let mut m = Mission::new(geom, rules, Some(task), &k);
+        self.follow(&mut m.geom, &k);
         self.k_tel = k;
         let k = m.seen(&k);
         let d = derive(&k, &m.geom);
@@ -594,6 +620,13 @@ impl<P: Port> Env<P> {
         self.mission = Some(m);
         self.done = false;
         Ok(&self.obs)
+    }
+
+    /// `live_impact`: the geometry follows the fix `k` and the newest WIND, as `fly`'s does.
+    fn follow(&self, g: &mut MissionGeom, k: &Kinematics) {
+        if let (true, Some(home)) = (self.cfg.live_impact, self.tel.home) {
+            g.follow(k, self.tel.wind_ne, &self.cfg.preset, home.geo.alt_m);
+        }
     }
 
     fn set_derived(&mut self, k: Kinematics, g: &MissionGeom, d: Derived) {
@@ -686,6 +719,8 @@ impl<P: Port> Env<P> {
             .tel
             .kinematics()
             .ok_or_else(|| EnvError::Vehicle("no position".into()))?;
+        let kt = self.k_tel;
+        self.follow(&mut m.geom, &kt);
         let k2 = m.seen(&self.k_tel);
         let d2 = derive(&k2, &m.geom);
         let mut truncated = false;

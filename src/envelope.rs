@@ -9,6 +9,7 @@
 //! per cell) and `envelope.png` (a panel per policy: success as colour, median real impact
 //! error as text, per cell).
 
+use crate::env::ImpactModel;
 use crate::eval::{evaluate, EvalConfig, EvalError, EvalTask, PolicySource};
 use crate::expert::{Guide, TANGENT_MARGIN_TURN_RADII};
 use crate::output::{self, Outcome};
@@ -209,6 +210,8 @@ pub struct EnvelopeConfig {
     pub release_lead: CellMs,
     /// The link latency the companion compensates in every cell (`auto`: the cell's).
     pub link_latency: CellMs,
+    /// The companion's impact predictor in every cell (`--impact-model`).
+    pub impact_model: ImpactModel,
 }
 
 /// A per-cell setting of the companion given as fixed ms or `auto` (derived from the cell's
@@ -303,6 +306,10 @@ pub struct EnvelopeRow {
     /// before it: 0).
     #[serde(default)]
     pub link_latency_ms: f64,
+    /// The companion's impact predictor in this cell, `cached` or `live` (absent in files
+    /// written before it: `cached`).
+    #[serde(default)]
+    pub impact_model: ImpactModel,
 }
 
 impl EnvelopeRow {
@@ -343,6 +350,7 @@ pub fn run(
                 sim: cell.sim(),
                 release_lead_ms: lead_ms,
                 link_latency_ms: link_ms,
+                live_impact: c.impact_model == ImpactModel::Live,
             })?;
             let s = &e.summary;
             let count = |o: Outcome| s.failures.get(&o).copied().unwrap_or(0);
@@ -375,6 +383,7 @@ pub fn run(
                 other_failures: failed - named,
                 release_lead_ms: lead_ms,
                 link_latency_ms: link_ms,
+                impact_model: c.impact_model,
             };
             progress(rows.len() + 1, total, &row);
             rows.push(row);
@@ -467,7 +476,24 @@ fn companion_notes(rows: &[EnvelopeRow]) -> String {
          from the state predicted for when a command acts",
         |ms| format!("The companion compensates a {ms} ms link latency in every cell"),
     );
-    lead.into_iter().chain(link).collect()
+    let live = rows
+        .iter()
+        .filter(|r| r.impact_model == ImpactModel::Live)
+        .count();
+    let impact = match live {
+        0 => None,
+        n if n == rows.len() => Some(
+            "The impact predictor follows the vehicle: on every fix the newest WIND (the mean \
+             wind and the gust of the moment) and the fall recomputed (`--impact-model live`).\n"
+                .to_string(),
+        ),
+        _ => Some(
+            "The companion's `--impact-model` differs between cells (envelope.csv's \
+             `impact_model`).\n"
+                .to_string(),
+        ),
+    };
+    lead.into_iter().chain(link).chain(impact).collect()
 }
 
 fn fmt_cell(r: Option<&EnvelopeRow>) -> String {
@@ -655,6 +681,7 @@ mod tests {
             other_failures: 0,
             release_lead_ms: 0.0,
             link_latency_ms: 0.0,
+            impact_model: ImpactModel::Cached,
         }
     }
 
@@ -693,9 +720,18 @@ mod tests {
             .contains("a 100 ms link latency in every cell (`--link-latency-ms 100`)"));
         let mut b = a.clone();
         b.link_latency_ms = 60.0;
-        assert!(markdown(Preset::Small, 10.0, &[a, b]).contains(
-            "`--link-latency-ms` differs between cells (envelope.csv's `link_latency_ms`)"
-        ));
+        assert!(
+            markdown(Preset::Small, 10.0, &[a.clone(), b.clone()]).contains(
+                "`--link-latency-ms` differs between cells (envelope.csv's `link_latency_ms`)"
+            )
+        );
+        // And which impact predictor.
+        assert!(!markdown(Preset::Small, 10.0, std::slice::from_ref(&a)).contains("impact-model"));
+        a.impact_model = ImpactModel::Live;
+        assert!(markdown(Preset::Small, 10.0, std::slice::from_ref(&a))
+            .contains("(`--impact-model live`)"));
+        assert!(markdown(Preset::Small, 10.0, &[a, b])
+            .contains("`--impact-model` differs between cells"));
     }
 
     #[test]
@@ -707,7 +743,7 @@ mod tests {
         let text = std::fs::read_to_string(&p).expect("read");
         // Without the link latency column, then without the release lead's too.
         let mut old = text.clone();
-        for gone in ["link_latency_ms", "release_lead_ms"] {
+        for gone in ["impact_model", "link_latency_ms", "release_lead_ms"] {
             old = old
                 .lines()
                 .map(|l| l.rsplit_once(',').expect("a comma").0.to_string() + "\n")

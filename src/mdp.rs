@@ -266,7 +266,17 @@ pub struct MissionGeom {
     pub wind_ne: [f64; 2],
     /// Initial d_los of the guidance episode (d_max of Phi_d).
     pub d_los0_m: f64,
+    /// The air speed and height [`MissionGeom::follow`] last computed `fall` for (None: the
+    /// fall is the cached one).
+    pub fall_of: Option<[f64; 2]>,
 }
+
+/// [`MissionGeom::follow`] keeps the fall while the air speed stays within this of the one it
+/// was computed for, m/s (GLOBAL_POSITION_INT's cm/s velocities make the air speed jitter by
+/// about this much; 0.01 m/s over a 30 s fall is 0.3 m).
+pub const FOLLOW_AIR_TOL_M_S: f64 = 0.01;
+/// ... and the height within this, m (GLOBAL_POSITION_INT gives mm).
+pub const FOLLOW_HEIGHT_TOL_M: f64 = 0.05;
 
 impl MissionGeom {
     /// Builds the geometry from the pieces the companion knows.
@@ -292,6 +302,7 @@ impl MissionGeom {
             d_sensor_m: cfg.d_sensor_m,
             wind_ne,
             d_los0_m: (target[0] - start[0]).hypot(target[1] - start[1]),
+            fall_of: None,
         }
     }
     /// From a SITL scenario (offline env, tests): the same numbers a download would give.
@@ -315,7 +326,9 @@ impl MissionGeom {
     /// below the true airspeed, its early wind estimate be off, its height and speed vary).
     /// For a light-drag
     /// payload the predicted impact then stays near release + v t_fall whatever the wind
-    /// estimate's error, where a cached fall adds (its airspeed's error) x t_fall.
+    /// estimate's error, where a cached fall adds (its airspeed's error) x t_fall. The fall
+    /// is kept while the air speed and height stay within [`FOLLOW_AIR_TOL_M_S`] and
+    /// [`FOLLOW_HEIGHT_TOL_M`] of the ones it was computed for.
     pub fn follow(
         &mut self,
         k: &Kinematics,
@@ -328,8 +341,14 @@ impl MissionGeom {
             return;
         }
         self.wind_ne = wind_ne;
+        if let Some([a, h]) = self.fall_of {
+            if (air - a).abs() < FOLLOW_AIR_TOL_M_S && (k.h - h).abs() < FOLLOW_HEIGHT_TOL_M {
+                return;
+            }
+        }
         self.fall =
             skydrop_sitl::payload::still_air_fall(air, k.h, &preset.payload, home_alt_amsl_m);
+        self.fall_of = Some([air, k.h]);
     }
 
     /// a_payload, m.
@@ -1009,6 +1028,26 @@ mod tests {
             skydrop_sitl::payload::still_air_fall(22f64.hypot(2.0), 140.0, &cfg.payload, 584.0);
         assert_eq!(m.fall, want);
         assert!(m.fall.range_m > 100.0 && m.fall.range_m < 22.1 * m.fall.fall_time_s);
+        // A 0.5 m/s gust from the west moves the ground velocity and the wind alike: the wind
+        // follows, the air speed is the same, the fall stays; so it does 0.005 m/s faster.
+        m.follow(&Kinematics { ve: 0.5, ..k }, [0.0, 2.5], &cfg, 584.0);
+        assert_eq!((m.wind_ne, m.fall), ([0.0, 2.5], want));
+        m.follow(&Kinematics { vn: 22.005, ..k }, [0.0, 2.0], &cfg, 584.0);
+        assert_eq!((m.wind_ne, m.fall), ([0.0, 2.0], want));
+        // 0.3 m/s faster and 2 m lower: a new fall.
+        m.follow(
+            &Kinematics {
+                vn: 22.3,
+                h: 138.0,
+                ..k
+            },
+            [0.0, 2.0],
+            &cfg,
+            584.0,
+        );
+        let want2 =
+            skydrop_sitl::payload::still_air_fall(22.3f64.hypot(2.0), 138.0, &cfg.payload, 584.0);
+        assert_eq!(m.fall, want2);
         // A fix on the ground or with no speed leaves the constants alone.
         let before = m.clone();
         m.follow(&Kinematics { h: 0.0, ..k }, [5.0, 5.0], &cfg, 584.0);

@@ -93,6 +93,9 @@ pub struct Telemetry {
     pub airspeed: Option<f64>,
     /// Wind, where the air moves to (N, E) m/s, from WIND (which gives where it comes from).
     pub wind_ne: [f64; 2],
+    /// The fix time (unwrapped, ms) current when the last WIND arrived: a lockstep burst sends
+    /// WIND after the fix, so a burst is whole once it equals the fix's time.
+    pub wind_time_ms: Option<u64>,
     /// Last HEARTBEAT custom mode.
     pub custom_mode: Option<u32>,
     /// Armed flag of the last HEARTBEAT.
@@ -138,10 +141,13 @@ impl Telemetry {
             MavMessage::VFR_HUD(v) if v.airspeed.is_finite() => {
                 self.airspeed = Some(v.airspeed as f64);
             }
-            MavMessage::WIND(w) if w.direction.is_finite() && w.speed.is_finite() => {
-                let from = (w.direction as f64).to_radians();
-                let sp = w.speed as f64;
-                self.wind_ne = [-sp * from.cos(), -sp * from.sin()];
+            MavMessage::WIND(w) => {
+                if w.direction.is_finite() && w.speed.is_finite() {
+                    let from = (w.direction as f64).to_radians();
+                    let sp = w.speed as f64;
+                    self.wind_ne = [-sp * from.cos(), -sp * from.sin()];
+                }
+                self.wind_time_ms = self.time_ms();
             }
             MavMessage::HOME_POSITION(h) => {
                 self.home = Some(Origin::new(Geodetic {
@@ -215,6 +221,20 @@ impl Telemetry {
         self.fix.map(|f| f.time_ms)
     }
 
+    /// A lockstep burst newer than the fix at `before` is whole: its fix, the ATTITUDE and the
+    /// WIND sent after them are of one vehicle time (the burst's order: the fix, ATTITUDE,
+    /// VFR_HUD, WIND).
+    pub fn burst_complete(&self, before: Option<u64>) -> bool {
+        match self.time_ms() {
+            Some(f) => {
+                self.roll_time_ms == Some(f)
+                    && self.wind_time_ms == Some(f)
+                    && before.is_none_or(|b| f > b)
+            }
+            None => false,
+        }
+    }
+
     /// MAVLink's time_boot_ms (u32 ms, wrapping after 49.7 days) as a u64 clock that keeps
     /// counting across the wrap: a sample less than 2^31 ms after the newest one seen is
     /// after it (serial-number arithmetic), otherwise before it (a late, reordered message:
@@ -250,6 +270,46 @@ mod tests {
             speed_z: 0.0,
         }));
         assert!((t.wind_ne[0] + 5.0).abs() < 1e-9 && t.wind_ne[1].abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_burst_is_whole_once_its_attitude_and_wind_arrived() {
+        let mut t = Telemetry::default();
+        let fix = |ms: u32| {
+            MavMessage::GLOBAL_POSITION_INT(GLOBAL_POSITION_INT_DATA {
+                time_boot_ms: ms,
+                ..Default::default()
+            })
+        };
+        let att = |ms: u32| {
+            MavMessage::ATTITUDE(ATTITUDE_DATA {
+                time_boot_ms: ms,
+                ..Default::default()
+            })
+        };
+        let wind = |speed: f32| {
+            MavMessage::WIND(WIND_DATA {
+                direction: 90.0,
+                speed,
+                speed_z: 0.0,
+            })
+        };
+        assert!(!t.burst_complete(None));
+        t.update(&fix(500));
+        t.update(&att(500));
+        // The fix and ATTITUDE alone: the WIND of the burst is still to come.
+        assert!(!t.burst_complete(None));
+        t.update(&wind(3.0));
+        assert!(t.burst_complete(None) && t.burst_complete(Some(0)));
+        assert!(!t.burst_complete(Some(500)));
+        // The next burst: a WIND read before its fix belongs to the old one; a bad WIND still
+        // ends a burst (the wind is kept).
+        t.update(&fix(1000));
+        t.update(&att(1000));
+        assert!(!t.burst_complete(Some(500)));
+        t.update(&wind(f32::NAN));
+        assert!(t.burst_complete(Some(500)));
+        assert!((t.wind_ne[1] + 3.0).abs() < 1e-6);
     }
 
     #[test]

@@ -221,12 +221,12 @@ fn average_writes_the_mean_actor_and_its_card_and_refuses_mixed_models() {
         }
     }
     let p = |n: &str| d.path().join(n).display().to_string();
-    // The mean of a model and itself flies exactly as the model does.
+    // The mean of a model and itself flies exactly as the model does; --out's folder is made.
     let o = skydrop()
         .args([
             "average",
             "--out",
-            &p("m.safetensors"),
+            &p("new/m.safetensors"),
             &p("a.safetensors"),
             &p("b.safetensors"),
         ])
@@ -234,7 +234,8 @@ fn average_writes_the_mean_actor_and_its_card_and_refuses_mixed_models() {
         .expect("runs");
     assert_code(&o, 0);
     let card: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(p("m.json")).expect("card")).expect("json");
+        serde_json::from_str(&std::fs::read_to_string(p("new/m.json")).expect("card"))
+            .expect("json");
     assert_eq!(
         card["training"]["averaged"].as_array().map(Vec::len),
         Some(2)
@@ -270,7 +271,7 @@ fn average_writes_the_mean_actor_and_its_card_and_refuses_mixed_models() {
         assert_code(&o, 0);
         serde_json::from_str(&std::fs::read_to_string(out).expect("eval")).expect("json")
     };
-    let (a, m) = (eval("a.safetensors"), eval("m.safetensors"));
+    let (a, m) = (eval("a.safetensors"), eval("new/m.safetensors"));
     assert_eq!(a["success_rate"], m["success_rate"]);
     assert_eq!(a["flight_time_s"], m["flight_time_s"]);
     // A guidance and an aiming actor cannot be averaged; nothing is written.

@@ -33,24 +33,31 @@ fn fly_cfg(preset: Preset, seed: u64) -> FlyConfig {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
+    // (preset, learned, wind, seed, latency ms, gust std, --impact-model live)
     let cases = [
-        (Preset::Small, true, [0.0, 0.0], 7_000_005u32, 0),
-        (Preset::Small, true, [3.0, -4.0], 7_000_011, 0),
-        (Preset::Small, false, [0.0, 0.0], 7_000_005, 0),
-        (Preset::Small, false, [3.0, -4.0], 7_000_011, 0),
-        (Preset::Paper, false, [3.0, -4.0], 7_000_011, 0),
+        (Preset::Small, true, [0.0, 0.0], 7_000_005u32, 0, 0.0, false),
+        (Preset::Small, true, [3.0, -4.0], 7_000_011, 0, 0.0, false),
+        (Preset::Small, false, [0.0, 0.0], 7_000_005, 0, 0.0, false),
+        (Preset::Small, false, [3.0, -4.0], 7_000_011, 0, 0.0, false),
+        (Preset::Paper, false, [3.0, -4.0], 7_000_011, 0, 0.0, false),
         // A 100 ms link, compensated by the companion (--link-latency-ms).
-        (Preset::Small, true, [3.0, -4.0], 7_000_011, 100),
+        (Preset::Small, true, [3.0, -4.0], 7_000_011, 100, 0.0, false),
+        // Gusts, and the impact predictor following the newest WIND (--impact-model live).
+        (Preset::Small, true, [3.0, -4.0], 7_000_011, 100, 1.0, true),
+        (Preset::Small, false, [3.0, -4.0], 7_000_005, 0, 1.0, true),
     ];
-    for (preset, learned, wind, seed, latency) in cases {
+    for (preset, learned, wind, seed, latency, gust, live) in cases {
         let pc = preset.config();
         let sim = SimParams {
             wind_ne_m_s: wind,
             latency_ms: latency as f64,
+            gust_std_m_s: gust,
             ..SimParams::default()
         };
-        let what =
-            format!("{preset:?} learned {learned} wind {wind:?} seed {seed} latency {latency}");
+        let what = format!(
+            "{preset:?} learned {learned} wind {wind:?} seed {seed} latency {latency} gust {gust} \
+             live {live}"
+        );
         let sitl = skydrop::demo::start_sitl(preset, sim.clone(), seed)
             .await
             .expect("sitl");
@@ -78,6 +85,7 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
         };
         let fc = FlyConfig {
             link_latency_ms: latency,
+            live_impact: live,
             ..fly_cfg(preset, seed as u64)
         };
         let r = fly(s, &fc, Some(true), g.as_mut(), a.as_mut())
@@ -101,6 +109,7 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
             sim,
             release_lead_ms: 0.0,
             link_latency_ms: latency as f64,
+            live_impact: live,
         })
         .expect("evaluated");
         let row = &e.rows[0];

@@ -7,7 +7,10 @@
   it reports the impact), as ``skydrop eval --task mission`` flies it.
 
 ``gymnasium.make(id, reward="sparse"|"base"|"advice"|{...}, obs_spec=..., sim={...},
-link=None|"udpout:HOST:PORT", render_mode=None|"rgb_array")``. The env is the Rust env
+link=None|"udpout:HOST:PORT", render_mode=None|"rgb_array", link_latency_ms=0.0,
+impact_model="cached"|"live")``; the last two are the companion's ``skydrop fly
+--link-latency-ms`` (decide from the state predicted for when an action acts) and
+``--impact-model`` (``live``: the impact predictor follows the newest WIND, gust included). The env is the Rust env
 itself (offline, or over a lockstep ``skydrop-sitl`` link), not a re-implementation: for
 the same seed and actions it gives exactly the observations, rewards and flags of
 ``skydrop train``'s env.
@@ -76,10 +79,12 @@ class SkydropEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2}
 
     def __init__(self, preset="small", task="guidance", reward="base", obs_spec=None, sim=None,
-                 link=None, render_mode=None, render_size=(1400, 1000)):
+                 link=None, render_mode=None, render_size=(1400, 1000), link_latency_ms=0.0,
+                 impact_model="cached"):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r}: None or 'rgb_array'")
-        self._env = _skydrop.Env(preset, task, _reward_json(reward), obs_spec, _sim_json(sim), link)
+        self._env = _skydrop.Env(preset, task, _reward_json(reward), obs_spec, _sim_json(sim), link,
+                                 float(link_latency_ms), impact_model)
         self.preset, self.mission = preset, task == "mission"
         dim = self._env.obs_dim
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
@@ -129,12 +134,13 @@ class SkydropVectorEnv(VectorEnv):
     S, S+1, ..., S+N-1; later episodes draw from ``np_random`` (seeded by S)."""
 
     def __init__(self, num_envs, preset="small", task="guidance", reward="base", obs_spec=None,
-                 sim=None, render_mode=None, **kwargs):
+                 sim=None, render_mode=None, link_latency_ms=0.0, impact_model="cached", **kwargs):
         if task == "mission":
             raise ValueError("the vector env steps one task (guidance or aiming); use SyncVectorEnv for missions")
         if render_mode is not None:
             raise ValueError("the native vector env does not render; use SyncVectorEnv")
-        self._venv = _skydrop.VecEnv(int(num_envs), preset, task, _reward_json(reward), obs_spec, _sim_json(sim))
+        self._venv = _skydrop.VecEnv(int(num_envs), preset, task, _reward_json(reward), obs_spec,
+                                     _sim_json(sim), float(link_latency_ms), impact_model)
         self.num_envs = int(num_envs)
         dim = self._venv.obs_dim
         self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)

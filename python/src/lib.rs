@@ -16,7 +16,7 @@ use numpy::{
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict};
-use skydrop::env::{EnvConfig, EnvError, LinkEnv, OfflineEnv, Port, StepOut};
+use skydrop::env::{EnvConfig, EnvError, ImpactModel, LinkEnv, OfflineEnv, Port, StepOut};
 use skydrop::expert::{self, Guide, TANGENT_MARGIN_TURN_RADII};
 use skydrop::mdp::{self, ObsSpec, Outcome, RewardParams, Task};
 use skydrop::output::{render_trajectory_rgb, TrackPoint, TrajectoryPlot};
@@ -67,17 +67,33 @@ fn parse_sim(json: &str) -> PyResult<SimParams> {
     serde_json::from_str(json).map_err(|e| value_err(format!("sim: {e}")))
 }
 
+/// The companion's settings of `fly` / `train`, checked: `link_latency_ms`
+/// (`--link-latency-ms`, 0..=5000 ms) and `impact_model` (`--impact-model`: `cached` or `live`).
+fn parse_companion(link_latency_ms: f64, impact_model: &str) -> PyResult<(f64, ImpactModel)> {
+    if !(0.0..=5000.0).contains(&link_latency_ms) {
+        return Err(value_err(format!(
+            "link_latency_ms {link_latency_ms}: 0..=5000 ms"
+        )));
+    }
+    let model = serde_json::from_value(serde_json::Value::from(impact_model))
+        .map_err(|e| value_err(format!("impact_model: {e}")))?;
+    Ok((link_latency_ms, model))
+}
+
 /// The env of `skydrop train` (TrainConfig::env_config): preset, task, reward, observation
-/// spec and simulator parameters.
+/// spec, simulator parameters and the companion's settings.
 fn env_config(
     preset: Preset,
     task: Task,
     reward: RewardParams,
     spec: Option<ObsSpec>,
     sim: SimParams,
+    (link_latency_ms, impact_model): (f64, ImpactModel),
 ) -> PyResult<EnvConfig> {
     let mut c = EnvConfig::new(preset, task, reward);
     c.sim = sim;
+    c.link_latency_ms = link_latency_ms;
+    c.live_impact = impact_model == ImpactModel::Live;
     if let Some(s) = spec {
         if s.task() != task {
             return Err(value_err(format!(
@@ -220,10 +236,13 @@ impl Env {
 
 #[pymethods]
 impl Env {
-    /// `Env(preset, task, reward_json, obs_spec=None, sim_json=None, link=None)`; `task` is
-    /// `guidance`, `aiming` or `mission` (then `obs_spec` is the aiming part's).
+    /// `Env(preset, task, reward_json, obs_spec=None, sim_json=None, link=None,
+    /// link_latency_ms=0.0, impact_model="cached")`; `task` is `guidance`, `aiming` or
+    /// `mission` (then `obs_spec` is the aiming part's).
     #[new]
-    #[pyo3(signature = (preset, task, reward_json, obs_spec=None, sim_json=None, link=None))]
+    #[pyo3(signature = (preset, task, reward_json, obs_spec=None, sim_json=None, link=None,
+        link_latency_ms=0.0, impact_model="cached"))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         preset: &str,
         task: &str,
@@ -231,7 +250,10 @@ impl Env {
         obs_spec: Option<&str>,
         sim_json: Option<&str>,
         link: Option<&str>,
+        link_latency_ms: f64,
+        impact_model: &str,
     ) -> PyResult<Self> {
+        let companion = parse_companion(link_latency_ms, impact_model)?;
         let preset = parse_preset(preset)?;
         let mission = task == "mission";
         let first = if mission {
@@ -260,6 +282,7 @@ impl Env {
             reward,
             if mission { None } else { spec },
             sim,
+            companion,
         )?;
         if mission {
             // A mission flies with `fly`'s failsafes, as `eval --task mission` does.
@@ -527,10 +550,12 @@ pub struct VecEnv {
 
 #[pymethods]
 impl VecEnv {
-    /// `VecEnv(n, preset, task, reward_json, obs_spec=None, sim_json=None)` (guidance or
-    /// aiming).
+    /// `VecEnv(n, preset, task, reward_json, obs_spec=None, sim_json=None,
+    /// link_latency_ms=0.0, impact_model="cached")` (guidance or aiming).
     #[new]
-    #[pyo3(signature = (n, preset, task, reward_json, obs_spec=None, sim_json=None))]
+    #[pyo3(signature = (n, preset, task, reward_json, obs_spec=None, sim_json=None,
+        link_latency_ms=0.0, impact_model="cached"))]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         n: usize,
         preset: &str,
@@ -538,6 +563,8 @@ impl VecEnv {
         reward_json: &str,
         obs_spec: Option<&str>,
         sim_json: Option<&str>,
+        link_latency_ms: f64,
+        impact_model: &str,
     ) -> PyResult<Self> {
         if n == 0 || n > 65536 {
             return Err(value_err("n: 1..=65536 envs"));
@@ -548,6 +575,7 @@ impl VecEnv {
             parse_reward(reward_json)?,
             obs_spec.map(parse_spec).transpose()?,
             sim_json.map(parse_sim).transpose()?.unwrap_or_default(),
+            parse_companion(link_latency_ms, impact_model)?,
         )?;
         let dim = cfg.obs_spec.dim();
         Ok(Self {

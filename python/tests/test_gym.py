@@ -1,6 +1,7 @@
 """The skydrop package: Gymnasium registration and API, determinism, the vector envs, the
 mission env, a link env, rendering, bad input, and export to `skydrop eval`."""
 
+import csv
 import json
 import struct
 import subprocess
@@ -150,6 +151,52 @@ def test_a_link_env_over_a_lockstep_sitl_equals_the_offline_env(lockstep_sitl):
             assert np.array_equal(x[0], y[0]) and x[1:4] == y[1:4]
             if x[2] or x[3]:
                 break
+
+
+def test_the_companions_settings_fly_as_skydrop_eval_flies_them(tmp_path, skydrop_bin):
+    # Gusts over a 100 ms link: the expert's missions with the compensation and the live
+    # impact predictor land where `skydrop eval` with the same flags says, and the predictor
+    # changes the flight.
+    sim = {"gust_std_m_s": 1.0, "latency_ms": 100.0}
+    seeds = range(7_000_000, 7_000_006)
+
+    def fly(**companion):
+        env = SkydropEnv("small", "mission", sim=sim, **companion)
+        out = []
+        for seed in seeds:
+            env.reset(seed=seed)
+            while True:
+                _, _, term, trunc, info = env.step(env.expert_action())
+                if term or trunc:
+                    break
+            out.append(info.get("real_impact_error_m"))
+        return out
+
+    def evaluate(*flags):
+        d = tmp_path / "-".join(flags)
+        r = subprocess.run(
+            [str(skydrop_bin), "eval", "--task", "mission", "--preset", "small", "--policy", "expert",
+             "--episodes", str(len(seeds)), "--seed-base", str(seeds[0]), "--gust-std", "1",
+             "--latency-ms", "100", "--out", str(d), *flags],
+            capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        rows = list(csv.DictReader(open(d / "episodes.csv")))
+        return [float(x["real_impact_error_m"]) if x["real_impact_error_m"] else None for x in rows]
+
+    live = fly(link_latency_ms=100, impact_model="live")
+    assert live == pytest.approx(evaluate("--link-latency-ms", "100", "--impact-model", "live"), abs=1e-9)
+    cached = fly(link_latency_ms=100)
+    assert cached == pytest.approx(evaluate("--link-latency-ms", "100"), abs=1e-9)
+    assert live != cached
+    venv = SkydropVectorEnv(2, "small", "aiming", sim=sim, link_latency_ms=100, impact_model="live")
+    obs, _ = venv.reset(seed=7_000_000)
+    assert obs.shape == (2, 7)
+    with pytest.raises(ValueError, match="impact_model"):
+        SkydropEnv("small", "mission", impact_model="psychic")
+    with pytest.raises(ValueError, match="link_latency_ms"):
+        SkydropEnv("small", "guidance", link_latency_ms=-5)
+    with pytest.raises(ValueError, match="link_latency_ms"):
+        SkydropVectorEnv(1, "small", "guidance", link_latency_ms=float("nan"))
 
 
 def test_bad_input_is_a_clear_error():

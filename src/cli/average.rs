@@ -63,6 +63,9 @@ fn average(a: &AverageArgs) -> Result<(), String> {
             a.out.display()
         ));
     }
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| format!("--out {}: {e}", dir.display()))?;
+    }
     let mut averaged = Vec::with_capacity(a.models.len());
     for m in &a.models {
         let sha = crate::output::sha256_file(m).map_err(|e| format!("{}: {e}", m.display()))?;

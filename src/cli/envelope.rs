@@ -66,6 +66,11 @@ pub struct EnvelopeRunArgs {
     /// release, from the state predicted for when a command acts).
     #[arg(long, value_name = "MS|auto", default_value = "0", value_parser = CellMs::parse)]
     pub link_latency_ms: CellMs,
+    /// Impact predictor in every cell (as `fly --impact-model`): `cached` reads the wind and
+    /// the fall once at the start; `live` follows the newest WIND (the mean wind and the gust
+    /// of the moment) and recomputes the fall on every fix.
+    #[arg(long, value_enum, default_value_t = ImpactModelArg::Cached)]
+    pub impact_model: ImpactModelArg,
 }
 
 /// `skydrop envelope` (blocking).
@@ -158,6 +163,7 @@ fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
         threads,
         release_lead: a.release_lead_ms,
         link_latency: a.link_latency_ms,
+        impact_model: a.impact_model,
     };
     let cells = c.grid.cells().len();
     eprintln!(

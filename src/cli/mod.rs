@@ -76,14 +76,8 @@ pub enum SetpointArg {
     YawRate,
 }
 
-/// `fly --impact-model`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum ImpactModelArg {
-    /// The fall and wind read once at the start (as training and eval).
-    Cached,
-    /// The fall recomputed on every fix from the air speed and height, the newest wind.
-    Live,
-}
+/// `fly`, `eval`, `envelope --impact-model` (and `train`'s `impact_model`).
+pub use crate::env::ImpactModel as ImpactModelArg;
 
 /// Subcommands.
 #[derive(Debug, Subcommand)]

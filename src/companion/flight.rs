@@ -99,7 +99,7 @@ impl Flight<'_> {
     }
 
     /// Lockstep: sends `m` (which advances the SITL) and waits for the whole burst of the new
-    /// time (GLOBAL_POSITION_INT and ATTITUDE stamped with it). False if none came in 3 s.
+    /// time (GLOBAL_POSITION_INT, ATTITUDE and WIND of it). False if none came in 3 s.
     pub(crate) async fn step(&mut self, m: &MavMessage) -> bool {
         let before = self.s.tel.time_ms().unwrap_or(0);
         self.s.send(m).await;
@@ -110,11 +110,8 @@ impl Flight<'_> {
                 return false;
             }
             self.s.next(left).await;
-            let t = &self.s.tel;
-            if let (Some(f), Some(r)) = (t.time_ms(), t.roll_time_ms) {
-                if f > before && r == f {
-                    return true;
-                }
+            if self.s.tel.burst_complete(Some(before)) {
+                return true;
             }
         }
     }

@@ -81,6 +81,12 @@ pub struct TrainConfig {
     pub obs_spec: Option<ObsSpec>,
     /// Start from this run's (or checkpoint directory's) networks: the paper's transfer.
     pub init: Option<PathBuf>,
+    /// The link latency the companion compensates, ms (as `fly --link-latency-ms`; 0: none):
+    /// observations, rewards and the release are of the state predicted for when an action
+    /// acts. A fixed value: set it to `sim.latency_ms` when that is fixed.
+    pub link_latency_ms: f64,
+    /// The impact predictor (`cached` or `live`, as `fly --impact-model`).
+    pub impact_model: ImpactModel,
     /// Reward: `kind` (sparse, base, advice), `potential_scale`, `lambda_adv`, `precision`; its `gamma`
     /// is always the learner's `td3.gamma`.
     pub reward: RewardParams,
@@ -111,6 +117,8 @@ impl Default for TrainConfig {
             tangent_margin: expert::TANGENT_MARGIN_TURN_RADII,
             obs_spec: None,
             init: None,
+            link_latency_ms: 0.0,
+            impact_model: ImpactModel::Cached,
             reward: RewardParams::default(),
             sim: SimParams::default(),
             td3: Td3Config::paper(),
@@ -408,6 +416,12 @@ impl TrainConfig {
                 self.tangent_margin
             ));
         }
+        if !(0.0..=5000.0).contains(&self.link_latency_ms) {
+            return bad(format!(
+                "link_latency_ms {} must be in [0, 5000]",
+                self.link_latency_ms
+            ));
+        }
         if !(self.max_wall_s >= 0.0 && self.max_wall_s.is_finite()) {
             return bad(format!("max_wall_s {} must be >= 0", self.max_wall_s));
         }
@@ -452,6 +466,8 @@ impl TrainConfig {
         let mut c = EnvConfig::new(self.preset, self.task, self.reward);
         c.sim = self.sim.clone();
         c.obs_spec = self.spec();
+        c.link_latency_ms = self.link_latency_ms;
+        c.live_impact = self.impact_model == ImpactModel::Live;
         c
     }
 

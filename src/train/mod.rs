@@ -24,7 +24,7 @@
 //! `--resume` restores a checkpoint exactly: a resumed run continues as the uninterrupted run
 //! would have from that checkpoint (the same episodes, actions and updates).
 
-use crate::env::{EnvConfig, EnvError, LinkEnv, OfflineEnv, StepOut};
+use crate::env::{EnvConfig, EnvError, ImpactModel, LinkEnv, OfflineEnv, StepOut};
 use crate::expert::{self, Guide};
 use crate::mdp::{ObsSpec, Outcome, RewardKind, RewardParams, Task};
 use crate::per::{annealed_beta, Batch, PerError, PrioritizedReplay};
@@ -656,6 +656,24 @@ mod tests {
     /// The error message of a config file that must not resolve.
     fn resolve_err(text: &str) -> String {
         resolve(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn the_companion_settings_reach_the_env_and_are_checked() {
+        let c = resolve(
+            "link_latency_ms = 150.0\nimpact_model = \"live\"\n[sim]\nlatency_ms = 150.0\n",
+        )
+        .expect("resolves");
+        let e = c.env_config();
+        assert_eq!((e.link_latency_ms, e.live_impact), (150.0, true));
+        // Saved and read back (the run's config.toml) it is the same configuration.
+        let again = resolve(&c.to_toml().expect("toml")).expect("resolves");
+        assert_eq!(again, c);
+        let d = resolve("").expect("resolves").env_config();
+        assert_eq!((d.link_latency_ms, d.live_impact), (0.0, false));
+        assert!(resolve_err("impact_model = \"psychic\"\n").contains("psychic"));
+        let e = resolve_err("link_latency_ms = -1.0\n");
+        assert!(e.contains("link_latency_ms"), "{e}");
     }
 
     #[test]

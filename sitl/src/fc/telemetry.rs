@@ -349,7 +349,8 @@ impl FlightController {
     }
 
     fn wind(&self) -> MavMessage {
-        let (speed, dir) = super::params::wind_speed_dir(self.wind_ne());
+        // The wind of the moment (mean and gust) as the rest of the telemetry: L ms old.
+        let (speed, dir) = super::params::wind_speed_dir(self.seen().wind);
         MavMessage::WIND(WIND_DATA {
             direction: dir as f32,
             speed: speed as f32,
