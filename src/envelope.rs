@@ -12,7 +12,7 @@
 use crate::env::ImpactModel;
 use crate::eval::{evaluate, EvalConfig, EvalError, EvalTask, PolicySource};
 use crate::expert::{Guide, TANGENT_MARGIN_TURN_RADII};
-use crate::output::{self, Outcome};
+use crate::output::{self, EpisodeRow, Outcome};
 use serde::{Deserialize, Serialize};
 use skydrop_sitl::fc::params::wind_ne_from;
 use skydrop_sitl::preset::Preset;
@@ -310,6 +310,45 @@ pub struct EnvelopeRow {
     /// written before it: `cached`).
     #[serde(default)]
     pub impact_model: ImpactModel,
+    /// Median flight time of the successful missions, s: the time to deliver, which the bar
+    /// compares (a breach that ends a flight early is not speed; absent in files written
+    /// before it: empty).
+    #[serde(default)]
+    pub flight_time_success_median_s: Option<f64>,
+    /// Missions (seeds) this policy and the expert both flew to success in this cell (the
+    /// expert's own row: empty).
+    #[serde(default)]
+    pub paired_missions: Option<u64>,
+    /// This policy's median flight time over those missions, s.
+    #[serde(default)]
+    pub flight_time_paired_median_s: Option<f64>,
+    /// The expert's median flight time over the same missions, s: the bar compares the two.
+    #[serde(default)]
+    pub expert_flight_time_paired_median_s: Option<f64>,
+}
+
+/// Over the seeds both `mine` and `expert` flew to success: how many, and each one's median
+/// flight time there (the same missions, so neither median gains from failures that end a
+/// flight early, nor from a policy's extra successes being the long ones).
+pub fn paired_flight_times(
+    mine: &[EpisodeRow],
+    expert: &[EpisodeRow],
+) -> (u64, Option<f64>, Option<f64>) {
+    let theirs: std::collections::HashMap<u64, f64> = expert
+        .iter()
+        .filter(|r| r.success)
+        .map(|r| (r.seed, r.flight_time_s))
+        .collect();
+    let (a, b): (Vec<f64>, Vec<f64>) = mine
+        .iter()
+        .filter(|r| r.success)
+        .filter_map(|r| theirs.get(&r.seed).map(|&t| (r.flight_time_s, t)))
+        .unzip();
+    (
+        a.len() as u64,
+        output::percentiles(&a).median,
+        output::percentiles(&b).median,
+    )
 }
 
 impl EnvelopeRow {
@@ -336,6 +375,8 @@ pub fn run(
     for (i, cell) in cells.iter().enumerate() {
         let lead_ms = c.release_lead.ms(auto_release_lead_ms(cell.latency_ms));
         let link_ms = c.link_latency.ms(cell.latency_ms);
+        let first = rows.len();
+        let mut episodes: Vec<Vec<EpisodeRow>> = Vec::with_capacity(c.policies.len());
         for p in &c.policies {
             let e = evaluate(&EvalConfig {
                 task: EvalTask::Mission,
@@ -376,6 +417,7 @@ pub fn run(
                 real_impact_median_m: real.and_then(|p| p.median),
                 real_impact_p90_m: real.and_then(|p| p.p90),
                 flight_time_median_s: s.flight_time_s.median,
+                flight_time_success_median_s: s.flight_time_success_s.median,
                 timeouts: count(Outcome::Timeout),
                 breaches: count(Outcome::Breach),
                 missed: count(Outcome::Missed),
@@ -384,9 +426,25 @@ pub fn run(
                 release_lead_ms: lead_ms,
                 link_latency_ms: link_ms,
                 impact_model: c.impact_model,
+                paired_missions: None,
+                flight_time_paired_median_s: None,
+                expert_flight_time_paired_median_s: None,
             };
             progress(rows.len() + 1, total, &row);
             rows.push(row);
+            episodes.push(e.rows);
+        }
+        if let Some(x) = c.policies.iter().position(|p| p.name == "expert") {
+            for (k, p) in c.policies.iter().enumerate() {
+                if k != x {
+                    let (n, mine, theirs) = paired_flight_times(&episodes[k], &episodes[x]);
+                    let r = &mut rows[first + k];
+                    debug_assert_eq!(r.policy, p.name);
+                    r.paired_missions = Some(n);
+                    r.flight_time_paired_median_s = mine;
+                    r.expert_flight_time_paired_median_s = theirs;
+                }
+            }
         }
     }
     Ok(rows)
@@ -394,7 +452,9 @@ pub fn run(
 
 /// The bar of issue 15 for a learned row against the expert's in the same cell: success >=
 /// the expert's - 1 point and >= 0.97 where the expert reaches 0.98; median real impact
-/// error <= max(2 x the expert's, R_fine / 10).
+/// error <= max(2 x the expert's, R_fine / 10); the median flight time at or below the
+/// expert's, on the missions both flew to success (in a file written before those columns:
+/// each one's successful missions; not judged where there are none).
 pub fn meets_bar(learned: &EnvelopeRow, expert: &EnvelopeRow, r_fine_m: f64) -> bool {
     let s_ok = learned.success_rate >= expert.success_rate - 0.01
         && (expert.success_rate < 0.98 || learned.success_rate >= 0.97);
@@ -404,7 +464,20 @@ pub fn meets_bar(learned: &EnvelopeRow, expert: &EnvelopeRow, r_fine_m: f64) -> 
         (None, None) => true,
         (None, Some(_)) => false,
     };
-    s_ok && i_ok
+    let t_ok = match (
+        learned.flight_time_paired_median_s,
+        learned.expert_flight_time_paired_median_s,
+    ) {
+        (Some(l), Some(e)) => l <= e,
+        _ => match (
+            learned.flight_time_success_median_s,
+            expert.flight_time_success_median_s,
+        ) {
+            (Some(l), Some(e)) => l <= e,
+            _ => true,
+        },
+    };
+    s_ok && i_ok && t_ok
 }
 
 /// Writes `envelope.csv` (through tmp + rename).
@@ -498,12 +571,18 @@ fn companion_notes(rows: &[EnvelopeRow]) -> String {
 
 fn fmt_cell(r: Option<&EnvelopeRow>) -> String {
     match r {
-        Some(r) => format!(
-            "{:.3} · {}",
-            r.success_rate,
-            r.real_impact_median_m
-                .map_or("-".to_string(), |m| format!("{m:.1} m"))
-        ),
+        Some(r) => {
+            let mut e = format!(
+                "{:.3} · {}",
+                r.success_rate,
+                r.real_impact_median_m
+                    .map_or("-".to_string(), |m| format!("{m:.1} m"))
+            );
+            if let Some(t) = r.flight_time_success_median_s {
+                e.push_str(&format!(" · {t:.1} s"));
+            }
+            e
+        }
         None => "-".into(),
     }
 }
@@ -523,14 +602,17 @@ pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
     let bar = policies.contains(&"learned") && policies.contains(&"expert");
     let mut t = format!(
         "Full missions, preset {preset}, {episodes} per cell and policy (seeds {seed}..{}), \
-         the same seeds in every cell. Each entry: success rate · median real impact error.\n",
+         the same seeds in every cell. Each entry: success rate · median real impact error \
+         · median flight time of the successful missions.\n",
         seed + episodes.saturating_sub(1)
     );
     t.push_str(&companion_notes(rows));
     if bar {
         t.push_str(&format!(
             "`bar`: learned success >= expert - 0.01 (and >= 0.97 where the expert reaches \
-             0.98), and learned median impact <= max(2 x expert, R_fine / 10 = {:.1} m).\n",
+             0.98), learned median impact <= max(2 x expert, R_fine / 10 = {:.1} m), and \
+             learned median flight time <= expert's on the missions both delivered \
+             (`both delivered`: how many, learned / expert median flight time).\n",
             r_fine_m / 10.0
         ));
     }
@@ -540,14 +622,14 @@ pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
         t.push_str(&format!(" {p} |"));
     }
     if bar {
-        t.push_str(" bar |");
+        t.push_str(" both delivered | bar |");
     }
     t.push_str("\n|---|---|---|---|");
     for _ in &policies {
         t.push_str("---|");
     }
     if bar {
-        t.push_str("---|");
+        t.push_str("---|---|");
     }
     t.push('\n');
     let mut met = 0;
@@ -566,6 +648,15 @@ pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
             t.push_str(&format!(" {} |", fmt_cell(find(cell, p))));
         }
         if bar {
+            let paired = find(cell, "learned").and_then(|l| {
+                Some(format!(
+                    "{} · {:.1} / {:.1} s",
+                    l.paired_missions?,
+                    l.flight_time_paired_median_s?,
+                    l.expert_flight_time_paired_median_s?
+                ))
+            });
+            t.push_str(&format!(" {} |", paired.as_deref().unwrap_or("-")));
             let ok = match (find(cell, "learned"), find(cell, "expert")) {
                 (Some(l), Some(e)) => meets_bar(l, e, r_fine_m),
                 _ => false,
@@ -674,6 +765,10 @@ mod tests {
             real_impact_median_m: impact,
             real_impact_p90_m: impact,
             flight_time_median_s: Some(100.0),
+            flight_time_success_median_s: Some(100.0),
+            paired_missions: None,
+            flight_time_paired_median_s: None,
+            expert_flight_time_paired_median_s: None,
             timeouts: 0,
             breaches: 0,
             missed: 0,
@@ -738,12 +833,23 @@ mod tests {
     fn a_csv_written_before_the_release_lead_reads_as_no_lead() {
         let dir = tempfile::tempdir().expect("tmp");
         let p = dir.path().join("envelope.csv");
-        let rows = vec![row("expert", 1.0, Some(0.25))];
+        // Empty where a missing column reads as empty, so every stage reads back the same.
+        let mut rows = vec![row("expert", 1.0, Some(0.25))];
+        rows[0].flight_time_success_median_s = None;
         write_csv(&p, &rows).expect("write");
         let text = std::fs::read_to_string(&p).expect("read");
-        // Without the link latency column, then without the release lead's too.
+        // Without the paired and the success flight time columns, then the impact model, the
+        // link latency and the release lead columns too.
         let mut old = text.clone();
-        for gone in ["impact_model", "link_latency_ms", "release_lead_ms"] {
+        for gone in [
+            "expert_flight_time_paired_median_s",
+            "flight_time_paired_median_s",
+            "paired_missions",
+            "flight_time_success_median_s",
+            "impact_model",
+            "link_latency_ms",
+            "release_lead_ms",
+        ] {
             old = old
                 .lines()
                 .map(|l| l.rsplit_once(',').expect("a comma").0.to_string() + "\n")
@@ -770,17 +876,86 @@ mod tests {
             &[row("learned", 0.98, Some(0.9)), e.clone()],
         );
         assert!(
-            md.contains("| calm | 0 | 0 | 1 | 0.980 · 0.9 m | 0.990 · 0.5 m | yes |"),
+            md.contains(
+                "| calm | 0 | 0 | 1 | 0.980 · 0.9 m · 100.0 s | 0.990 · 0.5 m · 100.0 s | - | yes |"
+            ),
             "{md}"
         );
         assert!(md.contains("learned meets the bar in 1 of 1 cells"));
+        // Slower to deliver than the expert misses it; without the column it is not judged.
+        let mut slow = row("learned", 1.0, Some(0.4));
+        slow.flight_time_success_median_s = Some(100.5);
+        assert!(!meets_bar(&slow, &e, 10.0));
+        slow.flight_time_success_median_s = None;
+        assert!(meets_bar(&slow, &e, 10.0));
+        // Faster overall because its failures end early is not faster to deliver.
+        slow.flight_time_success_median_s = Some(101.0);
+        slow.flight_time_median_s = Some(90.0);
+        assert!(!meets_bar(&slow, &e, 10.0));
+        // The missions both delivered decide where they are known: slower on its own
+        // successes (its extra ones the long ones) but faster on the same missions meets it.
+        slow.paired_missions = Some(95);
+        slow.flight_time_paired_median_s = Some(99.0);
+        slow.expert_flight_time_paired_median_s = Some(99.5);
+        assert!(meets_bar(&slow, &e, 10.0));
+        slow.flight_time_paired_median_s = Some(99.6);
+        assert!(!meets_bar(&slow, &e, 10.0));
+        let md = markdown(Preset::Small, 10.0, &[slow, e.clone()]);
+        assert!(md.contains("| 95 · 99.6 / 99.5 s | no |"), "{md}");
+    }
+
+    fn ep(seed: u64, success: bool, t: f64) -> EpisodeRow {
+        EpisodeRow {
+            episode: seed,
+            seed,
+            outcome: if success {
+                Outcome::Success
+            } else {
+                Outcome::Breach
+            },
+            success,
+            steps: 1,
+            flight_time_s: t,
+            predicted_impact_error_m: None,
+            real_impact_error_m: None,
+            min_threat_edge_m: f64::INFINITY,
+        }
+    }
+
+    #[test]
+    fn paired_flight_times_take_the_missions_both_delivered() {
+        // Seed 1: only the learned delivers (a long flight); seed 3: only the expert (its
+        // breach-free but slow one); seeds 0, 2, 4 both: learned 100, 102, 104 against 110,
+        // 108, 112.
+        let mine = [
+            ep(0, true, 100.0),
+            ep(1, true, 300.0),
+            ep(2, true, 102.0),
+            ep(3, false, 20.0),
+            ep(4, true, 104.0),
+        ];
+        let theirs = [
+            ep(4, true, 112.0),
+            ep(3, true, 250.0),
+            ep(2, true, 108.0),
+            ep(1, false, 30.0),
+            ep(0, true, 110.0),
+        ];
+        assert_eq!(
+            paired_flight_times(&mine, &theirs),
+            (3, Some(102.0), Some(110.0))
+        );
+        assert_eq!(paired_flight_times(&mine, &[]), (0, None, None));
     }
 
     #[test]
     fn the_csv_round_trips() {
         let dir = tempfile::tempdir().expect("tmp");
         let p = dir.path().join("envelope.csv");
-        let rows = vec![row("learned", 0.5, None), row("expert", 1.0, Some(0.25))];
+        let mut rows = vec![row("learned", 0.5, None), row("expert", 1.0, Some(0.25))];
+        rows[0].paired_missions = Some(3);
+        rows[0].flight_time_paired_median_s = Some(102.0);
+        rows[0].expert_flight_time_paired_median_s = Some(110.0);
         write_csv(&p, &rows).expect("write");
         assert_eq!(read_csv(&p).expect("read"), rows);
     }

@@ -583,6 +583,12 @@ pub fn table(s: &EvalSummary, wall_s: f64) -> String {
     ));
     t.push_str(&format!(
         "{:<26} median {}  p90 {}\n",
+        "flight_time_success_s",
+        p(s.flight_time_success_s.median),
+        p(s.flight_time_success_s.p90)
+    ));
+    t.push_str(&format!(
+        "{:<26} median {}  p90 {}\n",
         "predicted_impact_error_m",
         p(s.predicted_impact_error_m.median),
         p(s.predicted_impact_error_m.p90)

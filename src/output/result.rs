@@ -211,7 +211,7 @@ impl FlightResult {
 }
 
 /// Median and 90th percentile of a sample (null when the sample is empty).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Percentiles {
     /// 50th percentile.
     pub median: Option<f64>,
@@ -316,6 +316,10 @@ pub struct EvalSummary {
     pub failures: BTreeMap<Outcome, u64>,
     /// Episode flight time, s.
     pub flight_time_s: Percentiles,
+    /// Flight time of the successful episodes only, s: the time to deliver (a breach or a
+    /// miss that ends a flight early is not speed).
+    #[serde(default)]
+    pub flight_time_success_s: Percentiles,
     /// Predicted impact error over the episodes that have one, m.
     pub predicted_impact_error_m: Percentiles,
     /// Impact error the SITL reported (task `mission` only), m: the figure that counts.
@@ -333,6 +337,11 @@ impl EvalSummary {
             *failures.entry(r.outcome).or_insert(0) += 1;
         }
         let flight: Vec<f64> = rows.iter().map(|r| r.flight_time_s).collect();
+        let flight_success: Vec<f64> = rows
+            .iter()
+            .filter(|r| r.success)
+            .map(|r| r.flight_time_s)
+            .collect();
         let predicted: Vec<f64> = rows
             .iter()
             .filter_map(|r| r.predicted_impact_error_m)
@@ -357,6 +366,7 @@ impl EvalSummary {
             success_ci95: wilson_ci95(successes, episodes),
             failures,
             flight_time_s: percentiles(&flight),
+            flight_time_success_s: percentiles(&flight_success),
             predicted_impact_error_m: percentiles(&predicted),
             real_impact_error_m: real,
         }
@@ -725,6 +735,7 @@ mod tests {
                 "success_ci95",
                 "failures",
                 "flight_time_s",
+                "flight_time_success_s",
                 "predicted_impact_error_m",
                 "real_impact_error_m",
             ])
@@ -740,6 +751,9 @@ mod tests {
         // flight times sorted [50, 60, 100, 110, 130]: median 100, p90 at 3.6 -> 110 + 0.6*20.
         assert_eq!(s.flight_time_s.median, Some(100.0));
         assert!((s.flight_time_s.p90.expect("p90") - 122.0).abs() < 1e-9);
+        // the two successes flew 100 and 110 s: median 105, p90 at 0.9 -> 109.
+        assert_eq!(s.flight_time_success_s.median, Some(105.0));
+        assert!((s.flight_time_success_s.p90.expect("p90") - 109.0).abs() < 1e-9);
         assert_eq!(s.predicted_impact_error_m.median, Some(4.0));
         assert_eq!(s.real_impact_error_m.and_then(|p| p.median), Some(5.0));
         let back: EvalSummary = serde_json::from_value(v).expect("deserialise");
@@ -748,7 +762,7 @@ mod tests {
         let g = EvalSummary::from_episodes(meta("guidance"), &rows());
         let v = serde_json::to_value(&g).expect("serialise");
         assert!(v.get("real_impact_error_m").is_none());
-        assert_eq!(keys(&v).len(), 12);
+        assert_eq!(keys(&v).len(), 13);
         let back: EvalSummary = serde_json::from_value(v).expect("deserialise");
         assert_eq!(back, g);
     }
