@@ -397,6 +397,32 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
             .expect("impact")
     };
     assert!(impact("2") > impact("0") + 3.0, "{csv}");
+    // Against the expert, the tangent rows count the missions both delivered and time both
+    // on them; the expert's own rows leave those empty.
+    let head: Vec<&str> = csv.lines().next().expect("header").split(',').collect();
+    let at = |name: &str| head.iter().position(|h| *h == name).expect(name);
+    let (n, mine, theirs) = (
+        at("paired_missions"),
+        at("flight_time_paired_median_s"),
+        at("expert_flight_time_paired_median_s"),
+    );
+    for r in &rows {
+        if r[6] == "expert" {
+            assert!(
+                r[n].is_empty() && r[mine].is_empty() && r[theirs].is_empty(),
+                "{csv}"
+            );
+        } else {
+            let k: u64 = r[n].parse().expect("paired_missions");
+            assert!(k <= 5, "{csv}");
+            assert_eq!(r[mine].is_empty(), k == 0, "{csv}");
+            assert_eq!(r[theirs].is_empty(), k == 0, "{csv}");
+        }
+    }
+    assert!(
+        md.contains("flight time of the successful missions"),
+        "{md}"
+    );
 
     // `--release-lead-ms auto` releases twice each cell's latency early: the precision
     // comes back, and the rows and the table say what flew.
