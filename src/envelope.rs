@@ -14,6 +14,7 @@ use crate::eval::{evaluate, EvalConfig, EvalError, EvalTask, PolicySource};
 use crate::expert::{Guide, TANGENT_MARGIN_TURN_RADII};
 use crate::output::{self, EpisodeRow, Outcome};
 use serde::{Deserialize, Serialize};
+use skydrop_sitl::envelope::MAX_LATENCY_MS;
 use skydrop_sitl::fc::params::wind_ne_from;
 use skydrop_sitl::preset::Preset;
 use skydrop_sitl::scenario::SimParams;
@@ -71,7 +72,7 @@ impl Grid {
             ("wind_speed_m_s", &self.wind_speed_m_s, 0.0, 100.0),
             ("wind_from_deg", &self.wind_from_deg, 0.0, 360.0),
             ("gust_std_m_s", &self.gust_std_m_s, 0.0, 50.0),
-            ("latency_ms", &self.latency_ms, 0.0, 5000.0),
+            ("latency_ms", &self.latency_ms, 0.0, MAX_LATENCY_MS),
             ("eta_turn", &self.eta_turn, 0.05, 2.0),
         ];
         for (name, v, lo, hi) in lists {

@@ -21,6 +21,7 @@ use skydrop::expert::{self, Guide, TANGENT_MARGIN_TURN_RADII};
 use skydrop::mdp::{self, ObsSpec, Outcome, RewardParams, Task};
 use skydrop::output::{render_trajectory_rgb, TrackPoint, TrajectoryPlot};
 use skydrop::policy::{ActionCard, ModelCard, ModelPolicy, ObsCard};
+use skydrop_sitl::envelope::MAX_LATENCY_MS;
 use skydrop_sitl::preset::{Preset, PresetConfig};
 use skydrop_sitl::scenario::SimParams;
 use std::collections::HashMap;
@@ -70,9 +71,9 @@ fn parse_sim(json: &str) -> PyResult<SimParams> {
 /// The companion's settings of `fly` / `train`, checked: `link_latency_ms`
 /// (`--link-latency-ms`, 0..=5000 ms) and `impact_model` (`--impact-model`: `cached` or `live`).
 fn parse_companion(link_latency_ms: f64, impact_model: &str) -> PyResult<(f64, ImpactModel)> {
-    if !(0.0..=5000.0).contains(&link_latency_ms) {
+    if !(0.0..=MAX_LATENCY_MS).contains(&link_latency_ms) {
         return Err(value_err(format!(
-            "link_latency_ms {link_latency_ms}: 0..=5000 ms"
+            "link_latency_ms {link_latency_ms}: 0..={MAX_LATENCY_MS} ms"
         )));
     }
     let model = serde_json::from_value(serde_json::Value::from(impact_model))

@@ -145,8 +145,12 @@ fn parse_gust(s: &str) -> Result<f64, String> {
     number(s, "a gust std in m/s", 0.0, 50.0)
 }
 
+/// The largest latency anything takes, ms: SIM_LATENCY_MS, `--latency-ms`, a companion's
+/// `--link-latency-ms` / `link_latency_ms`.
+pub const MAX_LATENCY_MS: f64 = 5000.0;
+
 fn parse_latency(s: &str) -> Result<f64, String> {
-    number(s, "a latency in ms", 0.0, 5000.0)
+    number(s, "a latency in ms", 0.0, MAX_LATENCY_MS)
 }
 
 #[cfg(test)]

@@ -3,6 +3,7 @@
 //! the command-line flags and the trainer's errors.
 
 use super::*;
+use skydrop_sitl::envelope::MAX_LATENCY_MS;
 
 /// Which hyperparameter set the `td3` table starts from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -416,9 +417,9 @@ impl TrainConfig {
                 self.tangent_margin
             ));
         }
-        if !(0.0..=5000.0).contains(&self.link_latency_ms) {
+        if !(0.0..=MAX_LATENCY_MS).contains(&self.link_latency_ms) {
             return bad(format!(
-                "link_latency_ms {} must be in [0, 5000]",
+                "link_latency_ms {} must be in [0, {MAX_LATENCY_MS}]",
                 self.link_latency_ms
             ));
         }
