@@ -454,8 +454,9 @@ pub fn run(
 /// The bar of issue 15 for a learned row against the expert's in the same cell: success >=
 /// the expert's - 1 point and >= 0.97 where the expert reaches 0.98; median real impact
 /// error <= max(2 x the expert's, R_fine / 10); the median flight time at or below the
-/// expert's, on the missions both flew to success (in a file written before those columns:
-/// each one's successful missions; not judged where there are none).
+/// expert's, on the missions both flew to success (not judged where there are none: each
+/// one's own successes are a biased pair, see EXPERIMENTS). In a file written before the
+/// paired columns: on each one's successful missions, not judged where there are none.
 pub fn meets_bar(learned: &EnvelopeRow, expert: &EnvelopeRow, r_fine_m: f64) -> bool {
     let s_ok = learned.success_rate >= expert.success_rate - 0.01
         && (expert.success_rate < 0.98 || learned.success_rate >= 0.97);
@@ -466,11 +467,13 @@ pub fn meets_bar(learned: &EnvelopeRow, expert: &EnvelopeRow, r_fine_m: f64) -> 
         (None, Some(_)) => false,
     };
     let t_ok = match (
+        learned.paired_missions,
         learned.flight_time_paired_median_s,
         learned.expert_flight_time_paired_median_s,
     ) {
-        (Some(l), Some(e)) => l <= e,
-        _ => match (
+        (Some(_), Some(l), Some(e)) => l <= e,
+        (Some(_), _, _) => true,
+        (None, _, _) => match (
             learned.flight_time_success_median_s,
             expert.flight_time_success_median_s,
         ) {
@@ -613,7 +616,8 @@ pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
             "`bar`: learned success >= expert - 0.01 (and >= 0.97 where the expert reaches \
              0.98), learned median impact <= max(2 x expert, R_fine / 10 = {:.1} m), and \
              learned median flight time <= expert's on the missions both delivered \
-             (`both delivered`: how many, learned / expert median flight time).\n",
+             (`both delivered`: how many, learned / expert median flight time; not judged \
+             where none).\n",
             r_fine_m / 10.0
         ));
     }
@@ -650,12 +654,16 @@ pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
         }
         if bar {
             let paired = find(cell, "learned").and_then(|l| {
-                Some(format!(
-                    "{} · {:.1} / {:.1} s",
-                    l.paired_missions?,
-                    l.flight_time_paired_median_s?,
-                    l.expert_flight_time_paired_median_s?
-                ))
+                let n = l.paired_missions?;
+                Some(
+                    match (
+                        l.flight_time_paired_median_s,
+                        l.expert_flight_time_paired_median_s,
+                    ) {
+                        (Some(a), Some(b)) => format!("{n} · {a:.1} / {b:.1} s"),
+                        _ => n.to_string(),
+                    },
+                )
             });
             t.push_str(&format!(" {} |", paired.as_deref().unwrap_or("-")));
             let ok = match (find(cell, "learned"), find(cell, "expert")) {
@@ -901,8 +909,16 @@ mod tests {
         assert!(meets_bar(&slow, &e, 10.0));
         slow.flight_time_paired_median_s = Some(99.6);
         assert!(!meets_bar(&slow, &e, 10.0));
-        let md = markdown(Preset::Small, 10.0, &[slow, e.clone()]);
+        let md = markdown(Preset::Small, 10.0, &[slow.clone(), e.clone()]);
         assert!(md.contains("| 95 · 99.6 / 99.5 s | no |"), "{md}");
+        // No mission both delivered: flight time is not judged, not judged on each one's own
+        // successes either (slower there, it still meets the bar).
+        slow.paired_missions = Some(0);
+        slow.flight_time_paired_median_s = None;
+        slow.expert_flight_time_paired_median_s = None;
+        assert!(meets_bar(&slow, &e, 10.0));
+        let md = markdown(Preset::Small, 10.0, &[slow, e.clone()]);
+        assert!(md.contains("| 0 | yes |"), "{md}");
     }
 
     fn ep(seed: u64, success: bool, t: f64) -> EpisodeRow {
