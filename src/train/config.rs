@@ -88,6 +88,9 @@ pub struct TrainConfig {
     pub link_latency_ms: f64,
     /// The impact predictor (`cached` or `live`, as `fly --impact-model`).
     pub impact_model: ImpactModel,
+    /// Aiming starts (offline): the largest |phi_los| on the R_tgt circle, deg (default: the
+    /// preset's, 60; up to 180, an aircraft flying away from the target: a go-around).
+    pub aim_phi_los_max_deg: Option<f64>,
     /// Reward: `kind` (sparse, base, advice), `potential_scale`, `lambda_adv`, `precision`; its `gamma`
     /// is always the learner's `td3.gamma`.
     pub reward: RewardParams,
@@ -120,6 +123,7 @@ impl Default for TrainConfig {
             init: None,
             link_latency_ms: 0.0,
             impact_model: ImpactModel::Cached,
+            aim_phi_los_max_deg: None,
             reward: RewardParams::default(),
             sim: SimParams::default(),
             td3: Td3Config::paper(),
@@ -423,6 +427,17 @@ impl TrainConfig {
                 self.link_latency_ms
             ));
         }
+        if let Some(v) = self.aim_phi_los_max_deg {
+            if !(v > 0.0 && v <= 180.0) {
+                return bad(format!("aim_phi_los_max_deg {v} must be in (0, 180]"));
+            }
+            if self.env != "offline" {
+                return bad(format!(
+                    "aim_phi_los_max_deg is of the offline env's scenarios; env {} generates its own",
+                    self.env
+                ));
+            }
+        }
         if !(self.max_wall_s >= 0.0 && self.max_wall_s.is_finite()) {
             return bad(format!("max_wall_s {} must be >= 0", self.max_wall_s));
         }
@@ -469,6 +484,9 @@ impl TrainConfig {
         c.obs_spec = self.spec();
         c.link_latency_ms = self.link_latency_ms;
         c.live_impact = self.impact_model == ImpactModel::Live;
+        if let Some(v) = self.aim_phi_los_max_deg {
+            c.preset.aim_phi_los_max_deg = v;
+        }
         c
     }
 

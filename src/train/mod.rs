@@ -677,6 +677,40 @@ mod tests {
     }
 
     #[test]
+    fn wider_aiming_starts_reach_the_offline_scenarios_and_are_checked() {
+        use skydrop_sitl::scenario::{generate, SimParams, StartKind};
+        let c = resolve("task = \"aiming\"\naim_phi_los_max_deg = 180.0\n").expect("resolves");
+        let again = resolve(&c.to_toml().expect("toml")).expect("resolves");
+        assert_eq!(again, c);
+        let preset = c.env_config().preset;
+        assert_eq!(preset.aim_phi_los_max_deg, 180.0);
+        // Some starts now fly away from the target; the default keeps them within 60 deg.
+        let phi_max = |p: &skydrop_sitl::preset::PresetConfig| {
+            (0..500)
+                .map(|seed| {
+                    let s = generate(p, &SimParams::default(), seed, StartKind::Aiming, 584.0);
+                    let los = (s.target[1] - s.start.e).atan2(s.target[0] - s.start.n);
+                    skydrop_sitl::geo::wrap_pi(los - s.start.psi)
+                        .abs()
+                        .to_degrees()
+                })
+                .fold(0.0, f64::max)
+        };
+        assert!(phi_max(&preset) > 150.0);
+        let default = resolve("task = \"aiming\"\n")
+            .expect("resolves")
+            .env_config()
+            .preset;
+        assert!(phi_max(&default) <= 60.0 + 1e-9);
+        for bad in ["0.0", "181.0", "nan"] {
+            let e = resolve_err(&format!("aim_phi_los_max_deg = {bad}\n"));
+            assert!(e.contains("aim_phi_los_max_deg"), "{e}");
+        }
+        let e = resolve_err("env = \"link:udpout:127.0.0.1:1\"\naim_phi_los_max_deg = 90.0\n");
+        assert!(e.contains("offline"), "{e}");
+    }
+
+    #[test]
     fn the_teacher_is_read_round_trips_and_is_guidance_only() {
         let c = resolve("teacher = \"tangent\"\n").expect("resolves");
         assert_eq!(c.teacher, Guide::Tangent);
