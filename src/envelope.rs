@@ -466,20 +466,20 @@ pub fn meets_bar(learned: &EnvelopeRow, expert: &EnvelopeRow, r_fine_m: f64) -> 
         (None, None) => true,
         (None, Some(_)) => false,
     };
-    let t_ok = match (
-        learned.paired_missions,
-        learned.flight_time_paired_median_s,
-        learned.expert_flight_time_paired_median_s,
-    ) {
-        (Some(_), Some(l), Some(e)) => l <= e,
-        (Some(_), _, _) => true,
-        (None, _, _) => match (
+    let times = if learned.paired_missions.is_some() {
+        (
+            learned.flight_time_paired_median_s,
+            learned.expert_flight_time_paired_median_s,
+        )
+    } else {
+        (
             learned.flight_time_success_median_s,
             expert.flight_time_success_median_s,
-        ) {
-            (Some(l), Some(e)) => l <= e,
-            _ => true,
-        },
+        )
+    };
+    let t_ok = match times {
+        (Some(l), Some(e)) => l <= e,
+        _ => true,
     };
     s_ok && i_ok && t_ok
 }
