@@ -269,6 +269,10 @@ pub(crate) fn weighted_mse(
         .iter()
         .zip(t)
         .map(|(&p, &t)| {
+            // A NaN target is no target: that sample adds nothing to the loss or gradient.
+            if t.is_nan() {
+                return 0.0;
+            }
             let d = f64::from(p) - f64::from(t);
             loss += w * d * d * inv_b;
             (2.0 * w * d * inv_b) as f32

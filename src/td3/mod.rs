@@ -1433,4 +1433,19 @@ mod tests {
         };
         assert!(Td3::new(bad, shape, 0).is_err());
     }
+
+    #[test]
+    fn a_nan_expert_label_is_no_anchor_for_that_sample() {
+        // pi = [0.5, -0.2, 0.1], labels [0.0, NaN, 0.3], weight 2, b 3: only samples 0 and 2
+        // count, loss 2 * (0.25 + 0.04) / 3, gradient 2 * 2 * d / 3 and 0 for the NaN.
+        let (loss, g) =
+            super::kernels::weighted_mse(&[0.5, -0.2, 0.1], &[0.0, f32::NAN, 0.3], 3, 1, 2.0)
+                .unwrap();
+        assert!((loss - 2.0 * 0.29 / 3.0).abs() < 1e-6, "{loss}");
+        let g = host(&g).unwrap();
+        let want = [4.0 * 0.5 / 3.0, 0.0, 4.0 * -0.2 / 3.0];
+        for (got, want) in g.iter().zip(want) {
+            assert!((f64::from(*got) - want).abs() < 1e-6, "{g:?}");
+        }
+    }
 }

@@ -91,6 +91,10 @@ pub struct TrainConfig {
     /// Aiming starts (offline): the largest |phi_los| on the R_tgt circle, deg (default: the
     /// preset's, 60; up to 180, an aircraft flying away from the target: a go-around).
     pub aim_phi_los_max_deg: Option<f64>,
+    /// The expert anchor (`td3.bc_anchor`) holds only in states with |phi_los| at most this,
+    /// deg (default: in every state). Past it, as after a missed pass, the expert's pursuit
+    /// circles at N_z max, and the actor there follows the critics alone.
+    pub anchor_phi_los_max_deg: Option<f64>,
     /// Reward: `kind` (sparse, base, advice), `potential_scale`, `lambda_adv`, `precision`; its `gamma`
     /// is always the learner's `td3.gamma`.
     pub reward: RewardParams,
@@ -124,6 +128,7 @@ impl Default for TrainConfig {
             link_latency_ms: 0.0,
             impact_model: ImpactModel::Cached,
             aim_phi_los_max_deg: None,
+            anchor_phi_los_max_deg: None,
             reward: RewardParams::default(),
             sim: SimParams::default(),
             td3: Td3Config::paper(),
@@ -426,6 +431,16 @@ impl TrainConfig {
                 "link_latency_ms {} must be in [0, {MAX_LATENCY_MS}]",
                 self.link_latency_ms
             ));
+        }
+        if let Some(v) = self.anchor_phi_los_max_deg {
+            if !(v > 0.0 && v <= 180.0) {
+                return bad(format!("anchor_phi_los_max_deg {v} must be in (0, 180]"));
+            }
+            if self.td3.bc_anchor <= 0.0 {
+                return bad(format!(
+                    "anchor_phi_los_max_deg {v} bounds the expert anchor, but td3.bc_anchor is 0"
+                ));
+            }
         }
         if let Some(v) = self.aim_phi_los_max_deg {
             if !(v > 0.0 && v <= 180.0) {

@@ -326,7 +326,11 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
             };
             p.global_step += 1;
             b.actions.push(action[0]);
-            b.expert.push(expert_action);
+            b.expert.push(anchor_label(
+                expert_action,
+                envs[i].phi_los(),
+                cfg.anchor_phi_los_max_deg,
+            ));
             b.rewards.push(out.reward as f32);
             b.next_obs.extend_from_slice(envs[i].obs());
             b.terminated.push(out.terminated);
@@ -490,6 +494,15 @@ fn link_dead(
             log.run_dir.display()
         )),
         Err(ck) => ck,
+    }
+}
+
+/// The expert label stored with a transition for the anchor: the expert's action, or NaN (no
+/// anchor in that state) where |phi_los| exceeds `anchor_phi_los_max_deg`.
+fn anchor_label(expert_action: f32, phi_los: Option<f64>, max_deg: Option<f64>) -> f32 {
+    match (phi_los, max_deg) {
+        (Some(phi), Some(max)) if phi.abs() > max.to_radians() => f32::NAN,
+        _ => expert_action,
     }
 }
 
@@ -708,6 +721,34 @@ mod tests {
         }
         let e = resolve_err("env = \"link:udpout:127.0.0.1:1\"\naim_phi_los_max_deg = 90.0\n");
         assert!(e.contains("offline"), "{e}");
+    }
+
+    #[test]
+    fn the_anchor_can_be_bounded_to_states_near_the_line_of_sight() {
+        // Past the bound the stored label is NaN (no anchor); within it, or with no bound or no
+        // state, the expert's action.
+        let (a, deg) = (0.25f32, f64::to_radians);
+        assert!(anchor_label(a, Some(deg(100.0)), Some(90.0)).is_nan());
+        assert!(anchor_label(a, Some(deg(-100.0)), Some(90.0)).is_nan());
+        assert_eq!(anchor_label(a, Some(deg(80.0)), Some(90.0)), a);
+        assert_eq!(anchor_label(a, Some(deg(170.0)), None), a);
+        assert_eq!(anchor_label(a, None, Some(90.0)), a);
+        let c = resolve(
+            "task = \"aiming\"\nhp = \"fast\"\nanchor_phi_los_max_deg = 90.0\n[td3]\nbc_anchor = 0.4\n",
+        )
+        .expect("resolves");
+        assert_eq!(c.anchor_phi_los_max_deg, Some(90.0));
+        let again = resolve(&c.to_toml().expect("toml")).expect("resolves");
+        assert_eq!(again, c);
+        for bad in ["0.0", "181.0", "nan"] {
+            let e = resolve_err(&format!(
+                "anchor_phi_los_max_deg = {bad}\n[td3]\nbc_anchor = 0.4\n"
+            ));
+            assert!(e.contains("anchor_phi_los_max_deg"), "{e}");
+        }
+        // Without an anchor there is nothing to bound.
+        let e = resolve_err("anchor_phi_los_max_deg = 90.0\n[td3]\nbc_anchor = 0.0\n");
+        assert!(e.contains("bc_anchor"), "{e}");
     }
 
     #[test]
