@@ -164,6 +164,9 @@ pub struct Batch {
     /// `k x action_dim` expert actions for the same states (the anchor of
     /// [`crate::td3::Td3Config::bc_anchor`]); 0 where none was stored.
     pub expert_actions: Vec<f32>,
+    /// `k` factors on each sample's anchor term (empty: 1 each); the sampler leaves it empty,
+    /// the trainer fills it (`anchor_phi_los_max_deg`).
+    pub anchor_weights: Vec<f32>,
     /// `k` rewards.
     pub rewards: Vec<f32>,
     /// `k x obs_dim` next observations (the real final one for truncated episodes).
@@ -389,6 +392,7 @@ impl PrioritizedReplay {
         batch.obs.clear();
         batch.actions.clear();
         batch.expert_actions.clear();
+        batch.anchor_weights.clear();
         batch.rewards.clear();
         batch.next_obs.clear();
         batch.terminated.clear();

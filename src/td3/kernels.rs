@@ -263,19 +263,29 @@ pub(crate) fn weighted_mse(
     a: usize,
     w: f64,
 ) -> Result<(f64, Tensor)> {
+    weighted_mse_per_sample(pi, t, b, a, w, &[])
+}
+
+/// [`weighted_mse`] with sample `j`'s term also scaled by `per_sample[j]` (empty: all 1).
+pub(crate) fn weighted_mse_per_sample(
+    pi: &[f32],
+    t: &[f32],
+    b: usize,
+    a: usize,
+    w: f64,
+    per_sample: &[f32],
+) -> Result<(f64, Tensor)> {
     let inv_b = 1.0 / b as f64;
     let mut loss = 0.0f64;
     let g: Vec<f32> = pi
         .iter()
         .zip(t)
-        .map(|(&p, &t)| {
-            // A NaN target is no target: that sample adds nothing to the loss or gradient.
-            if t.is_nan() {
-                return 0.0;
-            }
+        .enumerate()
+        .map(|(i, (&p, &t))| {
+            let wj = w * per_sample.get(i / a.max(1)).map_or(1.0, |&x| f64::from(x));
             let d = f64::from(p) - f64::from(t);
-            loss += w * d * d * inv_b;
-            (2.0 * w * d * inv_b) as f32
+            loss += wj * d * d * inv_b;
+            (2.0 * wj * d * inv_b) as f32
         })
         .collect();
     Ok((loss, Tensor::from_vec(g, (1, b, a), &Device::Cpu)?))

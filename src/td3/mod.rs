@@ -544,7 +544,12 @@ impl Td3 {
         let actor_loss = if critic_updates > self.cfg.actor_starts
             && critic_updates.is_multiple_of(self.cfg.policy_delay)
         {
-            Some(self.update_actor(&s.narrow(0, 0, 1)?, b, &batch.expert_actions)?)
+            Some(self.update_actor(
+                &s.narrow(0, 0, 1)?,
+                b,
+                &batch.expert_actions,
+                &batch.anchor_weights,
+            )?)
         } else {
             None
         };
@@ -559,8 +564,15 @@ impl Td3 {
     }
 
     /// Actor step on `-mean Q1(s, pi(s))` for `s: [1, B, obs]` (plus the expert anchor when
-    /// `bc_anchor` > 0, `expert` then `[B, A]` row-major); returns the loss.
-    fn update_actor(&mut self, s: &Tensor, b: usize, expert: &[f32]) -> Result<f32> {
+    /// `bc_anchor` > 0, `expert` then `[B, A]` row-major, each sample's term scaled by
+    /// `anchor_weights`, `[B]` or empty for 1); returns the loss.
+    fn update_actor(
+        &mut self,
+        s: &Tensor,
+        b: usize,
+        expert: &[f32],
+        anchor_weights: &[f32],
+    ) -> Result<f32> {
         let net = &self.actor.net;
         let (pi, acts) = net.forward_seq(s, 1, true)?;
         let (q1, hs) = self.critic.critic_forward(1, s, &pi, true)?;
@@ -585,7 +597,11 @@ impl Td3 {
         if anchor > 0.0 {
             let a = self.shape.action_dim;
             expect_len("expert actions of the anchor", expert.len(), b * a)?;
-            let (bc_loss, g) = weighted_mse(&host(&pi)?, expert, b, a, anchor)?;
+            if !anchor_weights.is_empty() {
+                expect_len("anchor weights", anchor_weights.len(), b)?;
+            }
+            let (bc_loss, g) =
+                weighted_mse_per_sample(&host(&pi)?, expert, b, a, anchor, anchor_weights)?;
             loss += bc_loss;
             ga = (ga + g)?;
         }
@@ -722,6 +738,7 @@ mod tests {
             obs: v(b * shape.obs_dim, -1.0, 1.0),
             actions: v(b * shape.action_dim, -1.0, 1.0),
             expert_actions: v(b * shape.action_dim, -0.5, 0.5),
+            anchor_weights: Vec::new(),
             rewards: v(b, -1.0, 1.0),
             next_obs: v(b * shape.obs_dim, -1.0, 1.0),
             terminated: (0..b).map(|j| if j % 3 == 0 { 1.0 } else { 0.0 }).collect(),
@@ -783,6 +800,7 @@ mod tests {
             obs: vec![0.0, 0.0],
             actions: vec![0.0, 0.0],
             expert_actions: vec![0.0, 0.0],
+            anchor_weights: Vec::new(),
             rewards: vec![0.5, 0.5],
             next_obs: vec![1.0, 1.0],
             terminated: vec![0.0, 1.0],
@@ -1410,7 +1428,9 @@ mod tests {
         let mean_abs = q1.iter().map(|&x| f64::from(x).abs()).sum::<f64>() / 32.0;
         let first = mse(&td3);
         let expected = -mean / mean_abs + 20.0 * first;
-        let got = td3.update_actor(&s, 32, &batch.expert_actions).unwrap();
+        let got = td3
+            .update_actor(&s, 32, &batch.expert_actions, &[])
+            .unwrap();
         assert!(
             (f64::from(got) - expected).abs() < 1e-4 * expected.abs().max(1.0),
             "loss {got} vs {expected}"
@@ -1435,17 +1455,40 @@ mod tests {
     }
 
     #[test]
-    fn a_nan_expert_label_is_no_anchor_for_that_sample() {
-        // pi = [0.5, -0.2, 0.1], labels [0.0, NaN, 0.3], weight 2, b 3: only samples 0 and 2
-        // count, loss 2 * (0.25 + 0.04) / 3, gradient 2 * 2 * d / 3 and 0 for the NaN.
-        let (loss, g) =
-            super::kernels::weighted_mse(&[0.5, -0.2, 0.1], &[0.0, f32::NAN, 0.3], 3, 1, 2.0)
-                .unwrap();
-        assert!((loss - 2.0 * 0.29 / 3.0).abs() < 1e-6, "{loss}");
+    fn anchor_weights_scale_each_samples_anchor_term() {
+        // pi = [0.5, -0.2, 0.1], labels [0.0, 0.1, 0.3], weight 2, b 3, per-sample [1, 0, 0.5]:
+        // loss 2 * (0.25 + 0 + 0.5 * 0.04) / 3, gradient 2 * 2 * w_j d_j / 3.
+        let (loss, g) = super::kernels::weighted_mse_per_sample(
+            &[0.5, -0.2, 0.1],
+            &[0.0, 0.1, 0.3],
+            3,
+            1,
+            2.0,
+            &[1.0, 0.0, 0.5],
+        )
+        .unwrap();
+        assert!((loss - 2.0 * 0.27 / 3.0).abs() < 1e-6, "{loss}");
         let g = host(&g).unwrap();
-        let want = [4.0 * 0.5 / 3.0, 0.0, 4.0 * -0.2 / 3.0];
+        let want = [4.0 * 0.5 / 3.0, 0.0, 4.0 * 0.5 * -0.2 / 3.0];
         for (got, want) in g.iter().zip(want) {
             assert!((f64::from(*got) - want).abs() < 1e-6, "{g:?}");
         }
+        // Empty weights are all 1; a batch with the wrong number of weights is an error.
+        let (plain, _) = super::kernels::weighted_mse(&[0.5], &[0.0], 1, 1, 2.0).unwrap();
+        assert!((plain - 0.5).abs() < 1e-9);
+        let shape = tiny_shape();
+        let cfg = Td3Config {
+            policy_delay: 1,
+            bc_anchor: 1.0,
+            ..Td3Config::paper()
+        };
+        let mut td3 = Td3::new(cfg, shape.clone(), 4).unwrap();
+        let mut batch = random_batch(&shape, 8, 2);
+        batch.expert_actions = vec![0.0; 8 * shape.action_dim];
+        batch.anchor_weights = vec![1.0; 3];
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        assert!(td3.update(&batch, &mut rng).is_err());
+        batch.anchor_weights = vec![0.5; 8];
+        assert!(td3.update(&batch, &mut rng).is_ok());
     }
 }

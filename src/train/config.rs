@@ -91,10 +91,13 @@ pub struct TrainConfig {
     /// Aiming starts (offline): the largest |phi_los| on the R_tgt circle, deg (default: the
     /// preset's, 60; up to 180, an aircraft flying away from the target: a go-around).
     pub aim_phi_los_max_deg: Option<f64>,
-    /// The expert anchor (`td3.bc_anchor`) holds only in states with |phi_los| at most this,
-    /// deg (default: in every state). Past it, as after a missed pass, the expert's pursuit
-    /// circles at N_z max, and the actor there follows the critics alone.
+    /// The expert anchor (`td3.bc_anchor`) holds in full only in states with |phi_los| at most
+    /// this, deg (default: in every state). Past it, as after a missed pass, the expert's
+    /// pursuit circles at N_z max; there the anchor is `anchor_outside` times as strong.
     pub anchor_phi_los_max_deg: Option<f64>,
+    /// The anchor's weight past `anchor_phi_los_max_deg`, as a fraction of `td3.bc_anchor`, in
+    /// [0, 1] (default 0: no anchor there).
+    pub anchor_outside: f64,
     /// Reward: `kind` (sparse, base, advice), `potential_scale`, `lambda_adv`, `precision`; its `gamma`
     /// is always the learner's `td3.gamma`.
     pub reward: RewardParams,
@@ -129,6 +132,7 @@ impl Default for TrainConfig {
             impact_model: ImpactModel::Cached,
             aim_phi_los_max_deg: None,
             anchor_phi_los_max_deg: None,
+            anchor_outside: 0.0,
             reward: RewardParams::default(),
             sim: SimParams::default(),
             td3: Td3Config::paper(),
@@ -430,6 +434,12 @@ impl TrainConfig {
             return bad(format!(
                 "link_latency_ms {} must be in [0, {MAX_LATENCY_MS}]",
                 self.link_latency_ms
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.anchor_outside) {
+            return bad(format!(
+                "anchor_outside {} must be in [0, 1]",
+                self.anchor_outside
             ));
         }
         if let Some(v) = self.anchor_phi_los_max_deg {

@@ -60,13 +60,6 @@ impl TrainEnv {
             _ => 0.0,
         }
     }
-    /// phi_los of the current state (course to line of sight, rad), when there is one.
-    pub(crate) fn phi_los(&self) -> Option<f64> {
-        match self {
-            TrainEnv::Offline(e) => e.derived().map(|d| d.phi_los),
-            TrainEnv::Link(e, _) => e.derived().map(|d| d.phi_los),
-        }
-    }
     /// A link env opens a fresh socket to the same SITL.
     pub(crate) fn reconnect(&mut self) -> Result<(), EnvError> {
         if let TrainEnv::Link(e, c) = self {

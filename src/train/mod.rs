@@ -326,11 +326,7 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
             };
             p.global_step += 1;
             b.actions.push(action[0]);
-            b.expert.push(anchor_label(
-                expert_action,
-                envs[i].phi_los(),
-                cfg.anchor_phi_los_max_deg,
-            ));
+            b.expert.push(expert_action);
             b.rewards.push(out.reward as f32);
             b.next_obs.extend_from_slice(envs[i].obs());
             b.terminated.push(out.terminated);
@@ -497,13 +493,35 @@ fn link_dead(
     }
 }
 
-/// The expert label stored with a transition for the anchor: the expert's action, or NaN (no
-/// anchor in that state) where |phi_los| exceeds `anchor_phi_los_max_deg`.
-fn anchor_label(expert_action: f32, phi_los: Option<f64>, max_deg: Option<f64>) -> f32 {
-    match (phi_los, max_deg) {
-        (Some(phi), Some(max)) if phi.abs() > max.to_radians() => f32::NAN,
-        _ => expert_action,
-    }
+/// The anchor's factor on each sample of `batch` (`anchor_weights`): 1 where the state's
+/// |phi_los| (observation `phi_idx`, times its scale) is at most `max_deg`, `outside` past it.
+fn fill_anchor_weights(
+    batch: &mut Batch,
+    obs_dim: usize,
+    phi: (usize, f64),
+    max_deg: f64,
+    outside: f64,
+) {
+    let (idx, scale) = phi;
+    let max = max_deg.to_radians();
+    batch.anchor_weights.clear();
+    batch
+        .anchor_weights
+        .extend(batch.obs.chunks_exact(obs_dim).map(|o| {
+            if (f64::from(o[idx]) * scale).abs() > max {
+                outside as f32
+            } else {
+                1.0
+            }
+        }));
+}
+
+/// Where phi_los sits in the observation (index, scale), when the spec has it.
+fn phi_los_obs(cfg: &TrainConfig) -> Option<(usize, f64)> {
+    let spec = cfg.spec();
+    let idx = spec.names().iter().position(|&n| n == "phi_los")?;
+    let scale = *spec.scales(&cfg.env_config().preset).get(idx)?;
+    Some((idx, scale))
 }
 
 /// One env step's action: the warm-up policy before `learning_starts` (random, the teacher
@@ -579,6 +597,9 @@ fn learn(
         replay
             .sample_into(cfg.td3.batch_size, beta, &mut p.rng, batch)
             .map_err(per_err)?;
+        if let (Some(max), Some(phi)) = (cfg.anchor_phi_los_max_deg, phi_los_obs(cfg)) {
+            fill_anchor_weights(batch, replay.obs_dim(), phi, max, cfg.anchor_outside);
+        }
         let st = td3.update(batch, &mut p.rng).map_err(td3_err)?;
         replay
             .update_priorities(&batch.indices, &st.td_abs)
@@ -725,26 +746,40 @@ mod tests {
 
     #[test]
     fn the_anchor_can_be_bounded_to_states_near_the_line_of_sight() {
-        // Past the bound the stored label is NaN (no anchor); within it, or with no bound or no
-        // state, the expert's action.
-        let (a, deg) = (0.25f32, f64::to_radians);
-        assert!(anchor_label(a, Some(deg(100.0)), Some(90.0)).is_nan());
-        assert!(anchor_label(a, Some(deg(-100.0)), Some(90.0)).is_nan());
-        assert_eq!(anchor_label(a, Some(deg(80.0)), Some(90.0)), a);
-        assert_eq!(anchor_label(a, Some(deg(170.0)), None), a);
-        assert_eq!(anchor_label(a, None, Some(90.0)), a);
         let c = resolve(
-            "task = \"aiming\"\nhp = \"fast\"\nanchor_phi_los_max_deg = 90.0\n[td3]\nbc_anchor = 0.4\n",
+            "task = \"aiming\"\nhp = \"fast\"\nanchor_phi_los_max_deg = 90.0\nanchor_outside = 0.25\n[td3]\nbc_anchor = 0.4\n",
         )
         .expect("resolves");
-        assert_eq!(c.anchor_phi_los_max_deg, Some(90.0));
+        assert_eq!(
+            (c.anchor_phi_los_max_deg, c.anchor_outside),
+            (Some(90.0), 0.25)
+        );
         let again = resolve(&c.to_toml().expect("toml")).expect("resolves");
         assert_eq!(again, c);
+        // phi_los is the fifth value of the aiming observation, scaled by pi.
+        let (idx, scale) = phi_los_obs(&c).expect("phi_los observed");
+        assert_eq!(idx, 4);
+        let obs_dim = c.spec().dim();
+        // Three states at phi_los 80, -100 and 170 deg: 1, then 0.25 twice.
+        let mut batch = Batch::default();
+        for deg in [80.0f64, -100.0, 170.0] {
+            let mut o = vec![0.0f32; obs_dim];
+            o[idx] = (deg.to_radians() / scale) as f32;
+            batch.obs.extend(o);
+        }
+        fill_anchor_weights(&mut batch, obs_dim, (idx, scale), 90.0, 0.25);
+        assert_eq!(batch.anchor_weights, vec![1.0, 0.25, 0.25]);
+        fill_anchor_weights(&mut batch, obs_dim, (idx, scale), 175.0, 0.0);
+        assert_eq!(batch.anchor_weights, vec![1.0, 1.0, 1.0]);
         for bad in ["0.0", "181.0", "nan"] {
             let e = resolve_err(&format!(
                 "anchor_phi_los_max_deg = {bad}\n[td3]\nbc_anchor = 0.4\n"
             ));
             assert!(e.contains("anchor_phi_los_max_deg"), "{e}");
+        }
+        for bad in ["-0.1", "1.5", "nan"] {
+            let e = resolve_err(&format!("anchor_outside = {bad}\n"));
+            assert!(e.contains("anchor_outside"), "{e}");
         }
         // Without an anchor there is nothing to bound.
         let e = resolve_err("anchor_phi_los_max_deg = 90.0\n[td3]\nbc_anchor = 0.0\n");
