@@ -494,7 +494,8 @@ fn link_dead(
 }
 
 /// The anchor's factor on each sample of `batch` (`anchor_weights`): 1 where the state's
-/// |phi_los| (observation `phi_idx`, times its scale) is at most `max_deg`, `outside` past it.
+/// |phi_los| (`phi`: its index in the observation and its scale) is at most `max_deg`,
+/// `outside` past it.
 fn fill_anchor_weights(
     batch: &mut Batch,
     obs_dim: usize,
@@ -759,6 +760,7 @@ mod tests {
         // phi_los is the fifth value of the aiming observation, scaled by pi.
         let (idx, scale) = phi_los_obs(&c).expect("phi_los observed");
         assert_eq!(idx, 4);
+        assert!((scale - std::f64::consts::PI).abs() < 1e-12, "{scale}");
         let obs_dim = c.spec().dim();
         // Three states at phi_los 80, -100 and 170 deg: 1, then 0.25 twice.
         let mut batch = Batch::default();
