@@ -442,8 +442,10 @@ impl TrainConfig {
                 self.anchor_outside
             ));
         }
+        // The two angle keys: (0, 180] deg.
+        let half_turn = |v: f64| v > 0.0 && v <= 180.0;
         if let Some(v) = self.anchor_phi_los_max_deg {
-            if !(v > 0.0 && v <= 180.0) {
+            if !half_turn(v) {
                 return bad(format!("anchor_phi_los_max_deg {v} must be in (0, 180]"));
             }
             if self.td3.bc_anchor <= 0.0 {
@@ -453,7 +455,7 @@ impl TrainConfig {
             }
         }
         if let Some(v) = self.aim_phi_los_max_deg {
-            if !(v > 0.0 && v <= 180.0) {
+            if !half_turn(v) {
                 return bad(format!("aim_phi_los_max_deg {v} must be in (0, 180]"));
             }
             if self.env != "offline" {

@@ -296,6 +296,7 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
         command: command.clone(),
     };
     let mut batch = Batch::default();
+    let anchor = AnchorBound::of(&cfg);
     let mut action = [0.0f32; 1];
     let mut last_ckpt_episode = p.episode;
     let mut interrupted = false;
@@ -334,7 +335,15 @@ pub fn run(flags: &TrainFlags, stop: Arc<AtomicBool>) -> Result<TrainSummary, Tr
 
             // Learn: Algorithm 1, one critic update every K env steps (the actor every
             // N_delayed-th), after the behaviour-cloning start when configured.
-            learn(&cfg, &mut td3, &mut replay, &mut p, &mut batch, &log.bar)?;
+            learn(
+                &cfg,
+                anchor.as_ref(),
+                &mut td3,
+                &mut replay,
+                &mut p,
+                &mut batch,
+                &log.bar,
+            )?;
 
             if out.terminated || out.truncated {
                 // End of episode: store it, log it, checkpoint on schedule.
@@ -493,36 +502,45 @@ fn link_dead(
     }
 }
 
-/// The anchor's factor on each sample of `batch` (`anchor_weights`): 1 where the state's
-/// |phi_los| (`phi`: its index in the observation and its scale) is at most `max_deg`,
-/// `outside` past it.
-fn fill_anchor_weights(
-    batch: &mut Batch,
-    obs_dim: usize,
-    phi: (usize, f64),
-    max_deg: f64,
-    outside: f64,
-) {
-    let (idx, scale) = phi;
-    let max = max_deg.to_radians();
-    batch.anchor_weights.clear();
-    batch
-        .anchor_weights
-        .extend(batch.obs.chunks_exact(obs_dim).map(|o| {
-            if (f64::from(o[idx]) * scale).abs() > max {
-                outside as f32
-            } else {
-                1.0
-            }
-        }));
+/// `anchor_phi_los_max_deg` resolved once against the observation: where phi_los sits in it
+/// (index and scale), the bound in radians and the anchor's factor past it.
+#[derive(Debug, Clone, Copy)]
+struct AnchorBound {
+    idx: usize,
+    scale: f64,
+    max_rad: f64,
+    outside: f32,
 }
 
-/// Where phi_los sits in the observation (index, scale), when the spec has it.
-fn phi_los_obs(cfg: &TrainConfig) -> Option<(usize, f64)> {
-    let spec = cfg.spec();
-    let idx = spec.names().iter().position(|&n| n == "phi_los")?;
-    let scale = *spec.scales(&cfg.env_config().preset).get(idx)?;
-    Some((idx, scale))
+impl AnchorBound {
+    /// None without a bound (or, never for the shipped specs, without phi_los observed).
+    fn of(cfg: &TrainConfig) -> Option<Self> {
+        let max_deg = cfg.anchor_phi_los_max_deg?;
+        let spec = cfg.spec();
+        let idx = spec.names().iter().position(|&n| n == "phi_los")?;
+        let scale = *spec.scales(&cfg.env_config().preset).get(idx)?;
+        Some(AnchorBound {
+            idx,
+            scale,
+            max_rad: max_deg.to_radians(),
+            outside: cfg.anchor_outside as f32,
+        })
+    }
+
+    /// The anchor's factor on each sample of `batch` (`anchor_weights`): 1 where the state's
+    /// |phi_los| is at most the bound, `outside` past it.
+    fn fill(&self, batch: &mut Batch, obs_dim: usize) {
+        batch.anchor_weights.clear();
+        batch
+            .anchor_weights
+            .extend(batch.obs.chunks_exact(obs_dim).map(|o| {
+                if (f64::from(o[self.idx]) * self.scale).abs() > self.max_rad {
+                    self.outside
+                } else {
+                    1.0
+                }
+            }));
+    }
 }
 
 /// One env step's action: the warm-up policy before `learning_starts` (random, the teacher
@@ -555,6 +573,7 @@ fn act(
 /// errors, beta annealed over the planned episodes.
 fn learn(
     cfg: &TrainConfig,
+    anchor: Option<&AnchorBound>,
     td3: &mut Td3,
     replay: &mut PrioritizedReplay,
     p: &mut Progress,
@@ -598,8 +617,8 @@ fn learn(
         replay
             .sample_into(cfg.td3.batch_size, beta, &mut p.rng, batch)
             .map_err(per_err)?;
-        if let (Some(max), Some(phi)) = (cfg.anchor_phi_los_max_deg, phi_los_obs(cfg)) {
-            fill_anchor_weights(batch, replay.obs_dim(), phi, max, cfg.anchor_outside);
+        if let Some(a) = anchor {
+            a.fill(batch, replay.obs_dim());
         }
         let st = td3.update(batch, &mut p.rng).map_err(td3_err)?;
         replay
@@ -758,7 +777,8 @@ mod tests {
         let again = resolve(&c.to_toml().expect("toml")).expect("resolves");
         assert_eq!(again, c);
         // phi_los is the fifth value of the aiming observation, scaled by pi.
-        let (idx, scale) = phi_los_obs(&c).expect("phi_los observed");
+        let bound = AnchorBound::of(&c).expect("phi_los observed");
+        let (idx, scale) = (bound.idx, bound.scale);
         assert_eq!(idx, 4);
         assert!((scale - std::f64::consts::PI).abs() < 1e-12, "{scale}");
         let obs_dim = c.spec().dim();
@@ -769,9 +789,14 @@ mod tests {
             o[idx] = (deg.to_radians() / scale) as f32;
             batch.obs.extend(o);
         }
-        fill_anchor_weights(&mut batch, obs_dim, (idx, scale), 90.0, 0.25);
+        bound.fill(&mut batch, obs_dim);
         assert_eq!(batch.anchor_weights, vec![1.0, 0.25, 0.25]);
-        fill_anchor_weights(&mut batch, obs_dim, (idx, scale), 175.0, 0.0);
+        let wider = AnchorBound {
+            max_rad: 175f64.to_radians(),
+            outside: 0.0,
+            ..bound
+        };
+        wider.fill(&mut batch, obs_dim);
         assert_eq!(batch.anchor_weights, vec![1.0, 1.0, 1.0]);
         for bad in ["0.0", "181.0", "nan"] {
             let e = resolve_err(&format!(
