@@ -442,6 +442,16 @@ impl<P: Port> Env<P> {
         &self.k_tel
     }
 
+    /// The wind the vehicle reported last (WIND, gust included), north and east, m/s.
+    pub fn telemetry_wind(&self) -> [f64; 2] {
+        self.tel.wind_ne
+    }
+
+    /// The vehicle clock of the newest telemetry, ms (None before any arrived).
+    pub fn telemetry_time_ms(&self) -> Option<u64> {
+        self.tel.time_ms()
+    }
+
     /// The nearest threat edge of the state the telemetry reported, m (what a flight's
     /// `min_threat_edge_m` is made of); None before a reset.
     pub fn telemetry_min_edge(&self) -> Option<f64> {

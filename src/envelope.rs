@@ -936,6 +936,15 @@ mod tests {
             predicted_impact_error_m: None,
             real_impact_error_m: None,
             min_threat_edge_m: f64::INFINITY,
+            release_n_m: None,
+            release_e_m: None,
+            release_alt_m: None,
+            release_vn_m_s: None,
+            release_ve_m_s: None,
+            release_nz: None,
+            release_wind_n_m_s: None,
+            release_wind_e_m_s: None,
+            fall_time_s: None,
         }
     }
 

@@ -18,7 +18,7 @@
 
 use crate::env::{Env, EnvConfig, EnvError, LinkEnv, OfflineEnv, Port};
 use crate::expert::Guide;
-use crate::mdp::{self, ObsSpec, RewardParams, Task};
+use crate::mdp::{self, Kinematics, ObsSpec, RewardParams, Task};
 use crate::output::{
     self, plot_monte_carlo, EpisodeRow, EvalMeta, EvalSummary, MonteCarloEpisode, MonteCarloPlot,
     PolicyKind,
@@ -305,6 +305,9 @@ fn fly_episode<P: Port>(
     let mut track = Vec::new();
     let mut min_edge = f64::INFINITY;
     let mut steps = 0u64;
+    // The release state (telemetry kinematics, reported wind) and the fall time.
+    let mut release: Option<(Kinematics, [f64; 2])> = None;
+    let mut fall_time_s = None;
     let (outcome, predicted, real, impact) = loop {
         let (k, d) = (
             *env.kinematics(),
@@ -332,6 +335,9 @@ fn fly_episode<P: Port>(
             continue;
         }
         let out = s.outcome.unwrap_or(mdp::Outcome::Timeout);
+        if s.release_err.is_some() {
+            release = Some((*env.telemetry_kinematics(), env.telemetry_wind()));
+        }
         if let Some(e) = env.telemetry_min_edge() {
             min_edge = min_edge.min(e);
         }
@@ -342,6 +348,9 @@ fn fly_episode<P: Port>(
             }
             (EvalTask::Mission, Task::Aiming, mdp::Outcome::Success) => {
                 let rep = env.release_and_wait()?;
+                if let (Some(_), Some((kr, _)), Some(t)) = (rep, release, env.telemetry_time_ms()) {
+                    fall_time_s = Some(t.saturating_sub(kr.time_ms) as f64 / 1000.0);
+                }
                 let g = env
                     .geom()
                     .ok_or_else(|| EnvError::Vehicle("no geometry".into()))?;
@@ -383,6 +392,15 @@ fn fly_episode<P: Port>(
         predicted_impact_error_m: predicted,
         real_impact_error_m: real,
         min_threat_edge_m: min_edge,
+        release_n_m: release.map(|(k, _)| k.n),
+        release_e_m: release.map(|(k, _)| k.e),
+        release_alt_m: release.map(|(k, _)| k.h),
+        release_vn_m_s: release.map(|(k, _)| k.vn),
+        release_ve_m_s: release.map(|(k, _)| k.ve),
+        release_nz: release.map(|(k, _)| k.nz),
+        release_wind_n_m_s: release.map(|(_, w)| w[0] + 0.0), // -0 (calm) as 0
+        release_wind_e_m_s: release.map(|(_, w)| w[1] + 0.0),
+        fall_time_s,
     };
     let track = keep_track.then(|| {
         let g = env.geom();

@@ -264,6 +264,27 @@ fn demo_fly_and_eval_report_the_same_flight() {
             Some(col("min_threat_edge_m")),
             "{r}"
         );
+        // The release columns are fly's release state, number for number.
+        for (key, column) in [
+            ("n_m", "release_n_m"),
+            ("e_m", "release_e_m"),
+            ("alt_m", "release_alt_m"),
+            ("vn_m_s", "release_vn_m_s"),
+            ("ve_m_s", "release_ve_m_s"),
+            ("nz", "release_nz"),
+            ("wind_n_m_s", "release_wind_n_m_s"),
+            ("wind_e_m_s", "release_wind_e_m_s"),
+        ] {
+            assert_eq!(r["release"][key].as_f64(), Some(col(column)), "{key}: {r}");
+        }
     }
+    // The payload fell for about the ballistic fall time of the release height (the report
+    // comes with the first burst after ground contact).
+    let fall = col("fall_time_s");
+    let h = col("release_alt_m");
+    assert!(
+        fall > (2.0 * h / 9.81).sqrt() && fall < 3.0 * (2.0 * h / 9.81).sqrt(),
+        "fall {fall} s from {h} m"
+    );
     assert_eq!(demo["release"], fly["release"]);
 }

@@ -402,6 +402,9 @@ pub(crate) async fn finish(
                 vn_m_s: k.vn,
                 ve_m_s: k.ve,
                 vd_m_s: f.s.tel.fix.map_or(0.0, |x| f64::from(x.vz) / 100.0),
+                nz: k.nz,
+                wind_n_m_s: f.s.tel.wind_ne[0] + 0.0, // -0 (calm) as 0
+                wind_e_m_s: f.s.tel.wind_ne[1] + 0.0,
             });
             let imp = payload::fall(
                 FallState {

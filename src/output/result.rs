@@ -160,6 +160,16 @@ pub struct Release {
     /// Ground velocity down at release, m/s (GLOBAL_POSITION_INT vz of the newest fix).
     #[serde(default)]
     pub vd_m_s: f64,
+    /// Load factor at release, tan(roll) of the newest ATTITUDE (positive turning right).
+    #[serde(default)]
+    pub nz: f64,
+    /// Wind the vehicle reported last before the release (WIND, gust included), blowing
+    /// north, m/s (0 from an autopilot that sends no WIND).
+    #[serde(default)]
+    pub wind_n_m_s: f64,
+    /// The reported wind, blowing east, m/s.
+    #[serde(default)]
+    pub wind_e_m_s: f64,
 }
 
 /// `result.json` of `fly` and `demo`.
@@ -433,10 +443,41 @@ pub struct EpisodeRow {
     pub real_impact_error_m: Option<f64>,
     /// Closest approach to a threat's edge, m (`inf` without threats).
     pub min_threat_edge_m: f64,
+    // The release state as the telemetry reported it (the numbers of `release` in `fly`'s
+    // `result.json`), and the wind it reported: with them a miss can be told from a bad
+    // release state (a hard turn, a gust) afterwards. All empty when there was no release.
+    /// Metres north of home at release.
+    #[serde(default)]
+    pub release_n_m: Option<f64>,
+    /// Metres east of home at release.
+    #[serde(default)]
+    pub release_e_m: Option<f64>,
+    /// Height above home at release, m.
+    #[serde(default)]
+    pub release_alt_m: Option<f64>,
+    /// Ground velocity north at release, m/s.
+    #[serde(default)]
+    pub release_vn_m_s: Option<f64>,
+    /// Ground velocity east at release, m/s.
+    #[serde(default)]
+    pub release_ve_m_s: Option<f64>,
+    /// Load factor at release, tan(roll) (signed: positive turning right).
+    #[serde(default)]
+    pub release_nz: Option<f64>,
+    /// Wind the vehicle reported at release (WIND, gust included), blowing north, m/s.
+    #[serde(default)]
+    pub release_wind_n_m_s: Option<f64>,
+    /// Wind the vehicle reported at release, blowing east, m/s.
+    #[serde(default)]
+    pub release_wind_e_m_s: Option<f64>,
+    /// Vehicle time from the release to the impact report, s (empty without a report: an
+    /// aiming-only evaluation predicts the impact and drops nothing).
+    #[serde(default)]
+    pub fall_time_s: Option<f64>,
 }
 
 /// Column names of `episodes.csv`, in order.
-pub const EPISODE_CSV_COLUMNS: [&str; 9] = [
+pub const EPISODE_CSV_COLUMNS: [&str; 18] = [
     "episode",
     "seed",
     "outcome",
@@ -446,6 +487,15 @@ pub const EPISODE_CSV_COLUMNS: [&str; 9] = [
     "predicted_impact_error_m",
     "real_impact_error_m",
     "min_threat_edge_m",
+    "release_n_m",
+    "release_e_m",
+    "release_alt_m",
+    "release_vn_m_s",
+    "release_ve_m_s",
+    "release_nz",
+    "release_wind_n_m_s",
+    "release_wind_e_m_s",
+    "fall_time_s",
 ];
 
 /// Streaming writer of `episodes.csv`: the header with the first row, then one row per
@@ -561,6 +611,9 @@ mod tests {
                 vn_m_s: 21.0,
                 ve_m_s: 6.5,
                 vd_m_s: -0.2,
+                nz: 0.25,
+                wind_n_m_s: -1.5,
+                wind_e_m_s: 4.0,
             }),
             min_threat_edge_m: 84.0,
         }
@@ -599,7 +652,10 @@ mod tests {
                 "e_m",
                 "vn_m_s",
                 "ve_m_s",
-                "vd_m_s"
+                "vd_m_s",
+                "nz",
+                "wind_n_m_s",
+                "wind_e_m_s"
             ])
         );
         assert_eq!(v["outcome"], "success");
@@ -693,6 +749,15 @@ mod tests {
             predicted_impact_error_m: pred,
             real_impact_error_m: real,
             min_threat_edge_m: 120.5,
+            release_n_m: pred.map(|_| 2950.0 + i as f64),
+            release_e_m: pred.map(|_| -980.25),
+            release_alt_m: pred.map(|_| 150.0),
+            release_vn_m_s: pred.map(|_| 21.5),
+            release_ve_m_s: pred.map(|_| -3.0),
+            release_nz: pred.map(|_| -0.125),
+            release_wind_n_m_s: pred.map(|_| 0.0),
+            release_wind_e_m_s: pred.map(|_| 5.5),
+            fall_time_s: real.map(|_| 5.5 + i as f64),
         }
     }
 
@@ -826,6 +891,24 @@ mod tests {
     }
 
     #[test]
+    fn episodes_csv_of_the_nine_column_form_reads_back_without_release_state() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("episodes.csv");
+        std::fs::write(
+            &path,
+            "episode,seed,outcome,success,steps,flight_time_s,predicted_impact_error_m,\
+             real_impact_error_m,min_threat_edge_m\n0,7000000,success,true,13,6.3,0.5,1.5,inf\n",
+        )
+        .expect("write");
+        let rs = read_episodes_csv(&path).expect("read");
+        assert_eq!(rs.len(), 1);
+        assert_eq!(rs[0].real_impact_error_m, Some(1.5));
+        assert!(rs[0].min_threat_edge_m.is_infinite());
+        assert_eq!((rs[0].release_n_m, rs[0].release_nz), (None, None));
+        assert_eq!(rs[0].fall_time_s, None);
+    }
+
+    #[test]
     fn episodes_csv_columns_and_round_trip() {
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("episodes.csv");
@@ -837,14 +920,23 @@ mod tests {
             lines.next(),
             Some(
                 "episode,seed,outcome,success,steps,flight_time_s,\
-                 predicted_impact_error_m,real_impact_error_m,min_threat_edge_m"
+                 predicted_impact_error_m,real_impact_error_m,min_threat_edge_m,\
+                 release_n_m,release_e_m,release_alt_m,release_vn_m_s,release_ve_m_s,\
+                 release_nz,release_wind_n_m_s,release_wind_e_m_s,fall_time_s"
             )
         );
         let parsed: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
         assert_eq!(parsed.len(), rs.len());
         assert_eq!(
             parsed[2],
-            ["2", "7000002", "breach", "false", "402", "50.0", "", "", "120.5"]
+            [
+                "2", "7000002", "breach", "false", "402", "50.0", "", "", "120.5", "", "", "", "",
+                "", "", "", "", ""
+            ]
+        );
+        assert_eq!(
+            parsed[1][9..],
+            ["2951.0", "-980.25", "150.0", "21.5", "-3.0", "-0.125", "0.0", "5.5", "6.5"]
         );
         for (cells, r) in parsed.iter().zip(&rs) {
             assert_eq!(cells.len(), EPISODE_CSV_COLUMNS.len());
@@ -856,6 +948,8 @@ mod tests {
             assert_eq!(f(cells[6]), r.predicted_impact_error_m);
             assert_eq!(f(cells[7]), r.real_impact_error_m);
             assert_eq!(f(cells[8]), Some(r.min_threat_edge_m));
+            assert_eq!(f(cells[14]), r.release_nz);
+            assert_eq!(f(cells[17]), r.fall_time_s);
         }
         assert_eq!(read_episodes_csv(&path).expect("read back"), rs);
         // No rows: the header alone.
