@@ -60,6 +60,11 @@ def load(path, wind):
             "gust": math.hypot(gn, ge),
             "fall": float(r["fall_time_s"]) if r["fall_time_s"] else None,
             "real": float(r["real_impact_error_m"]) if r["real_impact_error_m"] else None,
+            # the reported impact minus the target, along and across the course at release
+            "miss": (float(r["real_impact_n_m"]), float(r["real_impact_e_m"]))
+            if r.get("real_impact_n_m") else None,
+            "v": (vn / v, ve / v),
+            "g": (gn, ge),
         })
     return rows, out, unreleased
 
@@ -98,6 +103,26 @@ def main():
         xs = [abs(r[key]) if key == "nz" else r[key] for r in rel if r[key] is not None]
         return f"{st.median(xs):.2f}" if xs else "-"
 
+    # The miss as the gust times a gain (least squares over both axes) plus a residual: the
+    # part of the miss the gust does not explain, along the course (+ = long) and across it.
+    fits = []
+    for _, rel, _ in data:
+        m = [r for r in rel if r["miss"] is not None]
+        gg = sum(r["g"][0] ** 2 + r["g"][1] ** 2 for r in m)
+        k = sum(r["g"][0] * r["miss"][0] + r["g"][1] * r["miss"][1] for r in m) / gg if gg else 0.0
+        res = [(r["miss"][0] - k * r["g"][0], r["miss"][1] - k * r["g"][1], r["v"]) for r in m]
+        along = [a * v[0] + b * v[1] for a, b, v in res]
+        across = [-a * v[1] + b * v[0] for a, b, v in res]
+        fits.append((k, along, across))
+
+    def mstat(xs, f):
+        return f(xs) if len(xs) > 1 else float("nan")
+
+    print("| gust gain (miss per m/s of gust), s | " + " | ".join(f"{k:.1f}" for k, _, _ in fits) + " |")
+    print("| residual along course, mean / sd, m | " + " | ".join(
+        f"{mstat(a, st.mean):.1f} / {mstat(a, st.pstdev):.1f}" for _, a, _ in fits) + " |")
+    print("| residual across course, mean / sd, m | " + " | ".join(
+        f"{mstat(c, st.mean):.1f} / {mstat(c, st.pstdev):.1f}" for _, _, c in fits) + " |")
     for key, label in [("nz", "median |N_z|"), ("gust", "median gust at release, m/s"),
                        ("fall", "median fall time, s"), ("real", "median real error, m")]:
         print(f"| {label} | " + " | ".join(med(key, rel) for _, rel, _ in data) + " |")

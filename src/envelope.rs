@@ -944,6 +944,8 @@ mod tests {
             release_nz: None,
             release_wind_n_m_s: None,
             release_wind_e_m_s: None,
+            real_impact_n_m: None,
+            real_impact_e_m: None,
             fall_time_s: None,
         }
     }

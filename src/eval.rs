@@ -308,6 +308,7 @@ fn fly_episode<P: Port>(
     // The release state (telemetry kinematics, reported wind) and the fall time.
     let mut release: Option<(Kinematics, [f64; 2])> = None;
     let mut fall_time_s = None;
+    let mut reported = None;
     let (outcome, predicted, real, impact) = loop {
         let (k, d) = (
             *env.kinematics(),
@@ -351,6 +352,7 @@ fn fly_episode<P: Port>(
                 if let (Some(_), Some((kr, _)), Some(t)) = (rep, release, env.telemetry_time_ms()) {
                     fall_time_s = Some(t.saturating_sub(kr.time_ms) as f64 / 1000.0);
                 }
+                reported = rep.map(|r| [r.n_m, r.e_m]);
                 let g = env
                     .geom()
                     .ok_or_else(|| EnvError::Vehicle("no geometry".into()))?;
@@ -400,6 +402,8 @@ fn fly_episode<P: Port>(
         release_nz: release.map(|(k, _)| k.nz),
         release_wind_n_m_s: release.map(|(_, w)| w[0] + 0.0), // -0 (calm) as 0
         release_wind_e_m_s: release.map(|(_, w)| w[1] + 0.0),
+        real_impact_n_m: reported.map(|r| r[0]),
+        real_impact_e_m: reported.map(|r| r[1]),
         fall_time_s,
     };
     let track = keep_track.then(|| {

@@ -278,6 +278,13 @@ fn demo_fly_and_eval_report_the_same_flight() {
             assert_eq!(r["release"][key].as_f64(), Some(col(column)), "{key}: {r}");
         }
     }
+    // The impact offsets are the reported error's components.
+    let (n, e) = (col("real_impact_n_m"), col("real_impact_e_m"));
+    assert!(
+        (n.hypot(e) - col("real_impact_error_m")).abs() < 0.01,
+        "({n}, {e}) against {}",
+        col("real_impact_error_m")
+    );
     // The payload fell for about the ballistic fall time of the release height (the report
     // comes with the first burst after ground contact).
     let fall = col("fall_time_s");

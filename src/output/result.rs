@@ -470,6 +470,12 @@ pub struct EpisodeRow {
     /// Wind the vehicle reported at release, blowing east, m/s.
     #[serde(default)]
     pub release_wind_e_m_s: Option<f64>,
+    /// The reported impact minus the target, north, m (empty without a report).
+    #[serde(default)]
+    pub real_impact_n_m: Option<f64>,
+    /// The reported impact minus the target, east, m.
+    #[serde(default)]
+    pub real_impact_e_m: Option<f64>,
     /// Vehicle time from the release to the impact report, s (empty without a report: an
     /// aiming-only evaluation predicts the impact and drops nothing).
     #[serde(default)]
@@ -477,7 +483,7 @@ pub struct EpisodeRow {
 }
 
 /// Column names of `episodes.csv`, in order.
-pub const EPISODE_CSV_COLUMNS: [&str; 18] = [
+pub const EPISODE_CSV_COLUMNS: [&str; 20] = [
     "episode",
     "seed",
     "outcome",
@@ -495,6 +501,8 @@ pub const EPISODE_CSV_COLUMNS: [&str; 18] = [
     "release_nz",
     "release_wind_n_m_s",
     "release_wind_e_m_s",
+    "real_impact_n_m",
+    "real_impact_e_m",
     "fall_time_s",
 ];
 
@@ -757,6 +765,8 @@ mod tests {
             release_nz: pred.map(|_| -0.125),
             release_wind_n_m_s: pred.map(|_| 0.0),
             release_wind_e_m_s: pred.map(|_| 5.5),
+            real_impact_n_m: real.map(|_| -1.25),
+            real_impact_e_m: real.map(|x| x - 1.0),
             fall_time_s: real.map(|_| 5.5 + i as f64),
         }
     }
@@ -922,7 +932,8 @@ mod tests {
                 "episode,seed,outcome,success,steps,flight_time_s,\
                  predicted_impact_error_m,real_impact_error_m,min_threat_edge_m,\
                  release_n_m,release_e_m,release_alt_m,release_vn_m_s,release_ve_m_s,\
-                 release_nz,release_wind_n_m_s,release_wind_e_m_s,fall_time_s"
+                 release_nz,release_wind_n_m_s,release_wind_e_m_s,real_impact_n_m,\
+                 real_impact_e_m,fall_time_s"
             )
         );
         let parsed: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
@@ -931,12 +942,15 @@ mod tests {
             parsed[2],
             [
                 "2", "7000002", "breach", "false", "402", "50.0", "", "", "120.5", "", "", "", "",
-                "", "", "", "", ""
+                "", "", "", "", "", "", ""
             ]
         );
         assert_eq!(
             parsed[1][9..],
-            ["2951.0", "-980.25", "150.0", "21.5", "-3.0", "-0.125", "0.0", "5.5", "6.5"]
+            [
+                "2951.0", "-980.25", "150.0", "21.5", "-3.0", "-0.125", "0.0", "5.5", "-1.25",
+                "4.0", "6.5"
+            ]
         );
         for (cells, r) in parsed.iter().zip(&rs) {
             assert_eq!(cells.len(), EPISODE_CSV_COLUMNS.len());
@@ -949,7 +963,8 @@ mod tests {
             assert_eq!(f(cells[7]), r.real_impact_error_m);
             assert_eq!(f(cells[8]), Some(r.min_threat_edge_m));
             assert_eq!(f(cells[14]), r.release_nz);
-            assert_eq!(f(cells[17]), r.fall_time_s);
+            assert_eq!(f(cells[17]), r.real_impact_n_m);
+            assert_eq!(f(cells[19]), r.fall_time_s);
         }
         assert_eq!(read_episodes_csv(&path).expect("read back"), rs);
         // No rows: the header alone.
