@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use skydrop_sitl::envelope::MAX_LATENCY_MS;
 use skydrop_sitl::fc::params::wind_ne_from;
 use skydrop_sitl::preset::Preset;
-use skydrop_sitl::scenario::SimParams;
+use skydrop_sitl::scenario::{GustFall, SimParams};
 use std::path::{Path, PathBuf};
 
 /// The grid: every combination of the values is a cell (`--grid FILE.toml` has these five
@@ -213,6 +213,8 @@ pub struct EnvelopeConfig {
     pub link_latency: CellMs,
     /// The companion's impact predictor in every cell (`--impact-model`).
     pub impact_model: ImpactModel,
+    /// The air a payload falls through in every cell (`--gust-fall`).
+    pub gust_fall: GustFall,
 }
 
 /// A per-cell setting of the companion given as fixed ms or `auto` (derived from the cell's
@@ -326,6 +328,10 @@ pub struct EnvelopeRow {
     /// The expert's median flight time over the same missions, s: the bar compares the two.
     #[serde(default)]
     pub expert_flight_time_paired_median_s: Option<f64>,
+    /// The air a payload fell through in this cell, `held` or `evolving` (SIM_GUST_FALL;
+    /// absent in files written before it: `held`).
+    #[serde(default)]
+    pub gust_fall: GustFall,
 }
 
 /// Over the seeds both `mine` and `expert` flew to success: how many, and each one's median
@@ -389,7 +395,10 @@ pub fn run(
                 threads: c.threads,
                 tracks: 0,
                 tangent_margin: TANGENT_MARGIN_TURN_RADII,
-                sim: cell.sim(),
+                sim: SimParams {
+                    gust_fall: c.gust_fall,
+                    ..cell.sim()
+                },
                 release_lead_ms: lead_ms,
                 link_latency_ms: link_ms,
                 live_impact: c.impact_model == ImpactModel::Live,
@@ -427,6 +436,7 @@ pub fn run(
                 release_lead_ms: lead_ms,
                 link_latency_ms: link_ms,
                 impact_model: c.impact_model,
+                gust_fall: c.gust_fall,
                 paired_missions: None,
                 flight_time_paired_median_s: None,
                 expert_flight_time_paired_median_s: None,
@@ -570,7 +580,26 @@ fn companion_notes(rows: &[EnvelopeRow]) -> String {
                 .to_string(),
         ),
     };
-    lead.into_iter().chain(link).chain(impact).collect()
+    let evolving = rows
+        .iter()
+        .filter(|r| r.gust_fall == GustFall::Evolving)
+        .count();
+    let fall = match evolving {
+        0 => None,
+        n if n == rows.len() => Some(
+            "A released payload falls through the gust as it goes on (`--gust-fall evolving`), \
+             not the release instant's gust held for the whole fall.\n"
+                .to_string(),
+        ),
+        _ => {
+            Some("`--gust-fall` differs between cells (envelope.csv's `gust_fall`).\n".to_string())
+        }
+    };
+    lead.into_iter()
+        .chain(link)
+        .chain(impact)
+        .chain(fall)
+        .collect()
 }
 
 fn fmt_cell(r: Option<&EnvelopeRow>) -> String {
@@ -786,6 +815,7 @@ mod tests {
             release_lead_ms: 0.0,
             link_latency_ms: 0.0,
             impact_model: ImpactModel::Cached,
+            gust_fall: GustFall::Held,
         }
     }
 
@@ -851,6 +881,7 @@ mod tests {
         // link latency and the release lead columns too.
         let mut old = text.clone();
         for gone in [
+            "gust_fall",
             "expert_flight_time_paired_median_s",
             "flight_time_paired_median_s",
             "paired_missions",

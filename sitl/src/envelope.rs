@@ -2,9 +2,10 @@
 //! `skydrop demo`): wind, per-episode wind speed, turn efficiency, bank lag, gusts and link latency,
 //! parsed and checked once and applied to [`SimParams`] (the `[sim]` table of the configs).
 
-use crate::scenario::SimParams;
+use crate::scenario::{GustFall, SimParams};
 
-/// `--wind`, `--wind-speed`, `--eta-turn`, `--tau-s`, `--gust-std`, `--latency-ms`.
+/// `--wind`, `--wind-speed`, `--eta-turn`, `--tau-s`, `--gust-std`, `--gust-fall`,
+/// `--latency-ms`.
 #[derive(Debug, Clone, Default, PartialEq, clap::Args)]
 pub struct EnvelopeArgs {
     /// Mean wind as the air's velocity N,E in m/s (where it blows to; SIM_WIND_N/E).
@@ -28,6 +29,12 @@ pub struct EnvelopeArgs {
     /// time SIM_GUST_TAU, 5 s).
     #[arg(long, value_name = "S", value_parser = parse_gust)]
     pub gust_std: Option<f64>,
+    /// The air a released payload falls through (SIM_GUST_FALL): `held`, the release
+    /// instant's wind and gust for the whole fall (the default), or `evolving`, the gust going
+    /// on as the aircraft meets it (over a fall longer than the gust's correlation time its
+    /// drift averages down, as in real air).
+    #[arg(long, value_enum, value_name = "held|evolving")]
+    pub gust_fall: Option<GustFall>,
     /// Link latency, ms of vehicle time (SIM_LATENCY_MS): setpoints and releases act this
     /// late, telemetry describes the state this long ago (whole 20 ms steps).
     #[arg(long, value_name = "L", value_parser = parse_latency)]
@@ -61,6 +68,9 @@ impl EnvelopeArgs {
             sim.gust_std_m_s = g;
             sim.gust_std_range = None;
         }
+        if let Some(f) = self.gust_fall {
+            sim.gust_fall = f;
+        }
         if let Some(l) = self.latency_ms {
             sim.latency_ms = l;
             sim.latency_range_ms = None;
@@ -84,6 +94,15 @@ impl EnvelopeArgs {
         }
         if let Some(g) = self.gust_std {
             v.push(format!("--gust-std={g}"));
+        }
+        if let Some(f) = self.gust_fall {
+            v.push(
+                match f {
+                    GustFall::Held => "--gust-fall=held",
+                    GustFall::Evolving => "--gust-fall=evolving",
+                }
+                .to_string(),
+            );
         }
         if let Some(l) = self.latency_ms {
             v.push(format!("--latency-ms={l}"));
@@ -164,6 +183,7 @@ mod tests {
             eta_turn: Some(0.74),
             tau_s: Some(0.51),
             gust_std: Some(2.0),
+            gust_fall: Some(GustFall::Evolving),
             latency_ms: Some(150.0),
             ..Default::default()
         };
@@ -178,6 +198,7 @@ mod tests {
         assert_eq!((sim.eta_turn, sim.eta_turn_range), (0.74, None));
         assert_eq!((sim.tau_s, sim.tau_range), (Some(0.51), None));
         assert_eq!(sim.gust_std_m_s, 2.0);
+        assert_eq!(sim.gust_fall, GustFall::Evolving);
         assert_eq!((sim.latency_ms, sim.latency_range_ms), (150.0, None));
         assert!(a.any() && !EnvelopeArgs::default().any());
         assert_eq!(
@@ -187,6 +208,7 @@ mod tests {
                 "--eta-turn=0.74",
                 "--tau-s=0.51",
                 "--gust-std=2",
+                "--gust-fall=evolving",
                 "--latency-ms=150"
             ]
         );

@@ -107,6 +107,19 @@ pub fn fall(
     wind_ne: [f64; 2],
     params: &PayloadParams,
     origin_alt_m: f64,
+    path: Option<&mut Vec<[f64; 3]>>,
+) -> Impact {
+    fall_in(release, |_| wind_ne, params, origin_alt_m, path)
+}
+
+/// [`fall`] in a wind that changes during the fall: `wind_at(t)` is the wind (N, E) of the
+/// step starting `t` s after the release, held over that 0.05 s step. It is asked for at
+/// increasing `t`, once per step; a constant gives exactly [`fall`].
+pub fn fall_in(
+    release: FallState,
+    mut wind_at: impl FnMut(f64) -> [f64; 2],
+    params: &PayloadParams,
+    origin_alt_m: f64,
     mut path: Option<&mut Vec<[f64; 3]>>,
 ) -> Impact {
     let k = if params.mass_kg > 0.0 {
@@ -127,7 +140,7 @@ pub fn fall(
         };
     }
     while t < MAX_FALL_S {
-        let next = rk4(&s, FALL_DT, wind_ne, k, origin_alt_m);
+        let next = rk4(&s, FALL_DT, wind_at(t), k, origin_alt_m);
         if next.pos[2] >= 0.0 {
             // Cut the step where the linearly interpolated height reaches zero.
             let f = -s.pos[2] / (next.pos[2] - s.pos[2]);
@@ -230,6 +243,40 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_fall_in_a_changing_wind_lands_between_its_two_winds() {
+        let p = Preset::Small.config().payload;
+        let rel = FallState {
+            pos: [0.0, 0.0, -150.0],
+            vel: [20.0, 0.0, 0.0],
+        };
+        let (calm, windy) = ([0.0, 0.0], [0.0, 6.0]);
+        let a = fall(rel, calm, &p, ALT0, None);
+        let b = fall(rel, windy, &p, ALT0, None);
+        // A constant wind is exactly `fall`.
+        assert_eq!(fall_in(rel, |_| windy, &p, ALT0, None), b);
+        // Windy for the first half of the fall, calm after: east of the calm impact, west of
+        // the windy one, and the same north (the wind is across the throw).
+        let half = a.fall_time_s / 2.0;
+        let m = fall_in(rel, |t| if t < half { windy } else { calm }, &p, ALT0, None);
+        assert!(a.e < m.e && m.e < b.e, "{} {} {}", a.e, m.e, b.e);
+        assert!((m.n - a.n).abs() < 0.5, "{} {}", m.n, a.n);
+        // The winds are asked for once per step, in order.
+        let mut asked = Vec::new();
+        fall_in(
+            rel,
+            |t| {
+                asked.push(t);
+                calm
+            },
+            &p,
+            ALT0,
+            None,
+        );
+        assert!(asked[0] == 0.0 && asked.windows(2).all(|w| w[1] > w[0]));
+        assert!((asked[1] - FALL_DT).abs() < 1e-12);
     }
 
     #[test]

@@ -34,6 +34,39 @@ pub enum StartKind {
     Aiming,
 }
 
+/// The air a released payload falls through (SIM_GUST_FALL).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum GustFall {
+    /// The wind of the release instant, its gust included, for the whole fall (0; the
+    /// default, and what every shipped model and envelope before it was made with).
+    #[default]
+    Held,
+    /// The mean wind plus the gust going on as the same Gauss-Markov process, the gust the
+    /// aircraft flies through after the release (1): over a fall much longer than the gust's
+    /// correlation time the gust's drift averages down, as in real air.
+    Evolving,
+}
+
+impl GustFall {
+    /// The SIM_GUST_FALL value.
+    pub fn param(self) -> f64 {
+        match self {
+            GustFall::Held => 0.0,
+            GustFall::Evolving => 1.0,
+        }
+    }
+
+    /// From a SIM_GUST_FALL value (anything but 1 is held).
+    pub fn from_param(v: f64) -> Self {
+        if v == 1.0 {
+            GustFall::Evolving
+        } else {
+            GustFall::Held
+        }
+    }
+}
+
 /// Simulator parameters for sim-to-real: airframe, wind, gusts and their randomisation.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -58,6 +91,9 @@ pub struct SimParams {
     /// If set, the gust standard deviation is drawn per episode from U[lo, hi] (replacing
     /// `gust_std_m_s`).
     pub gust_std_range: Option<[f64; 2]>,
+    /// The air a released payload falls through: `held` (the release instant's wind) or
+    /// `evolving` (the gust goes on during the fall).
+    pub gust_fall: GustFall,
     /// Link latency, ms of vehicle time (SIM_LATENCY_MS): setpoints and releases act this
     /// long after they arrive, and telemetry describes the state this long before it is
     /// sent, as over a telemetry radio. Applied in whole 20 ms physics steps (rounded).
@@ -78,6 +114,7 @@ impl Default for SimParams {
             gust_std_m_s: 0.0,
             gust_tau_s: 5.0,
             gust_std_range: None,
+            gust_fall: GustFall::Held,
             latency_ms: 0.0,
             latency_range_ms: None,
         }

@@ -71,6 +71,10 @@ pub struct EnvelopeRunArgs {
     /// of the moment) and recomputes the fall on every fix.
     #[arg(long, value_enum, default_value_t = ImpactModelArg::Cached)]
     pub impact_model: ImpactModelArg,
+    /// The air a released payload falls through in every cell (SIM_GUST_FALL): `held`, the
+    /// release instant's wind and gust for the whole fall, or `evolving`, the gust going on.
+    #[arg(long, value_enum, value_name = "held|evolving", default_value = "held")]
+    pub gust_fall: skydrop_sitl::scenario::GustFall,
 }
 
 /// `skydrop envelope` (blocking).
@@ -164,6 +168,7 @@ fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
         release_lead: a.release_lead_ms,
         link_latency: a.link_latency_ms,
         impact_model: a.impact_model,
+        gust_fall: a.gust_fall,
     };
     let cells = c.grid.cells().len();
     eprintln!(

@@ -19,7 +19,7 @@ use super::{
 };
 use crate::atmosphere::G0;
 use crate::preset::timing;
-use crate::scenario::StartKind;
+use crate::scenario::{GustFall, StartKind};
 use mavlink::dialects::ardupilotmega::{
     MavCmd, MavMessage, MavMissionType, MavResult, MavSeverity, COMMAND_ACK_DATA,
     MESSAGE_INTERVAL_DATA, PARAM_VALUE_DATA, SET_ATTITUDE_TARGET_DATA,
@@ -263,6 +263,7 @@ impl FlightController {
                     self.params.value("SIM_LAT_MAX"),
                 );
             }
+            "SIM_GUST_FALL" => self.sim.gust_fall = GustFall::from_param(v),
             "SIM_GUST_TAU" => {
                 self.sim.gust_tau_s = v;
                 self.refresh_gust();

@@ -49,7 +49,7 @@ use crate::dynamics::{AircraftState, Airframe, Integrator};
 use crate::geo::{self, Geodetic, Origin};
 use crate::payload::{self, FallState, Impact};
 use crate::preset::{timing, Preset, PresetConfig};
-use crate::scenario::{self, Scenario, SimParams, StartKind};
+use crate::scenario::{self, GustFall, Scenario, SimParams, StartKind};
 use crate::sensor::Threat;
 use mavlink::dialects::ardupilotmega::{
     MavCmd, MavFrame, MavMessage, MavMissionType, MavSeverity, MISSION_ITEM_INT_DATA,
@@ -559,6 +559,7 @@ impl FlightController {
             gust_std: scenario.gust_std_m_s,
             gust_tau: sim.gust_tau_s,
             gust_range: sim.gust_std_range.unwrap_or([0.0, 0.0]),
+            gust_fall: sim.gust_fall.param(),
             latency_ms: scenario.latency_ms,
             latency_range: sim.latency_range_ms.unwrap_or([0.0, 0.0]),
             eta_turn: scenario.airframe.eta_turn,
@@ -1163,16 +1164,28 @@ impl FlightController {
         self.payload.loaded = false;
         let wind = self.wind_ne();
         let v = self.state.ground_velocity(wind);
-        let impact = payload::fall(
-            FallState {
-                pos: [self.state.n, self.state.e, -self.state.h],
-                vel: [v[0], v[1], 0.0],
-            },
-            wind,
-            &self.cfg.preset.payload,
-            self.cfg.home.alt_m,
-            None,
-        );
+        let release = FallState {
+            pos: [self.state.n, self.state.e, -self.state.h],
+            vel: [v[0], v[1], 0.0],
+        };
+        let (payload, alt) = (&self.cfg.preset.payload, self.cfg.home.alt_m);
+        let impact = if self.sim.gust_fall == GustFall::Evolving && self.wind.gust_b > 0.0 {
+            // The gust the aircraft will fly through: the same process and draws, run ahead
+            // on a copy of the stream.
+            let (mut rng, mut gust, mut steps) = (self.wind.rng.clone(), self.wind.gust, 0u64);
+            let (a, b, mean) = (self.wind.gust_a, self.wind.gust_b, self.wind.mean);
+            let wind_at = |t: f64| {
+                while ((steps + 1) as f64) * timing::PHYSICS_DT <= t + 1e-9 {
+                    let (x, y) = crate::scenario::normal_pair(&mut rng);
+                    gust = [a * gust[0] + b * x, a * gust[1] + b * y];
+                    steps += 1;
+                }
+                [mean[0] + gust[0], mean[1] + gust[1]]
+            };
+            payload::fall_in(release, wind_at, payload, alt, None)
+        } else {
+            payload::fall(release, wind, payload, alt, None)
+        };
         self.payload.falls.push(Fall {
             impact,
             release_ms: self.time_ms(),

@@ -72,6 +72,9 @@ pub struct ParamDefaults {
     pub gust_tau: f64,
     /// Gust standard deviation randomisation range (0, 0 = off).
     pub gust_range: [f64; 2],
+    /// SIM_GUST_FALL: 0 = a payload falls in the release instant's wind, 1 = the gust goes
+    /// on during the fall.
+    pub gust_fall: f64,
     /// Link latency, ms.
     pub latency_ms: f64,
     /// Latency randomisation range, ms (0, 0 = off).
@@ -253,6 +256,15 @@ impl Params {
                 0.1,
                 600.0,
                 "gust correlation time, s",
+            ),
+            p(
+                "SIM_GUST_FALL",
+                d.gust_fall,
+                I8,
+                true,
+                0.0,
+                1.0,
+                "payload fall: 0 = in the release instant's wind and gust, held; 1 = the gust goes on",
             ),
             p(
                 "SIM_GUST_MIN",
@@ -509,6 +521,7 @@ mod tests {
             gust_std: 0.0,
             gust_tau: 5.0,
             gust_range: [0.0, 0.0],
+            gust_fall: 0.0,
             latency_ms: 0.0,
             latency_range: [0.0, 0.0],
             eta_turn: 1.0,

@@ -660,3 +660,73 @@ fn gust_strength_and_latency_ranges_are_drawn_per_seed() {
     );
     assert_eq!(f.latency_ms(), (a.latency_ms / 20.0).round() as u64 * 20);
 }
+
+#[test]
+fn an_evolving_gust_fall_drifts_in_the_gust_the_aircraft_flies_through() {
+    let gusty = || {
+        let mut cfg = FcConfig::new(Preset::Small);
+        cfg.lockstep = true;
+        cfg.sim.gust_std_m_s = 2.0;
+        let s = cfg.generate(11, StartKind::Guidance);
+        FlightController::new(cfg, s)
+    };
+    let (mut held, mut evolving) = (gusty(), gusty());
+    let mut out = Vec::new();
+    evolving.handle(
+        GCS,
+        &MavMessage::PARAM_SET(PARAM_SET_DATA {
+            param_value: 1.0,
+            target_system: 1,
+            target_component: 1,
+            param_id: "SIM_GUST_FALL".into(),
+            param_type: mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_INT8,
+        }),
+        &mut out,
+    );
+    assert!(matches!(&out[0].msg, MavMessage::PARAM_VALUE(p) if p.param_value == 1.0));
+    assert_eq!(evolving.params().value("SIM_GUST_FALL"), 1.0);
+    assert_eq!(held.params().value("SIM_GUST_FALL"), 0.0);
+    for f in [&mut held, &mut evolving] {
+        f.advance(400, &mut out);
+    }
+    assert_eq!(held.state(), evolving.state());
+    let (s, v) = (*held.state(), held.ground_velocity());
+    let release = FallState {
+        pos: [s.n, s.e, -s.h],
+        vel: [v[0], v[1], 0.0],
+    };
+    let (payload, alt) = (held.config().preset.payload, held.config().home.alt_m);
+    for f in [&mut held, &mut evolving] {
+        assert_eq!(
+            cmd(f, MavCmd::MAV_CMD_DO_GRIPPER, p2(1.0, 0.0)).0,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+    }
+    // The wind the aircraft meets, substep by substep, until both payloads are down.
+    let mut series = vec![held.wind_ne()];
+    for _ in 0..100_000 {
+        held.advance(1, &mut out);
+        evolving.advance(1, &mut out);
+        series.push(held.wind_ne());
+        if held.impact().is_some() && evolving.impact().is_some() {
+            break;
+        }
+    }
+    let (h, e) = (
+        *held.impact().expect("held"),
+        *evolving.impact().expect("evolving"),
+    );
+    let still = payload::fall(release, series[0], &payload, alt, None);
+    assert!((h.n - still.n).abs() < 1e-9 && (h.e - still.e).abs() < 1e-9);
+    let dt = timing::PHYSICS_DT;
+    let moving = payload::fall_in(
+        release,
+        |t| series[((t + 1e-9) / dt).floor() as usize],
+        &payload,
+        alt,
+        None,
+    );
+    assert!((e.n - moving.n).abs() < 1e-9 && (e.e - moving.e).abs() < 1e-9);
+    // A gust of some 2 m/s changes over the fall: the two impacts differ.
+    assert!((h.n - e.n).hypot(h.e - e.e) > 0.1, "{h:?} {e:?}");
+}
