@@ -311,3 +311,87 @@ fn the_tangent_guide_flies_and_says_so_and_takes_no_model() {
         );
     }
 }
+
+/// `--gust-fall evolving` changes only the payload's fall: the same flights and release
+/// states, other impacts; a bad value is a usage error.
+#[test]
+fn gust_fall_changes_the_fall_and_nothing_before_it() {
+    let d = tempfile::tempdir().expect("tmp");
+    let run = |fall: &str| {
+        let out = d.path().join(fall);
+        let o = skydrop()
+            .args([
+                "eval",
+                "--task",
+                "mission",
+                "--preset",
+                "small",
+                "--policy",
+                "expert",
+                "--episodes",
+                "4",
+                "--seed-base",
+                "7000000",
+                "--gust-std",
+                "1",
+                "--gust-fall",
+                fall,
+                "--out",
+            ])
+            .arg(&out)
+            .output()
+            .expect("runs");
+        assert_eq!(
+            o.status.code(),
+            Some(0),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let text = std::fs::read_to_string(out.join("episodes.csv")).expect("csv");
+        let mut lines = text.lines();
+        let head: Vec<String> = lines
+            .next()
+            .expect("header")
+            .split(',')
+            .map(String::from)
+            .collect();
+        let rows: Vec<Vec<String>> = lines
+            .map(|l| l.split(',').map(String::from).collect())
+            .collect();
+        (head, rows)
+    };
+    let (head, held) = run("held");
+    let (_, evolving) = run("evolving");
+    let col = |name: &str| head.iter().position(|h| h == name).expect(name);
+    let mut released = 0;
+    for (h, e) in held.iter().zip(&evolving) {
+        for name in ["steps", "release_n_m", "release_e_m", "release_wind_e_m_s"] {
+            assert_eq!(h[col(name)], e[col(name)], "{name}");
+        }
+        if !h[col("release_n_m")].is_empty() {
+            released += 1;
+            assert_ne!(
+                h[col("real_impact_n_m")],
+                e[col("real_impact_n_m")],
+                "the gust goes on during the fall"
+            );
+        }
+    }
+    assert!(released >= 2, "{released} of 4 released");
+    let o = skydrop()
+        .args([
+            "eval", "--task", "mission", "--preset", "small", "--policy", "expert",
+        ])
+        .args([
+            "--episodes",
+            "1",
+            "--seed-base",
+            "7000000",
+            "--gust-fall",
+            "sideways",
+        ])
+        .output()
+        .expect("runs");
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("evolving"));
+}

@@ -741,3 +741,30 @@ radius_m = 200.0
         );
     }
 }
+
+#[cfg(test)]
+mod gust_fall_tests {
+    use super::*;
+
+    #[test]
+    fn gust_fall_reads_from_sim_tables_and_params() {
+        #[derive(Deserialize)]
+        struct T {
+            sim: SimParams,
+        }
+        let t: T =
+            toml::from_str("[sim]\ngust_std_m_s = 2.0\ngust_fall = \"evolving\"\n").expect("parse");
+        assert_eq!(t.sim.gust_fall, GustFall::Evolving);
+        let t: T = toml::from_str("[sim]\ngust_std_m_s = 2.0\n").expect("parse");
+        assert_eq!(t.sim.gust_fall, GustFall::Held, "absent: held");
+        let e = toml::from_str::<T>("[sim]\ngust_fall = \"sideways\"\n")
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(e.contains("held") && e.contains("evolving"), "{e}");
+        for f in [GustFall::Held, GustFall::Evolving] {
+            assert_eq!(GustFall::from_param(f.param()), f);
+        }
+        assert_eq!(GustFall::from_param(0.4), GustFall::Held);
+    }
+}

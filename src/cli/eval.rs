@@ -154,7 +154,7 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
         crate::train::EnvKind::Link(c) => Some(c),
     };
     if link.is_some() && a.envelope.any() {
-        return Err(CliError::usage("--wind, --wind-speed, --eta-turn, --gust-std and --latency-ms set the offline env; a link SITL has its own (SIM_WIND_N/E, SIM_WSPD_MIN/MAX, SIM_ETA_TURN, SIM_GUST_STD, SIM_LATENCY_MS)"));
+        return Err(CliError::usage("--wind, --wind-speed, --eta-turn, --gust-std, --gust-fall and --latency-ms set the offline env; a link SITL has its own (SIM_WIND_N/E, SIM_WSPD_MIN/MAX, SIM_ETA_TURN, SIM_GUST_STD, SIM_GUST_FALL, SIM_LATENCY_MS)"));
     }
     let mut sim = skydrop_sitl::scenario::SimParams::default();
     a.envelope.apply(&mut sim);
