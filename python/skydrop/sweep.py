@@ -82,9 +82,9 @@ KNOWN_FLAGS = {
               "max_wall_s", "config", "init", "checkpoint_every", "num_envs"},
     "eval": {"task", "preset", "model", "guidance_model", "aiming_model", "policy", "episodes",
              "seed_base", "env", "wind", "wind_speed", "eta_turn", "gust_std", "latency_ms",
-             "release_lead_ms", "tangent_margin"},
+             "release_lead_ms", "tangent_margin", "gust_fall"},
     "envelope": {"preset", "episodes", "seed_base", "grid", "policies", "model",
-                 "guidance_model", "aiming_model"},
+                 "guidance_model", "aiming_model", "gust_fall"},
 }
 # Flags the sweep sets itself.
 MANAGED = {
@@ -100,6 +100,7 @@ CHOICES = {
     "reward": ("sparse", "base", "advice"),
     "hp": ("paper", "fast"),
     "policy": ("model", "expert", "tangent"),
+    "gust_fall": ("held", "evolving"),
 }
 INTS = {"seed", "episodes", "total_steps", "checkpoint_every", "num_envs", "seed_base"}
 NUMBERS = {"max_wall_s", "eta_turn", "gust_std", "latency_ms", "release_lead_ms",

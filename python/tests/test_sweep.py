@@ -232,6 +232,8 @@ seed_base = [7000000, 7000004]
     ("[sweep]\ncommand = 'eval'\n[axes]\nseeds = [1]\n", "axes.seeds"),
     ("[base\n", "not valid TOML"),
     ("[[grid]]\naxes = { reward = ['base'] }\nseed = [1]\n", "grid[0].seed"),
+    ("[sweep]\ncommand = 'envelope'\n[base]\npreset = 'small'\ngust_fall = 'sideways'\n",
+     "base.gust_fall"),
 ])
 def test_a_bad_spec_is_a_clear_error_naming_the_field(tmp_path, skydrop_bin, text, field):
     (tmp_path / "tiny.toml").write_text(TINY)
