@@ -563,43 +563,41 @@ fn companion_notes(rows: &[EnvelopeRow]) -> String {
          from the state predicted for when a command acts",
         |ms| format!("The companion compensates a {ms} ms link latency in every cell"),
     );
-    let live = rows
-        .iter()
-        .filter(|r| r.impact_model == ImpactModel::Live)
-        .count();
-    let impact = match live {
-        0 => None,
-        n if n == rows.len() => Some(
-            "The impact predictor follows the vehicle: on every fix the newest WIND (the mean \
-             wind and the gust of the moment) and the fall recomputed (`--impact-model live`).\n"
-                .to_string(),
-        ),
-        _ => Some(
-            "The companion's `--impact-model` differs between cells (envelope.csv's \
-             `impact_model`).\n"
-                .to_string(),
-        ),
-    };
-    let evolving = rows
-        .iter()
-        .filter(|r| r.gust_fall == GustFall::Evolving)
-        .count();
-    let fall = match evolving {
-        0 => None,
-        n if n == rows.len() => Some(
-            "A released payload falls through the gust as it goes on (`--gust-fall evolving`), \
-             not the release instant's gust held for the whole fall.\n"
-                .to_string(),
-        ),
-        _ => {
-            Some("`--gust-fall` differs between cells (envelope.csv's `gust_fall`).\n".to_string())
-        }
-    };
+    let impact = flag_note(
+        rows,
+        |r| r.impact_model == ImpactModel::Live,
+        "The impact predictor follows the vehicle: on every fix the newest WIND (the mean \
+         wind and the gust of the moment) and the fall recomputed (`--impact-model live`).\n",
+        "The companion's `--impact-model` differs between cells (envelope.csv's \
+         `impact_model`).\n",
+    );
+    let fall = flag_note(
+        rows,
+        |r| r.gust_fall == GustFall::Evolving,
+        "A released payload falls through the gust as it goes on (`--gust-fall evolving`), \
+         not the release instant's gust held for the whole fall.\n",
+        "`--gust-fall` differs between cells (envelope.csv's `gust_fall`).\n",
+    );
     lead.into_iter()
         .chain(link)
         .chain(impact)
         .chain(fall)
         .collect()
+}
+
+/// The note of a setting that is on or off per row: `all` when every row has it on, `mixed`
+/// when some do, none when no row does.
+fn flag_note(
+    rows: &[EnvelopeRow],
+    on: impl Fn(&EnvelopeRow) -> bool,
+    all: &str,
+    mixed: &str,
+) -> Option<String> {
+    match rows.iter().filter(|r| on(r)).count() {
+        0 => None,
+        n if n == rows.len() => Some(all.to_string()),
+        _ => Some(mixed.to_string()),
+    }
 }
 
 fn fmt_cell(r: Option<&EnvelopeRow>) -> String {

@@ -96,13 +96,7 @@ impl EnvelopeArgs {
             v.push(format!("--gust-std={g}"));
         }
         if let Some(f) = self.gust_fall {
-            v.push(
-                match f {
-                    GustFall::Held => "--gust-fall=held",
-                    GustFall::Evolving => "--gust-fall=evolving",
-                }
-                .to_string(),
-            );
+            v.push(format!("--gust-fall={}", f.as_str()));
         }
         if let Some(l) = self.latency_ms {
             v.push(format!("--latency-ms={l}"));

@@ -57,6 +57,14 @@ impl GustFall {
         }
     }
 
+    /// The flag's value: `held` or `evolving`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            GustFall::Held => "held",
+            GustFall::Evolving => "evolving",
+        }
+    }
+
     /// From a SIM_GUST_FALL value (anything but 1 is held).
     pub fn from_param(v: f64) -> Self {
         if v == 1.0 {

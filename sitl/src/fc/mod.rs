@@ -543,6 +543,13 @@ fn range_opt(lo: f64, hi: f64) -> Option<[f64; 2]> {
     }
 }
 
+/// One 20 ms step of the Gauss-Markov gust: decay `a`, innovation scale `b`, two independent
+/// normals, one per axis (the aircraft's gust, and a falling payload's run ahead of it).
+fn gust_step(gust: [f64; 2], a: f64, b: f64, rng: &mut ChaCha8Rng) -> [f64; 2] {
+    let (x, y) = crate::scenario::normal_pair(rng);
+    [a * gust[0] + b * x, a * gust[1] + b * y]
+}
+
 impl FlightController {
     /// A vehicle flying `scenario` (airborne, armed, LOITER at the start pose).
     pub fn new(cfg: FcConfig, scenario: Scenario) -> Self {
@@ -1071,10 +1078,8 @@ impl FlightController {
     }
 
     fn step_gust(&mut self) {
-        // Two independent normals per substep, one per axis.
-        let (x, y) = crate::scenario::normal_pair(&mut self.wind.rng);
-        self.wind.gust[0] = self.wind.gust_a * self.wind.gust[0] + self.wind.gust_b * x;
-        self.wind.gust[1] = self.wind.gust_a * self.wind.gust[1] + self.wind.gust_b * y;
+        let w = &mut self.wind;
+        w.gust = gust_step(w.gust, w.gust_a, w.gust_b, &mut w.rng);
     }
 
     fn threat_at(&self, n: f64, e: f64) -> Option<usize> {
@@ -1176,8 +1181,7 @@ impl FlightController {
             let (a, b, mean) = (self.wind.gust_a, self.wind.gust_b, self.wind.mean);
             let wind_at = |t: f64| {
                 while ((steps + 1) as f64) * timing::PHYSICS_DT <= t + 1e-9 {
-                    let (x, y) = crate::scenario::normal_pair(&mut rng);
-                    gust = [a * gust[0] + b * x, a * gust[1] + b * y];
+                    gust = gust_step(gust, a, b, &mut rng);
                     steps += 1;
                 }
                 [mean[0] + gust[0], mean[1] + gust[1]]
