@@ -278,6 +278,27 @@ pub enum ImpactModel {
     Cached,
     /// The fall recomputed on every fix from the air speed and height, the newest wind.
     Live,
+    /// As `live`, but in the mean wind: the reported WIND low-pass filtered
+    /// ([`mdp::MeanWind`], time constant [`mdp::WIND_MEAN_TAU_S`]), for a gust that goes
+    /// on through the fall (`--gust-fall evolving`; a real one) rather than one held.
+    #[serde(rename = "live-mean")]
+    LiveMean,
+}
+
+impl ImpactModel {
+    /// The predictor follows the vehicle (`live` or `live-mean`).
+    pub fn follows(self) -> bool {
+        self != ImpactModel::Cached
+    }
+
+    /// The name on the command line and in files.
+    pub fn name(self) -> &'static str {
+        match self {
+            ImpactModel::Cached => "cached",
+            ImpactModel::Live => "live",
+            ImpactModel::LiveMean => "live-mean",
+        }
+    }
 }
 
 /// Configuration of an environment.
@@ -302,10 +323,11 @@ pub struct EnvConfig {
     /// observations, rewards and the release are of the state predicted for when the
     /// action acts ([`Mission::seen`]).
     pub link_latency_ms: f64,
-    /// The impact predictor follows the vehicle (`fly --impact-model live`): on every fix
-    /// the wind becomes the newest WIND (mean and gust) and the still-air fall is recomputed
-    /// ([`MissionGeom::follow`]); false: both read once at the reset.
-    pub live_impact: bool,
+    /// The impact predictor (`fly --impact-model`): `live` follows the vehicle, on every
+    /// fix the wind becomes the newest WIND (mean and gust) and the still-air fall is
+    /// recomputed ([`MissionGeom::follow`]); `live-mean` the same in the filtered mean wind;
+    /// `cached`: both read once at the reset.
+    pub impact_model: ImpactModel,
 }
 
 impl EnvConfig {
@@ -324,7 +346,7 @@ impl EnvConfig {
             failsafes: None,
             release_lead_ms: 0.0,
             link_latency_ms: 0.0,
-            live_impact: false,
+            impact_model: ImpactModel::Cached,
         }
     }
 }
@@ -379,6 +401,8 @@ pub struct Env<P: Port> {
     /// The episode's payload is released and its fall waited for (the precision bonus on
     /// the real impact): the report, so [`Env::release_and_wait`] does not release twice.
     fallen: Option<Option<ImpactReport>>,
+    /// The episode's mean wind (`impact_model` live-mean), from the reset on.
+    wind_mean: mdp::MeanWind,
 }
 
 /// The offline environment.
@@ -418,6 +442,7 @@ impl<P: Port> Env<P> {
             target: (1, 1),
             done: true,
             fallen: None,
+            wind_mean: mdp::MeanWind::new(mdp::WIND_MEAN_TAU_S),
         }
     }
 
@@ -622,6 +647,7 @@ impl<P: Port> Env<P> {
         rules.release_lead_ms = self.cfg.release_lead_ms;
         rules.link_latency_ms = self.cfg.link_latency_ms;
         let mut m = Mission::new(geom, rules, Some(task), &k);
+        self.wind_mean = mdp::MeanWind::new(mdp::WIND_MEAN_TAU_S);
         self.follow(&mut m.geom, &k);
         self.k_tel = k;
         let k = m.seen(&k);
@@ -632,11 +658,21 @@ impl<P: Port> Env<P> {
         Ok(&self.obs)
     }
 
-    /// `live_impact`: the geometry follows the fix `k` and the newest WIND, as `fly`'s does.
-    fn follow(&self, g: &mut MissionGeom, k: &Kinematics) {
-        if let (true, Some(home)) = (self.cfg.live_impact, self.tel.home) {
-            g.follow(k, self.tel.wind_ne, &self.cfg.preset, home.geo.alt_m);
+    /// `impact_model` live: the geometry follows the fix `k` and the newest WIND (or
+    /// live-mean: the mean of the WINDs so far), as `fly`'s does.
+    fn follow(&mut self, g: &mut MissionGeom, k: &Kinematics) {
+        if let Some(t) = self.tel.wind_time_ms {
+            self.wind_mean.update(self.tel.wind_ne, t);
         }
+        let Some(home) = self.tel.home else {
+            return;
+        };
+        let wind = match self.cfg.impact_model {
+            ImpactModel::Cached => return,
+            ImpactModel::Live => self.tel.wind_ne,
+            ImpactModel::LiveMean => self.wind_mean.mean().unwrap_or(self.tel.wind_ne),
+        };
+        g.follow(k, wind, &self.cfg.preset, home.geo.alt_m);
     }
 
     fn set_derived(&mut self, k: Kinematics, g: &MissionGeom, d: Derived) {

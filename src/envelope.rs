@@ -309,7 +309,7 @@ pub struct EnvelopeRow {
     /// before it: 0).
     #[serde(default)]
     pub link_latency_ms: f64,
-    /// The companion's impact predictor in this cell, `cached` or `live` (absent in files
+    /// The companion's impact predictor in this cell, `cached`, `live` or `live-mean` (absent in files
     /// written before it: `cached`).
     #[serde(default)]
     pub impact_model: ImpactModel,
@@ -401,7 +401,7 @@ pub fn run(
                 },
                 release_lead_ms: lead_ms,
                 link_latency_ms: link_ms,
-                live_impact: c.impact_model == ImpactModel::Live,
+                impact_model: c.impact_model,
             })?;
             let s = &e.summary;
             let count = |o: Outcome| s.failures.get(&o).copied().unwrap_or(0);
@@ -563,14 +563,24 @@ fn companion_notes(rows: &[EnvelopeRow]) -> String {
          from the state predicted for when a command acts",
         |ms| format!("The companion compensates a {ms} ms link latency in every cell"),
     );
-    let impact = flag_note(
-        rows,
-        |r| r.impact_model == ImpactModel::Live,
-        "The impact predictor follows the vehicle: on every fix the newest WIND (the mean \
-         wind and the gust of the moment) and the fall recomputed (`--impact-model live`).\n",
-        "The companion's `--impact-model` differs between cells (envelope.csv's \
-         `impact_model`).\n",
-    );
+    let impact = match rows.first().map(|r| r.impact_model) {
+        Some(m) if rows.iter().any(|r| r.impact_model != m) => Some(
+            "The companion's `--impact-model` differs between cells (envelope.csv's \
+             `impact_model`).\n"
+                .to_string(),
+        ),
+        Some(ImpactModel::Live) => Some(
+            "The impact predictor follows the vehicle: on every fix the newest WIND (the mean \
+             wind and the gust of the moment) and the fall recomputed (`--impact-model live`).\n"
+                .to_string(),
+        ),
+        Some(ImpactModel::LiveMean) => Some(format!(
+            "The impact predictor follows the vehicle in the mean wind: on every fix the WIND \
+             low-pass filtered ({:.0} s) and the fall recomputed (`--impact-model live-mean`).\n",
+            crate::mdp::WIND_MEAN_TAU_S
+        )),
+        Some(ImpactModel::Cached) | None => None,
+    };
     let fall = flag_note(
         rows,
         |r| r.gust_fall == GustFall::Evolving,
@@ -862,8 +872,11 @@ mod tests {
         a.impact_model = ImpactModel::Live;
         assert!(markdown(Preset::Small, 10.0, std::slice::from_ref(&a))
             .contains("(`--impact-model live`)"));
-        assert!(markdown(Preset::Small, 10.0, &[a, b])
+        assert!(markdown(Preset::Small, 10.0, &[a.clone(), b])
             .contains("`--impact-model` differs between cells"));
+        a.impact_model = ImpactModel::LiveMean;
+        assert!(markdown(Preset::Small, 10.0, std::slice::from_ref(&a))
+            .contains("filtered (600 s) and the fall recomputed (`--impact-model live-mean`)"));
     }
 
     #[test]
@@ -1013,7 +1026,14 @@ mod tests {
         rows[0].paired_missions = Some(3);
         rows[0].flight_time_paired_median_s = Some(102.0);
         rows[0].expert_flight_time_paired_median_s = Some(110.0);
+        rows[0].impact_model = ImpactModel::LiveMean;
+        rows[1].impact_model = ImpactModel::Live;
         write_csv(&p, &rows).expect("write");
+        let text = std::fs::read_to_string(&p).expect("read");
+        assert!(
+            text.contains(",live-mean,") && text.contains(",live,"),
+            "{text}"
+        );
         assert_eq!(read_csv(&p).expect("read"), rows);
     }
 }

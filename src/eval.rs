@@ -92,8 +92,8 @@ pub struct EvalConfig {
     pub release_lead_ms: f64,
     /// The link latency the companion compensates, ms (`--link-latency-ms`, as `fly`).
     pub link_latency_ms: f64,
-    /// The impact predictor follows the newest WIND and fix (`--impact-model live`, as `fly`).
-    pub live_impact: bool,
+    /// The impact predictor (`--impact-model`, as `fly`).
+    pub impact_model: crate::env::ImpactModel,
 }
 
 /// Errors of an evaluation (all exit 3 but [`EvalError::Usage`]).
@@ -431,7 +431,7 @@ fn env_config(c: &EvalConfig) -> EnvConfig {
     e.sim = c.sim.clone();
     e.release_lead_ms = c.release_lead_ms;
     e.link_latency_ms = c.link_latency_ms;
-    e.live_impact = c.live_impact;
+    e.impact_model = c.impact_model;
     if c.task == EvalTask::Mission {
         e.failsafes = Some(crate::mission::Failsafes {
             threat_margin_m: 0.0,

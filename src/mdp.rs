@@ -278,6 +278,68 @@ pub const FOLLOW_AIR_TOL_M_S: f64 = 0.01;
 /// ... and the height within this, m (GLOBAL_POSITION_INT gives mm).
 pub const FOLLOW_HEIGHT_TOL_M: f64 = 0.05;
 
+/// The time constant of the mean-wind filter (`--impact-model live-mean`), s: long against
+/// a gust's correlation time (SIM_GUST_TAU, 5 s by default), so that once settled the
+/// filter's error from a 2 m/s gust is about 2 x sqrt(5 / 605) = 0.18 m/s per axis (0.55 m/s
+/// at 60 s, which over a 36 s fall is as much miss as the gust it filters out), and about a
+/// paper mission long.
+pub const WIND_MEAN_TAU_S: f64 = 600.0;
+
+/// The mean wind a companion can know: the reported WIND through a first-order low-pass
+/// filter with time constant `tau_s`, in vehicle time. The first sample is the mean; a sample
+/// not newer than the last one, or not finite, is ignored.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeanWind {
+    /// Time constant, s.
+    pub tau_s: f64,
+    mean: Option<[f64; 2]>,
+    last_ms: u64,
+}
+
+impl MeanWind {
+    /// An empty filter.
+    pub fn new(tau_s: f64) -> Self {
+        Self {
+            tau_s,
+            mean: None,
+            last_ms: 0,
+        }
+    }
+
+    /// Folds in the WIND `wind_ne` reported at `time_ms`; returns the mean.
+    pub fn update(&mut self, wind_ne: [f64; 2], time_ms: u64) -> Option<[f64; 2]> {
+        if !(wind_ne[0].is_finite() && wind_ne[1].is_finite()) {
+            return self.mean;
+        }
+        match self.mean {
+            None => {
+                self.mean = Some(wind_ne);
+                self.last_ms = time_ms;
+            }
+            Some(m) if time_ms > self.last_ms => {
+                let dt = (time_ms - self.last_ms) as f64 / 1000.0;
+                let a = if self.tau_s > 0.0 {
+                    1.0 - (-dt / self.tau_s).exp()
+                } else {
+                    1.0
+                };
+                self.mean = Some([
+                    m[0] + a * (wind_ne[0] - m[0]),
+                    m[1] + a * (wind_ne[1] - m[1]),
+                ]);
+                self.last_ms = time_ms;
+            }
+            Some(_) => {}
+        }
+        self.mean
+    }
+
+    /// The mean so far (None before the first sample).
+    pub fn mean(&self) -> Option<[f64; 2]> {
+        self.mean
+    }
+}
+
 impl MissionGeom {
     /// Builds the geometry from the pieces the companion knows.
     #[allow(clippy::too_many_arguments)]
@@ -1054,6 +1116,40 @@ mod tests {
         m.follow(&Kinematics { vn: f64::NAN, ..k }, [5.0, 5.0], &cfg, 584.0);
         assert_eq!(m.wind_ne, before.wind_ne);
         assert_eq!(m.fall, before.fall);
+    }
+
+    #[test]
+    fn the_mean_wind_is_a_first_order_low_pass_in_vehicle_time() {
+        let mut w = MeanWind::new(60.0);
+        assert_eq!(w.mean(), None);
+        // The first sample is the mean.
+        assert_eq!(w.update([0.0, -15.0], 1000), Some([0.0, -15.0]));
+        // 6 s later a 2 m/s gust on each axis moves it by (1 - e^-0.1) = 0.09516 of the step.
+        let m = w.update([2.0, -13.0], 7000).expect("mean");
+        let a = 1.0 - (-0.1f64).exp();
+        assert!((a - 0.095_163).abs() < 1e-6);
+        assert!((m[0] - 2.0 * a).abs() < 1e-12 && (m[1] - (-15.0 + 2.0 * a)).abs() < 1e-12);
+        // A sample not newer, or not finite, changes nothing.
+        assert_eq!(w.update([9.0, 9.0], 7000), Some(m));
+        assert_eq!(w.update([9.0, 9.0], 3000), Some(m));
+        assert_eq!(w.update([f64::NAN, 0.0], 9000), Some(m));
+        // A steady wind stays put, and a step is followed with the time constant: after one
+        // tau 1 - e^-1 = 63.2 % of the way, in one step or in 600 small ones.
+        let mut one = MeanWind::new(60.0);
+        one.update([0.0, 0.0], 0);
+        let mut many = one;
+        assert_eq!(one.update([0.0, 0.0], 30_000), Some([0.0, 0.0]));
+        one.update([10.0, 0.0], 90_000);
+        many.update([0.0, 0.0], 30_000);
+        for i in 1..=600 {
+            many.update([10.0, 0.0], 30_000 + 100 * i);
+        }
+        let (o, n) = (one.mean().expect("o")[0], many.mean().expect("n")[0]);
+        assert!((o - 6.3212).abs() < 1e-3 && (n - o).abs() < 1e-9, "{o} {n}");
+        // Time constant 0: the newest WIND.
+        let mut raw = MeanWind::new(0.0);
+        raw.update([1.0, 1.0], 0);
+        assert_eq!(raw.update([3.0, -2.0], 100), Some([3.0, -2.0]));
     }
 
     #[test]

@@ -772,7 +772,7 @@ async fn the_release_state_in_result_json_judges_the_impact_the_sitl_reports() {
     };
     let pc = Preset::Small.config();
     let mut c = cfg(pc.clone(), 4);
-    c.live_impact = true;
+    c.impact_model = skydrop::env::ImpactModel::Live;
     let r = expert_flight(sim, 4, &c).await;
     assert!(r.result.success, "{:?}", r.result);
     let rel = r.result.release.expect("released");

@@ -4,6 +4,7 @@
 //! fly loop and the offline env driven through the library, in wind, for models and experts.
 
 use skydrop::companion::{fly, FlyConfig};
+use skydrop::env::ImpactModel;
 use skydrop::eval::{evaluate, EvalConfig, EvalTask, PolicySource};
 use skydrop::expert::Guide;
 use skydrop::link::{Conn, Session};
@@ -33,18 +34,102 @@ fn fly_cfg(preset: Preset, seed: u64) -> FlyConfig {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
-    // (preset, learned, wind, seed, latency ms, gust std, --impact-model live)
+    // (preset, learned, wind, seed, latency ms, gust std, --impact-model)
     let cases = [
-        (Preset::Small, true, [0.0, 0.0], 7_000_005u32, 0, 0.0, false),
-        (Preset::Small, true, [3.0, -4.0], 7_000_011, 0, 0.0, false),
-        (Preset::Small, false, [0.0, 0.0], 7_000_005, 0, 0.0, false),
-        (Preset::Small, false, [3.0, -4.0], 7_000_011, 0, 0.0, false),
-        (Preset::Paper, false, [3.0, -4.0], 7_000_011, 0, 0.0, false),
+        (
+            Preset::Small,
+            true,
+            [0.0, 0.0],
+            7_000_005u32,
+            0,
+            0.0,
+            ImpactModel::Cached,
+        ),
+        (
+            Preset::Small,
+            true,
+            [3.0, -4.0],
+            7_000_011,
+            0,
+            0.0,
+            ImpactModel::Cached,
+        ),
+        (
+            Preset::Small,
+            false,
+            [0.0, 0.0],
+            7_000_005,
+            0,
+            0.0,
+            ImpactModel::Cached,
+        ),
+        (
+            Preset::Small,
+            false,
+            [3.0, -4.0],
+            7_000_011,
+            0,
+            0.0,
+            ImpactModel::Cached,
+        ),
+        (
+            Preset::Paper,
+            false,
+            [3.0, -4.0],
+            7_000_011,
+            0,
+            0.0,
+            ImpactModel::Cached,
+        ),
         // A 100 ms link, compensated by the companion (--link-latency-ms).
-        (Preset::Small, true, [3.0, -4.0], 7_000_011, 100, 0.0, false),
+        (
+            Preset::Small,
+            true,
+            [3.0, -4.0],
+            7_000_011,
+            100,
+            0.0,
+            ImpactModel::Cached,
+        ),
         // Gusts, and the impact predictor following the newest WIND (--impact-model live).
-        (Preset::Small, true, [3.0, -4.0], 7_000_011, 100, 1.0, true),
-        (Preset::Small, false, [3.0, -4.0], 7_000_005, 0, 1.0, true),
+        (
+            Preset::Small,
+            true,
+            [3.0, -4.0],
+            7_000_011,
+            100,
+            1.0,
+            ImpactModel::Live,
+        ),
+        (
+            Preset::Small,
+            false,
+            [3.0, -4.0],
+            7_000_005,
+            0,
+            1.0,
+            ImpactModel::Live,
+        ),
+        // The impact predictor in the mean wind (--impact-model live-mean): the filter sees
+        // the same WINDs in both.
+        (
+            Preset::Small,
+            true,
+            [3.0, -4.0],
+            7_000_011,
+            0,
+            1.0,
+            ImpactModel::LiveMean,
+        ),
+        (
+            Preset::Paper,
+            false,
+            [3.0, -4.0],
+            7_000_005,
+            100,
+            1.0,
+            ImpactModel::LiveMean,
+        ),
     ];
     for (preset, learned, wind, seed, latency, gust, live) in cases {
         let pc = preset.config();
@@ -56,7 +141,7 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
         };
         let what = format!(
             "{preset:?} learned {learned} wind {wind:?} seed {seed} latency {latency} gust {gust} \
-             live {live}"
+             impact {live:?}"
         );
         let sitl = skydrop::demo::start_sitl(preset, sim.clone(), seed)
             .await
@@ -85,7 +170,7 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
         };
         let fc = FlyConfig {
             link_latency_ms: latency,
-            live_impact: live,
+            impact_model: live,
             ..fly_cfg(preset, seed as u64)
         };
         let r = fly(s, &fc, Some(true), g.as_mut(), a.as_mut())
@@ -109,7 +194,7 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
             sim,
             release_lead_ms: 0.0,
             link_latency_ms: latency as f64,
-            live_impact: live,
+            impact_model: live,
         })
         .expect("evaluated");
         let row = &e.rows[0];

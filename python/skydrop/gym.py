@@ -8,9 +8,10 @@
 
 ``gymnasium.make(id, reward="sparse"|"base"|"advice"|{...}, obs_spec=..., sim={...},
 link=None|"udpout:HOST:PORT", render_mode=None|"rgb_array", link_latency_ms=0.0,
-impact_model="cached"|"live")``; the last two are the companion's ``skydrop fly
+impact_model="cached"|"live"|"live-mean")``; the last two are the companion's ``skydrop fly
 --link-latency-ms`` (decide from the state predicted for when an action acts) and
-``--impact-model`` (``live``: the impact predictor follows the newest WIND, gust included). The env is the Rust env
+``--impact-model`` (``live``: the impact predictor follows the newest WIND, gust included;
+``live-mean``: it follows the vehicle in the WIND low-pass filtered). The env is the Rust env
 itself (offline, or over a lockstep ``skydrop-sitl`` link), not a re-implementation: for
 the same seed and actions it gives exactly the observations, rewards and flags of
 ``skydrop train``'s env.

@@ -69,7 +69,8 @@ fn parse_sim(json: &str) -> PyResult<SimParams> {
 }
 
 /// The companion's settings of `fly` / `train`, checked: `link_latency_ms`
-/// (`--link-latency-ms`, 0..=5000 ms) and `impact_model` (`--impact-model`: `cached` or `live`).
+/// (`--link-latency-ms`, 0..=5000 ms) and `impact_model` (`--impact-model`: `cached`, `live`
+/// or `live-mean`).
 fn parse_companion(link_latency_ms: f64, impact_model: &str) -> PyResult<(f64, ImpactModel)> {
     if !(0.0..=MAX_LATENCY_MS).contains(&link_latency_ms) {
         return Err(value_err(format!(
@@ -94,7 +95,7 @@ fn env_config(
     let mut c = EnvConfig::new(preset, task, reward);
     c.sim = sim;
     c.link_latency_ms = link_latency_ms;
-    c.live_impact = impact_model == ImpactModel::Live;
+    c.impact_model = impact_model;
     if let Some(s) = spec {
         if s.task() != task {
             return Err(value_err(format!(

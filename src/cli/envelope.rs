@@ -68,7 +68,8 @@ pub struct EnvelopeRunArgs {
     pub link_latency_ms: CellMs,
     /// Impact predictor in every cell (as `fly --impact-model`): `cached` reads the wind and
     /// the fall once at the start; `live` follows the newest WIND (the mean wind and the gust
-    /// of the moment) and recomputes the fall on every fix.
+    /// of the moment) and recomputes the fall on every fix; `live-mean` does so in the mean
+    /// wind (the WIND low-pass filtered, 600 s).
     #[arg(long, value_enum, default_value_t = ImpactModelArg::Cached)]
     pub impact_model: ImpactModelArg,
     /// The air a released payload falls through in every cell (SIM_GUST_FALL): `held`, the

@@ -67,7 +67,8 @@ pub struct EvalArgs {
     pub link_latency_ms: u32,
     /// Impact predictor (as `fly --impact-model`): `cached` reads the wind and the fall once
     /// at the start; `live` follows the newest WIND (the mean wind and the gust of the
-    /// moment) and recomputes the fall on every fix.
+    /// moment) and recomputes the fall on every fix; `live-mean` does so in the mean wind (the
+    /// WIND low-pass filtered, 600 s).
     #[arg(long, value_enum, default_value_t = ImpactModelArg::Cached)]
     pub impact_model: ImpactModelArg,
     /// --policy tangent: the margin round every threat, in turn radii at N_z max (default 1).
@@ -177,7 +178,7 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
         sim,
         release_lead_ms: a.release_lead_ms as f64,
         link_latency_ms: a.link_latency_ms as f64,
-        live_impact: a.impact_model == ImpactModelArg::Live,
+        impact_model: a.impact_model,
     };
     let r = crate::eval::evaluate(&c).map_err(|e| CliError::Coded {
         message: e.to_string(),

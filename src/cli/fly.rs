@@ -61,7 +61,8 @@ pub struct FlyArgs {
     /// eval use) or `live` (the fall recomputed on every fix from the air speed |v - wind|
     /// and the height, the wind from the newest WIND: for a real autopilot, e.g. ArduPlane,
     /// whose VFR_HUD airspeed reads below the true airspeed and whose wind estimate settles
-    /// in flight).
+    /// in flight) or `live-mean` (the same in the mean wind, the WIND low-pass filtered with a
+    /// 600 s time constant: for gusts that go on through the fall).
     #[arg(long, value_enum, default_value = "cached")]
     pub impact_model: ImpactModelArg,
     /// Own MAVLink system id.
@@ -305,7 +306,7 @@ async fn fly(a: FlyArgs) -> Result<i32, CliError> {
     fc.release = a.release;
     fc.release_lead_ms = a.release_lead_ms;
     fc.link_latency_ms = a.link_latency_ms;
-    fc.live_impact = a.impact_model == ImpactModelArg::Live;
+    fc.impact_model = a.impact_model;
     fc.threat_margin_m = a.threat_margin;
     fc.area_margin_m = a.area_margin;
     fc.link_timeout = Duration::from_secs_f64(a.link_timeout.max(1.0));

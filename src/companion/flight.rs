@@ -3,6 +3,8 @@
 //! release retries, the failsafes, then the wait for the impact report and the report.
 
 use super::*;
+use crate::env::ImpactModel;
+use crate::mdp::{MeanWind, WIND_MEAN_TAU_S};
 
 pub(crate) struct Flight<'a> {
     pub(crate) s: Session,
@@ -243,6 +245,8 @@ impl Flight<'_> {
         rules.link_latency_ms = self.cfg.link_latency_ms as f64;
         let mut m = Mission::new(self.geom.clone(), rules, None, &k0);
         let mut lost: Option<Instant> = None;
+        // The mean wind from the flight's start (`--impact-model live-mean`).
+        let mut wind_mean = MeanWind::new(WIND_MEAN_TAU_S);
         loop {
             if self.stop.load(Ordering::SeqCst) {
                 eprintln!("interrupted: flight aborted");
@@ -251,13 +255,16 @@ impl Flight<'_> {
             let Some(k) = self.kin() else {
                 return End::Failed(ResultOutcome::Aborted);
             };
-            if self.cfg.live_impact {
-                m.geom.follow(
-                    &k,
-                    self.s.tel.wind_ne,
-                    &self.cfg.preset,
-                    self.home.geo.alt_m,
-                );
+            if let Some(t) = self.s.tel.wind_time_ms {
+                wind_mean.update(self.s.tel.wind_ne, t);
+            }
+            if self.cfg.impact_model.follows() {
+                let wind = match self.cfg.impact_model {
+                    ImpactModel::LiveMean => wind_mean.mean().unwrap_or(self.s.tel.wind_ne),
+                    _ => self.s.tel.wind_ne,
+                };
+                m.geom
+                    .follow(&k, wind, &self.cfg.preset, self.home.geo.alt_m);
                 self.geom.wind_ne = m.geom.wind_ne;
                 self.geom.fall = m.geom.fall;
             }

@@ -109,10 +109,11 @@ pub struct FlyConfig {
     /// late): the policies decide, and the release is timed, from the state predicted for when
     /// a command sent now acts. 0 = none.
     pub link_latency_ms: u32,
-    /// `live`: the impact predictor follows the vehicle (the fall recomputed on every fix
-    /// from the air speed |v - wind| and the height, the wind from the newest WIND) instead
-    /// of the episode constants cached at the start, as the envs and training use.
-    pub live_impact: bool,
+    /// The impact predictor: `live` follows the vehicle (the fall recomputed on every fix
+    /// from the air speed |v - wind| and the height, the wind from the newest WIND);
+    /// `live-mean` the same in the mean wind (WIND low-pass filtered, [`crate::mdp::MeanWind`]);
+    /// `cached`: the episode constants read at the start, as the envs and training use.
+    pub impact_model: crate::env::ImpactModel,
     /// Abort when closer than this to a threat's edge, m.
     pub threat_margin_m: f64,
     /// Abort when closer than this to the mission area's edge, m (outside: out_of_area).
@@ -140,7 +141,7 @@ impl FlyConfig {
             release: ReleaseMethod::Gripper,
             release_lead_ms: 0,
             link_latency_ms: 0,
-            live_impact: false,
+            impact_model: crate::env::ImpactModel::Cached,
             threat_margin_m: 0.0,
             area_margin_m: 0.0,
             link_timeout: Duration::from_secs(30),

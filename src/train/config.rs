@@ -510,7 +510,7 @@ impl TrainConfig {
         c.sim = self.sim.clone();
         c.obs_spec = self.spec();
         c.link_latency_ms = self.link_latency_ms;
-        c.live_impact = self.impact_model == ImpactModel::Live;
+        c.impact_model = self.impact_model;
         if let Some(v) = self.aim_phi_los_max_deg {
             c.preset.aim_phi_los_max_deg = v;
         }

@@ -719,12 +719,20 @@ mod tests {
         )
         .expect("resolves");
         let e = c.env_config();
-        assert_eq!((e.link_latency_ms, e.live_impact), (150.0, true));
+        assert_eq!(
+            (e.link_latency_ms, e.impact_model),
+            (150.0, ImpactModel::Live)
+        );
         // Saved and read back (the run's config.toml) it is the same configuration.
         let again = resolve(&c.to_toml().expect("toml")).expect("resolves");
         assert_eq!(again, c);
         let d = resolve("").expect("resolves").env_config();
-        assert_eq!((d.link_latency_ms, d.live_impact), (0.0, false));
+        assert_eq!(
+            (d.link_latency_ms, d.impact_model),
+            (0.0, ImpactModel::Cached)
+        );
+        let m = resolve("impact_model = \"live-mean\"\n").expect("resolves");
+        assert_eq!(m.env_config().impact_model, ImpactModel::LiveMean);
         assert!(resolve_err("impact_model = \"psychic\"\n").contains("psychic"));
         let e = resolve_err("link_latency_ms = -1.0\n");
         assert!(e.contains("link_latency_ms"), "{e}");
