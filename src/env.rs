@@ -286,17 +286,13 @@ pub enum ImpactModel {
 }
 
 impl ImpactModel {
-    /// The predictor follows the vehicle (`live` or `live-mean`).
-    pub fn follows(self) -> bool {
-        self != ImpactModel::Cached
-    }
-
-    /// The name on the command line and in files.
-    pub fn name(self) -> &'static str {
+    /// The wind the geometry follows ([`MissionGeom::follow`]) given the newest WIND and the
+    /// mean of the WINDs so far; None for `cached`, which follows nothing.
+    pub fn follow_wind(self, newest: [f64; 2], mean: &mdp::MeanWind) -> Option<[f64; 2]> {
         match self {
-            ImpactModel::Cached => "cached",
-            ImpactModel::Live => "live",
-            ImpactModel::LiveMean => "live-mean",
+            ImpactModel::Cached => None,
+            ImpactModel::Live => Some(newest),
+            ImpactModel::LiveMean => Some(mean.mean().unwrap_or(newest)),
         }
     }
 }
@@ -664,15 +660,13 @@ impl<P: Port> Env<P> {
         if let Some(t) = self.tel.wind_time_ms {
             self.wind_mean.update(self.tel.wind_ne, t);
         }
-        let Some(home) = self.tel.home else {
-            return;
-        };
-        let wind = match self.cfg.impact_model {
-            ImpactModel::Cached => return,
-            ImpactModel::Live => self.tel.wind_ne,
-            ImpactModel::LiveMean => self.wind_mean.mean().unwrap_or(self.tel.wind_ne),
-        };
-        g.follow(k, wind, &self.cfg.preset, home.geo.alt_m);
+        let wind = self
+            .cfg
+            .impact_model
+            .follow_wind(self.tel.wind_ne, &self.wind_mean);
+        if let (Some(wind), Some(home)) = (wind, self.tel.home) {
+            g.follow(k, wind, &self.cfg.preset, home.geo.alt_m);
+        }
     }
 
     fn set_derived(&mut self, k: Kinematics, g: &MissionGeom, d: Derived) {

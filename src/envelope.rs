@@ -309,8 +309,8 @@ pub struct EnvelopeRow {
     /// before it: 0).
     #[serde(default)]
     pub link_latency_ms: f64,
-    /// The companion's impact predictor in this cell, `cached`, `live` or `live-mean` (absent in files
-    /// written before it: `cached`).
+    /// The companion's impact predictor in this cell, `cached`, `live` or `live-mean`
+    /// (absent in files written before it: `cached`).
     #[serde(default)]
     pub impact_model: ImpactModel,
     /// Median flight time of the successful missions, s: the time to deliver, which the bar

@@ -4,7 +4,7 @@
 //! fly loop and the offline env driven through the library, in wind, for models and experts.
 
 use skydrop::companion::{fly, FlyConfig};
-use skydrop::env::ImpactModel;
+use skydrop::env::ImpactModel::{Cached, Live, LiveMean};
 use skydrop::eval::{evaluate, EvalConfig, EvalTask, PolicySource};
 use skydrop::expert::Guide;
 use skydrop::link::{Conn, Session};
@@ -43,44 +43,12 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
             7_000_005u32,
             0,
             0.0,
-            ImpactModel::Cached,
+            Cached,
         ),
-        (
-            Preset::Small,
-            true,
-            [3.0, -4.0],
-            7_000_011,
-            0,
-            0.0,
-            ImpactModel::Cached,
-        ),
-        (
-            Preset::Small,
-            false,
-            [0.0, 0.0],
-            7_000_005,
-            0,
-            0.0,
-            ImpactModel::Cached,
-        ),
-        (
-            Preset::Small,
-            false,
-            [3.0, -4.0],
-            7_000_011,
-            0,
-            0.0,
-            ImpactModel::Cached,
-        ),
-        (
-            Preset::Paper,
-            false,
-            [3.0, -4.0],
-            7_000_011,
-            0,
-            0.0,
-            ImpactModel::Cached,
-        ),
+        (Preset::Small, true, [3.0, -4.0], 7_000_011, 0, 0.0, Cached),
+        (Preset::Small, false, [0.0, 0.0], 7_000_005, 0, 0.0, Cached),
+        (Preset::Small, false, [3.0, -4.0], 7_000_011, 0, 0.0, Cached),
+        (Preset::Paper, false, [3.0, -4.0], 7_000_011, 0, 0.0, Cached),
         // A 100 ms link, compensated by the companion (--link-latency-ms).
         (
             Preset::Small,
@@ -89,27 +57,11 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
             7_000_011,
             100,
             0.0,
-            ImpactModel::Cached,
+            Cached,
         ),
         // Gusts, and the impact predictor following the newest WIND (--impact-model live).
-        (
-            Preset::Small,
-            true,
-            [3.0, -4.0],
-            7_000_011,
-            100,
-            1.0,
-            ImpactModel::Live,
-        ),
-        (
-            Preset::Small,
-            false,
-            [3.0, -4.0],
-            7_000_005,
-            0,
-            1.0,
-            ImpactModel::Live,
-        ),
+        (Preset::Small, true, [3.0, -4.0], 7_000_011, 100, 1.0, Live),
+        (Preset::Small, false, [3.0, -4.0], 7_000_005, 0, 1.0, Live),
         // The impact predictor in the mean wind (--impact-model live-mean): the filter sees
         // the same WINDs in both.
         (
@@ -119,7 +71,7 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
             7_000_011,
             0,
             1.0,
-            ImpactModel::LiveMean,
+            LiveMean,
         ),
         (
             Preset::Paper,
@@ -128,7 +80,7 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
             7_000_005,
             100,
             1.0,
-            ImpactModel::LiveMean,
+            LiveMean,
         ),
     ];
     for (preset, learned, wind, seed, latency, gust, live) in cases {

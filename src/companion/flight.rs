@@ -3,7 +3,6 @@
 //! release retries, the failsafes, then the wait for the impact report and the report.
 
 use super::*;
-use crate::env::ImpactModel;
 use crate::mdp::{MeanWind, WIND_MEAN_TAU_S};
 
 pub(crate) struct Flight<'a> {
@@ -258,11 +257,11 @@ impl Flight<'_> {
             if let Some(t) = self.s.tel.wind_time_ms {
                 wind_mean.update(self.s.tel.wind_ne, t);
             }
-            if self.cfg.impact_model.follows() {
-                let wind = match self.cfg.impact_model {
-                    ImpactModel::LiveMean => wind_mean.mean().unwrap_or(self.s.tel.wind_ne),
-                    _ => self.s.tel.wind_ne,
-                };
+            if let Some(wind) = self
+                .cfg
+                .impact_model
+                .follow_wind(self.s.tel.wind_ne, &wind_mean)
+            {
                 m.geom
                     .follow(&k, wind, &self.cfg.preset, self.home.geo.alt_m);
                 self.geom.wind_ne = m.geom.wind_ne;
