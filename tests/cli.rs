@@ -108,9 +108,14 @@ fn demo_ends_by_itself_with_the_outputs() {
         "flight_time_s",
         "release",
         "min_threat_edge_m",
+        "impact_model",
+        "link_latency_ms",
+        "release_lead_ms",
     ] {
         assert!(r.get(k).is_some(), "result.json lacks {k}");
     }
+    assert_eq!(r["impact_model"], "cached");
+    assert_eq!(r["link_latency_ms"], 0);
     assert_eq!(r["outcome"], "success");
     assert_eq!(r["impact_error_source"], "vehicle");
     assert_eq!(r["seed"], 4);

@@ -171,6 +171,9 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
         assert_eq!(res.flight_time_s, row.flight_time_s, "{what}");
         assert_eq!(res.min_threat_edge_m, row.min_threat_edge_m, "{what}");
         assert_eq!(res.outcome, row.outcome, "{what}");
+        // result.json says what the companion flew with.
+        assert_eq!(res.impact_model, live, "{what}");
+        assert_eq!(res.link_latency_ms, latency, "{what}");
     }
 }
 

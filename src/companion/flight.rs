@@ -510,6 +510,9 @@ pub(crate) async fn finish(
         flight_time_s: end_ms.saturating_sub(f.start_ms) as f64 / 1000.0,
         release,
         min_threat_edge_m: f.min_edge,
+        impact_model: cfg.impact_model,
+        link_latency_ms: cfg.link_latency_ms,
+        release_lead_ms: cfg.release_lead_ms,
     };
     Ok(FlightReport {
         result,

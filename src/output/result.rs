@@ -206,6 +206,16 @@ pub struct FlightResult {
     /// were no threats.
     #[serde(deserialize_with = "null_as_infinity")]
     pub min_threat_edge_m: f64,
+    /// The impact predictor the companion flew with (`--impact-model`: `cached`, `live` or
+    /// `live-mean`). Read as `cached` from a file written before the key existed.
+    #[serde(default)]
+    pub impact_model: crate::env::ImpactModel,
+    /// The link latency the companion compensated (`--link-latency-ms`), ms.
+    #[serde(default)]
+    pub link_latency_ms: u32,
+    /// The release lead (`--release-lead-ms`), ms.
+    #[serde(default)]
+    pub release_lead_ms: u32,
 }
 
 /// serde_json writes non-finite floats as `null`; read that back as +infinity.
@@ -624,6 +634,9 @@ mod tests {
                 wind_e_m_s: 4.0,
             }),
             min_threat_edge_m: 84.0,
+            impact_model: crate::env::ImpactModel::LiveMean,
+            link_latency_ms: 150,
+            release_lead_ms: 40,
         }
     }
 
@@ -646,6 +659,9 @@ mod tests {
                 "flight_time_s",
                 "release",
                 "min_threat_edge_m",
+                "impact_model",
+                "link_latency_ms",
+                "release_lead_ms",
             ])
         );
         assert_eq!(
@@ -670,6 +686,22 @@ mod tests {
         assert_eq!(v["impact_error_source"], "vehicle");
         assert_eq!(v["preset"], "small");
         assert_eq!(v["policy"], "model");
+        assert_eq!(v["impact_model"], "live-mean");
+        assert_eq!(v["link_latency_ms"], 150);
+        assert_eq!(v["release_lead_ms"], 40);
+    }
+
+    #[test]
+    fn flight_result_without_the_companion_settings_reads_as_the_defaults() {
+        let mut v = serde_json::to_value(flight()).expect("serialise");
+        let o = v.as_object_mut().expect("an object");
+        for k in ["impact_model", "link_latency_ms", "release_lead_ms"] {
+            o.remove(k);
+        }
+        let back: FlightResult = serde_json::from_value(v).expect("deserialise");
+        assert_eq!(back.impact_model, crate::env::ImpactModel::Cached);
+        assert_eq!((back.link_latency_ms, back.release_lead_ms), (0, 0));
+        assert_eq!(back.flight_time_s, 212.5);
     }
 
     #[test]
@@ -689,7 +721,7 @@ mod tests {
             ..flight()
         };
         let v = serde_json::to_value(&r).expect("serialise");
-        assert_eq!(keys(&v).len(), 13);
+        assert_eq!(keys(&v).len(), 16);
         for k in [
             "impact_error_m",
             "predicted_impact_error_m",
