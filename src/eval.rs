@@ -20,8 +20,8 @@ use crate::env::{Env, EnvConfig, EnvError, LinkEnv, OfflineEnv, Port};
 use crate::expert::Guide;
 use crate::mdp::{self, Kinematics, ObsSpec, RewardParams, Task};
 use crate::output::{
-    self, plot_monte_carlo, EpisodeRow, EvalMeta, EvalSummary, MonteCarloEpisode, MonteCarloPlot,
-    PolicyKind,
+    self, plot_monte_carlo, CompanionSettings, EpisodeRow, EvalMeta, EvalSummary,
+    MonteCarloEpisode, MonteCarloPlot, PolicyKind,
 };
 use crate::policy::{ExpertPolicy, ModelCard, ModelPolicy, TaskPolicy};
 use serde::{Deserialize, Serialize};
@@ -537,6 +537,12 @@ pub fn evaluate(c: &EvalConfig) -> Result<EvalResult, EvalError> {
         model,
         model_sha256,
         seed_base: c.seed_base,
+        companion: CompanionSettings {
+            impact_model: c.impact_model,
+            link_latency_ms: c.link_latency_ms,
+            release_lead_ms: c.release_lead_ms,
+        },
+        sim: c.link.is_none().then(|| c.sim.clone()),
     };
     let rows: Vec<EpisodeRow> = eps.iter().map(|e| e.row).collect();
     let summary = EvalSummary::from_episodes(meta, &rows);

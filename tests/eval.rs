@@ -395,3 +395,64 @@ fn gust_fall_changes_the_fall_and_nothing_before_it() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("evolving"));
 }
+
+#[test]
+fn the_summary_says_what_was_flown_and_in_what_air() {
+    let d = tempfile::tempdir().expect("tmp");
+    let v = eval_json(
+        &[
+            "eval",
+            "--task",
+            "mission",
+            "--preset",
+            "small",
+            "--policy",
+            "expert",
+            "--episodes",
+            "2",
+            "--seed-base",
+            "7000000",
+            "--wind",
+            "3,-4",
+            "--gust-std",
+            "1",
+            "--gust-fall",
+            "evolving",
+            "--latency-ms",
+            "100",
+            "--link-latency-ms",
+            "100",
+            "--impact-model",
+            "live-mean",
+        ],
+        &d.path().join("e.json"),
+    );
+    assert_eq!(v["impact_model"], "live-mean", "{v}");
+    assert_eq!(v["link_latency_ms"], 100.0, "{v}");
+    assert_eq!(v["release_lead_ms"], 0.0, "{v}");
+    let sim = &v["sim"];
+    assert_eq!(sim["wind_ne_m_s"], serde_json::json!([3.0, -4.0]), "{v}");
+    assert_eq!(sim["gust_std_m_s"], 1.0, "{v}");
+    assert_eq!(sim["gust_fall"], "evolving", "{v}");
+    assert_eq!(sim["latency_ms"], 100.0, "{v}");
+    // The defaults are written too, not omitted.
+    let v = eval_json(
+        &[
+            "eval",
+            "--task",
+            "guidance",
+            "--preset",
+            "small",
+            "--policy",
+            "expert",
+            "--episodes",
+            "1",
+            "--seed-base",
+            "7000000",
+        ],
+        &d.path().join("g.json"),
+    );
+    assert_eq!(v["impact_model"], "cached", "{v}");
+    assert_eq!(v["sim"]["gust_std_m_s"], 0.0, "{v}");
+    assert_eq!(v["sim"]["eta_turn"], 1.0, "{v}");
+}

@@ -309,6 +309,22 @@ pub struct EvalMeta {
     pub model_sha256: Option<String>,
     /// Scenario seed of episode 0; episode i flies seed_base + i.
     pub seed_base: u64,
+    /// The companion's settings the episodes were flown with.
+    pub companion: CompanionSettings,
+    /// The offline simulator's conditions (None over a link, whose SITL has its own).
+    pub sim: Option<skydrop_sitl::scenario::SimParams>,
+}
+
+/// What the companion flew with (`--impact-model`, `--link-latency-ms`, `--release-lead-ms`),
+/// in an `eval` summary.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct CompanionSettings {
+    /// The impact predictor: `cached`, `live` or `live-mean`.
+    pub impact_model: crate::env::ImpactModel,
+    /// The link latency compensated, ms.
+    pub link_latency_ms: f64,
+    /// The release lead, ms.
+    pub release_lead_ms: f64,
 }
 
 /// The `eval --json` summary.
@@ -345,6 +361,21 @@ pub struct EvalSummary {
     /// Impact error the SITL reported (task `mission` only), m: the figure that counts.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub real_impact_error_m: Option<Percentiles>,
+    /// The impact predictor flown (`--impact-model`); `cached` in a file written before the
+    /// key existed.
+    #[serde(default)]
+    pub impact_model: crate::env::ImpactModel,
+    /// The link latency the companion compensated (`--link-latency-ms`), ms.
+    #[serde(default)]
+    pub link_latency_ms: f64,
+    /// The release lead (`--release-lead-ms`), ms.
+    #[serde(default)]
+    pub release_lead_ms: f64,
+    /// The offline simulator's conditions (`--wind`, `--wind-speed`, `--eta-turn`, `--tau-s`,
+    /// `--gust-std`, `--gust-fall`, `--latency-ms`, as `[sim]` of a train config); null over a
+    /// link, whose SITL has its own, and in a file written before the key existed.
+    #[serde(default)]
+    pub sim: Option<skydrop_sitl::scenario::SimParams>,
 }
 
 impl EvalSummary {
@@ -389,6 +420,10 @@ impl EvalSummary {
             flight_time_success_s: percentiles(&flight_success),
             predicted_impact_error_m: percentiles(&predicted),
             real_impact_error_m: real,
+            impact_model: meta.companion.impact_model,
+            link_latency_ms: meta.companion.link_latency_ms,
+            release_lead_ms: meta.companion.release_lead_ms,
+            sim: meta.sim,
         }
     }
 
@@ -821,6 +856,15 @@ mod tests {
             model: Some("a.safetensors".into()),
             model_sha256: Some("00".repeat(32)),
             seed_base: 7_000_000,
+            companion: CompanionSettings {
+                impact_model: crate::env::ImpactModel::Live,
+                link_latency_ms: 150.0,
+                release_lead_ms: 0.0,
+            },
+            sim: Some(skydrop_sitl::scenario::SimParams {
+                gust_std_m_s: 2.0,
+                ..Default::default()
+            }),
         }
     }
 
@@ -845,9 +889,17 @@ mod tests {
                 "flight_time_success_s",
                 "predicted_impact_error_m",
                 "real_impact_error_m",
+                "impact_model",
+                "link_latency_ms",
+                "release_lead_ms",
+                "sim",
             ])
         );
         assert_eq!(keys(&v["flight_time_s"]), sorted(&["median", "p90"]));
+        assert_eq!(v["impact_model"], "live");
+        assert_eq!(v["link_latency_ms"], 150.0);
+        assert_eq!(v["sim"]["gust_std_m_s"], 2.0);
+        assert_eq!(v["sim"]["gust_fall"], "held");
         assert_eq!(v["failures"]["breach"], 2);
         assert_eq!(v["failures"]["missed"], 1);
         assert_eq!(s.episodes, 5);
@@ -869,9 +921,21 @@ mod tests {
         let g = EvalSummary::from_episodes(meta("guidance"), &rows());
         let v = serde_json::to_value(&g).expect("serialise");
         assert!(v.get("real_impact_error_m").is_none());
-        assert_eq!(keys(&v).len(), 13);
+        assert_eq!(keys(&v).len(), 17);
         let back: EvalSummary = serde_json::from_value(v).expect("deserialise");
         assert_eq!(back, g);
+
+        // A summary written before the settings keys existed reads as the defaults.
+        let mut v = serde_json::to_value(&s).expect("serialise");
+        let o = v.as_object_mut().expect("an object");
+        for k in ["impact_model", "link_latency_ms", "release_lead_ms", "sim"] {
+            o.remove(k);
+        }
+        let old: EvalSummary = serde_json::from_value(v).expect("deserialise");
+        assert_eq!(old.impact_model, crate::env::ImpactModel::Cached);
+        assert_eq!((old.link_latency_ms, old.release_lead_ms), (0.0, 0.0));
+        assert_eq!(old.sim, None);
+        assert_eq!(old.success_rate, s.success_rate);
     }
 
     #[test]
