@@ -316,8 +316,10 @@ pub struct EvalMeta {
 }
 
 /// What the companion flew with (`--impact-model`, `--link-latency-ms`, `--release-lead-ms`),
-/// in an `eval` summary.
+/// in an `eval` summary (its keys at the summary's top level). A file written before the keys
+/// existed reads as `cached`, 0, 0.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct CompanionSettings {
     /// The impact predictor: `cached`, `live` or `live-mean`.
     pub impact_model: crate::env::ImpactModel,
@@ -361,16 +363,9 @@ pub struct EvalSummary {
     /// Impact error the SITL reported (task `mission` only), m: the figure that counts.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub real_impact_error_m: Option<Percentiles>,
-    /// The impact predictor flown (`--impact-model`); `cached` in a file written before the
-    /// key existed.
-    #[serde(default)]
-    pub impact_model: crate::env::ImpactModel,
-    /// The link latency the companion compensated (`--link-latency-ms`), ms.
-    #[serde(default)]
-    pub link_latency_ms: f64,
-    /// The release lead (`--release-lead-ms`), ms.
-    #[serde(default)]
-    pub release_lead_ms: f64,
+    /// The companion's settings flown: `impact_model`, `link_latency_ms`, `release_lead_ms`.
+    #[serde(flatten)]
+    pub companion: CompanionSettings,
     /// The offline simulator's conditions (`--wind`, `--wind-speed`, `--eta-turn`, `--tau-s`,
     /// `--gust-std`, `--gust-fall`, `--latency-ms`, as `[sim]` of a train config); null over a
     /// link, whose SITL has its own, and in a file written before the key existed.
@@ -420,9 +415,7 @@ impl EvalSummary {
             flight_time_success_s: percentiles(&flight_success),
             predicted_impact_error_m: percentiles(&predicted),
             real_impact_error_m: real,
-            impact_model: meta.companion.impact_model,
-            link_latency_ms: meta.companion.link_latency_ms,
-            release_lead_ms: meta.companion.release_lead_ms,
+            companion: meta.companion,
             sim: meta.sim,
         }
     }
@@ -932,8 +925,11 @@ mod tests {
             o.remove(k);
         }
         let old: EvalSummary = serde_json::from_value(v).expect("deserialise");
-        assert_eq!(old.impact_model, crate::env::ImpactModel::Cached);
-        assert_eq!((old.link_latency_ms, old.release_lead_ms), (0.0, 0.0));
+        assert_eq!(old.companion.impact_model, crate::env::ImpactModel::Cached);
+        assert_eq!(
+            (old.companion.link_latency_ms, old.companion.release_lead_ms),
+            (0.0, 0.0)
+        );
         assert_eq!(old.sim, None);
         assert_eq!(old.success_rate, s.success_rate);
     }
