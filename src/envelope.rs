@@ -329,9 +329,14 @@ pub struct EnvelopeRow {
     #[serde(default)]
     pub expert_flight_time_paired_median_s: Option<f64>,
     /// The air a payload fell through in this cell, `held` or `evolving` (SIM_GUST_FALL;
-    /// absent in files written before it: `held`).
-    #[serde(default)]
+    /// absent in files written before it: `held`, the default of then).
+    #[serde(default = "held_before_the_column")]
     pub gust_fall: GustFall,
+}
+
+/// An envelope.csv written before its `gust_fall` column was flown with the held gust.
+fn held_before_the_column() -> GustFall {
+    GustFall::Held
 }
 
 /// Over the seeds both `mine` and `expert` flew to success: how many, and each one's median

@@ -114,7 +114,7 @@ fn demo_ends_by_itself_with_the_outputs() {
     ] {
         assert!(r.get(k).is_some(), "result.json lacks {k}");
     }
-    assert_eq!(r["impact_model"], "cached");
+    assert_eq!(r["impact_model"], "live-mean", "fly's default predictor");
     assert_eq!(r["link_latency_ms"], 0);
     assert_eq!(r["outcome"], "success");
     assert_eq!(r["impact_error_source"], "vehicle");

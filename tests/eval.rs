@@ -452,7 +452,9 @@ fn the_summary_says_what_was_flown_and_in_what_air() {
         ],
         &d.path().join("g.json"),
     );
-    assert_eq!(v["impact_model"], "cached", "{v}");
+    // The defaults: the mean-wind predictor, the gust going on through the fall.
+    assert_eq!(v["impact_model"], "live-mean", "{v}");
+    assert_eq!(v["sim"]["gust_fall"], "evolving", "{v}");
     assert_eq!(v["sim"]["gust_std_m_s"], 0.0, "{v}");
     assert_eq!(v["sim"]["eta_turn"], 1.0, "{v}");
 }

@@ -29,10 +29,10 @@ pub struct EnvelopeArgs {
     /// time SIM_GUST_TAU, 5 s).
     #[arg(long, value_name = "S", value_parser = parse_gust)]
     pub gust_std: Option<f64>,
-    /// The air a released payload falls through (SIM_GUST_FALL): `held`, the release
-    /// instant's wind and gust for the whole fall (the default), or `evolving`, the gust going
-    /// on as the aircraft meets it (over a fall longer than the gust's correlation time its
-    /// drift averages down, as in real air).
+    /// The air a released payload falls through (SIM_GUST_FALL): `evolving` (the default),
+    /// the gust going on as the aircraft meets it (over a fall longer than the gust's
+    /// correlation time its drift averages down, as in real air), or `held`, the release
+    /// instant's wind and gust for the whole fall (the default until 2026-12-22).
     #[arg(long, value_enum, value_name = "held|evolving")]
     pub gust_fall: Option<GustFall>,
     /// Link latency, ms of vehicle time (SIM_LATENCY_MS): setpoints and releases act this

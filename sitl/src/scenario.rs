@@ -39,12 +39,12 @@ pub enum StartKind {
 #[serde(rename_all = "lowercase")]
 pub enum GustFall {
     /// The wind of the release instant, its gust included, for the whole fall (0; the
-    /// default, and what every shipped model and envelope before it was made with).
-    #[default]
+    /// default until 2026-12-22, and what the envelopes before then were flown with).
     Held,
     /// The mean wind plus the gust going on as the same Gauss-Markov process, the gust the
-    /// aircraft flies through after the release (1): over a fall much longer than the gust's
-    /// correlation time the gust's drift averages down, as in real air.
+    /// aircraft flies through after the release (1; the default): over a fall much longer
+    /// than the gust's correlation time the gust's drift averages down, as in real air.
+    #[default]
     Evolving,
 }
 
@@ -122,7 +122,7 @@ impl Default for SimParams {
             gust_std_m_s: 0.0,
             gust_tau_s: 5.0,
             gust_std_range: None,
-            gust_fall: GustFall::Held,
+            gust_fall: GustFall::Evolving,
             latency_ms: 0.0,
             latency_range_ms: None,
         }
@@ -764,7 +764,13 @@ mod gust_fall_tests {
             toml::from_str("[sim]\ngust_std_m_s = 2.0\ngust_fall = \"evolving\"\n").expect("parse");
         assert_eq!(t.sim.gust_fall, GustFall::Evolving);
         let t: T = toml::from_str("[sim]\ngust_std_m_s = 2.0\n").expect("parse");
-        assert_eq!(t.sim.gust_fall, GustFall::Held, "absent: held");
+        assert_eq!(
+            t.sim.gust_fall,
+            GustFall::Evolving,
+            "absent: the default, evolving"
+        );
+        let t: T = toml::from_str("[sim]\ngust_fall = \"held\"\n").expect("parse");
+        assert_eq!(t.sim.gust_fall, GustFall::Held);
         let e = toml::from_str::<T>("[sim]\ngust_fall = \"sideways\"\n")
             .err()
             .expect("refused")

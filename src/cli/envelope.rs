@@ -70,11 +70,17 @@ pub struct EnvelopeRunArgs {
     /// the fall once at the start; `live` follows the newest WIND (the mean wind and the gust
     /// of the moment) and recomputes the fall on every fix; `live-mean` does so in the mean
     /// wind (the WIND low-pass filtered, 600 s).
-    #[arg(long, value_enum, default_value_t = ImpactModelArg::Cached)]
+    #[arg(long, value_enum, default_value_t = ImpactModelArg::LiveMean)]
     pub impact_model: ImpactModelArg,
-    /// The air a released payload falls through in every cell (SIM_GUST_FALL): `held`, the
-    /// release instant's wind and gust for the whole fall, or `evolving`, the gust going on.
-    #[arg(long, value_enum, value_name = "held|evolving", default_value = "held")]
+    /// The air a released payload falls through in every cell (SIM_GUST_FALL): `evolving`,
+    /// the gust going on (the default), or `held`, the release instant's wind and gust for
+    /// the whole fall.
+    #[arg(
+        long,
+        value_enum,
+        value_name = "held|evolving",
+        default_value = "evolving"
+    )]
     pub gust_fall: skydrop_sitl::scenario::GustFall,
 }
 

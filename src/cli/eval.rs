@@ -69,7 +69,7 @@ pub struct EvalArgs {
     /// at the start; `live` follows the newest WIND (the mean wind and the gust of the
     /// moment) and recomputes the fall on every fix; `live-mean` does so in the mean wind (the
     /// WIND low-pass filtered, 600 s).
-    #[arg(long, value_enum, default_value_t = ImpactModelArg::Cached)]
+    #[arg(long, value_enum, default_value_t = ImpactModelArg::LiveMean)]
     pub impact_model: ImpactModelArg,
     /// --policy tangent: the margin round every threat, in turn radii at N_z max (default 1).
     #[arg(long)]

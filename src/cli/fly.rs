@@ -57,13 +57,13 @@ pub struct FlyArgs {
     /// flight. 0 = decide on the telemetry as it comes.
     #[arg(long, default_value_t = 0)]
     pub link_latency_ms: u32,
-    /// Impact predictor: `cached` (the fall and wind read once at the start, as training and
-    /// eval use) or `live` (the fall recomputed on every fix from the air speed |v - wind|
-    /// and the height, the wind from the newest WIND: for a real autopilot, e.g. ArduPlane,
-    /// whose VFR_HUD airspeed reads below the true airspeed and whose wind estimate settles
-    /// in flight) or `live-mean` (the same in the mean wind, the WIND low-pass filtered with a
-    /// 600 s time constant: for gusts that go on through the fall).
-    #[arg(long, value_enum, default_value = "cached")]
+    /// Impact predictor: `live-mean` (the default: the fall recomputed on every fix from the
+    /// air speed |v - wind| and the height, in the mean wind, the WIND low-pass filtered with
+    /// a 600 s time constant: a gust goes on through the fall, and the wind estimate of a real
+    /// autopilot, e.g. ArduPlane, settles in flight), `live` (the same in the newest WIND,
+    /// the gust of the moment included) or `cached` (the fall and wind read once at the
+    /// start, as training uses).
+    #[arg(long, value_enum, default_value = "live-mean")]
     pub impact_model: ImpactModelArg,
     /// Own MAVLink system id.
     #[arg(long, default_value_t = 255)]

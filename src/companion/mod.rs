@@ -141,7 +141,7 @@ impl FlyConfig {
             release: ReleaseMethod::Gripper,
             release_lead_ms: 0,
             link_latency_ms: 0,
-            impact_model: crate::env::ImpactModel::Cached,
+            impact_model: crate::env::ImpactModel::LiveMean,
             threat_margin_m: 0.0,
             area_margin_m: 0.0,
             link_timeout: Duration::from_secs(30),

@@ -892,7 +892,7 @@ mod tests {
         assert_eq!(v["impact_model"], "live");
         assert_eq!(v["link_latency_ms"], 150.0);
         assert_eq!(v["sim"]["gust_std_m_s"], 2.0);
-        assert_eq!(v["sim"]["gust_fall"], "held");
+        assert_eq!(v["sim"]["gust_fall"], "evolving");
         assert_eq!(v["failures"]["breach"], 2);
         assert_eq!(v["failures"]["missed"], 1);
         assert_eq!(s.episodes, 5);

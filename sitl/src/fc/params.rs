@@ -521,7 +521,7 @@ mod tests {
             gust_std: 0.0,
             gust_tau: 5.0,
             gust_range: [0.0, 0.0],
-            gust_fall: 0.0,
+            gust_fall: 1.0,
             latency_ms: 0.0,
             latency_range: [0.0, 0.0],
             eta_turn: 1.0,

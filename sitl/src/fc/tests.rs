@@ -671,11 +671,13 @@ fn an_evolving_gust_fall_drifts_in_the_gust_the_aircraft_flies_through() {
         FlightController::new(cfg, s)
     };
     let (mut held, mut evolving) = (gusty(), gusty());
+    // Evolving is the default; SIM_GUST_FALL 0 holds the release instant's gust.
+    assert_eq!(evolving.params().value("SIM_GUST_FALL"), 1.0);
     let mut out = Vec::new();
-    evolving.handle(
+    held.handle(
         GCS,
         &MavMessage::PARAM_SET(PARAM_SET_DATA {
-            param_value: 1.0,
+            param_value: 0.0,
             target_system: 1,
             target_component: 1,
             param_id: "SIM_GUST_FALL".into(),
@@ -683,7 +685,7 @@ fn an_evolving_gust_fall_drifts_in_the_gust_the_aircraft_flies_through() {
         }),
         &mut out,
     );
-    assert!(matches!(&out[0].msg, MavMessage::PARAM_VALUE(p) if p.param_value == 1.0));
+    assert!(matches!(&out[0].msg, MavMessage::PARAM_VALUE(p) if p.param_value == 0.0));
     assert_eq!(evolving.params().value("SIM_GUST_FALL"), 1.0);
     assert_eq!(held.params().value("SIM_GUST_FALL"), 0.0);
     for f in [&mut held, &mut evolving] {
