@@ -11,7 +11,8 @@ link=None|"udpout:HOST:PORT", render_mode=None|"rgb_array", link_latency_ms=0.0,
 impact_model="cached"|"live"|"live-mean")``; the last two are the companion's ``skydrop fly
 --link-latency-ms`` (decide from the state predicted for when an action acts) and
 ``--impact-model`` (``live``: the impact predictor follows the newest WIND, gust included;
-``live-mean``: it follows the vehicle in the WIND low-pass filtered). The env is the Rust env
+``live-mean``: it follows the vehicle in the WIND low-pass filtered; ``skydrop fly`` and
+``eval`` default to it, the envs to ``cached`` as ``skydrop train`` does). The env is the Rust env
 itself (offline, or over a lockstep ``skydrop-sitl`` link), not a re-implementation: for
 the same seed and actions it gives exactly the observations, rewards and flags of
 ``skydrop train``'s env.

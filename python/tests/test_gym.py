@@ -185,11 +185,13 @@ def test_the_companions_settings_fly_as_skydrop_eval_flies_them(tmp_path, skydro
 
     live = fly(link_latency_ms=100, impact_model="live")
     assert live == pytest.approx(evaluate("--link-latency-ms", "100", "--impact-model", "live"), abs=1e-9)
+    # The envs' default is cached (as train's); eval's is live-mean (as fly's).
     cached = fly(link_latency_ms=100)
-    assert cached == pytest.approx(evaluate("--link-latency-ms", "100"), abs=1e-9)
+    assert cached == pytest.approx(evaluate("--link-latency-ms", "100", "--impact-model", "cached"), abs=1e-9)
     assert live != cached
     mean = fly(link_latency_ms=100, impact_model="live-mean")
     assert mean == pytest.approx(evaluate("--link-latency-ms", "100", "--impact-model", "live-mean"), abs=1e-9)
+    assert mean == pytest.approx(evaluate("--link-latency-ms", "100"), abs=1e-9)
     assert mean != live
     venv = SkydropVectorEnv(2, "small", "aiming", sim=sim, link_latency_ms=100, impact_model="live")
     obs, _ = venv.reset(seed=7_000_000)
