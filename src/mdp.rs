@@ -277,8 +277,8 @@ pub struct MissionGeom {
 /// Still-air falls integrated at the nodes of a grid, every [`FALL_GRID_AIR_M_S`] of air
 /// speed and [`FALL_GRID_HEIGHT_M`] of height, and the fall between them interpolated
 /// bilinearly ([`MissionGeom::follow`]). A gust swings the air speed by about its std on
-/// every fix, so integrating the fall on every fix (0.1-0.3 ms each) would cost ten times
-/// the rest of the flight; the grid integrates a few dozen falls a flight. The
+/// every fix, and integrating the fall on every fix made 200 paper missions in a 2 m/s gust
+/// take 24.8 s with `live-mean` against 2.0 s cached; from the grid they take 2.5 s. The
 /// interpolation errs by under 1 cm in range and 0.1 ms in time over both presets' air
 /// speeds (with 6 m/s of gust either side) and heights (the tests). Not part of the
 /// geometry's value: it compares equal and is not serialised.
