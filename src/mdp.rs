@@ -266,9 +266,6 @@ pub struct MissionGeom {
     pub wind_ne: [f64; 2],
     /// Initial d_los of the guidance episode (d_max of Phi_d).
     pub d_los0_m: f64,
-    /// The air speed and height [`MissionGeom::follow`] last computed `fall` for (None: the
-    /// fall is the cached one).
-    pub fall_of: Option<[f64; 2]>,
     /// The falls [`MissionGeom::follow`] integrated, on its grid of air speeds and heights.
     #[serde(skip)]
     pub fall_grid: FallGrid,
@@ -434,7 +431,6 @@ impl MissionGeom {
             d_sensor_m: cfg.d_sensor_m,
             wind_ne,
             d_los0_m: (target[0] - start[0]).hypot(target[1] - start[1]),
-            fall_of: None,
             fall_grid: FallGrid::default(),
         }
     }
@@ -474,7 +470,6 @@ impl MissionGeom {
         }
         self.wind_ne = wind_ne;
         self.fall = self.fall_grid.fall(air, k.h, preset, home_alt_amsl_m);
-        self.fall_of = Some([air, k.h]);
     }
 
     /// a_payload, m.
@@ -1153,7 +1148,6 @@ mod tests {
         m.follow(&k, [0.0, 2.0], &cfg, 584.0);
         assert_eq!(m.wind_ne, [0.0, 2.0]);
         assert_eq!(m.fall, exact(22.0, 140.0));
-        assert_eq!(m.fall_of, Some([22.0, 140.0]));
         assert!(m.fall.range_m > 100.0 && m.fall.range_m < 22.1 * m.fall.fall_time_s);
         // A 0.5 m/s gust from the west moves the ground velocity and the wind alike: the wind
         // follows, the air speed is the same, so is the fall.
