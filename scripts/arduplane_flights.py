@@ -16,6 +16,7 @@ judged impact is within R_fine (10 m) of the target.
   .venv/bin/python scripts/arduplane_flights.py --out runs/arduplane \
       [--missions 'missions/ap*.toml'] [--winds 0,5] [--wind-from 270] \
       [--policies model,expert] [--speedup 4] [--instance 0] [--rig PATH] [--skydrop PATH]
+      [--delay-ms 150]
       [--fly-args '--impact-model live'] [--sitl skydrop --sitl-args '--eta-turn 0.755']
 
 Writes OUT/<mission>-w<speed>-<policy>/ (fly's result.json, flight.tlog, trajectory.png, and
@@ -42,7 +43,8 @@ R_FINE = 10.0
 FIELDS = ["mission", "wind_m_s", "wind_from_deg", "policy", "outcome", "released", "breach",
           "success", "judged_impact_error_m", "predicted_impact_error_m", "flight_time_s",
           "min_threat_edge_m", "release_alt_m", "release_groundspeed_m_s", "release_vd_m_s",
-          "fall_time_s", "reported_impact_error_m"]
+          "fall_time_s", "reported_impact_error_m", "delay_ms", "latency_measured_ms",
+          "latency_compensated_ms"]
 
 
 def wind_ne(speed, from_deg):
@@ -144,9 +146,21 @@ def fly_one(a, mission, speed, policy, d):
         if pid:
             kill(pid)
         raise RuntimeError(f"rig.sh failed: {rig.stdout.strip().splitlines()[-1:]}")
+    relay = None
     try:
         set_wind(port1, speed, a.wind_from)
-        cmd = [a.skydrop, "fly", "--connect", f"tcp:127.0.0.1:{port0}", "--preset", "small",
+        connect = port0
+        if a.delay_ms > 0:
+            # The link delayed by a known amount each way (scripts/delay_relay.py).
+            connect = free_port()
+            relay = subprocess.Popen(
+                [sys.executable, os.path.join(os.path.dirname(os.path.abspath(__file__)),
+                                              "delay_relay.py"),
+                 "--listen", f"127.0.0.1:{connect}", "--to", f"127.0.0.1:{port0}",
+                 "--delay-ms", str(a.delay_ms)],
+                stdout=open(os.path.join(d, "relay.log"), "w"), stderr=subprocess.STDOUT)
+            time.sleep(0.5)
+        cmd = [a.skydrop, "fly", "--connect", f"tcp:127.0.0.1:{connect}", "--preset", "small",
                "--mission", mission, "--out", d]
         if policy != "model":
             cmd += ["--policy", policy]
@@ -156,6 +170,9 @@ def fly_one(a, mission, speed, policy, d):
                                timeout=60 + 900 / a.speedup)
         log_rc = p.returncode
     finally:
+        if relay is not None:
+            relay.terminate()
+            relay.wait(timeout=10)
         kill(pid)
     return judged_row(a, d, spec, mission, speed, policy, log_rc)
 
@@ -168,6 +185,8 @@ def judged_row(a, d, spec, mission, speed, policy, log_rc):
     target = (spec["target"]["n"], spec["target"]["e"])
     err, fall_t = judge(res, target, wind_ne(speed, a.wind_from))
     rel = res.get("release") or {}
+    lat = res.get("link_latency_ms")
+    lat = lat if isinstance(lat, dict) else {"compensated": lat}
     released = res["outcome"] not in ("release_failed",) and bool(rel)
     breach = res["outcome"] == "breach" or (res.get("min_threat_edge_m") or 1e9) < 0
     ok = released and not breach and err is not None and err <= R_FINE
@@ -179,7 +198,9 @@ def judged_row(a, d, spec, mission, speed, policy, log_rc):
             "min_threat_edge_m": res.get("min_threat_edge_m"), "release_alt_m": rel.get("alt_m"),
             "release_groundspeed_m_s": rel.get("groundspeed_m_s"),
             "release_vd_m_s": rel.get("vd_m_s"), "fall_time_s": fall_t,
-            "reported_impact_error_m": res.get("reported_impact_error_m")}
+            "reported_impact_error_m": res.get("reported_impact_error_m"),
+            "delay_ms": a.delay_ms, "latency_measured_ms": lat.get("measured_median"),
+            "latency_compensated_ms": lat.get("compensated")}
 
 
 def fmt(v, nd=2):
@@ -218,6 +239,8 @@ def main():
     ap.add_argument("--policies", default="model,expert")
     ap.add_argument("--speedup", type=float, default=4.0)
     ap.add_argument("--instance", type=int, default=0)
+    ap.add_argument("--delay-ms", type=float, default=0.0,
+                    help="delay the link this many ms each way (scripts/delay_relay.py)")
     ap.add_argument("--rig", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
                                                   "..", "..", "shared", "arduplane", "rig.sh"))
     ap.add_argument("--skydrop", default="target/release/skydrop")

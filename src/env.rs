@@ -12,6 +12,7 @@
 //! does; so the same seed and actions give bit-identical observations, rewards and flags.
 
 use crate::companion::{setpoint, SetpointForm};
+use crate::latency::{Clock, LatencyEstimator, LinkLatency};
 use crate::link::Conn;
 use crate::mdp::{
     self, derive, Derived, Kinematics, MissionGeom, ObsSpec, Outcome, RewardParams, Task,
@@ -20,6 +21,7 @@ use crate::mission::{
     self, command_long, Download, Failsafes, Mission, Next, Rules, StepPlan, DOWNLOAD_TRIES,
 };
 use crate::telemetry::{ImpactReport, Telemetry};
+use crate::wind::WindEstimator;
 use mavlink::dialects::ardupilotmega::*;
 use mavlink::MavHeader;
 use skydrop_sitl::fc::{FcConfig, FlightController, Outgoing};
@@ -283,16 +285,27 @@ pub enum ImpactModel {
     /// on through the fall (`--gust-fall evolving`; a real one) rather than one held.
     #[serde(rename = "live-mean")]
     LiveMean,
+    /// As `live`, in the companion's own mean-wind estimate ([`crate::wind::WindEstimator`]:
+    /// the wind triangle from the ground velocity, heading and airspeed, fused with WIND): a
+    /// WIND that starts wrong and converges, as a real autopilot's does, does not hold it.
+    Estimated,
 }
 
 impl ImpactModel {
-    /// The wind the geometry follows ([`MissionGeom::follow`]) given the newest WIND and the
-    /// mean of the WINDs so far; None for `cached`, which follows nothing.
-    pub fn follow_wind(self, newest: [f64; 2], mean: &mdp::MeanWind) -> Option<[f64; 2]> {
+    /// The wind the geometry follows ([`MissionGeom::follow`]) given the newest WIND, the
+    /// mean of the WINDs so far and the companion's estimate; None for `cached`, which follows
+    /// nothing.
+    pub fn follow_wind(
+        self,
+        newest: [f64; 2],
+        mean: &mdp::MeanWind,
+        est: &WindEstimator,
+    ) -> Option<[f64; 2]> {
         match self {
             ImpactModel::Cached => None,
             ImpactModel::Live => Some(newest),
             ImpactModel::LiveMean => Some(mean.mean().unwrap_or(newest)),
+            ImpactModel::Estimated => Some(est.estimate().map_or(newest, |e| e.wind_ne)),
         }
     }
 }
@@ -315,10 +328,11 @@ pub struct EnvConfig {
     pub failsafes: Option<Failsafes>,
     /// Release this many ms before the predicted instant (`fly --release-lead-ms`).
     pub release_lead_ms: f64,
-    /// The link latency the companion compensates, ms (`fly --link-latency-ms`; 0 = none):
-    /// observations, rewards and the release are of the state predicted for when the
-    /// action acts ([`Mission::seen`]).
-    pub link_latency_ms: f64,
+    /// The link latency the companion compensates (`fly --link-latency-ms`; `Fixed(0)` =
+    /// none, as training uses): observations, rewards and the release are of the state
+    /// predicted for when the action acts ([`Mission::seen`]). `Auto` measures it as `fly`
+    /// does: a TIMESYNC with every step, on the vehicle's clock (the env advances it).
+    pub link_latency: LinkLatency,
     /// The impact predictor (`fly --impact-model`): `live` follows the vehicle, on every
     /// fix the wind becomes the newest WIND (mean and gust) and the still-air fall is
     /// recomputed ([`MissionGeom::follow`]); `live-mean` the same in the filtered mean wind;
@@ -341,7 +355,7 @@ impl EnvConfig {
             },
             failsafes: None,
             release_lead_ms: 0.0,
-            link_latency_ms: 0.0,
+            link_latency: LinkLatency::Fixed(0.0),
             impact_model: ImpactModel::Cached,
         }
     }
@@ -399,6 +413,11 @@ pub struct Env<P: Port> {
     fallen: Option<Option<ImpactReport>>,
     /// The episode's mean wind (`impact_model` live-mean), from the reset on.
     wind_mean: mdp::MeanWind,
+    /// The episode's link latency measurement (`link_latency` auto).
+    latency: LatencyEstimator,
+    /// The episode's wind estimate (`impact_model` estimated; kept for every model, so eval
+    /// can report its error).
+    wind_est: WindEstimator,
 }
 
 /// The offline environment.
@@ -439,6 +458,8 @@ impl<P: Port> Env<P> {
             done: true,
             fallen: None,
             wind_mean: mdp::MeanWind::new(mdp::WIND_MEAN_TAU_S),
+            latency: LatencyEstimator::new(Clock::Vehicle, 1, OWN.system_id as u8),
+            wind_est: WindEstimator::new(),
         }
     }
 
@@ -506,11 +527,36 @@ impl<P: Port> Env<P> {
     fn recv(&mut self) -> Result<MavMessage, EnvError> {
         match self.port.recv(LINK_WAIT)? {
             Some(m) => {
-                self.tel.update(&m);
+                self.take(&m);
                 Ok(m)
             }
             None => Err(EnvError::Timeout("no message".into())),
         }
+    }
+
+    /// What a message from the vehicle tells: telemetry, or a TIMESYNC reply.
+    fn take(&mut self, m: &MavMessage) {
+        if let MavMessage::TIMESYNC(t) = m {
+            self.latency.on_timesync(self.target.0, t, 0);
+        }
+        self.tel.update(m);
+    }
+
+    /// The companion's wind estimate now.
+    pub fn wind_estimate(&self) -> Option<crate::wind::WindEstimate> {
+        self.wind_est.estimate()
+    }
+
+    /// The episode's TIMESYNC samples of the link latency, ms (`link_latency` auto).
+    pub fn latency_samples(&self) -> &[f64] {
+        self.latency.samples()
+    }
+
+    /// The link latency compensated now, ms.
+    pub fn compensated_latency_ms(&self) -> f64 {
+        self.mission
+            .as_ref()
+            .map_or(0.0, |m| m.rules.link_latency_ms)
     }
 
     /// Sends a command and waits for its ack (3 tries on a link).
@@ -548,7 +594,7 @@ impl<P: Port> Env<P> {
             }
         }
         while let Some(m) = self.port.try_recv() {
-            self.tel.update(&m);
+            self.take(&m);
         }
         Ok(())
     }
@@ -641,9 +687,11 @@ impl<P: Port> Env<P> {
         let mut rules = Rules::episode(&self.cfg.preset);
         rules.failsafes = self.cfg.failsafes;
         rules.release_lead_ms = self.cfg.release_lead_ms;
-        rules.link_latency_ms = self.cfg.link_latency_ms;
+        self.latency = LatencyEstimator::new(Clock::Vehicle, self.target.0, OWN.system_id as u8);
+        rules.link_latency_ms = self.cfg.link_latency.compensate_ms(&self.latency, 1.0);
         let mut m = Mission::new(geom, rules, Some(task), &k);
         self.wind_mean = mdp::MeanWind::new(mdp::WIND_MEAN_TAU_S);
+        self.wind_est = WindEstimator::new();
         self.follow(&mut m.geom, &k);
         self.k_tel = k;
         let k = m.seen(&k);
@@ -660,10 +708,17 @@ impl<P: Port> Env<P> {
         if let Some(t) = self.tel.wind_time_ms {
             self.wind_mean.update(self.tel.wind_ne, t);
         }
-        let wind = self
-            .cfg
-            .impact_model
-            .follow_wind(self.tel.wind_ne, &self.wind_mean);
+        self.wind_est.update(
+            k.time_ms,
+            [k.vn, k.ve],
+            self.tel.yaw,
+            self.tel.airspeed,
+            self.tel.wind_time_ms.map(|_| self.tel.wind_ne),
+        );
+        let wind =
+            self.cfg
+                .impact_model
+                .follow_wind(self.tel.wind_ne, &self.wind_mean, &self.wind_est);
         if let (Some(wind), Some(home)) = (wind, self.tel.home) {
             g.follow(k, wind, &self.cfg.preset, home.geo.alt_m);
         }
@@ -737,6 +792,12 @@ impl<P: Port> Env<P> {
         let before = self.tel.time_ms();
         let mut end = None;
         let mut release_err = None;
+        if self.cfg.link_latency.measures() {
+            // As `fly` in lockstep: one round trip per step, stamped on the vehicle's clock.
+            let now_ns = before.map_or(0, |t| t as i64 * 1_000_000);
+            let req = self.latency.request(now_ns, self.target.1);
+            self.port.send(&req)?;
+        }
         match m.plan(&k) {
             StepPlan::Release {
                 substeps,
@@ -761,6 +822,7 @@ impl<P: Port> Env<P> {
             .ok_or_else(|| EnvError::Vehicle("no position".into()))?;
         let kt = self.k_tel;
         self.follow(&mut m.geom, &kt);
+        m.rules.link_latency_ms = self.cfg.link_latency.compensate_ms(&self.latency, 1.0);
         let k2 = m.seen(&self.k_tel);
         let d2 = derive(&k2, &m.geom);
         let mut truncated = false;

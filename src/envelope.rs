@@ -12,6 +12,7 @@
 use crate::env::ImpactModel;
 use crate::eval::{evaluate, EvalConfig, EvalError, EvalTask, PolicySource};
 use crate::expert::{Guide, TANGENT_MARGIN_TURN_RADII};
+use crate::latency::LinkLatency;
 use crate::output::{self, EpisodeRow, Outcome};
 use serde::{Deserialize, Serialize};
 use skydrop_sitl::envelope::MAX_LATENCY_MS;
@@ -35,6 +36,15 @@ pub struct Grid {
     pub latency_ms: Vec<f64>,
     /// Turn efficiencies (SIM_ETA_TURN).
     pub eta_turn: Vec<f64>,
+    /// Latency jitters, ms (SIM_LAT_JITTER: each message's delay is the latency plus a draw
+    /// from U[0, J]); absent in a grid file: [0], no jitter.
+    #[serde(default = "no_jitter")]
+    pub latency_jitter_ms: Vec<f64>,
+}
+
+/// A grid file without `latency_jitter_ms`: no jitter.
+fn no_jitter() -> Vec<f64> {
+    vec![0.0]
 }
 
 impl Grid {
@@ -52,6 +62,7 @@ impl Grid {
             gust_std_m_s: vec![0.0, gust],
             latency_ms: vec![0.0, 150.0],
             eta_turn: vec![0.6, 1.0],
+            latency_jitter_ms: no_jitter(),
         }
     }
 
@@ -68,12 +79,18 @@ impl Grid {
 
     /// Every list non-empty, every value finite and in its range.
     pub fn check(&self) -> Result<(), String> {
-        let lists: [(&str, &Vec<f64>, f64, f64); 5] = [
+        let lists: [(&str, &Vec<f64>, f64, f64); 6] = [
             ("wind_speed_m_s", &self.wind_speed_m_s, 0.0, 100.0),
             ("wind_from_deg", &self.wind_from_deg, 0.0, 360.0),
             ("gust_std_m_s", &self.gust_std_m_s, 0.0, 50.0),
             ("latency_ms", &self.latency_ms, 0.0, MAX_LATENCY_MS),
             ("eta_turn", &self.eta_turn, 0.05, 2.0),
+            (
+                "latency_jitter_ms",
+                &self.latency_jitter_ms,
+                0.0,
+                MAX_LATENCY_MS,
+            ),
         ];
         for (name, v, lo, hi) in lists {
             if v.is_empty() {
@@ -89,7 +106,7 @@ impl Grid {
         Ok(())
     }
 
-    /// The cells, in order: eta_turn, latency, gust, then the wind (calm first).
+    /// The cells, in order: eta_turn, latency, jitter, gust, then the wind (calm first).
     pub fn cells(&self) -> Vec<Cell> {
         let mut winds: Vec<(f64, f64)> = Vec::new();
         for &s in &self.wind_speed_m_s {
@@ -103,15 +120,18 @@ impl Grid {
         let mut out = Vec::new();
         for &eta in &self.eta_turn {
             for &lat in &self.latency_ms {
-                for &gust in &self.gust_std_m_s {
-                    for &(s, d) in &winds {
-                        out.push(Cell {
-                            wind_speed_m_s: s,
-                            wind_from_deg: d,
-                            gust_std_m_s: gust,
-                            latency_ms: lat,
-                            eta_turn: eta,
-                        });
+                for &jit in &self.latency_jitter_ms {
+                    for &gust in &self.gust_std_m_s {
+                        for &(s, d) in &winds {
+                            out.push(Cell {
+                                wind_speed_m_s: s,
+                                wind_from_deg: d,
+                                gust_std_m_s: gust,
+                                latency_ms: lat,
+                                eta_turn: eta,
+                                latency_jitter_ms: jit,
+                            });
+                        }
                     }
                 }
             }
@@ -133,6 +153,9 @@ pub struct Cell {
     pub latency_ms: f64,
     /// Turn efficiency.
     pub eta_turn: f64,
+    /// Latency jitter, ms.
+    #[serde(default)]
+    pub latency_jitter_ms: f64,
 }
 
 impl Cell {
@@ -143,6 +166,7 @@ impl Cell {
             wind_ne_m_s: wind_ne_from(self.wind_speed_m_s, self.wind_from_deg),
             gust_std_m_s: self.gust_std_m_s,
             latency_ms: self.latency_ms,
+            latency_jitter_ms: self.latency_jitter_ms,
             ..SimParams::default()
         }
     }
@@ -156,10 +180,16 @@ impl Cell {
         }
     }
 
-    /// The rest of the condition as text: `gust 1, 150 ms, eta 0.6`.
+    /// The rest of the condition as text: `gust 1, 150 ms, eta 0.6` (`150+40 ms` with a
+    /// jitter).
     pub fn rest_label(&self) -> String {
+        let jitter = if self.latency_jitter_ms > 0.0 {
+            format!("+{}", self.latency_jitter_ms)
+        } else {
+            String::new()
+        };
         format!(
-            "gust {}, {} ms, eta {}",
+            "gust {}, {}{jitter} ms, eta {}",
             self.gust_std_m_s, self.latency_ms, self.eta_turn
         )
     }
@@ -209,8 +239,9 @@ pub struct EnvelopeConfig {
     pub threads: usize,
     /// The companion's release lead in every cell (`auto`: twice the cell's latency).
     pub release_lead: CellMs,
-    /// The link latency the companion compensates in every cell (`auto`: the cell's).
-    pub link_latency: CellMs,
+    /// The link latency the companion compensates in every cell: measured (`auto`), the
+    /// cell's told (`cell`), or fixed.
+    pub link_latency: CellLatency,
     /// The companion's impact predictor in every cell (`--impact-model`).
     pub impact_model: ImpactModel,
     /// The air a payload falls through in every cell (`--gust-fall`).
@@ -248,6 +279,46 @@ impl CellMs {
             Err(_) => Err(format!(
                 "`{s}`: `auto` (from each cell's latency) or whole ms (0 and up)"
             )),
+        }
+    }
+}
+
+/// `--link-latency-ms` of `envelope`: what the companion compensates in each cell.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CellLatency {
+    /// Measured by TIMESYNC in every mission, as `fly` measures a real link (`auto`, the
+    /// default): nothing is told.
+    Measured,
+    /// Told each cell's SIM_LATENCY_MS (`cell`; what `auto` meant before the companion
+    /// measured the latency itself, so the envelopes run before then re-fly as they ran).
+    Cell,
+    /// The same in every cell, ms (0: no compensation).
+    Fixed(f64),
+}
+
+impl CellLatency {
+    /// Parses `auto`, `cell` or whole ms.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        let t = s.trim();
+        if t.eq_ignore_ascii_case("cell") {
+            return Ok(CellLatency::Cell);
+        }
+        match CellMs::parse(t) {
+            Ok(CellMs::Auto) => Ok(CellLatency::Measured),
+            Ok(CellMs::Fixed(ms)) => Ok(CellLatency::Fixed(ms)),
+            Err(_) => Err(format!(
+                "`{s}`: `auto` (measured by TIMESYNC), `cell` (each cell's latency, told) or \
+                 whole ms (0 and up)"
+            )),
+        }
+    }
+
+    /// The companion's setting in a cell of `latency_ms`.
+    pub fn setting(self, latency_ms: f64) -> LinkLatency {
+        match self {
+            CellLatency::Measured => LinkLatency::Auto,
+            CellLatency::Cell => LinkLatency::Fixed(latency_ms),
+            CellLatency::Fixed(ms) => LinkLatency::Fixed(ms),
         }
     }
 }
@@ -305,8 +376,8 @@ pub struct EnvelopeRow {
     /// The companion's release lead in this cell, ms (absent in files written before it: 0).
     #[serde(default)]
     pub release_lead_ms: f64,
-    /// The link latency the companion compensated in this cell, ms (absent in files written
-    /// before it: 0).
+    /// The link latency the companion compensated in this cell, ms (measured: the median over
+    /// the missions at their ends; absent in files written before it: 0).
     #[serde(default)]
     pub link_latency_ms: f64,
     /// The companion's impact predictor in this cell, `cached`, `live` or `live-mean`
@@ -332,6 +403,17 @@ pub struct EnvelopeRow {
     /// absent in files written before it: `held`, the default of then).
     #[serde(default = "held_before_the_column")]
     pub gust_fall: GustFall,
+    /// The setting: `auto` (measured by TIMESYNC) or the fixed ms (absent in files written
+    /// before the companion measured it: empty, a fixed value).
+    #[serde(default)]
+    pub link_latency_setting: String,
+    /// Measured one-way link latency, the median over the missions' medians, ms (empty when
+    /// not measured).
+    #[serde(default)]
+    pub link_latency_measured_ms: Option<f64>,
+    /// Latency jitter of the cell, ms (SIM_LAT_JITTER; absent in files written before it: 0).
+    #[serde(default)]
+    pub latency_jitter_ms: f64,
 }
 
 /// An envelope.csv written before its `gust_fall` column was flown with the held gust.
@@ -372,6 +454,7 @@ impl EnvelopeRow {
             gust_std_m_s: self.gust_std_m_s,
             latency_ms: self.latency_ms,
             eta_turn: self.eta_turn,
+            latency_jitter_ms: self.latency_jitter_ms,
         }
     }
 }
@@ -386,7 +469,7 @@ pub fn run(
     let mut rows = Vec::with_capacity(total);
     for (i, cell) in cells.iter().enumerate() {
         let lead_ms = c.release_lead.ms(auto_release_lead_ms(cell.latency_ms));
-        let link_ms = c.link_latency.ms(cell.latency_ms);
+        let link = c.link_latency.setting(cell.latency_ms);
         let first = rows.len();
         let mut episodes: Vec<Vec<EpisodeRow>> = Vec::with_capacity(c.policies.len());
         for p in &c.policies {
@@ -405,7 +488,7 @@ pub fn run(
                     ..cell.sim()
                 },
                 release_lead_ms: lead_ms,
-                link_latency_ms: link_ms,
+                link_latency: link,
                 impact_model: c.impact_model,
             })?;
             let s = &e.summary;
@@ -439,7 +522,10 @@ pub fn run(
                 out_of_area: count(Outcome::OutOfArea),
                 other_failures: failed - named,
                 release_lead_ms: lead_ms,
-                link_latency_ms: link_ms,
+                link_latency_ms: s.companion.link_latency_ms.compensated,
+                link_latency_setting: link.to_string(),
+                link_latency_measured_ms: s.companion.link_latency_ms.measured_median,
+                latency_jitter_ms: cell.latency_jitter_ms,
                 impact_model: c.impact_model,
                 gust_fall: c.gust_fall,
                 paired_missions: None,
@@ -559,6 +645,13 @@ fn companion_notes(rows: &[EnvelopeRow]) -> String {
         "The companion releases twice each cell's latency early",
         |ms| format!("The companion releases {ms} ms early in every cell"),
     );
+    let measured = (!rows.is_empty() && rows.iter().all(|r| r.link_latency_setting == "auto"))
+        .then(|| {
+            "The companion measures the link latency by TIMESYNC in every mission and \
+             compensates what it measures (`--link-latency-ms auto`): envelope.csv's \
+             `link_latency_measured_ms`.\n"
+                .to_string()
+        });
     let link = setting_note(
         rows,
         |r| r.link_latency_ms,
@@ -584,6 +677,12 @@ fn companion_notes(rows: &[EnvelopeRow]) -> String {
              low-pass filtered ({:.0} s) and the fall recomputed (`--impact-model live-mean`).\n",
             crate::mdp::WIND_MEAN_TAU_S
         )),
+        Some(ImpactModel::Estimated) => Some(
+            "The impact predictor follows the vehicle in the companion's own mean-wind \
+             estimate: the wind triangle (ground velocity, heading, airspeed) fused with WIND \
+             over a 300 s window, and the fall recomputed (`--impact-model estimated`).\n"
+                .to_string(),
+        ),
         Some(ImpactModel::Cached) | None => None,
     };
     let fall = flag_note(
@@ -593,6 +692,7 @@ fn companion_notes(rows: &[EnvelopeRow]) -> String {
          not the release instant's gust held for the whole fall.\n",
         "`--gust-fall` differs between cells (envelope.csv's `gust_fall`).\n",
     );
+    let link = measured.or(link);
     lead.into_iter()
         .chain(link)
         .chain(impact)
@@ -684,11 +784,17 @@ pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
         let Some(c) = rows.iter().find(|r| r.cell == cell).map(|r| r.cell()) else {
             continue;
         };
+        // A jittered latency reads `150+40` (the delay drawn in [150, 190] ms).
+        let latency = if c.latency_jitter_ms > 0.0 {
+            format!("{}+{}", c.latency_ms, c.latency_jitter_ms)
+        } else {
+            c.latency_ms.to_string()
+        };
         t.push_str(&format!(
             "| {} | {} | {} | {} |",
             c.wind_label(),
             c.gust_std_m_s,
-            c.latency_ms,
+            latency,
             c.eta_turn
         ));
         for p in &policies {
@@ -827,6 +933,9 @@ mod tests {
             other_failures: 0,
             release_lead_ms: 0.0,
             link_latency_ms: 0.0,
+            link_latency_setting: String::new(),
+            link_latency_measured_ms: None,
+            latency_jitter_ms: 0.0,
             impact_model: ImpactModel::Cached,
             gust_fall: GustFall::Held,
         }
@@ -897,6 +1006,9 @@ mod tests {
         // link latency and the release lead columns too.
         let mut old = text.clone();
         for gone in [
+            "latency_jitter_ms",
+            "link_latency_measured_ms",
+            "link_latency_setting",
             "gust_fall",
             "expert_flight_time_paired_median_s",
             "flight_time_paired_median_s",
@@ -994,6 +1106,9 @@ mod tests {
             real_impact_n_m: None,
             real_impact_e_m: None,
             fall_time_s: None,
+            latency_measured_median_ms: None,
+            latency_measured_p95_ms: None,
+            latency_compensated_ms: 0.0,
         }
     }
 

@@ -90,8 +90,8 @@ pub struct EvalConfig {
     pub sim: skydrop_sitl::scenario::SimParams,
     /// Release this many ms before the predicted instant (`--release-lead-ms`, as `fly`).
     pub release_lead_ms: f64,
-    /// The link latency the companion compensates, ms (`--link-latency-ms`, as `fly`).
-    pub link_latency_ms: f64,
+    /// The link latency the companion compensates (`--link-latency-ms auto|MS`, as `fly`).
+    pub link_latency: crate::latency::LinkLatency,
     /// The impact predictor (`--impact-model`, as `fly`).
     pub impact_model: crate::env::ImpactModel,
 }
@@ -278,6 +278,8 @@ fn policies(c: &EvalConfig, cfg: &PresetConfig) -> Result<Policies, EvalError> {
 struct Episode {
     row: EpisodeRow,
     track: Option<TrackRecord>,
+    /// TIMESYNC samples of the episode.
+    latency_samples: u64,
 }
 
 fn fly_episode<P: Port>(
@@ -383,6 +385,11 @@ fn fly_episode<P: Port>(
         track.push([k.n, k.e]);
     }
     let success = outcome == output::Outcome::Success;
+    let lat = crate::latency::LatencyReport::of_samples(
+        c.link_latency,
+        env.latency_samples(),
+        env.compensated_latency_ms(),
+    );
     let flight_time_s = k.time_ms.saturating_sub(t0) as f64 / 1000.0;
     let row = EpisodeRow {
         episode: i,
@@ -405,6 +412,9 @@ fn fly_episode<P: Port>(
         real_impact_n_m: reported.map(|r| r[0]),
         real_impact_e_m: reported.map(|r| r[1]),
         fall_time_s,
+        latency_measured_median_ms: lat.measured_median,
+        latency_measured_p95_ms: lat.measured_p95,
+        latency_compensated_ms: lat.compensated,
     };
     let track = keep_track.then(|| {
         let g = env.geom();
@@ -418,7 +428,11 @@ fn fly_episode<P: Port>(
             impact,
         }
     });
-    Ok(Episode { row, track })
+    Ok(Episode {
+        row,
+        track,
+        latency_samples: lat.samples,
+    })
 }
 
 fn env_config(c: &EvalConfig) -> EnvConfig {
@@ -430,7 +444,7 @@ fn env_config(c: &EvalConfig) -> EnvConfig {
     let mut e = EnvConfig::new(c.preset, task, RewardParams::default());
     e.sim = c.sim.clone();
     e.release_lead_ms = c.release_lead_ms;
-    e.link_latency_ms = c.link_latency_ms;
+    e.link_latency = c.link_latency;
     e.impact_model = c.impact_model;
     if c.task == EvalTask::Mission {
         e.failsafes = Some(crate::mission::Failsafes {
@@ -539,7 +553,18 @@ pub fn evaluate(c: &EvalConfig) -> Result<EvalResult, EvalError> {
         seed_base: c.seed_base,
         companion: CompanionSettings {
             impact_model: c.impact_model,
-            link_latency_ms: c.link_latency_ms,
+            link_latency_ms: crate::latency::LatencyReport::of_episodes(
+                c.link_latency,
+                eps.iter().map(|e| {
+                    let r = &e.row;
+                    (
+                        r.latency_measured_median_ms,
+                        r.latency_measured_p95_ms,
+                        r.latency_compensated_ms,
+                        e.latency_samples,
+                    )
+                }),
+            ),
             release_lead_ms: c.release_lead_ms,
         },
         sim: c.link.is_none().then(|| c.sim.clone()),

@@ -4,6 +4,8 @@
 //! Companion (flies a mission over any MAVLink link):
 //! - [`link`]: connection strings (udpin/udpout/tcp/tcpin/serial), the session (receive and
 //!   heartbeat tasks, tlog, command/ack helpers).
+//! - [`latency`]: the link latency measured by TIMESYNC round trips (`--link-latency-ms auto`).
+//! - [`wind`]: the companion's own wind estimate (wind triangle fused with WIND).
 //! - [`telemetry`]: vehicle state in local NED from what the autopilot sends.
 //! - [`mission`]: the mission written once (download, geometry, decision marks, lockstep step
 //!   plan, simulator commands, impact deadline, verdict), driven by the fly loop and the envs.
@@ -31,6 +33,7 @@ pub mod env;
 pub mod envelope;
 pub mod eval;
 pub mod expert;
+pub mod latency;
 pub mod link;
 pub mod mdp;
 pub mod mission;
@@ -41,3 +44,4 @@ pub mod shipped;
 pub mod td3;
 pub mod telemetry;
 pub mod train;
+pub mod wind;

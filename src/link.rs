@@ -5,6 +5,7 @@
 //! `udpout:HOST:PORT` (send first), `udp:ADDR:PORT` (= udpin, as pymavlink), `tcpin:ADDR:PORT`,
 //! `tcp:HOST:PORT` / `tcpout:HOST:PORT` (connect), `serial:PATH:BAUD`.
 
+use crate::latency::{Clock, LatencyEstimator};
 use crate::output::tlog::TlogWriter;
 use crate::telemetry::Telemetry;
 use mavlink::dialects::ardupilotmega::*;
@@ -242,7 +243,8 @@ pub struct Session {
     /// The connection, shared with the receive and heartbeat tasks.
     conn: Transport,
     /// Messages from the receive task.
-    rx: mpsc::Receiver<(MavHeader, MavMessage)>,
+    /// Messages from the receive task, with the instant each arrived (TIMESYNC round trips).
+    rx: mpsc::Receiver<(MavHeader, MavMessage, Instant)>,
     /// What we know of the vehicle.
     pub tel: Telemetry,
     /// Our own header (sysid, compid); the sequence lives in `seq`.
@@ -259,6 +261,11 @@ pub struct Session {
     pub sent_setpoints: u64,
     /// Background tasks to stop on drop.
     tasks: Vec<tokio::task::JoinHandle<()>>,
+    /// The link latency from TIMESYNC round trips ([`Session::timesync`] sends, [`Session::next`]
+    /// reads the replies).
+    pub latency: LatencyEstimator,
+    /// The origin of the companion's own clock (TIMESYNC ts1 on a real-time link).
+    epoch: Instant,
 }
 
 impl Drop for Session {
@@ -337,7 +344,7 @@ impl Session {
                                     {
                                         ru.set_peer(from);
                                     }
-                                    if tx.send((h, m)).await.is_err() {
+                                    if tx.send((h, m, Instant::now())).await.is_err() {
                                         return;
                                     }
                                 }
@@ -367,7 +374,7 @@ impl Session {
                                 if !gate.pass(&h, &m) {
                                     continue;
                                 }
-                                if tx.send((h, m)).await.is_err() {
+                                if tx.send((h, m, Instant::now())).await.is_err() {
                                     break;
                                 }
                             }
@@ -415,6 +422,8 @@ impl Session {
             last_heartbeat: Instant::now(),
             sent_setpoints: 0,
             tasks: vec![recv, hb],
+            latency: LatencyEstimator::new(Clock::Wall, 1, sysid),
+            epoch: Instant::now(),
         })
     }
 
@@ -439,7 +448,7 @@ impl Session {
     pub async fn next(&mut self, wait: Duration) -> Option<MavMessage> {
         let deadline = tokio::time::Instant::now() + wait;
         loop {
-            let (h, m) = tokio::time::timeout_at(deadline, self.rx.recv())
+            let (h, m, at) = tokio::time::timeout_at(deadline, self.rx.recv())
                 .await
                 .ok()??;
             if let Some(t) = self.tlog.as_mut() {
@@ -453,6 +462,7 @@ impl Session {
                 }
                 if self.tel.heartbeats == 0 {
                     self.target = (h.system_id as u8, h.component_id);
+                    self.latency.set_target(self.target.0);
                 }
                 if (h.system_id as u8, h.component_id) != self.target {
                     continue;
@@ -461,9 +471,40 @@ impl Session {
             } else if self.tel.heartbeats > 0 && h.system_id as u8 != self.target.0 {
                 continue;
             }
+            if let MavMessage::TIMESYNC(t) = &m {
+                let now_ns = self.clock_ns(at);
+                self.latency.on_timesync(h.system_id as u8, t, now_ns);
+            }
             self.tel.update(&m);
             return Some(m);
         }
+    }
+
+    /// The companion's clock at `at`, ns: wall time since the session opened, or on a
+    /// lockstep vehicle ([`Clock::Vehicle`]) the vehicle time of the newest telemetry.
+    fn clock_ns(&self, at: Instant) -> i64 {
+        match self.latency.clock() {
+            Clock::Wall => i64::try_from(at.saturating_duration_since(self.epoch).as_nanos())
+                .unwrap_or(i64::MAX),
+            Clock::Vehicle => {
+                i64::try_from(self.tel.time_ms().unwrap_or(0)).unwrap_or(i64::MAX / 1_000_000)
+                    * 1_000_000
+            }
+        }
+    }
+
+    /// Stamps the TIMESYNC requests with the vehicle's clock (a lockstep SITL the companion
+    /// advances) instead of the wall's.
+    pub fn set_lockstep_clock(&mut self) {
+        self.latency =
+            LatencyEstimator::new(Clock::Vehicle, self.target.0, self.own.system_id as u8);
+    }
+
+    /// Sends one TIMESYNC request (the latency measurement).
+    pub async fn timesync(&mut self) {
+        let now = self.clock_ns(Instant::now());
+        let m = self.latency.request(now, self.target.1);
+        self.send(&m).await;
     }
 
     /// Whether messages are queued (received, not yet read).

@@ -85,6 +85,8 @@ pub struct Telemetry {
     pub fixes: u64,
     /// Roll, rad (ATTITUDE).
     pub roll: f64,
+    /// Heading (yaw), rad, from ATTITUDE: with the airspeed, the wind triangle's air vector.
+    pub yaw: Option<f64>,
     /// Vehicle clock of the last ATTITUDE, ms, unwrapped (lockstep waits for a whole burst).
     pub roll_time_ms: Option<u64>,
     /// The newest time_boot_ms seen and its unwrapped value ([`Telemetry::unwrap_ms`]).
@@ -137,6 +139,9 @@ impl Telemetry {
             MavMessage::ATTITUDE(a) if a.roll.is_finite() => {
                 self.roll = a.roll as f64;
                 self.roll_time_ms = Some(self.unwrap_ms(a.time_boot_ms));
+                if a.yaw.is_finite() {
+                    self.yaw = Some(a.yaw as f64);
+                }
             }
             MavMessage::VFR_HUD(v) if v.airspeed.is_finite() => {
                 self.airspeed = Some(v.airspeed as f64);

@@ -115,7 +115,10 @@ fn demo_ends_by_itself_with_the_outputs() {
         assert!(r.get(k).is_some(), "result.json lacks {k}");
     }
     assert_eq!(r["impact_model"], "live-mean", "fly's default predictor");
-    assert_eq!(r["link_latency_ms"], 0);
+    // Measured by TIMESYNC (the default): the lockstep SITL has no latency.
+    assert_eq!(r["link_latency_ms"]["setting"], "auto");
+    assert_eq!(r["link_latency_ms"]["measured_median"], 0.0);
+    assert_eq!(r["link_latency_ms"]["compensated"], 0.0);
     assert_eq!(r["outcome"], "success");
     assert_eq!(r["impact_error_source"], "vehicle");
     assert_eq!(r["seed"], 4);
@@ -318,12 +321,24 @@ fn envelope_flags_change_the_flight_and_are_checked() {
             .and_then(|v| v.parse::<f64>().ok())
             .expect("median")
     };
-    // 150 ms each way at ~24 m/s: the unaware expert releases about 7 m late.
+    // 150 ms each way at ~24 m/s: the unaware expert (compensation off) releases about 7 m
+    // late.
     let calm = mission(&[]);
-    let late = mission(&["--latency-ms", "150"]);
+    let late = mission(&["--latency-ms", "150", "--link-latency-ms", "0"]);
     assert!(calm < 1.0 && late > 5.0, "{calm} vs {late}");
+    // By default the companion measures the latency by TIMESYNC and compensates it: the
+    // calm-day aim, with nothing told.
+    let measured = mission(&["--latency-ms", "150"]);
+    assert!(measured < calm + 0.1, "{measured} vs {calm}");
     // Releasing 2L early (`fly --release-lead-ms`) gives the precision back.
-    let led = mission(&["--latency-ms", "150", "--release-lead-ms", "300"]);
+    let led = mission(&[
+        "--latency-ms",
+        "150",
+        "--link-latency-ms",
+        "0",
+        "--release-lead-ms",
+        "300",
+    ]);
     assert!(led < 1.5, "{led} vs {late}");
     // Compensating the latency (`--link-latency-ms`: decide and release from the state
     // predicted for when a command acts) gives the calm-day aim back, where a lead alone
@@ -366,7 +381,14 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
     .expect("grid");
     let out = dir.path().join("env");
     let o = envelope(
-        &["--episodes", "5", "--policies", "expert,tangent"],
+        &[
+            "--episodes",
+            "5",
+            "--policies",
+            "expert,tangent",
+            "--link-latency-ms",
+            "0",
+        ],
         Some(&grid),
         &out,
     );
@@ -389,7 +411,7 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
             > 10_000
     );
     // Cells run eta, latency, gust, then the wind: cell 2 is calm at 150 ms. Latency costs
-    // the expert precision; the rows say so.
+    // the uncompensated expert precision; the rows say so.
     let rows: Vec<Vec<String>> = csv
         .lines()
         .skip(1)
@@ -436,12 +458,17 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
         "wind_speed_m_s = [0]\nwind_from_deg = [0]\ngust_std_m_s = [0]\nlatency_ms = [0, 150]\neta_turn = [1.0]\n",
     )
     .expect("grid");
-    // Five expert missions per cell with `FLAG auto`, into OUT: envelope.csv's text.
-    let expert_auto = |flag: &str, out: &Path| {
-        let args = ["--episodes", "5", "--policies", "expert", flag, "auto"];
+    // Five expert missions per cell with `FLAG VALUE` (and the link latency uncompensated
+    // unless FLAG sets it), into OUT: envelope.csv's text.
+    let expert_with = |flag: &str, value: &str, out: &Path| {
+        let mut args = vec!["--episodes", "5", "--policies", "expert", flag, value];
+        if flag != "--link-latency-ms" {
+            args.extend(["--link-latency-ms", "0"]);
+        }
         assert_code(&envelope(&args, Some(&grid), out), 0);
         std::fs::read_to_string(out.join("envelope.csv")).expect("csv")
     };
+    let expert_auto = |flag: &str, out: &Path| expert_with(flag, "auto", out);
     fn rows_of(csv: &str) -> Vec<Vec<&str>> {
         csv.lines()
             .skip(1)
@@ -461,12 +488,18 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
     assert!(led_impact < 1.5 && led_impact < impact("2") - 3.0, "{csv}");
     let md = std::fs::read_to_string(led.join("envelope.md")).expect("md");
     assert!(md.contains("`--release-lead-ms auto`"), "{md}");
-    // `--link-latency-ms auto` compensates each cell's latency: the aim is the calm cell's.
+    // `--link-latency-ms auto` measures each cell's latency by TIMESYNC (150 ms flies as 8
+    // whole 20 ms steps) and compensates it: the aim is the calm cell's.
     let comp = dir.path().join("comp");
     let csv = expert_auto("--link-latency-ms", &comp);
-    let link = col("link_latency_ms");
+    let (link, measured) = (col("link_latency_ms"), col("link_latency_measured_ms"));
     let rows = rows_of(&csv);
-    assert_eq!((rows[0][link], rows[1][link]), ("0.0", "150.0"), "{csv}");
+    assert_eq!((rows[0][link], rows[1][link]), ("0.0", "160.0"), "{csv}");
+    assert_eq!(
+        (rows[0][measured], rows[1][measured]),
+        ("0.0", "160.0"),
+        "{csv}"
+    );
     assert_eq!((rows[0][lead], rows[1][lead]), ("0.0", "0.0"), "{csv}");
     let calm: f64 = rows[0][imp].parse().expect("impact");
     let compensated: f64 = rows[1][imp].parse().expect("impact");
@@ -476,6 +509,15 @@ fn envelope_writes_its_table_figure_and_csv_and_refuses_bad_grids() {
     );
     let md = std::fs::read_to_string(comp.join("envelope.md")).expect("md");
     assert!(md.contains("`--link-latency-ms auto`"), "{md}");
+    assert!(md.contains("measures the link latency by TIMESYNC"), "{md}");
+    // `cell` tells the companion each cell's latency (what `auto` meant before): the same aim.
+    let told = dir.path().join("told");
+    let csv = expert_with("--link-latency-ms", "cell", &told);
+    let rows = rows_of(&csv);
+    assert_eq!((rows[0][link], rows[1][link]), ("0.0", "150.0"), "{csv}");
+    assert_eq!(rows[1][measured], "", "{csv}");
+    let told_impact: f64 = rows[1][imp].parse().expect("impact");
+    assert!((told_impact - compensated).abs() < 0.05, "{csv}");
     for bad in ["--release-lead-ms", "--link-latency-ms"] {
         let o = envelope(&[bad, "soon"], None, &led);
         assert_code(&o, 2);

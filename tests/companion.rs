@@ -800,3 +800,148 @@ async fn the_release_state_in_result_json_judges_the_impact_the_sitl_reports() {
         "judged {imp:?} vs reported {rep:?}: {miss} m apart"
     );
 }
+
+/// A UDP relay between the companion and a lockstep SITL that meddles with TIMESYNC: every
+/// reply from the vehicle comes twice, followed by a forged reply from another system, one
+/// with a ts1 never sent, one addressed to another GCS and a vehicle-initiated request; and
+/// after `jump_after` replies it sets SIM_LATENCY_MS to `jump_ms` (a latency that jumps
+/// mid-flight).
+async fn meddling_relay(
+    to: std::net::SocketAddr,
+    jump_after: u64,
+    jump_ms: f32,
+) -> std::net::SocketAddr {
+    let front = Arc::new(tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    let back = Arc::new(tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    back.connect(to).await.unwrap();
+    let addr = front.local_addr().unwrap();
+    let peer: Arc<tokio::sync::Mutex<Option<std::net::SocketAddr>>> = Default::default();
+    let (f, b, p) = (front.clone(), back.clone(), peer.clone());
+    tokio::spawn(async move {
+        let mut buf = vec![0u8; 65536];
+        while let Ok((n, from)) = f.recv_from(&mut buf).await {
+            *p.lock().await = Some(from);
+            let _ = b.send(&buf[..n]).await;
+        }
+    });
+    tokio::spawn(async move {
+        let mut buf = vec![0u8; 65536];
+        let mut replies = 0u64;
+        let frame = |sys: u8, m: &MavMessage| {
+            let h = MavHeader {
+                system_id: sys as u32,
+                component_id: 1,
+                sequence: 0,
+            };
+            skydrop::link::frame_bytes(&h, m)
+        };
+        while let Ok(n) = back.recv(&mut buf).await {
+            let Some(to) = *peer.lock().await else {
+                continue;
+            };
+            let _ = front.send_to(&buf[..n], to).await;
+            let mut r = mavlink::MavlinkReader::new(&buf[..n]);
+            while let Ok((h, m)) = r.read_any_message::<MavMessage>() {
+                let MavMessage::TIMESYNC(t) = m else {
+                    continue;
+                };
+                replies += 1;
+                let sys = h.system_id as u8;
+                let forged = |tc1: i64, ts1: i64, target_system: u8| {
+                    MavMessage::TIMESYNC(TIMESYNC_DATA {
+                        tc1,
+                        ts1,
+                        target_system,
+                        target_component: 0,
+                    })
+                };
+                for bytes in [
+                    buf[..n].to_vec(),
+                    frame(42, &forged(t.tc1 + 900_000_000, t.ts1, 0)),
+                    frame(sys, &forged(t.tc1, t.ts1 + 7, 0)),
+                    frame(sys, &forged(t.tc1 + 900_000_000, t.ts1, 200)),
+                    frame(sys, &forged(0, t.tc1, 0)),
+                ] {
+                    let _ = front.send_to(&bytes, to).await;
+                }
+                if replies == jump_after {
+                    let mut id = [0u8; 16];
+                    id[..14].copy_from_slice(b"SIM_LATENCY_MS");
+                    let set = MavMessage::PARAM_SET(PARAM_SET_DATA {
+                        param_value: jump_ms,
+                        target_system: sys,
+                        target_component: 1,
+                        param_id: id.into(),
+                        param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+                    });
+                    let _ = back.send(&frame(250, &set)).await;
+                }
+            }
+        }
+    });
+    addr
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_measured_latency_ignores_meddling_and_follows_a_jump() {
+    let (server, udp) = lockstep_sitl(Preset::Small, 4, None).await;
+    let (stop_tx, srv) = spawn(server);
+    // 60 ms from the start; after 40 replies (20 s of decisions) the link slows to 120 ms.
+    {
+        let mut c = mavlink::connect_async::<MavMessage>(&format!("udpout:{udp}"))
+            .await
+            .expect("param client");
+        c.set_protocol_version(mavlink::MavlinkVersion::V2);
+        let mut id = [0u8; 16];
+        id[..14].copy_from_slice(b"SIM_LATENCY_MS");
+        let h = MavHeader {
+            system_id: 250,
+            component_id: 1,
+            sequence: 0,
+        };
+        let set = MavMessage::PARAM_SET(PARAM_SET_DATA {
+            param_value: 60.0,
+            target_system: 1,
+            target_component: 1,
+            param_id: id.into(),
+            param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+        });
+        c.send(&h, &set).await.expect("send");
+        let got = tokio::time::timeout(Duration::from_secs(5), async {
+            loop {
+                if let Ok((_, MavMessage::PARAM_VALUE(v))) = c.recv().await {
+                    if v.param_value == 60.0 {
+                        break;
+                    }
+                }
+            }
+        })
+        .await;
+        assert!(got.is_ok(), "SIM_LATENCY_MS not set");
+    }
+    let front = meddling_relay(udp, 40, 120.0).await;
+    let s = open(front).await;
+    let pc = Preset::Small.config();
+    let (mut g, mut a) = experts(&pc);
+    let r = tokio::time::timeout(
+        Duration::from_secs(120),
+        fly(s, &cfg(pc.clone(), 4), Some(true), &mut g, &mut a),
+    )
+    .await
+    .expect("in time")
+    .expect("flown");
+    let _ = stop_tx.send(());
+    let _ = srv.await;
+    let lat = r.result.link_latency_ms;
+    // Only the vehicle's own answers counted (uplink on the vehicle clock, whole 20 ms steps):
+    // 60 ms for the first 40, then 120 ms, which the estimate followed to the release.
+    assert_eq!(lat.setting, skydrop::latency::LinkLatency::Auto);
+    assert!(lat.samples > 60, "{lat:?}");
+    assert_eq!(lat.compensated, 120.0, "{lat:?}");
+    assert!(
+        matches!(lat.measured_median, Some(m) if m == 60.0 || m == 120.0),
+        "{lat:?}"
+    );
+    assert_eq!(lat.measured_p95, Some(120.0), "{lat:?}");
+    assert!(r.result.reported_impact_error_m.is_some(), "{:?}", r.result);
+}

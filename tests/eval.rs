@@ -428,7 +428,9 @@ fn the_summary_says_what_was_flown_and_in_what_air() {
         &d.path().join("e.json"),
     );
     assert_eq!(v["impact_model"], "live-mean", "{v}");
-    assert_eq!(v["link_latency_ms"], 100.0, "{v}");
+    assert_eq!(v["link_latency_ms"]["setting"], 100.0, "{v}");
+    assert_eq!(v["link_latency_ms"]["compensated"], 100.0, "{v}");
+    assert!(v["link_latency_ms"]["measured_median"].is_null(), "{v}");
     assert_eq!(v["release_lead_ms"], 0.0, "{v}");
     let sim = &v["sim"];
     assert_eq!(sim["wind_ne_m_s"], serde_json::json!([3.0, -4.0]), "{v}");

@@ -7,6 +7,7 @@ use skydrop::companion::{fly, FlyConfig};
 use skydrop::env::ImpactModel::{Cached, Live, LiveMean};
 use skydrop::eval::{evaluate, EvalConfig, EvalTask, PolicySource};
 use skydrop::expert::Guide;
+use skydrop::latency::LinkLatency;
 use skydrop::link::{Conn, Session};
 use skydrop::mdp::Task;
 use skydrop::output::PolicyKind;
@@ -120,8 +121,10 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
                 Box::new(ExpertPolicy::expert(Task::Aiming, pc.nz_max)),
             )
         };
+        // The companion is told nothing: it measures the latency by TIMESYNC, in the flight
+        // and in the env alike.
         let fc = FlyConfig {
-            link_latency_ms: latency,
+            link_latency: LinkLatency::Auto,
             impact_model: live,
             ..fly_cfg(preset, seed as u64)
         };
@@ -145,7 +148,7 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
             tangent_margin: 1.0,
             sim,
             release_lead_ms: 0.0,
-            link_latency_ms: latency as f64,
+            link_latency: LinkLatency::Auto,
             impact_model: live,
         })
         .expect("evaluated");
@@ -173,7 +176,17 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
         assert_eq!(res.outcome, row.outcome, "{what}");
         // result.json says what the companion flew with.
         assert_eq!(res.impact_model, live, "{what}");
-        assert_eq!(res.link_latency_ms, latency, "{what}");
+        // It measured the SITL's latency (whole 20 ms steps) and compensated it, as the env did.
+        let lat = res.link_latency_ms;
+        assert_eq!(lat.setting, LinkLatency::Auto, "{what}");
+        assert_eq!(lat.measured_median, Some(latency as f64), "{what}");
+        assert_eq!(lat.compensated, latency as f64, "{what}");
+        assert_eq!(
+            row.latency_measured_median_ms,
+            Some(latency as f64),
+            "{what}"
+        );
+        assert_eq!(row.latency_compensated_ms, latency as f64, "{what}");
     }
 }
 

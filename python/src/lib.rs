@@ -94,7 +94,7 @@ fn env_config(
 ) -> PyResult<EnvConfig> {
     let mut c = EnvConfig::new(preset, task, reward);
     c.sim = sim;
-    c.link_latency_ms = link_latency_ms;
+    c.link_latency = skydrop::latency::LinkLatency::Fixed(link_latency_ms);
     c.impact_model = impact_model;
     if let Some(s) = spec {
         if s.task() != task {

@@ -8,12 +8,16 @@
 //! Draws come from ChaCha8 streams of the one seed, so adding a draw to one concern never
 //! changes another: stream 0 geometry, 1 airframe, 2 wind, 3 the aiming start, 5 the gust
 //! strength and 6 the latency (each drawn only when its range is set). Gusts (drawn during
-//! the episode by the flight controller) use stream 4.
+//! the episode by the flight controller) use stream 4; the link latency's jitter
+//! (SIM_LAT_JITTER, drawn per message by the flight controller, only when it is set) streams
+//! 7 (setpoints and releases), 8 (telemetry emissions) and 9 (TIMESYNC, both ways); the
+//! realistic sensor model's noises (SIM_SENSORS 1, see [`crate::sensors`]) stream 10.
 
 use crate::dynamics::Airframe;
 use crate::payload::{self, FallSummary};
 use crate::preset::{Preset, PresetConfig};
 use crate::sensor::Threat;
+use crate::sensors::SensorModel;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -22,6 +26,13 @@ use std::path::Path;
 
 /// RNG stream of the in-episode gusts (see the module doc).
 pub const GUST_STREAM: u64 = 4;
+/// RNG streams of the per-message latency jitter, one per kind of traffic so that one never
+/// shifts another's draws (a telemetry rate or a TIMESYNC does not move the commands'
+/// delays): setpoints and releases, telemetry emissions, TIMESYNC (see the module doc).
+pub const JITTER_STREAMS: [u64; 3] = [7, 8, 9];
+/// RNG stream of the realistic sensor model's noises (nothing is drawn from it with
+/// [`SensorModel::Truth`] or with every noise at 0).
+pub const SENSOR_STREAM: u64 = 10;
 
 /// Which task an episode starts: the long-distance guidance, or aiming from the R_tgt circle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -108,6 +119,97 @@ pub struct SimParams {
     pub latency_ms: f64,
     /// If set, the latency is drawn per episode from U[lo, hi] ms (replacing `latency_ms`).
     pub latency_range_ms: Option<[f64; 2]>,
+    /// Link latency jitter J, ms (SIM_LAT_JITTER): every message waits the latency plus its
+    /// own draw from U[0, J] (whole physics steps, order kept), and every telemetry emission
+    /// describes a state that much older, as over a radio whose delay varies; 0 = a fixed
+    /// delay (nothing drawn, so episodes are as without it).
+    pub latency_jitter_ms: f64,
+    /// What the telemetry reports (SIM_SENSORS): `truth`, the exact state, wind and airspeed
+    /// (the default, nothing drawn), or `realistic`, an ArduPlane-like estimate (see
+    /// [`crate::sensors`]): WIND a wind estimate converging from `wind_est_start_ne_m_s`,
+    /// VFR_HUD a scaled noisy airspeed, the GPS with its errors. Physics and the payload
+    /// always fly the truth.
+    pub sensors: SensorModel,
+    /// Where the realistic wind estimate starts each episode, (N, E) m/s of air velocity
+    /// (SIM_WEST_N0, SIM_WEST_E0).
+    pub wind_est_start_ne_m_s: [f64; 2],
+    /// The wind estimate's time constant in straight flight, s (SIM_WEST_TAU): its error
+    /// decays as exp(-t / tau), (1 + K_TURN |N_z| / N_z max) times faster in a turn.
+    pub wind_est_tau_s: f64,
+    /// Standard deviation of the reported wind's noise per axis, m/s (SIM_WEST_NOISE;
+    /// Gauss-Markov, correlation time 10 s).
+    pub wind_est_noise_m_s: f64,
+    /// Reported airspeed over the true airspeed (SIM_ARSPD_SCALE; ArduPlane's reads a few %
+    /// low).
+    pub airspeed_scale: f64,
+    /// Standard deviation of the reported airspeed's noise, m/s (SIM_ARSPD_NOISE;
+    /// Gauss-Markov, 2 s).
+    pub airspeed_noise_m_s: f64,
+    /// Standard deviation of the GPS position error per axis N, E, m (SIM_GPS_NOISE;
+    /// Gauss-Markov, 20 s; 0 = none, as ArduPlane SITL's default GPS).
+    pub gps_noise_m: f64,
+    /// Standard deviation of the GPS velocity error per axis N, E, m/s (SIM_GPS_VNOISE;
+    /// Gauss-Markov, 2 s; 0 = none).
+    pub gps_vel_noise_m_s: f64,
+    /// Weather that changes (SIM_WSHIFT_EN, SIM_WSHIFT_N/E): if set, the mean wind moves
+    /// linearly from `wind_ne_m_s` (the episode's, drawn or fixed) to this (N, E) m/s, from
+    /// episode time `wind_shift_at_s` over `wind_shift_over_s`. Weather, not a sensor: the
+    /// aircraft, the payload's fall and WIND (true or estimated) all follow it.
+    pub wind_shift_ne_m_s: Option<[f64; 2]>,
+    /// When the wind shift begins, s after the episode's start (SIM_WSHIFT_AT).
+    pub wind_shift_at_s: f64,
+    /// How long the wind shift takes, s (SIM_WSHIFT_T; 0 = a step).
+    pub wind_shift_over_s: f64,
+}
+
+/// A change of the mean wind during an episode (see [`SimParams::wind_shift_ne_m_s`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WindShift {
+    /// The mean wind it ends at, (N, E) m/s.
+    pub to_ne_m_s: [f64; 2],
+    /// When it begins, s of episode time.
+    pub at_s: f64,
+    /// How long it takes, s (0 = a step).
+    pub over_s: f64,
+}
+
+impl WindShift {
+    /// The mean wind at episode time `t_s` of a shift starting from `from`: `from` until
+    /// `at_s`, linear to `to_ne_m_s` over `over_s`, then `to_ne_m_s` (both ends exactly).
+    pub fn mean_at(&self, from: [f64; 2], t_s: f64) -> [f64; 2] {
+        let f = if self.over_s > 0.0 {
+            (t_s - self.at_s) / self.over_s
+        } else if t_s >= self.at_s {
+            1.0
+        } else {
+            0.0
+        };
+        if f <= 0.0 {
+            from
+        } else if f >= 1.0 {
+            self.to_ne_m_s
+        } else {
+            let to = self.to_ne_m_s;
+            [
+                from[0] + f * (to[0] - from[0]),
+                from[1] + f * (to[1] - from[1]),
+            ]
+        }
+    }
+}
+
+impl SimParams {
+    /// The wind shift, if set (a non-finite or negative time is 0).
+    pub fn wind_shift(&self) -> Option<WindShift> {
+        let time = |v: f64| if v.is_finite() { v.max(0.0) } else { 0.0 };
+        self.wind_shift_ne_m_s
+            .filter(|w| w.iter().all(|v| v.is_finite()))
+            .map(|to| WindShift {
+                to_ne_m_s: to,
+                at_s: time(self.wind_shift_at_s),
+                over_s: time(self.wind_shift_over_s),
+            })
+    }
 }
 
 impl Default for SimParams {
@@ -125,6 +227,18 @@ impl Default for SimParams {
             gust_fall: GustFall::Evolving,
             latency_ms: 0.0,
             latency_range_ms: None,
+            latency_jitter_ms: 0.0,
+            sensors: SensorModel::Truth,
+            wind_est_start_ne_m_s: [0.0, 0.0],
+            wind_est_tau_s: 60.0,
+            wind_est_noise_m_s: 0.2,
+            airspeed_scale: 0.97,
+            airspeed_noise_m_s: 0.3,
+            gps_noise_m: 0.0,
+            gps_vel_noise_m_s: 0.0,
+            wind_shift_ne_m_s: None,
+            wind_shift_at_s: 60.0,
+            wind_shift_over_s: 30.0,
         }
     }
 }

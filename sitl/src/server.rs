@@ -6,7 +6,8 @@
 //! same socket, and UDP "in" sockets that answer every address that has spoken to them (each
 //! such peer gets the streams from then on). Every UDP source address is a link of its own.
 //! Replies (acks, params, mission protocol) go to the link the request came from; streams and
-//! events to every link; mission retries to the link where that GCS was last heard. No send or
+//! events to every link; mission retries and TIMESYNC answers delayed by SIM_LATENCY_MS to the
+//! link where that GCS was last heard. No send or
 //! receive error is fatal (ECONNREFUSED on loopback, a vanished client); garbage, truncated
 //! frames, bad CRCs and unknown message ids are skipped by the framing layer.
 //!

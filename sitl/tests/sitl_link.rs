@@ -1030,3 +1030,112 @@ async fn the_binarys_envelope_flags_set_the_sim_parameters() {
     }
     assert_eq!(got, vec![100.0, 0.5, 0.8, 3.0, 6.0]);
 }
+
+impl Client {
+    /// Sends a TIMESYNC request (tc1 = 0) carrying `ts1`.
+    async fn timesync(&mut self, ts1: i64) {
+        self.send(&MavMessage::TIMESYNC(TIMESYNC_DATA {
+            tc1: 0,
+            ts1,
+            target_system: 0,
+            target_component: 0,
+        }))
+        .await;
+    }
+}
+
+fn timesync_in(d: &[MavMessage]) -> Option<TIMESYNC_DATA> {
+    d.iter().find_map(|m| match m {
+        MavMessage::TIMESYNC(t) => Some(t.clone()),
+        _ => None,
+    })
+}
+
+/// TIMESYNC over UDP as ArduPilot answers it: ts1 echoed, tc1 = the vehicle time in ns, the
+/// requester as target; with SIM_LATENCY_MS the answer comes 2 L later, from the stepping.
+#[tokio::test]
+async fn a_timesync_request_over_udp_is_answered_with_ts1_echoed() {
+    let (addrs, _stop) = start(lockstep_config()).await;
+    let mut c = Client::new(addrs.udpin[0]).await;
+    c.advance(5).await; // vehicle time 100 ms
+    c.timesync(0x0123_4567_89ab_cdef).await;
+    let t = c
+        .until(Duration::from_secs(2), |m| match m {
+            MavMessage::TIMESYNC(t) => Some(t.clone()),
+            _ => None,
+        })
+        .await
+        .expect("TIMESYNC answered");
+    assert_eq!(t.ts1, 0x0123_4567_89ab_cdef);
+    assert_eq!(t.tc1, 100_000_000, "5 substeps of 20 ms, in ns");
+    assert_eq!((t.target_system, t.target_component), (255, 190));
+
+    // L = 100 ms: processed 5 substeps after arrival, sent 5 after that, by the advance
+    // that reaches it (routed to where the requester was last heard).
+    let mut cfg = lockstep_config();
+    cfg.fc.sim.latency_ms = 100.0;
+    cfg.scenario = cfg.fc.generate(SEED as u64, StartKind::Guidance);
+    let (addrs, _stop) = start(cfg).await;
+    let mut c = Client::new(addrs.udpin[0]).await;
+    c.advance(3).await; // 60 ms
+    c.timesync(77).await;
+    let d = c.advance(9).await;
+    assert_eq!(timesync_in(&d), None, "not before 2 L");
+    let d = c.advance(1).await;
+    let t = timesync_in(&d).expect("answered at 2 L");
+    assert_eq!((t.ts1, t.tc1), (77, 160_000_000));
+    assert_eq!((t.target_system, t.target_component), (255, 190));
+}
+
+/// `skydrop-sitl --latency-jitter-ms J` sets SIM_LAT_JITTER.
+#[tokio::test]
+async fn the_binarys_jitter_flag_sets_sim_lat_jitter() {
+    let port = {
+        let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+        s.local_addr().expect("addr").port()
+    };
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_skydrop-sitl"))
+        .args(["--preset", "small", "--lockstep", "--udpin"])
+        .arg(format!("127.0.0.1:{port}"))
+        // Not the default TCP 5760: the other binary test may hold it.
+        .args(["--tcp", "127.0.0.1:0"])
+        .args(["--latency-ms", "100", "--latency-jitter-ms", "40"])
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .expect("start skydrop-sitl");
+    struct Kill(std::process::Child);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let _guard = Kill(child);
+    let mut c = Client::new(format!("127.0.0.1:{port}").parse().unwrap()).await;
+    let ask = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+        param_index: -1,
+        target_system: 1,
+        target_component: 1,
+        param_id: "SIM_LAT_JITTER".into(),
+    });
+    let mut v = None;
+    // The binary may still be binding: ask again until it answers.
+    for _ in 0..50 {
+        c.send(&ask).await;
+        v = c
+            .until(Duration::from_millis(200), |m| match m {
+                MavMessage::PARAM_VALUE(p)
+                    if p.param_id.to_str().unwrap_or("") == "SIM_LAT_JITTER" =>
+                {
+                    Some(p.param_value)
+                }
+                _ => None,
+            })
+            .await;
+        if v.is_some() {
+            break;
+        }
+    }
+    assert_eq!(v, Some(40.0));
+}

@@ -2,7 +2,7 @@
 //! given) learned pair, the expert and the tangent guide ([`crate::envelope`]).
 
 use super::*;
-use crate::envelope::{self, CellMs, EnvelopeConfig, EnvelopePolicy, Grid};
+use crate::envelope::{self, CellLatency, CellMs, EnvelopeConfig, EnvelopePolicy, Grid};
 
 /// A policy of the envelope.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -61,11 +61,11 @@ pub struct EnvelopeRunArgs {
     /// unled release 2 L late; L in the SITL's whole 20 ms steps).
     #[arg(long, value_name = "MS|auto", default_value = "0", value_parser = CellMs::parse)]
     pub release_lead_ms: CellMs,
-    /// Compensate a link latency of this many ms in every cell (as `fly`'s), or `auto`: each
-    /// cell's latency (the companion set up for the link it flies: it decides, and times the
-    /// release, from the state predicted for when a command acts).
-    #[arg(long, value_name = "MS|auto", default_value = "0", value_parser = CellMs::parse)]
-    pub link_latency_ms: CellMs,
+    /// The link latency the companion compensates in every cell (as `fly`'s): `auto` (the
+    /// default) measures it by TIMESYNC in every mission, `cell` tells it each cell's latency
+    /// (what `auto` meant before the companion measured it), MS fixes it, 0 turns it off.
+    #[arg(long, value_name = "auto|cell|MS", default_value = "auto", value_parser = CellLatency::parse)]
+    pub link_latency_ms: CellLatency,
     /// Impact predictor in every cell (as `fly --impact-model`): `cached` reads the wind and
     /// the fall once at the start; `live` follows the newest WIND (the mean wind and the gust
     /// of the moment) and recomputes the fall on every fix; `live-mean` does so in the mean

@@ -60,11 +60,12 @@ pub struct EvalArgs {
     /// Release this many ms before the predicted instant (as `fly`: link and gripper latency).
     #[arg(long, default_value_t = 0)]
     pub release_lead_ms: u32,
-    /// Compensate a link latency of this many ms (as `fly --link-latency-ms`; e.g. the
-    /// --latency-ms flown): decide and time the release from the state predicted for when a
+    /// The link latency to compensate (as `fly --link-latency-ms`): `auto` (the default)
+    /// measures it by TIMESYNC in every episode, MS fixes it, 0 turns compensation off; the
+    /// policies decide, and the release is timed, from the state predicted for when a
     /// command acts.
-    #[arg(long, default_value_t = 0)]
-    pub link_latency_ms: u32,
+    #[arg(long, value_name = "auto|MS", default_value = "auto", value_parser = crate::latency::LinkLatency::parse)]
+    pub link_latency_ms: crate::latency::LinkLatency,
     /// Impact predictor (as `fly --impact-model`): `cached` reads the wind and the fall once
     /// at the start; `live` follows the newest WIND (the mean wind and the gust of the
     /// moment) and recomputes the fall on every fix; `live-mean` does so in the mean wind (the
@@ -155,7 +156,7 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
         crate::train::EnvKind::Link(c) => Some(c),
     };
     if link.is_some() && a.envelope.any() {
-        return Err(CliError::usage("--wind, --wind-speed, --eta-turn, --gust-std, --gust-fall and --latency-ms set the offline env; a link SITL has its own (SIM_WIND_N/E, SIM_WSPD_MIN/MAX, SIM_ETA_TURN, SIM_GUST_STD, SIM_GUST_FALL, SIM_LATENCY_MS)"));
+        return Err(CliError::usage("--wind, --wind-speed, --eta-turn, --gust-std, --gust-fall, --latency-ms and --latency-jitter-ms set the offline env; a link SITL has its own (SIM_WIND_N/E, SIM_WSPD_MIN/MAX, SIM_ETA_TURN, SIM_GUST_STD, SIM_GUST_FALL, SIM_LATENCY_MS, SIM_LAT_JITTER)"));
     }
     let mut sim = skydrop_sitl::scenario::SimParams::default();
     a.envelope.apply(&mut sim);
@@ -177,7 +178,7 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
         tangent_margin: a.tangent_margin.unwrap_or(TANGENT_MARGIN_TURN_RADII),
         sim,
         release_lead_ms: a.release_lead_ms as f64,
-        link_latency_ms: a.link_latency_ms as f64,
+        link_latency: a.link_latency_ms,
         impact_model: a.impact_model,
     };
     let r = crate::eval::evaluate(&c).map_err(|e| CliError::Coded {

@@ -2,6 +2,7 @@
 //! outputs (result.json, trajectory.png, flight.tlog).
 
 use super::*;
+use crate::latency::LinkLatency;
 
 /// `skydrop demo`.
 #[derive(Debug, Clone, clap::Args)]
@@ -18,9 +19,10 @@ pub struct DemoArgs {
     /// Release this many ms before the predicted instant (as `fly`; e.g. 2x --latency-ms).
     #[arg(long, default_value_t = 0)]
     pub release_lead_ms: u32,
-    /// Compensate a link latency of this many ms (as `fly`; e.g. the --latency-ms flown).
-    #[arg(long, default_value_t = 0)]
-    pub link_latency_ms: u32,
+    /// The link latency to compensate (as `fly`): `auto` measures it by TIMESYNC, MS fixes
+    /// it, 0 turns compensation off.
+    #[arg(long, value_name = "auto|MS", default_value = "auto", value_parser = LinkLatency::parse)]
+    pub link_latency_ms: LinkLatency,
 }
 
 /// `skydrop fly`.
@@ -51,12 +53,14 @@ pub struct FlyArgs {
     /// --link-latency-ms, the gripper's alone).
     #[arg(long, default_value_t = 0)]
     pub release_lead_ms: u32,
-    /// The link's one-way latency, ms (telemetry this old, setpoints and the release acting
-    /// this late, e.g. a telemetry radio's): the policies decide, and the release is timed,
-    /// from the state predicted for when a command sent now acts, under the commands still in
-    /// flight. 0 = decide on the telemetry as it comes.
-    #[arg(long, default_value_t = 0)]
-    pub link_latency_ms: u32,
+    /// The link's one-way latency (telemetry this old, setpoints and the release acting this
+    /// late, e.g. a telemetry radio's): the policies decide, and the release is timed, from
+    /// the state predicted for when a command sent now acts, under the commands still in
+    /// flight. `auto` (the default) measures it all flight long by TIMESYNC round trips (a
+    /// vehicle that does not answer is flown uncompensated, with a warning); MS fixes it;
+    /// 0 = decide on the telemetry as it comes.
+    #[arg(long, value_name = "auto|MS", default_value = "auto", value_parser = LinkLatency::parse)]
+    pub link_latency_ms: LinkLatency,
     /// Impact predictor: `live-mean` (the default: the fall recomputed on every fix from the
     /// air speed |v - wind| and the height, in the mean wind, the WIND low-pass filtered with
     /// a 600 s time constant: a gust goes on through the fall, and the wind estimate of a real
@@ -305,7 +309,7 @@ async fn fly(a: FlyArgs) -> Result<i32, CliError> {
     };
     fc.release = a.release;
     fc.release_lead_ms = a.release_lead_ms;
-    fc.link_latency_ms = a.link_latency_ms;
+    fc.link_latency = a.link_latency_ms;
     fc.impact_model = a.impact_model;
     fc.threat_margin_m = a.threat_margin;
     fc.area_margin_m = a.area_margin;
@@ -366,7 +370,7 @@ async fn demo(a: DemoArgs) -> Result<i32, CliError> {
     let mut fc = fly_config(&a.p, &pol, cfg);
     fc.seed = Some(a.seed as u64);
     fc.release_lead_ms = a.release_lead_ms;
-    fc.link_latency_ms = a.link_latency_ms;
+    fc.link_latency = a.link_latency_ms;
     let conn = Conn::parse(&sitl.conn).map_err(CliError::cannot)?;
     let s = Session::open(&conn, 255, 191, None, tlog)
         .await

@@ -19,6 +19,10 @@ pub(crate) struct Flight<'a> {
     pub(crate) clock0: Option<(Instant, u64)>,
     /// Set when the shutdown future completed (Ctrl-C): end `aborted`, vehicle to LOITER.
     pub(crate) stop: Arc<AtomicBool>,
+    /// The link latency compensated at the newest fix, ms (result.json).
+    pub(crate) compensated_ms: f64,
+    /// The companion's wind estimate at the newest fix (result.json).
+    pub(crate) wind_estimate: Option<crate::wind::WindEstimate>,
 }
 
 /// Release tries before the flight ends `release_failed` (fewer once the release is no
@@ -62,6 +66,8 @@ impl<'a> Flight<'a> {
             last_status: Instant::now(),
             clock0: None,
             stop,
+            compensated_ms: 0.0,
+            wind_estimate: None,
         }
     }
 }
@@ -69,6 +75,18 @@ impl<'a> Flight<'a> {
 impl Flight<'_> {
     pub(crate) fn kin(&self) -> Option<Kinematics> {
         self.s.tel.kinematics()
+    }
+
+    /// The link latency to compensate at fix `k`, ms of vehicle time (`--link-latency-ms`:
+    /// fixed, or measured: wall round trips scaled by the clock rate of a sped-up SITL).
+    pub(crate) fn latency_ms(&mut self, k: &Kinematics) -> f64 {
+        let rate = if self.lockstep {
+            1.0
+        } else {
+            self.clock_rate(k)
+        };
+        self.compensated_ms = self.cfg.link_latency.compensate_ms(&self.s.latency, rate);
+        self.compensated_ms
     }
 
     /// Vehicle ms per wall ms, measured since commanding started (1 for a real vehicle,
@@ -241,11 +259,15 @@ impl Flight<'_> {
         };
         let mut rules = Rules::flight(&self.cfg.preset, failsafes);
         rules.release_lead_ms = self.cfg.release_lead_ms as f64;
-        rules.link_latency_ms = self.cfg.link_latency_ms as f64;
+        rules.link_latency_ms = self.latency_ms(&k0);
         let mut m = Mission::new(self.geom.clone(), rules, None, &k0);
+        // Pre-flight already warned of a real-time vehicle that does not answer.
+        let mut warned = !self.lockstep && self.s.latency.unanswered();
         let mut lost: Option<Instant> = None;
         // The mean wind from the flight's start (`--impact-model live-mean`).
         let mut wind_mean = MeanWind::new(WIND_MEAN_TAU_S);
+        // The companion's own estimate (`--impact-model estimated`).
+        let mut wind_est = crate::wind::WindEstimator::new();
         loop {
             if self.stop.load(Ordering::SeqCst) {
                 eprintln!("interrupted: flight aborted");
@@ -257,10 +279,28 @@ impl Flight<'_> {
             if let Some(t) = self.s.tel.wind_time_ms {
                 wind_mean.update(self.s.tel.wind_ne, t);
             }
-            if let Some(wind) = self
-                .cfg
-                .impact_model
-                .follow_wind(self.s.tel.wind_ne, &wind_mean)
+            m.rules.link_latency_ms = self.latency_ms(&k);
+            if !warned && self.cfg.link_latency.measures() && self.s.latency.unanswered() {
+                warned = true;
+                eprintln!(
+                    "warning: the vehicle does not answer TIMESYNC: the link latency is not \
+                     measured and the flight goes on uncompensated (give --link-latency-ms MS \
+                     to compensate a known one)"
+                );
+            }
+            let tel = &self.s.tel;
+            wind_est.update(
+                k.time_ms,
+                [k.vn, k.ve],
+                tel.yaw,
+                tel.airspeed,
+                tel.wind_time_ms.map(|_| tel.wind_ne),
+            );
+            self.wind_estimate = wind_est.estimate();
+            if let Some(wind) =
+                self.cfg
+                    .impact_model
+                    .follow_wind(self.s.tel.wind_ne, &wind_mean, &wind_est)
             {
                 m.geom
                     .follow(&k, wind, &self.cfg.preset, self.home.geo.alt_m);
@@ -307,6 +347,10 @@ impl Flight<'_> {
             self.status(m.task, &k, m.nz, d.d_los, d.min_edge);
             let v = k.groundspeed();
             let sp = setpoint_msg(&self.s, self.cfg.setpoint, m.nz, v, k.time_ms as u32);
+            if self.cfg.link_latency.measures() && (self.lockstep || decide) && lost.is_none() {
+                // One round trip per decision (in lockstep, per step: the env's cadence).
+                self.s.timesync().await;
+            }
             if self.lockstep {
                 // One decision period per step; a release inside it advances only to its substep.
                 if let StepPlan::Release {
@@ -381,6 +425,11 @@ pub(crate) async fn finish(
     aiming: &mut dyn TaskPolicy,
 ) -> Result<FlightReport, FlyError> {
     let end = f.run(guidance, aiming).await;
+    // Vehicle ms per companion ms, for the latency samples (wall round trips in real time).
+    let latency_rate = match f.kin() {
+        Some(k) if !f.lockstep => f.clock_rate(&k),
+        _ => 1.0,
+    };
     let cfg = f.cfg;
     let mut release = None;
     let mut release_ne = None;
@@ -511,7 +560,12 @@ pub(crate) async fn finish(
         release,
         min_threat_edge_m: f.min_edge,
         impact_model: cfg.impact_model,
-        link_latency_ms: cfg.link_latency_ms,
+        link_latency_ms: crate::latency::LatencyReport::of(
+            cfg.link_latency,
+            &f.s.latency,
+            f.compensated_ms,
+            latency_rate,
+        ),
         release_lead_ms: cfg.release_lead_ms,
     };
     Ok(FlightReport {

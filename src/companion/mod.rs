@@ -105,10 +105,11 @@ pub struct FlyConfig {
     pub release: ReleaseMethod,
     /// Release this much earlier than the predicted instant (latency), ms.
     pub release_lead_ms: u32,
-    /// The link's one-way latency to compensate, ms (telemetry this old, commands acting this
+    /// The link's one-way latency to compensate (telemetry this old, commands acting this
     /// late): the policies decide, and the release is timed, from the state predicted for when
-    /// a command sent now acts. 0 = none.
-    pub link_latency_ms: u32,
+    /// a command sent now acts. `Auto` measures it by TIMESYNC all flight long; `Fixed(0)` =
+    /// none.
+    pub link_latency: crate::latency::LinkLatency,
     /// The impact predictor: `live` follows the vehicle (the fall recomputed on every fix
     /// from the air speed |v - wind| and the height, the wind from the newest WIND);
     /// `live-mean` the same in the mean wind (WIND low-pass filtered, [`crate::mdp::MeanWind`]);
@@ -140,7 +141,7 @@ impl FlyConfig {
             setpoint: SetpointForm::Bank,
             release: ReleaseMethod::Gripper,
             release_lead_ms: 0,
-            link_latency_ms: 0,
+            link_latency: crate::latency::LinkLatency::Auto,
             impact_model: crate::env::ImpactModel::LiveMean,
             threat_margin_m: 0.0,
             area_margin_m: 0.0,
@@ -328,8 +329,14 @@ async fn fly_inner(
     let target = mission::item_ned(&home, tgt);
     let threats = mission::threats(&home, &fence);
 
-    // Pre-flight: a fresh fix, armed, airborne, telemetry rate.
+    if lockstep {
+        // The companion advances the vehicle: its clock is the vehicle's.
+        s.set_lockstep_clock();
+    }
+    // Pre-flight: a fresh fix, armed, airborne, telemetry rate (and in real time the latency).
     let want_fix = s.tel.fixes + 1;
+    // Vehicle ms per wall ms over the pre-flight (a sped-up SITL's speedup; 1 in lockstep).
+    let mut pre_rate = 1.0;
     if lockstep {
         // Nothing streams until the vehicle is stepped: ask for the fix, the attitude, and the
         // airspeed and wind the episode constants come from (as the envs read them from the
@@ -367,13 +374,34 @@ async fn fly_inner(
                 ));
             }
         };
+        // Meanwhile the link latency: a TIMESYNC round trip every 200 ms (wall).
+        let wall0 = Instant::now();
+        let mut asked = Instant::now() - Duration::from_secs(1);
         while s.tel.time_ms().unwrap_or(t0) < t0 + 2000 {
+            if cfg.link_latency.measures() && asked.elapsed() >= Duration::from_millis(200) {
+                asked = Instant::now();
+                s.timesync().await;
+            }
             s.next(Duration::from_millis(200)).await;
             if wall.elapsed() > Duration::from_secs(10) {
                 break;
             }
         }
+        if cfg.link_latency.measures() {
+            // The last replies of a slow link.
+            let until = Instant::now() + Duration::from_millis(600);
+            while s.latency.samples().len() < s.latency.requests() as usize
+                && Instant::now() < until
+            {
+                s.next(until.saturating_duration_since(Instant::now()))
+                    .await;
+            }
+        }
         let dt = s.tel.time_ms().unwrap_or(t0).saturating_sub(t0) as f64 / 1000.0;
+        let dw = wall0.elapsed().as_secs_f64();
+        if dt > 0.0 && dw > 0.0 {
+            pre_rate = (dt / dw).clamp(0.01, 1000.0);
+        }
         let rate = if dt > 0.0 {
             (s.tel.fixes - f0) as f64 / dt
         } else {
@@ -401,6 +429,22 @@ async fn fly_inner(
         )));
     }
 
+    if cfg.status {
+        let now = cfg.link_latency.compensate_ms(&s.latency, pre_rate);
+        let r = crate::latency::LatencyReport::of(cfg.link_latency, &s.latency, now, pre_rate);
+        if lockstep && cfg.link_latency.measures() {
+            eprintln!("link latency: measured by TIMESYNC from the first step (lockstep)");
+        } else {
+            eprintln!("{}", r.line());
+        }
+    }
+    if cfg.link_latency.measures() && !lockstep && s.latency.unanswered() {
+        eprintln!(
+            "warning: the vehicle does not answer TIMESYNC: the link latency is not measured \
+             and the flight goes on uncompensated (give --link-latency-ms MS to compensate a \
+             known one)"
+        );
+    }
     // Episode constants (airspeed, height, wind) and the mission area, as the envs read them.
     let geom = mission::geometry(
         &cfg.preset,

@@ -210,9 +210,11 @@ pub struct FlightResult {
     /// `live-mean`). Read as `cached` from a file written before the key existed.
     #[serde(default)]
     pub impact_model: crate::env::ImpactModel,
-    /// The link latency the companion compensated (`--link-latency-ms`), ms.
+    /// The link latency: the setting (`--link-latency-ms auto|MS`), what TIMESYNC measured
+    /// (one way: median, p95, samples) and what was compensated at the end, ms. A file written
+    /// before it was measured holds the fixed ms it compensated (read as such; absent: 0).
     #[serde(default)]
-    pub link_latency_ms: u32,
+    pub link_latency_ms: crate::latency::LatencyReport,
     /// The release lead (`--release-lead-ms`), ms.
     #[serde(default)]
     pub release_lead_ms: u32,
@@ -323,8 +325,10 @@ pub struct EvalMeta {
 pub struct CompanionSettings {
     /// The impact predictor: `cached`, `live` or `live-mean`.
     pub impact_model: crate::env::ImpactModel,
-    /// The link latency compensated, ms.
-    pub link_latency_ms: f64,
+    /// The link latency: the setting, what TIMESYNC measured over the episodes (the median
+    /// of the episodes' medians and of their p95s) and the median compensated at their ends,
+    /// ms. A file written before it was measured holds the fixed ms (read as such).
+    pub link_latency_ms: crate::latency::LatencyReport,
     /// The release lead, ms.
     pub release_lead_ms: f64,
 }
@@ -518,10 +522,20 @@ pub struct EpisodeRow {
     /// aiming-only evaluation predicts the impact and drops nothing).
     #[serde(default)]
     pub fall_time_s: Option<f64>,
+    /// Median of the episode's TIMESYNC samples of the one-way link latency, ms (empty when
+    /// none was measured: `--link-latency-ms` fixed, or a vehicle that does not answer).
+    #[serde(default)]
+    pub latency_measured_median_ms: Option<f64>,
+    /// 95th percentile of the episode's latency samples, ms.
+    #[serde(default)]
+    pub latency_measured_p95_ms: Option<f64>,
+    /// The link latency compensated at the episode's end, ms.
+    #[serde(default)]
+    pub latency_compensated_ms: f64,
 }
 
 /// Column names of `episodes.csv`, in order.
-pub const EPISODE_CSV_COLUMNS: [&str; 20] = [
+pub const EPISODE_CSV_COLUMNS: [&str; 23] = [
     "episode",
     "seed",
     "outcome",
@@ -542,6 +556,9 @@ pub const EPISODE_CSV_COLUMNS: [&str; 20] = [
     "real_impact_n_m",
     "real_impact_e_m",
     "fall_time_s",
+    "latency_measured_median_ms",
+    "latency_measured_p95_ms",
+    "latency_compensated_ms",
 ];
 
 /// Streaming writer of `episodes.csv`: the header with the first row, then one row per
@@ -663,7 +680,11 @@ mod tests {
             }),
             min_threat_edge_m: 84.0,
             impact_model: crate::env::ImpactModel::LiveMean,
-            link_latency_ms: 150,
+            link_latency_ms: crate::latency::LatencyReport::of_samples(
+                crate::latency::LinkLatency::Auto,
+                &[140.0, 150.0, 160.0],
+                150.0,
+            ),
             release_lead_ms: 40,
         }
     }
@@ -715,8 +736,29 @@ mod tests {
         assert_eq!(v["preset"], "small");
         assert_eq!(v["policy"], "model");
         assert_eq!(v["impact_model"], "live-mean");
-        assert_eq!(v["link_latency_ms"], 150);
+        assert_eq!(
+            keys(&v["link_latency_ms"]),
+            sorted(&[
+                "setting",
+                "measured_median",
+                "measured_p95",
+                "compensated",
+                "samples"
+            ])
+        );
+        assert_eq!(v["link_latency_ms"]["setting"], "auto");
+        assert_eq!(v["link_latency_ms"]["measured_median"], 150.0);
+        assert_eq!(v["link_latency_ms"]["compensated"], 150.0);
         assert_eq!(v["release_lead_ms"], 40);
+        // A file written when the latency was a fixed number reads as that fixed number.
+        let mut old = v.clone();
+        old["link_latency_ms"] = serde_json::json!(100);
+        let back: FlightResult = serde_json::from_value(old).expect("deserialise");
+        assert_eq!(
+            back.link_latency_ms.setting,
+            crate::latency::LinkLatency::Fixed(100.0)
+        );
+        assert_eq!(back.link_latency_ms.compensated, 100.0);
     }
 
     #[test]
@@ -728,7 +770,14 @@ mod tests {
         }
         let back: FlightResult = serde_json::from_value(v).expect("deserialise");
         assert_eq!(back.impact_model, crate::env::ImpactModel::Cached);
-        assert_eq!((back.link_latency_ms, back.release_lead_ms), (0, 0));
+        assert_eq!(
+            (back.link_latency_ms.compensated, back.release_lead_ms),
+            (0.0, 0)
+        );
+        assert_eq!(
+            back.link_latency_ms.setting,
+            crate::latency::LinkLatency::Fixed(0.0)
+        );
         assert_eq!(back.flight_time_s, 212.5);
     }
 
@@ -828,6 +877,9 @@ mod tests {
             real_impact_n_m: real.map(|_| -1.25),
             real_impact_e_m: real.map(|x| x - 1.0),
             fall_time_s: real.map(|_| 5.5 + i as f64),
+            latency_measured_median_ms: None,
+            latency_measured_p95_ms: None,
+            latency_compensated_ms: 0.0,
         }
     }
 
@@ -851,7 +903,11 @@ mod tests {
             seed_base: 7_000_000,
             companion: CompanionSettings {
                 impact_model: crate::env::ImpactModel::Live,
-                link_latency_ms: 150.0,
+                link_latency_ms: crate::latency::LatencyReport::of_samples(
+                    crate::latency::LinkLatency::Fixed(150.0),
+                    &[],
+                    150.0,
+                ),
                 release_lead_ms: 0.0,
             },
             sim: Some(skydrop_sitl::scenario::SimParams {
@@ -890,7 +946,8 @@ mod tests {
         );
         assert_eq!(keys(&v["flight_time_s"]), sorted(&["median", "p90"]));
         assert_eq!(v["impact_model"], "live");
-        assert_eq!(v["link_latency_ms"], 150.0);
+        assert_eq!(v["link_latency_ms"]["setting"], 150.0);
+        assert_eq!(v["link_latency_ms"]["compensated"], 150.0);
         assert_eq!(v["sim"]["gust_std_m_s"], 2.0);
         assert_eq!(v["sim"]["gust_fall"], "evolving");
         assert_eq!(v["failures"]["breach"], 2);
@@ -927,7 +984,10 @@ mod tests {
         let old: EvalSummary = serde_json::from_value(v).expect("deserialise");
         assert_eq!(old.companion.impact_model, crate::env::ImpactModel::Cached);
         assert_eq!(
-            (old.companion.link_latency_ms, old.companion.release_lead_ms),
+            (
+                old.companion.link_latency_ms.compensated,
+                old.companion.release_lead_ms
+            ),
             (0.0, 0.0)
         );
         assert_eq!(old.sim, None);
@@ -1025,7 +1085,8 @@ mod tests {
                  predicted_impact_error_m,real_impact_error_m,min_threat_edge_m,\
                  release_n_m,release_e_m,release_alt_m,release_vn_m_s,release_ve_m_s,\
                  release_nz,release_wind_n_m_s,release_wind_e_m_s,real_impact_n_m,\
-                 real_impact_e_m,fall_time_s"
+                 real_impact_e_m,fall_time_s,latency_measured_median_ms,\
+                 latency_measured_p95_ms,latency_compensated_ms"
             )
         );
         let parsed: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
@@ -1034,11 +1095,11 @@ mod tests {
             parsed[2],
             [
                 "2", "7000002", "breach", "false", "402", "50.0", "", "", "120.5", "", "", "", "",
-                "", "", "", "", "", "", ""
+                "", "", "", "", "", "", "", "", "", "0.0"
             ]
         );
         assert_eq!(
-            parsed[1][9..],
+            parsed[1][9..20],
             [
                 "2951.0", "-980.25", "150.0", "21.5", "-3.0", "-0.125", "0.0", "5.5", "-1.25",
                 "4.0", "6.5"

@@ -509,7 +509,7 @@ impl TrainConfig {
         let mut c = EnvConfig::new(self.preset, self.task, self.reward);
         c.sim = self.sim.clone();
         c.obs_spec = self.spec();
-        c.link_latency_ms = self.link_latency_ms;
+        c.link_latency = crate::latency::LinkLatency::Fixed(self.link_latency_ms);
         c.impact_model = self.impact_model;
         if let Some(v) = self.aim_phi_los_max_deg {
             c.preset.aim_phi_los_max_deg = v;

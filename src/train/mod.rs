@@ -714,22 +714,23 @@ mod tests {
 
     #[test]
     fn the_companion_settings_reach_the_env_and_are_checked() {
+        use crate::latency::LinkLatency;
         let c = resolve(
             "link_latency_ms = 150.0\nimpact_model = \"live\"\n[sim]\nlatency_ms = 150.0\n",
         )
         .expect("resolves");
         let e = c.env_config();
         assert_eq!(
-            (e.link_latency_ms, e.impact_model),
-            (150.0, ImpactModel::Live)
+            (e.link_latency, e.impact_model),
+            (LinkLatency::Fixed(150.0), ImpactModel::Live)
         );
         // Saved and read back (the run's config.toml) it is the same configuration.
         let again = resolve(&c.to_toml().expect("toml")).expect("resolves");
         assert_eq!(again, c);
         let d = resolve("").expect("resolves").env_config();
         assert_eq!(
-            (d.link_latency_ms, d.impact_model),
-            (0.0, ImpactModel::Cached)
+            (d.link_latency, d.impact_model),
+            (LinkLatency::Fixed(0.0), ImpactModel::Cached)
         );
         let m = resolve("impact_model = \"live-mean\"\n").expect("resolves");
         assert_eq!(m.env_config().impact_model, ImpactModel::LiveMean);

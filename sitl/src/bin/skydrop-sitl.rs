@@ -21,6 +21,11 @@ use std::time::Duration;
 /// Starts airborne, armed, in LOITER at the scenario's start, serving the drop target as
 /// mission item 1 and the threats as circular exclusion fences. Connect a GCS or the skydrop
 /// companion over TCP (default 0.0.0.0:5760) or UDP (default out to 127.0.0.1:14550).
+/// TIMESYNC is answered as ArduPilot does (through the simulated link latency). Telemetry is
+/// exact unless `--sensors realistic`: then WIND reports a wind estimate that starts at
+/// `--wind-est-start` and converges (time constant `--wind-est-tau`, faster in turns) and
+/// VFR_HUD an airspeed 3% low with noise, as ArduPlane's do. `--wind-shift N,E` moves the
+/// mean wind there from `--wind-shift-at` over `--wind-shift-over` seconds of the episode.
 /// Stop with Ctrl-C.
 #[derive(Debug, Parser)]
 #[command(name = "skydrop-sitl", version)]
@@ -73,7 +78,8 @@ struct Cli {
 #[derive(Debug, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 struct ConfigFile {
-    /// Simulator parameters (eta_turn, tau, wind, gusts, randomisation ranges).
+    /// Simulator parameters (eta_turn, tau, wind, gusts, latency and its jitter,
+    /// randomisation ranges, the sensor model, a wind shift).
     sim: SimParams,
 }
 
@@ -208,7 +214,7 @@ fn main() -> anyhow::Result<()> {
     rt.block_on(async move {
         let s = &cfg.scenario;
         let summary = format!(
-            "preset {} seed {} ({:?} start): V {:.1} m/s, h {:.0} m, target {:.0} m N {:.0} m E ({:.0} m away), {} threats, a_payload {:.0} m, wind ({:.1}, {:.1}) m/s, WP_LOITER_RAD {:.0} m",
+            "preset {} seed {} ({:?} start): V {:.1} m/s, h {:.0} m, target {:.0} m N {:.0} m E ({:.0} m away), {} threats, a_payload {:.0} m, wind ({:.1}, {:.1}) m/s{}, sensors {}, WP_LOITER_RAD {:.0} m",
             s.preset,
             s.seed,
             s.kind,
@@ -221,6 +227,11 @@ fn main() -> anyhow::Result<()> {
             s.a_payload(),
             s.wind_ne_m_s[0],
             s.wind_ne_m_s[1],
+            cfg.fc.sim.wind_shift().map_or(String::new(), |w| format!(
+                " shifting to ({:.1}, {:.1}) m/s from {:.0} s over {:.0} s",
+                w.to_ne_m_s[0], w.to_ne_m_s[1], w.at_s, w.over_s
+            )),
+            cfg.fc.sim.sensors.as_str(),
             default_loiter_radius(&cfg.fc.preset),
         );
         let mode = if cfg.fc.lockstep { "lockstep".to_string() } else { format!("real time x{}", cfg.fc.speedup) };

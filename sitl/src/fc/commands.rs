@@ -1,6 +1,6 @@
 //! Message and command handlers: COMMAND_LONG / COMMAND_INT (each answered with COMMAND_ACK
-//! carrying the result ArduPlane would give), SET_MODE, SET_ATTITUDE_TARGET, parameters,
-//! REQUEST_DATA_STREAM and the mission protocol.
+//! carrying the result ArduPlane would give), SET_MODE, SET_ATTITUDE_TARGET, TIMESYNC,
+//! parameters, REQUEST_DATA_STREAM and the mission protocol.
 //!
 //! Results: a command this vehicle does not implement is UNSUPPORTED; NaN or out-of-range
 //! parameters are DENIED; a valid request the vehicle cannot honour now is FAILED (unknown
@@ -20,6 +20,7 @@ use super::{
 use crate::atmosphere::G0;
 use crate::preset::timing;
 use crate::scenario::{GustFall, StartKind};
+use crate::sensors::{SensorConfig, SensorModel};
 use mavlink::dialects::ardupilotmega::{
     MavCmd, MavMessage, MavMissionType, MavResult, MavSeverity, COMMAND_ACK_DATA,
     MESSAGE_INTERVAL_DATA, PARAM_VALUE_DATA, SET_ATTITUDE_TARGET_DATA,
@@ -60,6 +61,8 @@ impl FlightController {
                     self.burst(out);
                 }
             }
+            // tc1 != 0 is an answer to someone's request: ArduPilot ignores it silently.
+            MavMessage::TIMESYNC(t) if t.tc1 == 0 => self.arrive_timesync(from, t.ts1, out),
             MavMessage::COMMAND_LONG(c) => {
                 let p = [
                     c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
@@ -255,7 +258,11 @@ impl FlightController {
             }
             "SIM_LATENCY_MS" => {
                 self.sim.latency_ms = v;
-                self.set_latency(v);
+                self.set_latency(v, self.latency.jitter_ms);
+            }
+            "SIM_LAT_JITTER" => {
+                self.sim.latency_jitter_ms = v;
+                self.set_latency(self.params.value("SIM_LATENCY_MS"), v);
             }
             "SIM_LAT_MIN" | "SIM_LAT_MAX" => {
                 self.sim.latency_range_ms = range_opt(
@@ -292,12 +299,53 @@ impl FlightController {
                     self.params.value("SIM_TAU_MAX"),
                 );
             }
+            "SIM_WSHIFT_EN" | "SIM_WSHIFT_N" | "SIM_WSHIFT_E" | "SIM_WSHIFT_AT"
+            | "SIM_WSHIFT_T" => {
+                let on = self.params.value("SIM_WSHIFT_EN") == 1.0;
+                self.sim.wind_shift_ne_m_s = on.then(|| {
+                    [
+                        self.params.value("SIM_WSHIFT_N"),
+                        self.params.value("SIM_WSHIFT_E"),
+                    ]
+                });
+                self.sim.wind_shift_at_s = self.params.value("SIM_WSHIFT_AT");
+                self.sim.wind_shift_over_s = self.params.value("SIM_WSHIFT_T");
+                self.wind.shift = self.sim.wind_shift();
+                self.refresh_mean();
+            }
+            "SIM_SENSORS" => {
+                let m = SensorModel::from_param(v);
+                if m != self.sensors.model() {
+                    self.sim.sensors = m;
+                    self.restart_sensors();
+                }
+            }
+            "SIM_WEST_N0" | "SIM_WEST_E0" => {
+                // The start of the next estimator (reset or SIM_SENSORS switch).
+                self.sim.wind_est_start_ne_m_s = [
+                    self.params.value("SIM_WEST_N0"),
+                    self.params.value("SIM_WEST_E0"),
+                ];
+            }
+            "SIM_WEST_TAU" | "SIM_WEST_NOISE" | "SIM_ARSPD_SCALE" | "SIM_ARSPD_NOISE"
+            | "SIM_GPS_NOISE" | "SIM_GPS_VNOISE" => {
+                match name {
+                    "SIM_WEST_TAU" => self.sim.wind_est_tau_s = v,
+                    "SIM_WEST_NOISE" => self.sim.wind_est_noise_m_s = v,
+                    "SIM_ARSPD_SCALE" => self.sim.airspeed_scale = v,
+                    "SIM_ARSPD_NOISE" => self.sim.airspeed_noise_m_s = v,
+                    "SIM_GPS_NOISE" => self.sim.gps_noise_m = v,
+                    _ => self.sim.gps_vel_noise_m_s = v,
+                }
+                self.sensors.reconfigure(SensorConfig::of(&self.sim));
+            }
             _ => {}
         }
     }
 
     fn set_mean_wind(&mut self, w: [f64; 2]) {
-        self.wind.mean = w;
+        self.wind.base = w;
+        self.refresh_mean();
         self.sim.wind_ne_m_s = w;
         self.put_wind_params(w);
     }
@@ -345,9 +393,10 @@ impl FlightController {
     fn gripper(&mut self, release: bool, out: &mut Vec<Outgoing>) {
         if release {
             self.text("Gripper load releasing", out);
-            // With SIM_LATENCY_MS the release acts (and is announced) after the latency.
+            // With SIM_LATENCY_MS / SIM_LAT_JITTER the release acts (and is announced) after
+            // the link's delay.
             self.arrive_release();
-            if self.latency_ms() == 0 {
+            if !self.latency.active() {
                 self.text("Gripper load released", out);
             }
         } else {

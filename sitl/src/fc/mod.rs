@@ -39,6 +39,38 @@
 //!
 //! The burst is, in this order: HEARTBEAT, SYS_STATUS, GPS_RAW_INT, GLOBAL_POSITION_INT,
 //! ATTITUDE, VFR_HUD, WIND, FENCE_STATUS.
+//!
+//! # Link latency (SIM_LATENCY_MS L, SIM_LAT_JITTER J)
+//! The link's delay is modelled inside the vehicle, in whole 20 ms physics steps: a setpoint,
+//! a release or a TIMESYNC request that arrives at substep s acts at s + L + j, j drawn from
+//! U[0, J] per message (streams [`scenario::JITTER_STREAMS`] of the episode seed, one per
+//! kind of traffic; nothing drawn when J = 0), never before one that arrived earlier; each
+//! telemetry emission (a burst, the streams due at a substep) describes the state L + j
+//! earlier, never an older one than the emission before it. A reset or a change of either
+//! parameter drops what was waiting.
+//!
+//! # Sensors and changing weather (SIM_SENSORS, SIM_WEST_*, SIM_ARSPD_*, SIM_GPS_*, SIM_WSHIFT_*)
+//! With SIM_SENSORS 0 (the default) the telemetry reports the truth and nothing is drawn.
+//! With 1 an [`Estimator`] steps every substep on the true wind and the achieved N_z (draws
+//! from stream [`scenario::SENSOR_STREAM`] of the episode seed): WIND reports its wind
+//! estimate, VFR_HUD its airspeed, GLOBAL_POSITION_INT / GPS_RAW_INT the position and
+//! velocity with its GPS errors; each reading is kept in the latency's history beside the
+//! state, so a delayed emission reports the readings of the instant it describes. Physics,
+//! the fence, the payload and [`FlightController::wind_ne`] stay the truth. A reset (or a
+//! switch of SIM_SENSORS) starts the estimator afresh at SIM_WEST_N0/E0. With a wind shift
+//! (SIM_WSHIFT_EN 1) the mean wind of a substep is the shift's at the episode time the
+//! substep ends, and a released payload falls in the mean of each instant of its fall
+//! (with the gust held or evolving as SIM_GUST_FALL says).
+//!
+//! # TIMESYNC (as ArduPilot answers it)
+//! A TIMESYNC with tc1 = 0 is a request: the answer is a TIMESYNC with tc1 = the vehicle time
+//! in ns when the request is processed (arrival + the uplink delay; 1 at vehicle time 0, as
+//! 0 would read as a request), ts1 echoed and target_system / target_component = the
+//! requester's header ids, sent the downlink delay later: at once from `handle` without
+//! latency, else from [`FlightController::advance`] at the end of the substep it is due
+//! (in lockstep before the burst, as events are). Without jitter a request arriving at s is
+//! answered at s + 2L with tc1 = s + L. A TIMESYNC with tc1 != 0 is someone's answer and is
+//! ignored.
 
 mod commands;
 pub mod mission;
@@ -49,16 +81,17 @@ use crate::dynamics::{AircraftState, Airframe, Integrator};
 use crate::geo::{self, Geodetic, Origin};
 use crate::payload::{self, FallState, Impact};
 use crate::preset::{timing, Preset, PresetConfig};
-use crate::scenario::{self, GustFall, Scenario, SimParams, StartKind};
+use crate::scenario::{self, GustFall, Scenario, SimParams, StartKind, WindShift};
 use crate::sensor::Threat;
+use crate::sensors::{Estimator, Reading, SensorConfig, SensorModel};
 use mavlink::dialects::ardupilotmega::{
     MavCmd, MavFrame, MavMessage, MavMissionType, MavSeverity, MISSION_ITEM_INT_DATA,
-    MISSION_ITEM_REACHED_DATA, NAMED_VALUE_FLOAT_DATA, STATUSTEXT_DATA,
+    MISSION_ITEM_REACHED_DATA, NAMED_VALUE_FLOAT_DATA, STATUSTEXT_DATA, TIMESYNC_DATA,
 };
 use mavlink::MavHeader;
 use mission::MissionProtocol;
 use params::{ParamDefaults, Params};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::f64::consts::FRAC_PI_2;
 pub use telemetry::{Streams, BURST_IDS};
@@ -256,11 +289,17 @@ struct HeadingHold {
     nz_cap: f64,
 }
 
-/// Mean wind and gusts (SIM_WIND_*, SIM_GUST_*).
+/// Mean wind, its shift and gusts (SIM_WIND_*, SIM_WSHIFT_*, SIM_GUST_*).
 #[derive(Debug, Clone)]
 struct WindState {
-    /// Mean wind (N, E), m/s.
+    /// Mean wind (N, E), m/s, of the last substep: `base`, or on its way to the shift's.
     mean: [f64; 2],
+    /// The episode's mean wind before any shift (the scenario's, or SIM_WIND_* set since).
+    base: [f64; 2],
+    /// The mean wind's change during the episode, if any (SIM_WSHIFT_*).
+    shift: Option<WindShift>,
+    /// Substep count at which the episode started (episode time 0 of the shift).
+    start: u64,
     /// Current gust (N, E), m/s.
     gust: [f64; 2],
     /// Gust Gauss-Markov decay per substep.
@@ -273,27 +312,131 @@ struct WindState {
     std: f64,
 }
 
-/// The link latency (SIM_LATENCY_MS), in whole physics steps: what arrived waits, and the
-/// telemetry reads the past.
-#[derive(Debug, Clone, Default)]
+/// The link latency (SIM_LATENCY_MS) and its jitter (SIM_LAT_JITTER), in whole physics
+/// steps: what arrived waits, and the telemetry reads the past.
+#[derive(Debug, Clone)]
 struct Latency {
-    /// The latency in substeps (0 = none: everything acts and is reported at once).
+    /// The latency in substeps (0 = none: without jitter everything acts and is reported at
+    /// once).
     substeps: u64,
+    /// The jitter J, ms: each message's delay gains a draw from U[0, J] (0 = none, nothing
+    /// drawn, so a vehicle without jitter flies as it always has).
+    jitter_ms: f64,
+    /// Jitter draws, one stream per [`Traffic`] (scenario::JITTER_STREAMS of the episode seed).
+    rngs: [ChaCha8Rng; 3],
+    /// Substep at which the last message up the link acts: a later one never acts earlier
+    /// (a radio link delivers in order).
+    uplink_due: u64,
+    /// Substep at which the last TIMESYNC answer goes down the link (the same ordering).
+    downlink_due: u64,
     /// Setpoints that arrived, with the substep count at which they act.
     setpoints: std::collections::VecDeque<(u64, Setpoint)>,
     /// A release that arrived, with the substep count at which it acts.
     release_at: Option<u64>,
-    /// The recent past (substep count, state, wind), oldest first; its front is what the
-    /// telemetry describes.
-    history: std::collections::VecDeque<(u64, AircraftState, [f64; 2])>,
+    /// TIMESYNC answers waiting for their downlink delay, in sending order.
+    timesyncs: std::collections::VecDeque<TimesyncReply>,
+    /// The recent past (substep count, what the telemetry would describe then: state, wind,
+    /// sensor readings), oldest first. Without jitter its front is what the telemetry
+    /// describes; with jitter it reaches back L + J.
+    history: std::collections::VecDeque<(u64, Seen)>,
+    /// With jitter, the substep whose state the telemetry describes (drawn per emission,
+    /// never moving back).
+    seen_at: u64,
 }
 
-/// What the telemetry describes: the vehicle's state (now, or `SIM_LATENCY_MS` ago) and the
-/// wind it flew in.
+/// What a jitter draw delays (the index of its RNG stream).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Traffic {
+    /// Setpoints and releases.
+    Commands = 0,
+    /// Telemetry emissions (bursts, the streams due at a substep).
+    Telemetry = 1,
+    /// TIMESYNC requests and answers.
+    Timesync = 2,
+}
+
+/// A TIMESYNC answer on its way down a latency link.
+#[derive(Debug, Clone, PartialEq)]
+struct TimesyncReply {
+    /// Substep count at which it is sent.
+    send_at: u64,
+    /// The answer (tc1 already the time it was processed).
+    data: TIMESYNC_DATA,
+    /// The requester (its link may not be the one being answered by then).
+    to: Dest,
+}
+
+impl Latency {
+    /// No latency, no jitter, nothing waiting.
+    fn new() -> Self {
+        Self {
+            substeps: 0,
+            jitter_ms: 0.0,
+            rngs: std::array::from_fn(|_| ChaCha8Rng::seed_from_u64(0)),
+            uplink_due: 0,
+            downlink_due: 0,
+            setpoints: Default::default(),
+            release_at: None,
+            timesyncs: Default::default(),
+            history: Default::default(),
+            seen_at: 0,
+        }
+    }
+
+    /// True when anything waits or the telemetry reads the past.
+    fn active(&self) -> bool {
+        self.substeps > 0 || self.jitter_ms > 0.0
+    }
+
+    /// The largest jitter a draw gives, in substeps.
+    fn max_jitter_substeps(&self) -> u64 {
+        (self.jitter_ms / timing::PHYSICS_DT_MS as f64).round() as u64
+    }
+
+    /// Restarts the jitter draws for the episode of `seed`.
+    fn seed(&mut self, seed: u64) {
+        for (rng, stream) in self.rngs.iter_mut().zip(scenario::JITTER_STREAMS) {
+            *rng = ChaCha8Rng::seed_from_u64(seed);
+            rng.set_stream(stream);
+        }
+    }
+
+    /// One message's delay: the latency plus a jitter draw from `t`'s stream, in whole
+    /// substeps (no draw without jitter).
+    fn delay(&mut self, t: Traffic) -> u64 {
+        if self.jitter_ms <= 0.0 {
+            return self.substeps;
+        }
+        let j = self.rngs[t as usize].random_range(0.0..=self.jitter_ms);
+        self.substeps + (j / timing::PHYSICS_DT_MS as f64).round() as u64
+    }
+
+    /// The substep at which a message arriving up the link at `now` acts (in arrival order).
+    fn uplink(&mut self, now: u64, t: Traffic) -> u64 {
+        let due = (now + self.delay(t)).max(self.uplink_due);
+        self.uplink_due = due;
+        due
+    }
+
+    /// The substep at which a message the vehicle sends at `now` leaves the SITL, its
+    /// downlink delay spent (in sending order).
+    fn downlink(&mut self, now: u64, t: Traffic) -> u64 {
+        let due = (now + self.delay(t)).max(self.downlink_due);
+        self.downlink_due = due;
+        due
+    }
+}
+
+/// What the telemetry describes: the vehicle's state (now, or `SIM_LATENCY_MS` ago), the
+/// wind it flew in and what its sensors read then.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Seen {
+    /// The true state.
     pub(crate) state: AircraftState,
+    /// The true wind (mean and gust): with the state, the true ground velocity.
     pub(crate) wind: [f64; 2],
+    /// The sensors' readings of that instant (the truth with SIM_SENSORS 0).
+    pub(crate) sensed: Reading,
 }
 
 /// Where the vehicle is told to go: GUIDED setpoints, LOITER / CIRCLE centres, AUTO progress.
@@ -398,6 +541,11 @@ pub struct FlightController {
     pending_advance: Option<u32>,
     /// The link latency and what waits for it.
     latency: Latency,
+    /// The episode's sensor model and estimator state (SIM_SENSORS, SIM_WEST_*, ...).
+    sensors: Estimator,
+    /// The estimator's noise draws (stream scenario::SENSOR_STREAM of the episode seed;
+    /// untouched with SIM_SENSORS 0).
+    sensor_rng: ChaCha8Rng,
     /// Id of the last chunked STATUSTEXT.
     text_id: u16,
 }
@@ -569,6 +717,18 @@ impl FlightController {
             gust_fall: sim.gust_fall.param(),
             latency_ms: scenario.latency_ms,
             latency_range: sim.latency_range_ms.unwrap_or([0.0, 0.0]),
+            latency_jitter_ms: sim.latency_jitter_ms,
+            sensors: sim.sensors.param(),
+            wind_est_start: sim.wind_est_start_ne_m_s,
+            wind_est_tau: sim.wind_est_tau_s,
+            wind_est_noise: sim.wind_est_noise_m_s,
+            airspeed_scale: sim.airspeed_scale,
+            airspeed_noise: sim.airspeed_noise_m_s,
+            gps_noise: sim.gps_noise_m,
+            gps_vel_noise: sim.gps_vel_noise_m_s,
+            wind_shift: sim.wind_shift_ne_m_s,
+            wind_shift_at: sim.wind_shift_at_s,
+            wind_shift_over: sim.wind_shift_over_s,
             eta_turn: scenario.airframe.eta_turn,
             eta_range: sim.eta_turn_range.unwrap_or([0.0, 0.0]),
             tau: scenario.airframe.tau_s,
@@ -600,6 +760,9 @@ impl FlightController {
             k_course: 1.0,
             wind: WindState {
                 mean: scenario.wind_ne_m_s,
+                base: scenario.wind_ne_m_s,
+                shift: None,
+                start: 0,
                 gust: [0.0; 2],
                 gust_a: 1.0,
                 gust_b: 0.0,
@@ -633,7 +796,9 @@ impl FlightController {
             },
             streams: Streams::new(),
             pending_advance: None,
-            latency: Latency::default(),
+            latency: Latency::new(),
+            sensors: Estimator::new(SensorConfig::default(), &mut ChaCha8Rng::seed_from_u64(0)),
+            sensor_rng: ChaCha8Rng::seed_from_u64(0),
             text_id: 0,
             params,
             origin,
@@ -657,10 +822,14 @@ impl FlightController {
             airspeed: s.airspeed_m_s,
         };
         self.wind.mean = s.wind_ne_m_s;
+        self.wind.base = s.wind_ne_m_s;
+        self.wind.shift = self.sim.wind_shift();
+        self.wind.start = self.substeps;
         self.wind.gust = [0.0; 2];
         let mut rng = ChaCha8Rng::seed_from_u64(s.seed);
         rng.set_stream(scenario::GUST_STREAM);
         self.wind.rng = rng;
+        self.latency.seed(s.seed);
         self.mode = Mode::Loiter;
         self.armed = true;
         self.nav.loiter_centre = [s.start.n, s.start.e];
@@ -692,7 +861,10 @@ impl FlightController {
         self.put_wind_params(wind);
         self.rebuild_airframe(af);
         self.refresh_gust();
-        self.set_latency(latency_ms);
+        self.refresh_mean();
+        self.restart_sensors();
+        // After the wind and the sensors: the telemetry's past starts with their readings.
+        self.set_latency(latency_ms, self.sim.latency_jitter_ms);
         self.refresh_mission();
         self.refresh_fence();
         // An episode's first decision must not see a breach already inside (the start is
@@ -717,18 +889,26 @@ impl FlightController {
         self.k_course = 0.5 / af.tau_s.max(0.1);
     }
 
-    /// Sets the link latency (whole physics steps, rounded) and forgets what waited for the
-    /// old one; the telemetry's past starts now.
-    pub(crate) fn set_latency(&mut self, ms: f64) {
-        let ms = if ms.is_finite() { ms.max(0.0) } else { 0.0 };
+    /// Sets the link latency and its jitter (ms; non-finite or negative = 0; the latency in
+    /// whole physics steps, rounded) and forgets what waited under the old ones; the
+    /// telemetry's past starts now.
+    pub(crate) fn set_latency(&mut self, ms: f64, jitter_ms: f64) {
+        let clean = |v: f64| if v.is_finite() { v.max(0.0) } else { 0.0 };
+        let (ms, jitter_ms) = (clean(ms), clean(jitter_ms));
         self.params.put("SIM_LATENCY_MS", ms);
-        self.latency.substeps = (ms / timing::PHYSICS_DT_MS as f64).round() as u64;
-        self.latency.setpoints.clear();
-        self.latency.release_at = None;
-        self.latency.history.clear();
-        self.latency
-            .history
-            .push_back((self.substeps, self.state, self.wind_ne()));
+        self.params.put("SIM_LAT_JITTER", jitter_ms);
+        let now = (self.substeps, self.seen_now());
+        let l = &mut self.latency;
+        l.substeps = (ms / timing::PHYSICS_DT_MS as f64).round() as u64;
+        l.jitter_ms = jitter_ms;
+        l.uplink_due = 0;
+        l.downlink_due = 0;
+        l.setpoints.clear();
+        l.release_at = None;
+        l.timesyncs.clear();
+        l.history.clear();
+        l.history.push_back(now);
+        l.seen_at = now.0;
     }
 
     /// The link latency in ms of vehicle time (whole physics steps).
@@ -736,28 +916,62 @@ impl FlightController {
         self.latency.substeps * timing::PHYSICS_DT_MS as u64
     }
 
-    /// What the telemetry describes now: the state `SIM_LATENCY_MS` ago (the oldest kept
-    /// right after a reset), or the present without latency.
+    /// The link latency's jitter J in ms (SIM_LAT_JITTER; each delay draws from U[0, J]).
+    pub fn latency_jitter_ms(&self) -> f64 {
+        self.latency.jitter_ms
+    }
+
+    /// What the telemetry describes now: the state `SIM_LATENCY_MS` ago (with jitter, the
+    /// one the last emission drew; the oldest kept right after a reset), or the present
+    /// without latency.
     pub(crate) fn seen(&self) -> Seen {
-        match self.latency.history.front() {
-            Some(&(_, state, wind)) if self.latency.substeps > 0 => Seen { state, wind },
-            _ => Seen {
-                state: self.state,
-                wind: self.wind_ne(),
-            },
+        let h = &self.latency.history;
+        let entry = if self.latency.jitter_ms > 0.0 {
+            let newer = h.partition_point(|e| e.0 <= self.latency.seen_at);
+            h.get(newer.saturating_sub(1))
+        } else if self.latency.substeps > 0 {
+            h.front()
+        } else {
+            None
+        };
+        match entry {
+            Some(&(_, seen)) => seen,
+            None => self.seen_now(),
         }
     }
 
-    /// A GUIDED setpoint that arrived now: it acts after the latency.
+    /// What the telemetry would describe without latency: the state, wind and readings now.
+    fn seen_now(&self) -> Seen {
+        let wind = self.wind_ne();
+        Seen {
+            state: self.state,
+            wind,
+            sensed: self.sensors.reading(wind, self.state.airspeed),
+        }
+    }
+
+    /// Draws the age of what the next telemetry emission describes (with jitter only):
+    /// L + U[0, J], but never a state older than the last emission's.
+    pub(crate) fn age_telemetry(&mut self) {
+        if self.latency.jitter_ms <= 0.0 {
+            return;
+        }
+        let at = self
+            .substeps
+            .saturating_sub(self.latency.delay(Traffic::Telemetry));
+        self.latency.seen_at = self.latency.seen_at.max(at);
+    }
+
+    /// A GUIDED setpoint that arrived now: it acts after the link's delay.
     pub(crate) fn arrive_setpoint(&mut self, nz: f64) {
-        if self.latency.substeps == 0 {
+        if !self.latency.active() {
             self.nav.setpoint = Some(Setpoint {
                 nz,
                 at_ms: self.time_ms(),
             });
             self.nav.heading = None;
         } else {
-            let due = self.substeps + self.latency.substeps;
+            let due = self.latency.uplink(self.substeps, Traffic::Commands);
             let at_ms = due * timing::PHYSICS_DT_MS as u64;
             self.latency
                 .setpoints
@@ -768,13 +982,67 @@ impl FlightController {
     /// A release that arrived now: at once without latency (true if a payload left), else
     /// scheduled (true if one is on board).
     pub(crate) fn arrive_release(&mut self) -> bool {
-        if self.latency.substeps == 0 {
+        if !self.latency.active() {
             self.release_payload()
         } else {
             if self.latency.release_at.is_none() {
-                self.latency.release_at = Some(self.substeps + self.latency.substeps);
+                self.latency.release_at =
+                    Some(self.latency.uplink(self.substeps, Traffic::Commands));
             }
             self.payload.loaded
+        }
+    }
+
+    /// A TIMESYNC request (tc1 = 0) that arrived now from `from`: answered at once without
+    /// latency, else processed after the uplink delay and sent after the downlink delay.
+    pub(crate) fn arrive_timesync(&mut self, from: MavHeader, ts1: i64, out: &mut Vec<Outgoing>) {
+        // tc1 = 0 would read as a request (at vehicle time 0, before the first step): 1 ns.
+        let answer = |at: u64| TIMESYNC_DATA {
+            tc1: ((at * timing::PHYSICS_DT_MS as u64 * 1_000_000) as i64).max(1),
+            ts1,
+            target_system: from.system_id as u8,
+            target_component: from.component_id,
+        };
+        if !self.latency.active() {
+            out.push(Outgoing {
+                msg: MavMessage::TIMESYNC(answer(self.substeps)),
+                to: Dest::Reply,
+            });
+            return;
+        }
+        let processed = self.latency.uplink(self.substeps, Traffic::Timesync);
+        let send_at = self.latency.downlink(processed, Traffic::Timesync);
+        if send_at <= self.substeps {
+            // No delay drawn either way: nothing waits ahead of it (the queue is in order).
+            out.push(Outgoing {
+                msg: MavMessage::TIMESYNC(answer(processed)),
+                to: Dest::Reply,
+            });
+            return;
+        }
+        self.latency.timesyncs.push_back(TimesyncReply {
+            send_at,
+            data: answer(processed),
+            to: Dest::Sys {
+                system_id: from.system_id,
+                component_id: from.component_id,
+            },
+        });
+    }
+
+    /// Sends the TIMESYNC answers whose downlink delay is over (at the end of a substep).
+    fn send_due_timesyncs(&mut self, out: &mut Vec<Outgoing>) {
+        let now = self.substeps;
+        let q = &mut self.latency.timesyncs;
+        while let Some(r) = q.pop_front() {
+            if r.send_at > now {
+                q.push_front(r);
+                break;
+            }
+            out.push(Outgoing {
+                msg: MavMessage::TIMESYNC(r.data),
+                to: r.to,
+            });
         }
     }
 
@@ -805,13 +1073,21 @@ impl FlightController {
         }
     }
 
-    /// Keeps the telemetry's past: the newest state at or before `now - latency` at the front.
+    /// Keeps the telemetry's past: at the front the newest state at or before `now - latency`
+    /// (with jitter `now - latency - J`, or the state last described if newer: what an
+    /// emission may still describe).
     fn remember(&mut self) {
-        let wind = self.wind_ne();
-        let h = &mut self.latency.history;
-        h.push_back((self.substeps, self.state, wind));
-        let seen_at = self.substeps.saturating_sub(self.latency.substeps);
-        while h.len() > 1 && h[1].0 <= seen_at {
+        let now = self.seen_now();
+        let l = &mut self.latency;
+        l.history.push_back((self.substeps, now));
+        let mut oldest = self.substeps.saturating_sub(l.substeps);
+        if l.jitter_ms > 0.0 {
+            oldest = oldest
+                .saturating_sub(l.max_jitter_substeps())
+                .max(l.seen_at);
+        }
+        let h = &mut l.history;
+        while h.len() > 1 && h[1].0 <= oldest {
             h.pop_front();
         }
     }
@@ -1011,6 +1287,29 @@ impl FlightController {
             self.wind.mean[1] + self.wind.gust[1],
         ]
     }
+    /// The mean wind now (the episode's, or on its way along SIM_WSHIFT_*), air velocity
+    /// N, E: [`FlightController::wind_ne`] without the gust.
+    pub fn mean_wind_ne(&self) -> [f64; 2] {
+        self.wind.mean
+    }
+    /// The sensor model (SIM_SENSORS).
+    pub fn sensor_model(&self) -> SensorModel {
+        self.sensors.model()
+    }
+    /// What the sensors read now, without latency: the wind WIND would report (the estimate
+    /// plus its noise with SIM_SENSORS 1; the true [`FlightController::wind_ne`] with 0), the
+    /// airspeed of VFR_HUD and the GPS errors. Telemetry describes these SIM_LATENCY_MS ago.
+    pub fn sensor_reading(&self) -> Reading {
+        self.seen_now().sensed
+    }
+    /// The wind estimate now, before its reporting noise, air velocity N, E (SIM_SENSORS 1;
+    /// with 0, the true [`FlightController::wind_ne`], which WIND then reports).
+    pub fn wind_estimate_ne(&self) -> [f64; 2] {
+        match self.sensors.model() {
+            SensorModel::Truth => self.wind_ne(),
+            SensorModel::Realistic => self.sensors.wind_estimate(),
+        }
+    }
     /// Ground velocity (N, E).
     pub fn ground_velocity(&self) -> [f64; 2] {
         self.state.ground_velocity(self.wind_ne())
@@ -1046,18 +1345,34 @@ impl FlightController {
     /// fence, payload, mission retries, and (not in lockstep) the streams that fall due.
     pub fn advance(&mut self, substeps: u32, out: &mut Vec<Outgoing>) {
         for _ in 0..substeps {
-            if self.latency.substeps > 0 {
+            if self.latency.active() {
                 self.apply_arrived(out);
             }
             let nz_cmd = self.nz_command(out);
             if self.wind.gust_b > 0.0 {
                 self.step_gust();
             }
+            if self.wind.shift.is_some() {
+                // The mean of the instant this substep ends (as the gust just drawn).
+                self.wind.mean = self.mean_wind_at(self.substeps + 1);
+            }
             let wind = self.wind_ne();
             self.integrator.step(&mut self.state, nz_cmd, wind);
             self.substeps += 1;
-            if self.latency.substeps > 0 {
+            if self.sensors.model() != SensorModel::Truth {
+                self.sensors.step(
+                    timing::PHYSICS_DT,
+                    wind,
+                    self.state.nz,
+                    self.cfg.preset.nz_max,
+                    &mut self.sensor_rng,
+                );
+            }
+            if self.latency.active() {
                 self.remember();
+                if !self.latency.timesyncs.is_empty() {
+                    self.send_due_timesyncs(out);
+                }
             }
             if self.fence.enable && !self.fence.threats.is_empty() {
                 self.check_fence(out);
@@ -1075,6 +1390,33 @@ impl FlightController {
                 self.emit_streams(now, out);
             }
         }
+    }
+
+    /// The mean wind at substep count `substep` (the shift's, else the base).
+    fn mean_wind_at(&self, substep: u64) -> [f64; 2] {
+        let w = &self.wind;
+        match w.shift {
+            Some(sh) => {
+                let t = substep.saturating_sub(w.start) as f64 * timing::PHYSICS_DT;
+                sh.mean_at(w.base, t)
+            }
+            None => w.base,
+        }
+    }
+
+    /// Sets the mean wind of now from the base and the shift (after either changed).
+    pub(crate) fn refresh_mean(&mut self) {
+        self.wind.mean = self.mean_wind_at(self.substeps);
+    }
+
+    /// A new estimator for the episode (SIM_SENSORS and SIM_WEST_* as they are now): the
+    /// wind estimate at its start, the noise draws from the start of stream
+    /// scenario::SENSOR_STREAM of the episode seed.
+    pub(crate) fn restart_sensors(&mut self) {
+        let mut rng = ChaCha8Rng::seed_from_u64(self.scenario.seed);
+        rng.set_stream(scenario::SENSOR_STREAM);
+        self.sensors = Estimator::new(SensorConfig::of(&self.sim), &mut rng);
+        self.sensor_rng = rng;
     }
 
     fn step_gust(&mut self) {
@@ -1174,16 +1516,29 @@ impl FlightController {
             vel: [v[0], v[1], 0.0],
         };
         let (payload, alt) = (&self.cfg.preset.payload, self.cfg.home.alt_m);
-        let impact = if self.sim.gust_fall == GustFall::Evolving && self.wind.gust_b > 0.0 {
-            // The gust the aircraft will fly through: the same process and draws, run ahead
-            // on a copy of the stream.
+        let evolving = self.sim.gust_fall == GustFall::Evolving && self.wind.gust_b > 0.0;
+        let impact = if evolving || self.wind.shift.is_some() {
+            // The air the aircraft will fly through: the mean of each instant (on its shift,
+            // if any) and, evolving, the gust as the same process and draws, run ahead on a
+            // copy of the stream; held, the release instant's gust throughout.
             let (mut rng, mut gust, mut steps) = (self.wind.rng.clone(), self.wind.gust, 0u64);
-            let (a, b, mean) = (self.wind.gust_a, self.wind.gust_b, self.wind.mean);
+            let (a, b) = (self.wind.gust_a, self.wind.gust_b);
+            let (base, shift) = (self.wind.base, self.wind.shift);
+            let (mean_now, t_now) = (
+                self.wind.mean,
+                self.substeps.saturating_sub(self.wind.start) as f64 * timing::PHYSICS_DT,
+            );
             let wind_at = |t: f64| {
                 while ((steps + 1) as f64) * timing::PHYSICS_DT <= t + 1e-9 {
-                    gust = gust_step(gust, a, b, &mut rng);
+                    if evolving {
+                        gust = gust_step(gust, a, b, &mut rng);
+                    }
                     steps += 1;
                 }
+                let mean = match shift {
+                    Some(sh) => sh.mean_at(base, t_now + steps as f64 * timing::PHYSICS_DT),
+                    None => mean_now,
+                };
                 [mean[0] + gust[0], mean[1] + gust[1]]
             };
             payload::fall_in(release, wind_at, payload, alt, None)

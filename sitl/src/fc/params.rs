@@ -5,7 +5,16 @@
 //! them back into typed fields after every change (see `FlightController::apply_params`), so
 //! the physics hot path never looks names up. Setting a read-only parameter, or one to NaN or
 //! infinity, leaves it unchanged (ArduPilot ignores non-finite values; the echo shows the value
-//! actually held). Values outside a parameter's range are clamped into it.
+//! actually held). Values outside a parameter's range are clamped into it, except for a
+//! strict parameter (SIM_LAT_JITTER, SIM_SENSORS, SIM_WEST_TAU, SIM_ARSPD_SCALE,
+//! SIM_WSHIFT_EN), which refuses them the same way.
+//!
+//! The sensor model (SIM_SENSORS 0 truth, 1 realistic; see [`crate::sensors`]): switching it
+//! restarts the estimator at once, from SIM_WEST_N0/E0 (which otherwise act at the next
+//! episode); SIM_WEST_TAU, SIM_WEST_NOISE, SIM_ARSPD_*, SIM_GPS_* act at once on the running
+//! estimator. The wind shift (SIM_WSHIFT_EN 1: from episode time SIM_WSHIFT_AT the mean wind
+//! moves linearly from SIM_WIND_N/E to SIM_WSHIFT_N/E over SIM_WSHIFT_T seconds) acts at once;
+//! a separate enable because PARAM_SET cannot carry "none" (a NaN is ignored).
 
 use mavlink::dialects::ardupilotmega::MavParamType;
 
@@ -24,6 +33,9 @@ pub struct Param {
     pub min: f32,
     /// Largest accepted value (writes are clamped).
     pub max: f32,
+    /// Refuse values outside [min, max] (echo the value held) instead of clamping them: for
+    /// parameters where an out-of-range value is a mistake, not an extreme.
+    pub strict: bool,
     /// One line for README-sitl.md and `--help`-like listings.
     pub doc: &'static str,
 }
@@ -79,6 +91,30 @@ pub struct ParamDefaults {
     pub latency_ms: f64,
     /// Latency randomisation range, ms (0, 0 = off).
     pub latency_range: [f64; 2],
+    /// Latency jitter, ms (0 = a fixed delay).
+    pub latency_jitter_ms: f64,
+    /// SIM_SENSORS: 0 truth, 1 realistic.
+    pub sensors: f64,
+    /// Start of the realistic wind estimate (N, E), m/s.
+    pub wind_est_start: [f64; 2],
+    /// Straight-flight time constant of the wind estimate, s.
+    pub wind_est_tau: f64,
+    /// Reported wind noise std per axis, m/s.
+    pub wind_est_noise: f64,
+    /// Reported over true airspeed.
+    pub airspeed_scale: f64,
+    /// Reported airspeed noise std, m/s.
+    pub airspeed_noise: f64,
+    /// GPS position error std per axis, m.
+    pub gps_noise: f64,
+    /// GPS velocity error std per axis, m/s.
+    pub gps_vel_noise: f64,
+    /// The mean wind the shift moves to (N, E), m/s, if any.
+    pub wind_shift: Option<[f64; 2]>,
+    /// Episode time the shift begins, s.
+    pub wind_shift_at: f64,
+    /// Duration of the shift, s.
+    pub wind_shift_over: f64,
     /// Turn efficiency.
     pub eta_turn: f64,
     /// eta_turn randomisation range (0, 0 = off).
@@ -109,8 +145,10 @@ impl Params {
             writable,
             min,
             max,
+            strict: false,
             doc,
         };
+        let strict = |p: Param| Param { strict: true, ..p };
         let (wind_spd, wind_dir) = wind_speed_dir(d.wind_ne);
         let list = vec![
             p(
@@ -239,6 +277,51 @@ impl Params {
                 100.0,
                 "per-episode wind speed range high end, m/s (direction uniform)",
             ),
+            strict(p(
+                "SIM_WSHIFT_EN",
+                d.wind_shift.is_some() as u8 as f64,
+                I8,
+                true,
+                0.0,
+                1.0,
+                "1 = the mean wind shifts from SIM_WIND_N/E to SIM_WSHIFT_N/E during the episode",
+            )),
+            p(
+                "SIM_WSHIFT_N",
+                d.wind_shift.map_or(0.0, |w| w[0]),
+                F32,
+                true,
+                -100.0,
+                100.0,
+                "mean wind after the shift, north component of the air velocity, m/s",
+            ),
+            p(
+                "SIM_WSHIFT_E",
+                d.wind_shift.map_or(0.0, |w| w[1]),
+                F32,
+                true,
+                -100.0,
+                100.0,
+                "mean wind after the shift, east component of the air velocity, m/s",
+            ),
+            p(
+                "SIM_WSHIFT_AT",
+                d.wind_shift_at,
+                F32,
+                true,
+                0.0,
+                86400.0,
+                "episode time the wind shift begins, s",
+            ),
+            p(
+                "SIM_WSHIFT_T",
+                d.wind_shift_over,
+                F32,
+                true,
+                0.0,
+                86400.0,
+                "duration of the wind shift (linear), s; 0 = a step",
+            ),
             p(
                 "SIM_GUST_STD",
                 d.gust_std,
@@ -311,6 +394,15 @@ impl Params {
                 5000.0,
                 "per-episode latency range high end, ms",
             ),
+            strict(p(
+                "SIM_LAT_JITTER",
+                d.latency_jitter_ms,
+                F32,
+                true,
+                0.0,
+                5000.0,
+                "latency jitter, ms: each message waits SIM_LATENCY_MS + U[0, this] (order kept)",
+            )),
             p(
                 "SIM_ETA_TURN",
                 d.eta_turn,
@@ -364,6 +456,87 @@ impl Params {
                 0.0,
                 10.0,
                 "per-episode tau range high end, s",
+            ),
+            strict(p(
+                "SIM_SENSORS",
+                d.sensors,
+                I8,
+                true,
+                0.0,
+                1.0,
+                "telemetry: 0 = the truth, 1 = ArduPlane-like estimates (wind, airspeed, GPS)",
+            )),
+            p(
+                "SIM_WEST_N0",
+                d.wind_est_start[0],
+                F32,
+                true,
+                -100.0,
+                100.0,
+                "realistic: north wind estimate at the episode start, m/s",
+            ),
+            p(
+                "SIM_WEST_E0",
+                d.wind_est_start[1],
+                F32,
+                true,
+                -100.0,
+                100.0,
+                "realistic: east wind estimate at the episode start, m/s",
+            ),
+            strict(p(
+                "SIM_WEST_TAU",
+                d.wind_est_tau,
+                F32,
+                true,
+                0.1,
+                3600.0,
+                "realistic: wind estimate time constant in straight flight, s (3x faster at N_z max)",
+            )),
+            p(
+                "SIM_WEST_NOISE",
+                d.wind_est_noise,
+                F32,
+                true,
+                0.0,
+                20.0,
+                "realistic: reported wind noise std per axis, m/s (Gauss-Markov, 10 s)",
+            ),
+            strict(p(
+                "SIM_ARSPD_SCALE",
+                d.airspeed_scale,
+                F32,
+                true,
+                0.5,
+                1.5,
+                "realistic: reported airspeed / true airspeed",
+            )),
+            p(
+                "SIM_ARSPD_NOISE",
+                d.airspeed_noise,
+                F32,
+                true,
+                0.0,
+                20.0,
+                "realistic: reported airspeed noise std, m/s (Gauss-Markov, 2 s)",
+            ),
+            p(
+                "SIM_GPS_NOISE",
+                d.gps_noise,
+                F32,
+                true,
+                0.0,
+                100.0,
+                "realistic: GPS position error std per axis N, E, m (Gauss-Markov, 20 s)",
+            ),
+            p(
+                "SIM_GPS_VNOISE",
+                d.gps_vel_noise,
+                F32,
+                true,
+                0.0,
+                20.0,
+                "realistic: GPS velocity error std per axis N, E, m/s (Gauss-Markov, 2 s)",
             ),
             p(
                 "SIM_SPEEDUP",
@@ -478,7 +651,7 @@ impl Params {
             return SetOutcome::Unknown;
         };
         let p = &mut self.list[i];
-        if !p.writable || !value.is_finite() {
+        if !p.writable || !value.is_finite() || (p.strict && !(p.min..=p.max).contains(&value)) {
             return SetOutcome::Unchanged(i);
         }
         let mut v = value.clamp(p.min, p.max);
@@ -524,6 +697,18 @@ mod tests {
             gust_fall: 1.0,
             latency_ms: 0.0,
             latency_range: [0.0, 0.0],
+            latency_jitter_ms: 0.0,
+            sensors: 0.0,
+            wind_est_start: [0.0, 0.0],
+            wind_est_tau: 60.0,
+            wind_est_noise: 0.2,
+            airspeed_scale: 0.97,
+            airspeed_noise: 0.3,
+            gps_noise: 0.0,
+            gps_vel_noise: 0.0,
+            wind_shift: None,
+            wind_shift_at: 60.0,
+            wind_shift_over: 30.0,
             eta_turn: 1.0,
             eta_range: [0.0, 0.0],
             tau: 0.7,
@@ -573,5 +758,79 @@ mod tests {
         // Integer parameters round.
         p.set("WP_LOITER_RAD", 80.6);
         assert_eq!(p.value("WP_LOITER_RAD"), 81.0);
+        // A strict parameter refuses what a lax one clamps.
+        let j = p.index_of("SIM_LAT_JITTER").unwrap();
+        assert_eq!(p.set("SIM_LAT_JITTER", 60.0), SetOutcome::Changed(j));
+        assert_eq!(p.set("SIM_LAT_JITTER", -1.0), SetOutcome::Unchanged(j));
+        assert_eq!(p.set("SIM_LAT_JITTER", 5000.5), SetOutcome::Unchanged(j));
+        assert_eq!(p.value("SIM_LAT_JITTER"), 60.0);
+        p.set("SIM_LATENCY_MS", -1.0);
+        assert_eq!(p.value("SIM_LATENCY_MS"), 0.0);
+    }
+
+    #[test]
+    fn sensor_and_wind_shift_parameters_and_their_limits() {
+        let mut p = Params::new(&defaults());
+        for (name, v) in [
+            ("SIM_SENSORS", 0.0),
+            ("SIM_WEST_N0", 0.0),
+            ("SIM_WEST_E0", 0.0),
+            ("SIM_WEST_TAU", 60.0),
+            ("SIM_WEST_NOISE", 0.2f32 as f64),
+            ("SIM_ARSPD_SCALE", 0.97f32 as f64),
+            ("SIM_ARSPD_NOISE", 0.3f32 as f64),
+            ("SIM_GPS_NOISE", 0.0),
+            ("SIM_GPS_VNOISE", 0.0),
+            ("SIM_WSHIFT_EN", 0.0),
+            ("SIM_WSHIFT_N", 0.0),
+            ("SIM_WSHIFT_E", 0.0),
+            ("SIM_WSHIFT_AT", 60.0),
+            ("SIM_WSHIFT_T", 30.0),
+        ] {
+            assert_eq!(p.value(name), v, "{name}");
+        }
+        let i = |p: &Params, n: &str| p.index_of(n).unwrap();
+        // Strict: a model or an enable that does not exist, a time constant or scale that
+        // makes no sense, are refused, not clamped.
+        for (name, bad) in [
+            ("SIM_SENSORS", 2.0),
+            ("SIM_SENSORS", -1.0),
+            ("SIM_WSHIFT_EN", 3.0),
+            ("SIM_WEST_TAU", 0.0),
+            ("SIM_WEST_TAU", 1e5),
+            ("SIM_ARSPD_SCALE", 0.0),
+            ("SIM_ARSPD_SCALE", 2.0),
+            ("SIM_GPS_NOISE", f32::NAN),
+        ] {
+            assert_eq!(
+                p.set(name, bad),
+                SetOutcome::Unchanged(i(&p, name)),
+                "{name}"
+            );
+        }
+        assert_eq!(
+            p.set("SIM_SENSORS", 1.0),
+            SetOutcome::Changed(i(&p, "SIM_SENSORS"))
+        );
+        assert_eq!(p.value("SIM_SENSORS"), 1.0);
+        // Lax: a negative noise is none, a far wind the limit.
+        p.set("SIM_WEST_NOISE", -1.0);
+        assert_eq!(p.value("SIM_WEST_NOISE"), 0.0);
+        p.set("SIM_WSHIFT_N", -250.0);
+        assert_eq!(p.value("SIM_WSHIFT_N"), -100.0);
+        let shifted = Params::new(&ParamDefaults {
+            wind_shift: Some([3.0, -4.0]),
+            sensors: 1.0,
+            ..defaults()
+        });
+        assert_eq!(
+            (
+                shifted.value("SIM_WSHIFT_EN"),
+                shifted.value("SIM_WSHIFT_N"),
+                shifted.value("SIM_WSHIFT_E"),
+                shifted.value("SIM_SENSORS")
+            ),
+            (1.0, 3.0, -4.0, 1.0)
+        );
     }
 }

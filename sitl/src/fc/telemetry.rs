@@ -7,6 +7,12 @@
 //! MISSION_CURRENT, FENCE_STATUS; POSITION = GLOBAL_POSITION_INT; EXTRA1 = ATTITUDE; EXTRA2 =
 //! VFR_HUD; EXTRA3 = WIND; ALL = all of them); SET_MESSAGE_INTERVAL sets one message's.
 //! Intervals below one substep stream every substep.
+//!
+//! What they report comes from the sensor model (SIM_SENSORS, [`crate::sensors`]): with 0 the
+//! truth; with 1 WIND is the wind estimate, VFR_HUD's airspeed the scaled noisy one, and the
+//! position and velocity of GLOBAL_POSITION_INT and GPS_RAW_INT (VFR_HUD's groundspeed, from
+//! the same velocity) carry the GPS errors. Heading, attitude and altitude stay true. Every
+//! reading is of the instant the message describes (SIM_LATENCY_MS and jitter old).
 
 // ArduPlane still speaks the superseded messages (SET_MODE, REQUEST_DATA_STREAM, MISSION_ITEM,
 // MISSION_REQUEST, ...) and GCSs still send them, so this vehicle must too.
@@ -144,10 +150,21 @@ impl Streams {
     }
 }
 
+/// `x` plus a sensor error, untouched when there is none (the truth stays the truth to the
+/// bit, -0.0 included).
+fn with_error(x: f64, err: f64) -> f64 {
+    if err == 0.0 {
+        x
+    } else {
+        x + err
+    }
+}
+
 impl FlightController {
     pub(super) fn emit_streams(&mut self, now_ms: u64, out: &mut Vec<super::Outgoing>) {
         let mut due = [0u32; 10];
         let n = self.streams.take_due(now_ms, &mut due);
+        self.age_telemetry();
         for &id in &due[..n] {
             if let Some(msg) = self.message(id) {
                 out.push(super::Outgoing {
@@ -158,8 +175,10 @@ impl FlightController {
         }
     }
 
-    /// Appends the lockstep telemetry burst: one of each of [`BURST_IDS`], in that order.
-    pub fn burst(&self, out: &mut Vec<super::Outgoing>) {
+    /// Appends the lockstep telemetry burst: one of each of [`BURST_IDS`], in that order
+    /// (with SIM_LAT_JITTER, all describing the one state whose age this burst draws).
+    pub fn burst(&mut self, out: &mut Vec<super::Outgoing>) {
+        self.age_telemetry();
         out.push(super::Outgoing {
             msg: self.heartbeat(),
             to: super::Dest::All,
@@ -264,22 +283,28 @@ impl FlightController {
         })
     }
 
-    // Position, velocity and attitude describe `seen()`: the state SIM_LATENCY_MS ago (now
-    // without latency), stamped with the time they are sent, as a radio's delay looks to
-    // the receiver.
+    // Position, velocity and attitude describe `seen()`: the state SIM_LATENCY_MS ago (plus
+    // the emission's SIM_LAT_JITTER draw; now without latency), stamped with the time they
+    // are sent, as a radio's delay looks to the receiver; the sensor readings are of that
+    // instant too.
 
+    /// The GPS position: the seen state plus the GPS error of that instant.
     fn position(&self) -> geo::Geodetic {
-        let s = self.seen().state;
+        let seen = self.seen();
+        let (s, err) = (seen.state, seen.sensed.gps_pos_err_ne_m);
         self.origin.to_geodetic(Ned {
-            n: s.n,
-            e: s.e,
+            n: with_error(s.n, err[0]),
+            e: with_error(s.e, err[1]),
             d: -s.h,
         })
     }
 
+    /// The GPS ground velocity: the seen state's in its true wind plus the GPS error.
     fn seen_ground_velocity(&self) -> [f64; 2] {
         let s = self.seen();
-        s.state.ground_velocity(s.wind)
+        let v = s.state.ground_velocity(s.wind);
+        let err = s.sensed.gps_vel_err_ne_m_s;
+        [with_error(v[0], err[0]), with_error(v[1], err[1])]
     }
 
     fn gps_raw_int(&self) -> MavMessage {
@@ -337,9 +362,10 @@ impl FlightController {
 
     fn vfr_hud(&self) -> MavMessage {
         let v = self.seen_ground_velocity();
-        let s = self.seen().state;
+        let seen = self.seen();
+        let s = seen.state;
         MavMessage::VFR_HUD(VFR_HUD_DATA {
-            airspeed: s.airspeed as f32,
+            airspeed: seen.sensed.airspeed_m_s as f32,
             groundspeed: v[0].hypot(v[1]) as f32,
             alt: (self.origin.geo.alt_m + s.h) as f32,
             climb: 0.0,
@@ -349,8 +375,9 @@ impl FlightController {
     }
 
     fn wind(&self) -> MavMessage {
-        // The wind of the moment (mean and gust) as the rest of the telemetry: L ms old.
-        let (speed, dir) = super::params::wind_speed_dir(self.seen().wind);
+        // The wind of the moment as the rest of the telemetry, L ms old: the truth (mean and
+        // gust), or the estimate of that instant.
+        let (speed, dir) = super::params::wind_speed_dir(self.seen().sensed.wind_ne_m_s);
         MavMessage::WIND(WIND_DATA {
             direction: dir as f32,
             speed: speed as f32,

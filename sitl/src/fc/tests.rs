@@ -732,3 +732,837 @@ fn an_evolving_gust_fall_drifts_in_the_gust_the_aircraft_flies_through() {
     // A gust of some 2 m/s changes over the fall: the two impacts differ.
     assert!((h.n - e.n).hypot(h.e - e.e) > 0.1, "{h:?} {e:?}");
 }
+
+// ----- TIMESYNC and the latency's jitter -----
+
+/// A vehicle with SIM_LATENCY_MS `latency_ms` and SIM_LAT_JITTER `jitter_ms` (seed 11).
+fn latent(latency_ms: f64, jitter_ms: f64, lockstep: bool) -> FlightController {
+    let mut cfg = FcConfig::new(Preset::Small);
+    cfg.lockstep = lockstep;
+    cfg.sim.latency_ms = latency_ms;
+    cfg.sim.latency_jitter_ms = jitter_ms;
+    let s = cfg.generate(11, StartKind::Guidance);
+    FlightController::new(cfg, s)
+}
+
+fn timesync(f: &mut FlightController, tc1: i64, ts1: i64, out: &mut Vec<Outgoing>) {
+    f.handle(
+        GCS,
+        &MavMessage::TIMESYNC(TIMESYNC_DATA {
+            tc1,
+            ts1,
+            target_system: 0,
+            target_component: 0,
+        }),
+        out,
+    );
+}
+
+fn timesyncs(out: &[Outgoing]) -> Vec<(TIMESYNC_DATA, Dest)> {
+    out.iter()
+        .filter_map(|o| match &o.msg {
+            MavMessage::TIMESYNC(t) => Some((t.clone(), o.to)),
+            _ => None,
+        })
+        .collect()
+}
+
+fn set_param(f: &mut FlightController, name: &str, v: f32) -> Vec<Outgoing> {
+    let mut out = Vec::new();
+    f.handle(
+        GCS,
+        &MavMessage::PARAM_SET(PARAM_SET_DATA {
+            param_value: v,
+            target_system: 1,
+            target_component: 1,
+            param_id: name.into(),
+            param_type: mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_REAL32,
+        }),
+        &mut out,
+    );
+    out
+}
+
+#[test]
+fn a_timesync_request_is_answered_at_once_without_latency() {
+    for lockstep in [false, true] {
+        let mut f = fc(lockstep);
+        let mut out = Vec::new();
+        // At vehicle time 0 the answer says 1 ns: tc1 = 0 would read as a request.
+        timesync(&mut f, 0, 5, &mut out);
+        assert_eq!(timesyncs(&out)[0].0.tc1, 1);
+        f.advance(7, &mut Vec::new());
+        out.clear();
+        timesync(&mut f, 0, 123_456_789_012, &mut out);
+        // 7 substeps of 20 ms = 140 ms = 140_000_000 ns since boot; the requester's ids from
+        // its header (GCS 255/190).
+        let want = TIMESYNC_DATA {
+            tc1: 140_000_000,
+            ts1: 123_456_789_012,
+            target_system: 255,
+            target_component: 190,
+        };
+        assert_eq!(
+            out,
+            vec![Outgoing {
+                msg: MavMessage::TIMESYNC(want),
+                to: Dest::Reply
+            }]
+        );
+        // Someone's answer (tc1 != 0) is not a request: ignored silently.
+        out.clear();
+        timesync(&mut f, 140_000_000, 99, &mut out);
+        assert!(out.is_empty());
+        // A request for another system is not ours.
+        f.handle(
+            GCS,
+            &MavMessage::TIMESYNC(TIMESYNC_DATA {
+                target_system: 7,
+                ..Default::default()
+            }),
+            &mut out,
+        );
+        assert!(out.is_empty());
+    }
+}
+
+#[test]
+fn a_timesync_request_waits_out_the_latency_up_and_down() {
+    // L = 100 ms = 5 substeps.
+    let mut f = latent(100.0, 0.0, true);
+    let mut out = Vec::new();
+    f.advance(3, &mut out);
+    let arrival_ns = f.time_ms() as i64 * 1_000_000; // 60 ms
+    timesync(&mut f, 0, 42, &mut out);
+    assert!(out.is_empty(), "nothing goes out on arrival");
+    f.advance(9, &mut out);
+    assert!(timesyncs(&out).is_empty(), "not before 2L = 10 substeps");
+    f.advance(1, &mut out);
+    let got = timesyncs(&out);
+    assert_eq!(got.len(), 1);
+    let (t, to) = got[0].clone();
+    // Processed at 60 + 100 = 160 ms, answered at 260 ms.
+    assert_eq!(t.tc1 - arrival_ns, 100_000_000);
+    assert_eq!(t.tc1, 160_000_000);
+    assert_eq!((t.ts1, t.target_system, t.target_component), (42, 255, 190));
+    assert_eq!(
+        to,
+        Dest::Sys {
+            system_id: 255,
+            component_id: 190
+        },
+        "by then the link answered may be another"
+    );
+    // A lockstep decision carries the answer, before its burst.
+    out.clear();
+    timesync(&mut f, 0, 43, &mut out);
+    bank(&mut f, 0.0, &mut out);
+    let ids: Vec<u32> = out
+        .iter()
+        .map(|o| mavlink::Message::message_id(&o.msg))
+        .collect();
+    assert_eq!(ids[0], 111);
+    assert_eq!(ids[1..], BURST_IDS);
+    // Someone's answer never gets one.
+    out.clear();
+    timesync(&mut f, 7, 44, &mut out);
+    f.advance(20, &mut out);
+    assert!(timesyncs(&out).is_empty());
+    // A reset, or a latency change, drops what waits.
+    timesync(&mut f, 0, 45, &mut out);
+    assert_eq!(
+        cmd(&mut f, CMD_RESET, [11.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).0,
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    out.clear();
+    f.advance(20, &mut out);
+    assert!(timesyncs(&out).is_empty(), "{:?}", timesyncs(&out));
+    timesync(&mut f, 0, 46, &mut out);
+    set_param(&mut f, "SIM_LATENCY_MS", 200.0);
+    f.advance(40, &mut out);
+    assert!(timesyncs(&out).is_empty(), "{:?}", timesyncs(&out));
+    // And the new latency holds: 2 x 200 ms = 20 substeps.
+    timesync(&mut f, 0, 47, &mut out);
+    f.advance(19, &mut out);
+    assert!(timesyncs(&out).is_empty());
+    f.advance(1, &mut out);
+    assert_eq!(timesyncs(&out)[0].0.ts1, 47);
+}
+
+/// The delay, in substeps, of each of `n` GUIDED setpoints sent one per substep.
+fn setpoint_delays(f: &mut FlightController, n: usize) -> Vec<u64> {
+    cmd(f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 15.0));
+    let mut delays = Vec::new();
+    let mut last_due = 0;
+    for k in 0..n {
+        let now = f.substeps();
+        bank(f, (k % 7) as f64 * 5.0 - 15.0, &mut Vec::new());
+        let due = f.latency.setpoints.back().expect("waiting").0;
+        assert!(
+            due >= last_due,
+            "setpoint {k} would act before an earlier one"
+        );
+        last_due = due;
+        delays.push(due - now);
+        f.advance(1, &mut Vec::new());
+    }
+    delays
+}
+
+#[test]
+fn jitter_delays_setpoints_within_l_to_l_plus_j_in_order_and_per_seed() {
+    // L = 100 ms = 5 substeps, J = 60 ms: j = round(U[0, 60] / 20) in 0..=3 substeps
+    // (P = 1/6, 1/3, 1/3, 1/6), so delays of 5..=8 substeps = 100..=160 ms.
+    let mut f = latent(100.0, 60.0, false);
+    let d = setpoint_delays(&mut f, 200);
+    assert!(d.iter().all(|&k| (5..=8).contains(&k)), "{d:?}");
+    for k in 5..=8 {
+        assert!(d.contains(&k), "delay {k} never drawn in 200: {d:?}");
+    }
+    // The same seed draws the same, from the vehicle's start or a reset to it.
+    assert_eq!(setpoint_delays(&mut latent(100.0, 60.0, false), 200), d);
+    cmd(&mut f, CMD_RESET, [11.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    assert_eq!(setpoint_delays(&mut f, 200), d);
+    cmd(&mut f, CMD_RESET, [12.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    assert_ne!(setpoint_delays(&mut f, 200), d, "another seed, other draws");
+    // A release is never ahead of a setpoint that arrived before it.
+    let now = f.substeps();
+    bank(&mut f, 10.0, &mut Vec::new());
+    let sp_due = f.latency.setpoints.back().expect("waiting").0;
+    cmd(&mut f, MavCmd::MAV_CMD_DO_GRIPPER, p2(1.0, 0.0));
+    let rel = f.latency.release_at.expect("scheduled");
+    assert!(rel >= sp_due && rel <= now + 8, "{now} {sp_due} {rel}");
+
+    // J = 0: every delay is L and nothing is drawn.
+    let mut g = latent(100.0, 0.0, false);
+    assert_eq!(setpoint_delays(&mut g, 200), vec![5; 200]);
+    let (_, o) = cmd(&mut g, MavCmd::MAV_CMD_DO_GRIPPER, p2(1.0, 0.0));
+    assert_eq!(texts(&o), vec!["Gripper load releasing"]);
+    timesync(&mut g, 0, 1, &mut Vec::new());
+    g.advance(50, &mut Vec::new());
+    g.burst(&mut Vec::new());
+    for rng in &g.latency.rngs {
+        assert_eq!(rng.get_word_pos(), 0, "no draw without jitter");
+    }
+}
+
+#[test]
+fn jitter_alone_delays_the_release_and_its_announcement() {
+    // L = 0, J = 60 ms: the release waits 0..=3 substeps and is announced when it acts.
+    let mut f = latent(0.0, 60.0, false);
+    let now = f.substeps();
+    let (_, o) = cmd(&mut f, MavCmd::MAV_CMD_DO_GRIPPER, p2(1.0, 0.0));
+    assert_eq!(texts(&o), vec!["Gripper load releasing"]);
+    let due = f.latency.release_at.expect("scheduled");
+    assert!((now..=now + 3).contains(&due));
+    let mut out = Vec::new();
+    f.advance(4, &mut out);
+    assert!(!f.payload_loaded());
+    assert!(texts(&out).contains(&"Gripper load released".to_string()));
+}
+
+#[test]
+fn jitter_delays_timesync_both_ways_and_keeps_the_answers_in_order() {
+    let mut f = latent(100.0, 60.0, false);
+    let mut arrivals = Vec::new();
+    let mut answers = Vec::new(); // (answer, substep it went out)
+    for k in 0..120 {
+        let mut out = Vec::new();
+        if k < 50 {
+            arrivals.push(f.substeps() as i64);
+            timesync(&mut f, 0, k, &mut out);
+        }
+        f.advance(1, &mut out);
+        for (t, _) in timesyncs(&out) {
+            answers.push((t, f.substeps() as i64));
+        }
+    }
+    assert_eq!(answers.len(), 50);
+    let ns = |substeps: i64| substeps * 20_000_000;
+    let mut ups = std::collections::BTreeSet::new();
+    for (i, (t, sent)) in answers.iter().enumerate() {
+        assert_eq!(t.ts1, i as i64, "answers in request order");
+        // Up and down each L + U[0, J]: 100..=160 ms.
+        let up = t.tc1 - ns(arrivals[i]);
+        let down = ns(*sent) - t.tc1;
+        assert!((100_000_000..=160_000_000).contains(&up), "{i}: up {up}");
+        assert!(
+            (100_000_000..=160_000_000).contains(&down),
+            "{i}: down {down}"
+        );
+        ups.insert(up);
+    }
+    assert!(ups.len() > 1, "the uplink delay varies: {ups:?}");
+}
+
+#[test]
+fn jitter_ages_each_burst_by_l_to_l_plus_j_and_never_goes_back() {
+    let mut f = latent(100.0, 60.0, true);
+    cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 15.0));
+    bank(&mut f, 20.0, &mut Vec::new()); // turning: every substep's position differs
+    let mut track = Vec::new(); // (substep, n, e)
+    let mut last = 0;
+    let mut ages = std::collections::BTreeSet::new();
+    for k in 0..200 {
+        f.advance(1, &mut Vec::new());
+        track.push((f.substeps(), f.state().n, f.state().e));
+        let mut out = Vec::new();
+        f.burst(&mut out);
+        if k < 8 {
+            continue; // the first L + J after the setpoint: history still short of them
+        }
+        let p = out
+            .iter()
+            .find_map(|o| match &o.msg {
+                MavMessage::GLOBAL_POSITION_INT(p) => Some(p.clone()),
+                _ => None,
+            })
+            .expect("in the burst");
+        let seen = f.origin().to_ned(geo::Geodetic {
+            lat_deg: geo::units::e7_to_deg(p.lat),
+            lon_deg: geo::units::e7_to_deg(p.lon),
+            alt_m: f.origin().geo.alt_m,
+        });
+        let at = track
+            .iter()
+            .find(|&&(_, n, e)| (n - seen.n).abs() < 0.03 && (e - seen.e).abs() < 0.03)
+            .map(|t| t.0)
+            .expect("describes a past state");
+        let age = f.substeps() - at;
+        assert!((5..=8).contains(&age), "burst {k}: age {age} substeps");
+        assert!(at >= last, "burst {k} went back from {last} to {at}");
+        last = at;
+        ages.insert(age);
+    }
+    assert!(ages.len() >= 3, "ages {ages:?}");
+}
+
+#[test]
+fn sim_lat_jitter_is_a_parameter_refusing_negative_nan_and_too_large() {
+    let mut f = fc(false);
+    let value = |out: &[Outgoing]| match &out[0].msg {
+        MavMessage::PARAM_VALUE(p) => {
+            (p.param_id.to_str().unwrap_or("").to_string(), p.param_value)
+        }
+        m => panic!("{m:?}"),
+    };
+    assert_eq!(f.latency_jitter_ms(), 0.0);
+    let out = set_param(&mut f, "SIM_LAT_JITTER", 60.0);
+    assert_eq!(value(&out), ("SIM_LAT_JITTER".to_string(), 60.0));
+    assert_eq!(out[0].to, Dest::All);
+    assert_eq!(f.latency_jitter_ms(), 60.0);
+    assert_eq!(f.sim_params().latency_jitter_ms, 60.0);
+    // Refused, with the value held echoed to the sender: negative, NaN, above SIM_LATENCY_MS's
+    // bound of 5000 ms.
+    for bad in [-5.0, f32::NAN, f32::NEG_INFINITY, 5000.5] {
+        let out = set_param(&mut f, "SIM_LAT_JITTER", bad);
+        assert_eq!(value(&out).1, 60.0, "{bad}");
+        assert_eq!(out[0].to, Dest::Reply);
+        assert_eq!(f.latency_jitter_ms(), 60.0);
+    }
+    assert_eq!(
+        value(&set_param(&mut f, "SIM_LAT_JITTER", 5000.0)).1,
+        5000.0
+    );
+    // A latency change keeps the jitter; a reset keeps both (they are the next episode's too).
+    set_param(&mut f, "SIM_LATENCY_MS", 40.0);
+    assert_eq!((f.latency_ms(), f.latency_jitter_ms()), (40, 5000.0));
+    cmd(&mut f, CMD_RESET, [12.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    assert_eq!((f.latency_ms(), f.latency_jitter_ms()), (40, 5000.0));
+    // Listed by PARAM_REQUEST_LIST.
+    let mut out = Vec::new();
+    f.handle(
+        GCS,
+        &MavMessage::PARAM_REQUEST_LIST(
+            mavlink::dialects::ardupilotmega::PARAM_REQUEST_LIST_DATA {
+                target_system: 1,
+                target_component: 1,
+            },
+        ),
+        &mut out,
+    );
+    assert!(out.iter().any(|o| matches!(&o.msg,
+        MavMessage::PARAM_VALUE(p) if p.param_id.to_str().unwrap_or("") == "SIM_LAT_JITTER"
+            && p.param_value == 5000.0)));
+}
+
+// ----- the sensor model and the wind shift -----
+
+/// A small-preset vehicle of seed 11 in a 5 m/s wind from 270 with `sim` changed by `edit`.
+fn sensing(lockstep: bool, edit: impl FnOnce(&mut SimParams)) -> FlightController {
+    let mut cfg = FcConfig::new(Preset::Small);
+    cfg.lockstep = lockstep;
+    cfg.sim.wind_ne_m_s = [0.0, 5.0];
+    edit(&mut cfg.sim);
+    let s = cfg.generate(11, StartKind::Guidance);
+    FlightController::new(cfg, s)
+}
+
+/// The air velocity (N, E) WIND reports now.
+fn reported_wind(f: &FlightController) -> [f64; 2] {
+    match f.message(168) {
+        Some(MavMessage::WIND(w)) => params::wind_ne_from(w.speed as f64, w.direction as f64),
+        m => panic!("{m:?}"),
+    }
+}
+
+/// VFR_HUD's airspeed now.
+fn reported_airspeed(f: &FlightController) -> f64 {
+    match f.message(74) {
+        Some(MavMessage::VFR_HUD(h)) => h.airspeed as f64,
+        m => panic!("{m:?}"),
+    }
+}
+
+fn close(a: [f64; 2], b: [f64; 2], tol: f64) -> bool {
+    (a[0] - b[0]).hypot(a[1] - b[1]) <= tol
+}
+
+#[test]
+fn realistic_wind_starts_at_the_configured_start_and_approaches_the_truth() {
+    let quiet = |straight: bool| {
+        let mut f = sensing(true, |s| {
+            s.sensors = SensorModel::Realistic;
+            s.wind_est_start_ne_m_s = [1.3, 0.0];
+            s.wind_est_noise_m_s = 0.0;
+        });
+        if straight {
+            // FBWA without RC input: wings level, N_z stays 0.
+            cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 5.0));
+        }
+        f
+    };
+    let mut f = quiet(true);
+    assert_eq!(f.sensor_model(), SensorModel::Realistic);
+    assert_eq!(f.wind_ne(), [0.0, 5.0], "the truth");
+    assert!(
+        close(reported_wind(&f), [1.3, 0.0], 1e-5),
+        "{:?}",
+        reported_wind(&f)
+    );
+    // One tau (60 s) of straight flight: the error is e^-1 of the start's:
+    // (1.3 e^-1, 5 (1 - e^-1)) = (0.478243, 3.160603).
+    f.advance(3000, &mut Vec::new());
+    let w = f.wind_estimate_ne();
+    assert!(
+        close(w, [0.478_243_273_522_875, 3.160_602_794_142_788], 1e-9),
+        "{w:?}"
+    );
+    assert!(close(reported_wind(&f), w, 1e-5));
+    assert_eq!(f.wind_ne(), [0.0, 5.0]);
+    // Loitering (turning) it gets there sooner.
+    let mut turning = quiet(false);
+    turning.advance(3000, &mut Vec::new());
+    let err = |w: [f64; 2]| w[0].hypot(w[1] - 5.0);
+    assert!(
+        err(turning.wind_estimate_ne()) < 0.8 * err(w),
+        "{:?} vs {w:?}",
+        turning.wind_estimate_ne()
+    );
+    // With the default noise (0.2 m/s per axis, 10 s) the report wanders about a converged
+    // estimate.
+    let mut noisy = sensing(true, |s| {
+        s.sensors = SensorModel::Realistic;
+        s.wind_est_start_ne_m_s = [1.3, 0.0];
+    });
+    noisy.advance(30_000, &mut Vec::new());
+    let r = reported_wind(&noisy);
+    assert!(close(noisy.wind_estimate_ne(), [0.0, 5.0], 0.01));
+    assert!(close(r, [0.0, 5.0], 1.0) && !close(r, [0.0, 5.0], 1e-4), "{r:?}");
+}
+
+#[test]
+fn realistic_airspeed_reads_about_0_97_of_the_truth_and_the_gps_is_exact_by_default() {
+    let mut f = sensing(true, |s| s.sensors = SensorModel::Realistic);
+    let mut truth = sensing(true, |_| {});
+    let v = f.state().airspeed;
+    let mut sum = 0.0;
+    for _ in 0..600 {
+        f.advance(50, &mut Vec::new());
+        truth.advance(50, &mut Vec::new());
+        let a = reported_airspeed(&f);
+        assert!((a - 0.97 * v).abs() < 1.5, "{a} vs {v}");
+        sum += a;
+        // No GPS noise by default (as ArduPlane SITL): position, velocity, attitude and
+        // heading as the truth's.
+        for id in [24, 33, 30] {
+            assert_eq!(f.message(id), truth.message(id), "{id}");
+        }
+        assert_eq!(reported_airspeed(&truth), v as f32 as f64);
+    }
+    let mean = sum / 600.0;
+    assert!((mean / v - 0.97).abs() < 0.005, "{mean} vs {v}");
+
+    // GPS noise moves the reported position and velocity, never the heading or the truth.
+    let mut g = sensing(true, |s| {
+        s.sensors = SensorModel::Realistic;
+        s.gps_noise_m = 3.0;
+        s.gps_vel_noise_m_s = 0.5;
+    });
+    let mut t = sensing(true, |_| {});
+    let (mut moved, mut n) = (0.0, 0);
+    for _ in 0..200 {
+        g.advance(50, &mut Vec::new());
+        t.advance(50, &mut Vec::new());
+        assert_eq!(g.state(), t.state(), "physics flies the truth");
+        let (Some(MavMessage::GLOBAL_POSITION_INT(a)), Some(MavMessage::GLOBAL_POSITION_INT(b))) =
+            (g.message(33), t.message(33))
+        else {
+            panic!("GLOBAL_POSITION_INT");
+        };
+        assert_eq!((a.hdg, a.alt, a.relative_alt), (b.hdg, b.alt, b.relative_alt));
+        let (pa, pb) = (
+            f.origin().to_ned(geo::Geodetic {
+                lat_deg: geo::units::e7_to_deg(a.lat),
+                lon_deg: geo::units::e7_to_deg(a.lon),
+                alt_m: 0.0,
+            }),
+            f.origin().to_ned(geo::Geodetic {
+                lat_deg: geo::units::e7_to_deg(b.lat),
+                lon_deg: geo::units::e7_to_deg(b.lon),
+                alt_m: 0.0,
+            }),
+        );
+        let d = (pa.n - pb.n).hypot(pa.e - pb.e);
+        assert!(d < 20.0, "{d}");
+        moved += d;
+        n += 1;
+        assert!(((a.vx - b.vx) as f64).abs() < 300.0, "cm/s");
+    }
+    // The mean of |error| of a 2-D normal of 3 m per axis is 3 sqrt(pi / 2) = 3.76 m.
+    let mean = moved / n as f64;
+    assert!(mean > 1.0 && mean < 8.0, "{mean}");
+}
+
+#[test]
+fn truth_telemetry_is_the_truth_whatever_the_sensor_numbers_and_draws_nothing() {
+    let fly = |edit: fn(&mut SimParams)| {
+        let mut f = sensing(true, |s| {
+            s.gust_std_m_s = 2.0;
+            s.latency_ms = 100.0;
+            s.latency_jitter_ms = 40.0;
+            edit(s);
+        });
+        let mut out = Vec::new();
+        cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 15.0));
+        for k in 0..120 {
+            bank(&mut f, ((k * 11) % 50) as f64 - 25.0, &mut out);
+        }
+        (f, out)
+    };
+    let (plain, a) = fly(|_| {});
+    let (odd, b) = fly(|s| {
+        s.sensors = SensorModel::Truth;
+        s.wind_est_start_ne_m_s = [9.0, -9.0];
+        s.wind_est_tau_s = 1.0;
+        s.wind_est_noise_m_s = 5.0;
+        s.airspeed_scale = 0.5;
+        s.airspeed_noise_m_s = 5.0;
+        s.gps_noise_m = 10.0;
+        s.gps_vel_noise_m_s = 2.0;
+    });
+    assert_eq!(a, b, "the sensor numbers do nothing with SIM_SENSORS 0");
+    let mut fresh = ChaCha8Rng::seed_from_u64(11);
+    fresh.set_stream(scenario::SENSOR_STREAM);
+    assert_eq!(odd.sensor_rng, fresh, "nothing drawn");
+    // What the bursts said: the true airspeed, the true wind of the instant described.
+    let seen = plain.seen();
+    assert_eq!(reported_airspeed(&plain), plain.state().airspeed as f32 as f64);
+    let (spd, dir) = params::wind_speed_dir(seen.wind);
+    match plain.message(168) {
+        Some(MavMessage::WIND(w)) => assert_eq!((w.speed, w.direction), (spd as f32, dir as f32)),
+        m => panic!("{m:?}"),
+    }
+    assert_eq!(plain.sensor_reading(), Reading::truth(plain.wind_ne(), plain.state().airspeed));
+    assert_eq!(plain.wind_estimate_ne(), plain.wind_ne());
+}
+
+#[test]
+fn a_delayed_emission_reports_the_readings_of_the_instant_it_describes() {
+    let edit = |s: &mut SimParams| {
+        s.sensors = SensorModel::Realistic;
+        s.gps_noise_m = 2.0;
+        s.gust_std_m_s = 1.0;
+    };
+    // 200 ms = 10 substeps; in LOITER nothing waits for the link, so both fly alike.
+    let mut late = sensing(true, |s| {
+        edit(s);
+        s.latency_ms = 200.0;
+    });
+    let mut now = sensing(true, edit);
+    let mut past = Vec::new();
+    for k in 0..400 {
+        past.push((now.message(168), now.message(33), now.message(74)));
+        if k >= 10 {
+            let (w, p, h) = &past[k - 10];
+            assert_eq!(&late.message(168), w, "WIND at {k}");
+            let (Some(MavMessage::GLOBAL_POSITION_INT(a)), Some(MavMessage::GLOBAL_POSITION_INT(b))) =
+                (late.message(33), p.clone())
+            else {
+                panic!("GLOBAL_POSITION_INT");
+            };
+            assert_eq!((a.lat, a.lon, a.vx, a.vy), (b.lat, b.lon, b.vx, b.vy), "at {k}");
+            assert_eq!(&late.message(74), h, "VFR_HUD at {k}");
+        }
+        late.advance(1, &mut Vec::new());
+        now.advance(1, &mut Vec::new());
+    }
+}
+
+#[test]
+fn a_wind_shift_moves_the_mean_linearly_and_the_estimate_follows() {
+    let mut f = sensing(true, |s| {
+        s.wind_shift_ne_m_s = Some([4.0, -3.0]);
+        s.wind_shift_at_s = 2.0;
+        s.wind_shift_over_s = 4.0;
+    });
+    assert_eq!(f.mean_wind_ne(), [0.0, 5.0]);
+    f.advance(100, &mut Vec::new()); // 2 s: the shift begins
+    assert_eq!(f.mean_wind_ne(), [0.0, 5.0]);
+    f.advance(50, &mut Vec::new()); // 3 s: a quarter of the way, (1, 3)
+    assert!(close(f.mean_wind_ne(), [1.0, 3.0], 1e-12), "{:?}", f.mean_wind_ne());
+    f.advance(50, &mut Vec::new()); // 4 s: half way, (2, 1)
+    assert!(close(f.mean_wind_ne(), [2.0, 1.0], 1e-12));
+    assert!(close(reported_wind(&f), [2.0, 1.0], 1e-5), "WIND: the truth");
+    assert_eq!(f.wind_ne(), f.mean_wind_ne(), "no gust");
+    f.advance(100, &mut Vec::new()); // 6 s: there
+    assert_eq!(f.mean_wind_ne(), [4.0, -3.0]);
+    f.advance(500, &mut Vec::new());
+    assert_eq!(f.mean_wind_ne(), [4.0, -3.0]);
+    // The SIM_WIND_* parameters keep the wind the episode started in.
+    assert_eq!(f.params().value("SIM_WIND_E"), 5.0);
+    // A reset starts the shift again from episode time 0.
+    cmd(&mut f, CMD_RESET, [11.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    assert_eq!(f.mean_wind_ne(), [0.0, 5.0]);
+    f.advance(200, &mut Vec::new());
+    assert!(close(f.mean_wind_ne(), [2.0, 1.0], 1e-12));
+
+    // The realistic estimate follows the weather: 5 tau after the shift it is there.
+    let mut r = sensing(true, |s| {
+        s.sensors = SensorModel::Realistic;
+        s.wind_est_tau_s = 20.0;
+        s.wind_shift_ne_m_s = Some([4.0, -3.0]);
+        s.wind_shift_at_s = 100.0;
+        s.wind_shift_over_s = 0.0;
+    });
+    r.advance(5000, &mut Vec::new()); // 100 s
+    assert!(close(r.wind_estimate_ne(), [0.0, 5.0], 0.01));
+    r.advance(5000, &mut Vec::new());
+    assert!(
+        close(r.wind_estimate_ne(), [4.0, -3.0], 0.1),
+        "{:?}",
+        r.wind_estimate_ne()
+    );
+}
+
+#[test]
+fn a_payload_falls_in_the_shifted_mean_of_each_instant() {
+    for (gust, fall) in [
+        (0.0, GustFall::Evolving),
+        (1.0, GustFall::Evolving),
+        (1.0, GustFall::Held),
+    ] {
+        let make = |shift: bool| {
+            sensing(true, |s| {
+                s.gust_std_m_s = gust;
+                s.gust_fall = fall;
+                if shift {
+                    s.wind_shift_ne_m_s = Some([8.0, -5.0]);
+                    s.wind_shift_at_s = 2.0;
+                    s.wind_shift_over_s = 2.0;
+                }
+            })
+        };
+        let (mut f, mut calm) = (make(true), make(false));
+        let mut out = Vec::new();
+        f.advance(50, &mut out); // release at 1 s, before the shift
+        calm.advance(50, &mut out);
+        let (s, v) = (*f.state(), f.ground_velocity());
+        let release = FallState {
+            pos: [s.n, s.e, -s.h],
+            vel: [v[0], v[1], 0.0],
+        };
+        let gust_at_release = [
+            f.wind_ne()[0] - f.mean_wind_ne()[0],
+            f.wind_ne()[1] - f.mean_wind_ne()[1],
+        ];
+        for v in [&mut f, &mut calm] {
+            assert_eq!(
+                cmd(v, MavCmd::MAV_CMD_DO_GRIPPER, p2(1.0, 0.0)).0,
+                MavResult::MAV_RESULT_ACCEPTED
+            );
+        }
+        // The air the aircraft meets, substep by substep, until the payload is down.
+        let (mut wind, mut mean) = (vec![f.wind_ne()], vec![f.mean_wind_ne()]);
+        while f.impact().is_none() {
+            f.advance(1, &mut out);
+            calm.advance(1, &mut out);
+            wind.push(f.wind_ne());
+            mean.push(f.mean_wind_ne());
+            assert!(wind.len() < 100_000);
+        }
+        while calm.impact().is_none() {
+            calm.advance(1, &mut out);
+        }
+        let (payload, alt) = (f.config().preset.payload, f.config().home.alt_m);
+        let dt = timing::PHYSICS_DT;
+        let k = |t: f64| ((t + 1e-9) / dt).floor() as usize;
+        let expect = payload::fall_in(
+            release,
+            |t| match fall {
+                GustFall::Evolving => wind[k(t)],
+                GustFall::Held => [
+                    mean[k(t)][0] + gust_at_release[0],
+                    mean[k(t)][1] + gust_at_release[1],
+                ],
+            },
+            &payload,
+            alt,
+            None,
+        );
+        let got = *f.impact().expect("landed");
+        assert!(
+            (got.n - expect.n).abs() < 1e-9 && (got.e - expect.e).abs() < 1e-9,
+            "{gust} {fall:?}: {got:?} vs {expect:?}"
+        );
+        // The fall spans the shift: the payload lands well away from the unshifted one.
+        assert!(got.fall_time_s > 3.0, "{}", got.fall_time_s);
+        let c = *calm.impact().expect("calm landed");
+        assert!((got.n - c.n).hypot(got.e - c.e) > 5.0, "{got:?} vs {c:?}");
+    }
+}
+
+#[test]
+fn sensor_and_wind_shift_parameters_act_as_documented() {
+    let mut f = fc(false);
+    let value = |out: &[Outgoing]| match &out[0].msg {
+        MavMessage::PARAM_VALUE(p) => p.param_value,
+        m => panic!("{m:?}"),
+    };
+    set_param(&mut f, "SIM_WIND_E", 5.0);
+    // The estimator's start acts when it (re)starts: here at the switch to realistic.
+    set_param(&mut f, "SIM_WEST_N0", 2.0);
+    set_param(&mut f, "SIM_WEST_E0", -1.0);
+    set_param(&mut f, "SIM_WEST_NOISE", 0.0);
+    assert_eq!(f.sensor_model(), SensorModel::Truth);
+    assert!(close(reported_wind(&f), [0.0, 5.0], 1e-5));
+    assert_eq!(value(&set_param(&mut f, "SIM_SENSORS", 2.0)), 0.0, "refused");
+    assert_eq!(value(&set_param(&mut f, "SIM_SENSORS", 1.0)), 1.0);
+    assert_eq!(f.sensor_model(), SensorModel::Realistic);
+    assert_eq!(f.sim_params().sensors, SensorModel::Realistic);
+    assert!(
+        close(reported_wind(&f), [2.0, -1.0], 1e-5),
+        "{:?}",
+        reported_wind(&f)
+    );
+    // Time constant and scale act at once on the running estimator.
+    assert_eq!(value(&set_param(&mut f, "SIM_WEST_TAU", 0.0)), 60.0, "refused");
+    set_param(&mut f, "SIM_WEST_TAU", 30.0);
+    set_param(&mut f, "SIM_ARSPD_NOISE", 0.0);
+    set_param(&mut f, "SIM_ARSPD_SCALE", 0.9);
+    assert_eq!(f.sensors.config().wind_est_tau_s, 30.0);
+    assert_eq!(f.sim_params().wind_est_tau_s, 30.0);
+    let v = f.state().airspeed;
+    assert!((reported_airspeed(&f) - 0.9 * v).abs() < 1e-4);
+    // A reset keeps the model and starts the estimate again at SIM_WEST_N0/E0.
+    f.advance(500, &mut Vec::new());
+    assert!(!close(reported_wind(&f), [2.0, -1.0], 0.1));
+    cmd(&mut f, CMD_RESET, [12.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+    assert_eq!(f.sensor_model(), SensorModel::Realistic);
+    assert!(close(reported_wind(&f), [2.0, -1.0], 1e-5));
+    set_param(&mut f, "SIM_SENSORS", 0.0);
+    assert!(close(reported_wind(&f), [0.0, 5.0], 1e-5), "the truth again");
+
+    // The wind shift: a step at episode time 0 (AT 0, T 0) is in force as soon as enabled.
+    set_param(&mut f, "SIM_WSHIFT_N", 4.0);
+    set_param(&mut f, "SIM_WSHIFT_E", -3.0);
+    set_param(&mut f, "SIM_WSHIFT_AT", 0.0);
+    set_param(&mut f, "SIM_WSHIFT_T", 0.0);
+    assert_eq!(f.mean_wind_ne(), [0.0, 5.0], "not enabled");
+    assert_eq!(value(&set_param(&mut f, "SIM_WSHIFT_EN", 2.0)), 0.0, "refused");
+    set_param(&mut f, "SIM_WSHIFT_EN", 1.0);
+    assert_eq!(f.mean_wind_ne(), [4.0, -3.0]);
+    assert_eq!(f.sim_params().wind_shift_ne_m_s, Some([4.0, -3.0]));
+    assert_eq!(
+        (f.sim_params().wind_shift_at_s, f.sim_params().wind_shift_over_s),
+        (0.0, 0.0)
+    );
+    f.advance(10, &mut Vec::new());
+    assert_eq!(f.wind_ne(), [4.0, -3.0]);
+    // SIM_WIND_* moves the shift's start; disabling returns to it at once.
+    set_param(&mut f, "SIM_WIND_N", 1.0);
+    assert_eq!(f.mean_wind_ne(), [4.0, -3.0]);
+    set_param(&mut f, "SIM_WSHIFT_EN", 0.0);
+    assert_eq!(f.mean_wind_ne(), [1.0, 5.0]);
+    assert_eq!(f.sim_params().wind_shift_ne_m_s, None);
+    // Every one of them is listed.
+    let mut out = Vec::new();
+    f.handle(
+        GCS,
+        &MavMessage::PARAM_REQUEST_LIST(
+            mavlink::dialects::ardupilotmega::PARAM_REQUEST_LIST_DATA {
+                target_system: 1,
+                target_component: 1,
+            },
+        ),
+        &mut out,
+    );
+    let names: Vec<String> = out
+        .iter()
+        .filter_map(|o| match &o.msg {
+            MavMessage::PARAM_VALUE(p) => Some(p.param_id.to_str().unwrap_or("").to_string()),
+            _ => None,
+        })
+        .collect();
+    for n in [
+        "SIM_SENSORS",
+        "SIM_WEST_N0",
+        "SIM_WEST_E0",
+        "SIM_WEST_TAU",
+        "SIM_WEST_NOISE",
+        "SIM_ARSPD_SCALE",
+        "SIM_ARSPD_NOISE",
+        "SIM_GPS_NOISE",
+        "SIM_GPS_VNOISE",
+        "SIM_WSHIFT_EN",
+        "SIM_WSHIFT_N",
+        "SIM_WSHIFT_E",
+        "SIM_WSHIFT_AT",
+        "SIM_WSHIFT_T",
+    ] {
+        assert!(names.iter().any(|x| x == n), "{n} not listed");
+    }
+}
+
+#[test]
+fn the_sim_table_reads_the_sensor_and_shift_fields_and_defaults_them() {
+    #[derive(serde::Deserialize)]
+    struct T {
+        sim: SimParams,
+    }
+    let t: T = toml::from_str(
+        "[sim]\nsensors = \"realistic\"\nwind_est_start_ne_m_s = [1.3, 0.0]\n\
+         wind_shift_ne_m_s = [2.0, -2.0]\nwind_shift_at_s = 10.0\n",
+    )
+    .expect("parse");
+    assert_eq!(t.sim.sensors, SensorModel::Realistic);
+    assert_eq!(t.sim.wind_est_start_ne_m_s, [1.3, 0.0]);
+    assert_eq!(t.sim.wind_est_tau_s, 60.0);
+    assert_eq!(
+        t.sim.wind_shift(),
+        Some(scenario::WindShift {
+            to_ne_m_s: [2.0, -2.0],
+            at_s: 10.0,
+            over_s: 30.0
+        })
+    );
+    let d: T = toml::from_str("[sim]\n").expect("parse");
+    assert_eq!(d.sim, SimParams::default());
+    assert_eq!(d.sim.sensors, SensorModel::Truth);
+    assert_eq!(d.sim.airspeed_scale, 0.97);
+    assert!(toml::from_str::<T>("[sim]\nsensors = \"exact\"\n").is_err());
+    assert!(toml::from_str::<T>("[sim]\nsensor = \"truth\"\n").is_err());
+    // A resolved config round-trips.
+    let text = toml::to_string(&t.sim).expect("serialise");
+    assert_eq!(toml::from_str::<SimParams>(&text).expect("back"), t.sim);
+}

@@ -1,0 +1,301 @@
+//! The companion's own wind estimate: the wind triangle fused with the autopilot's WIND.
+//!
+//! A real autopilot's WIND is an estimate that starts wrong and converges in flight (ArduPlane
+//! starts near zero and needs minutes), so a filter of WIND alone keeps its first samples'
+//! error. The air vector is measured every fix: ground velocity = k * airspeed * (cos yaw,
+//! sin yaw) + wind, with `k` the pitot's scale (ArduPlane's VFR_HUD airspeed reads a few %
+//! low). This estimator solves that for (wind N, wind E, k) by least squares over an
+//! exponentially forgotten window of [`WINDOW_S`] seconds of vehicle time (each fix weighted
+//! by the time it covers, so the fix rate does not matter), with a prior on k (k = 1 worth
+//! [`K_PRIOR_S`] seconds of data: in straight flight k and the along-heading wind are one
+//! unknown, a turn separates them) and the reported WIND as a weak measurement of the wind
+//! ([`WIND_WEIGHT`] of a second of triangle per second: it decides only where the triangle
+//! cannot, e.g. without an airspeed). Its uncertainty: the forgotten residual variance times
+//! the solution's covariance, stretched by the gusts' correlation time. The window makes it a
+//! mean-wind estimate that follows a wind shift within a few minutes. Pure: the drivers pass
+//! the fixes in.
+
+use nalgebra::{Matrix3, Vector3};
+
+/// Forgetting time constant of the least squares, s of vehicle time.
+pub const WINDOW_S: f64 = 300.0;
+/// The prior k = 1 counts as this many seconds of data.
+pub const K_PRIOR_S: f64 = 60.0;
+/// The reported WIND's weight as a measurement of the wind, per second, against one second of
+/// wind triangle.
+pub const WIND_WEIGHT: f64 = 0.01;
+/// Correlation time the residuals are taken to have (the gusts'), s: the effective number of
+/// independent samples is the window over it.
+pub const RESIDUAL_TAU_S: f64 = 5.0;
+/// A gap between fixes longer than this (s) counts as this long (a link outage is not data).
+const MAX_DT_S: f64 = 2.0;
+
+/// The estimate at a fix.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WindEstimate {
+    /// Mean wind, where the air moves to (N, E), m/s.
+    pub wind_ne: [f64; 2],
+    /// 1-sigma uncertainty of each component, m/s.
+    pub std_m_s: f64,
+    /// The pitot scale k (true air speed / reported), 1 without evidence.
+    pub airspeed_scale: f64,
+}
+
+/// Least squares over the forgotten window; see the module doc.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WindEstimator {
+    /// The forgotten normal matrix (information) of the triangle and WIND measurements.
+    a: Matrix3<f64>,
+    /// The forgotten right-hand side.
+    b: Vector3<f64>,
+    /// Forgotten sum of squared triangle residuals and of their weights.
+    res2: f64,
+    /// Forgotten total weight of the residuals.
+    wsum: f64,
+    /// Vehicle time of the last fix folded in, ms.
+    last_ms: Option<u64>,
+    /// The reported airspeed the k prior is scaled by (the first seen), m/s.
+    v_ref: f64,
+    /// The last solution.
+    est: Option<WindEstimate>,
+}
+
+impl Default for WindEstimator {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl WindEstimator {
+    /// An estimator with nothing folded in.
+    pub fn new() -> Self {
+        Self {
+            a: Matrix3::zeros(),
+            b: Vector3::zeros(),
+            res2: 0.0,
+            wsum: 0.0,
+            last_ms: None,
+            v_ref: 0.0,
+            est: None,
+        }
+    }
+
+    /// Folds in the fix at vehicle `time_ms`: ground velocity (N, E) m/s, heading `yaw` rad and
+    /// reported `airspeed` m/s when known, the autopilot's WIND (N, E, where the air moves to)
+    /// when it sent one. A fix not newer than the last, or non-finite input, is skipped (the
+    /// estimate stays). Returns the estimate.
+    pub fn update(
+        &mut self,
+        time_ms: u64,
+        ground_ne: [f64; 2],
+        yaw: Option<f64>,
+        airspeed: Option<f64>,
+        wind_msg: Option<[f64; 2]>,
+    ) -> Option<WindEstimate> {
+        let dt = match self.last_ms {
+            None => 0.5,
+            Some(t) if time_ms > t => ((time_ms - t) as f64 / 1000.0).min(MAX_DT_S),
+            Some(_) => return self.est,
+        };
+        let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+        if !finite(&ground_ne) {
+            return self.est;
+        }
+        self.last_ms = Some(time_ms);
+        let keep = (-dt / WINDOW_S).exp();
+        self.a *= keep;
+        self.b *= keep;
+        self.res2 *= keep;
+        self.wsum *= keep;
+        let air = match (yaw, airspeed) {
+            (Some(y), Some(v)) if y.is_finite() && v.is_finite() && v > 1.0 => {
+                Some([v * y.cos(), v * y.sin()])
+            }
+            _ => None,
+        };
+        if let Some([an, ae]) = air {
+            if self.v_ref == 0.0 {
+                self.v_ref = an.hypot(ae);
+            }
+            // Rows [1, 0, an] and [0, 1, ae]; z = ground velocity.
+            let rows = [
+                (Vector3::new(1.0, 0.0, an), ground_ne[0]),
+                (Vector3::new(0.0, 1.0, ae), ground_ne[1]),
+            ];
+            if let Some(e) = self.est {
+                for (h, z) in &rows {
+                    let x = Vector3::new(e.wind_ne[0], e.wind_ne[1], e.airspeed_scale);
+                    let r = z - h.dot(&x);
+                    self.res2 += dt * r * r;
+                    self.wsum += dt;
+                }
+            }
+            for (h, z) in rows {
+                self.a += dt * h * h.transpose();
+                self.b += dt * z * h;
+            }
+        }
+        if let Some(w) = wind_msg.filter(|w| finite(w)) {
+            let q = dt * WIND_WEIGHT;
+            self.a[(0, 0)] += q;
+            self.a[(1, 1)] += q;
+            self.b[0] += q * w[0];
+            self.b[1] += q * w[1];
+        }
+        self.est = self.solve();
+        self.est
+    }
+
+    /// The normal equations with the k prior, solved; None before any measurement of the wind.
+    fn solve(&self) -> Option<WindEstimate> {
+        if self.a[(0, 0)] <= 0.0 || self.a[(1, 1)] <= 0.0 {
+            return None;
+        }
+        let pk = K_PRIOR_S * self.v_ref.max(1.0).powi(2);
+        let mut a = self.a;
+        let mut b = self.b;
+        a[(2, 2)] += pk;
+        b[2] += pk;
+        let inv = a.try_inverse()?;
+        let x = inv * b;
+        if !x.iter().all(|v| v.is_finite()) {
+            return None;
+        }
+        // Residual variance per unit weight (a gust-free start: 0.5 m/s until there are
+        // residuals), the solution's variance stretched by the residuals' correlation.
+        let var = if self.wsum > 1.0 {
+            self.res2 / self.wsum
+        } else {
+            0.25
+        };
+        let cov = 0.5 * (inv[(0, 0)] + inv[(1, 1)]) * var * RESIDUAL_TAU_S;
+        Some(WindEstimate {
+            wind_ne: [x[0], x[1]],
+            std_m_s: cov.max(0.0).sqrt(),
+            airspeed_scale: x[2],
+        })
+    }
+
+    /// The last estimate.
+    pub fn estimate(&self) -> Option<WindEstimate> {
+        self.est
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Flies `secs` at 10 Hz from t0: heading from `yaw_of(t)`, true air speed 22 m/s, the
+    /// pitot reading `22 / k`, wind `w`, WIND reported as `wind_msg(t)`.
+    fn fly(
+        e: &mut WindEstimator,
+        t0: f64,
+        secs: f64,
+        k: f64,
+        w: [f64; 2],
+        yaw_of: impl Fn(f64) -> f64,
+        wind_msg: impl Fn(f64) -> Option<[f64; 2]>,
+    ) -> WindEstimate {
+        let mut out = None;
+        let n = (secs * 10.0) as u64;
+        for i in 0..=n {
+            let t = t0 + i as f64 / 10.0;
+            let y = yaw_of(t);
+            let g = [22.0 * y.cos() + w[0], 22.0 * y.sin() + w[1]];
+            out = e.update((t * 1000.0) as u64, g, Some(y), Some(22.0 / k), wind_msg(t));
+        }
+        out.expect("an estimate")
+    }
+
+    #[test]
+    fn exact_telemetry_gives_the_wind_at_once_in_straight_flight() {
+        // k = 1, straight east at 22 m/s in a (3, -4) wind: ground (3, 18); with the k prior
+        // at 1 the triangle is exact from the first fix.
+        let mut e = WindEstimator::new();
+        let est = fly(&mut e, 0.0, 10.0, 1.0, [3.0, -4.0], |_| 1.5707963, |_| None);
+        assert!((est.wind_ne[0] - 3.0).abs() < 1e-6, "{est:?}");
+        assert!((est.wind_ne[1] + 4.0).abs() < 1e-6, "{est:?}");
+        assert!((est.airspeed_scale - 1.0).abs() < 1e-6);
+        assert!(est.std_m_s < 0.01, "{est:?}");
+    }
+
+    #[test]
+    fn a_wind_that_starts_wrong_does_not_hold_the_estimate() {
+        // WIND reports zero for the whole flight (an estimate not converged), the truth is
+        // (0, 5): the triangle carries the estimate; WIND's weight (0.01 of the triangle's)
+        // moves it by about 1 % of the difference, 2 % with k free to take its share.
+        let mut e = WindEstimator::new();
+        let est = fly(
+            &mut e,
+            0.0,
+            60.0,
+            1.0,
+            [0.0, 5.0],
+            |t| 0.05 * t,
+            |_| Some([0.0, 0.0]),
+        );
+        assert!((est.wind_ne[1] - 5.0).abs() < 0.1, "{est:?}");
+        assert!(est.wind_ne[0].abs() < 0.1, "{est:?}");
+    }
+
+    #[test]
+    fn a_turn_finds_a_pitot_that_reads_7_percent_low() {
+        // k = 1.07 (22 m/s read as 20.56): flying circles at 3 deg/s separates k from the
+        // wind. The k prior (60 s of data) against t s of circling, forgotten over 300 s,
+        // leaves k short of 1.07 by 0.07 * 60 / (60 + 300 (1 - e^(-t/300))): 0.0112 after
+        // 10 min, and the wind then within k's error times the air speed.
+        let mut e = WindEstimator::new();
+        let est = fly(
+            &mut e,
+            0.0,
+            600.0,
+            1.07,
+            [-2.0, 4.0],
+            |t| 0.0524 * t,
+            |_| None,
+        );
+        let want = 1.07 - 0.07 * 60.0 / (60.0 + 300.0 * (1.0 - (-2.0f64).exp()));
+        assert!(
+            (est.airspeed_scale - want).abs() < 0.003,
+            "{est:?} vs {want}"
+        );
+        assert!((est.wind_ne[0] + 2.0).abs() < 0.3 && (est.wind_ne[1] - 4.0).abs() < 0.3);
+    }
+
+    #[test]
+    fn a_wind_shift_is_followed_within_the_window() {
+        let mut e = WindEstimator::new();
+        let turn = |t: f64| 0.03 * t;
+        fly(&mut e, 0.0, 120.0, 1.0, [0.0, 5.0], turn, |_| None);
+        // The wind turns to (4, 0): 2 windows later the old 120 s weigh
+        // (1 - e^-0.4) e^-2 / ((1 - e^-0.4) e^-2 + 1 - e^-2) = 5.2 % of the 6.4 m/s change.
+        let est = fly(&mut e, 120.1, 600.0, 1.0, [4.0, 0.0], turn, |_| None);
+        let err = (est.wind_ne[0] - 4.0).hypot(est.wind_ne[1]);
+        assert!(err < 0.06 * 6.4, "{est:?}");
+    }
+
+    #[test]
+    fn without_an_airspeed_it_is_a_forgetting_mean_of_wind() {
+        let mut e = WindEstimator::new();
+        let mut est = None;
+        for i in 0..100u64 {
+            est = e.update(i * 100, [20.0, 0.0], None, None, Some([1.0, 2.0]));
+        }
+        let est = est.expect("estimate");
+        assert!((est.wind_ne[0] - 1.0).abs() < 1e-9 && (est.wind_ne[1] - 2.0).abs() < 1e-9);
+        // Nothing at all: no estimate.
+        let mut none = WindEstimator::new();
+        assert_eq!(none.update(0, [20.0, 0.0], None, None, None), None);
+        // Garbage is skipped, an old fix too.
+        let before = e.estimate();
+        assert_eq!(
+            e.update(20_000, [f64::NAN, 0.0], Some(0.0), Some(22.0), None),
+            before
+        );
+        assert_eq!(
+            e.update(5, [20.0, 0.0], Some(0.0), Some(22.0), None),
+            before
+        );
+    }
+}
