@@ -16,7 +16,7 @@ judged impact is within R_fine (10 m) of the target.
   .venv/bin/python scripts/arduplane_flights.py --out runs/arduplane \
       [--missions 'missions/ap*.toml'] [--winds 0,5] [--wind-from 270] \
       [--policies model,expert] [--speedup 4] [--instance 0] [--rig PATH] [--skydrop PATH]
-      [--delay-ms 150]
+      [--delay-ms 150] [--turb 2]
       [--fly-args '--impact-model live'] [--sitl skydrop --sitl-args '--eta-turn 0.755']
 
 Writes OUT/<mission>-w<speed>-<policy>/ (fly's result.json, flight.tlog, trajectory.png, and
@@ -53,14 +53,14 @@ def wind_ne(speed, from_deg):
     return (-speed * math.cos(a), -speed * math.sin(a))
 
 
-def set_wind(port, speed, from_deg, timeout=20.0):
+def set_wind(port, speed, from_deg, turb=0.0, timeout=20.0):
     from pymavlink import mavutil
     c = mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=253,
                                    source_component=190, autoreconnect=False)
     if c.wait_heartbeat(timeout=timeout) is None:
         raise RuntimeError(f"no HEARTBEAT on tcp {port}")
     want = {"SIM_WIND_SPD": speed, "SIM_WIND_DIR": from_deg, "SIM_WIND_T": 1.0,
-            "SIM_WIND_TURB": 0.0}
+            "SIM_WIND_TURB": turb}
     for name, value in want.items():
         end = time.monotonic() + timeout
         while True:
@@ -148,7 +148,7 @@ def fly_one(a, mission, speed, policy, d):
         raise RuntimeError(f"rig.sh failed: {rig.stdout.strip().splitlines()[-1:]}")
     relay = None
     try:
-        set_wind(port1, speed, a.wind_from)
+        set_wind(port1, speed, a.wind_from, a.turb)
         connect = port0
         if a.delay_ms > 0:
             # The link delayed by a known amount each way (scripts/delay_relay.py).
@@ -239,6 +239,8 @@ def main():
     ap.add_argument("--policies", default="model,expert")
     ap.add_argument("--speedup", type=float, default=4.0)
     ap.add_argument("--instance", type=int, default=0)
+    ap.add_argument("--turb", type=float, default=0.0,
+                    help="SIM_WIND_TURB (ArduPlane's turbulence, m/s; 0 = none)")
     ap.add_argument("--delay-ms", type=float, default=0.0,
                     help="delay the link this many ms each way (scripts/delay_relay.py)")
     ap.add_argument("--rig", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),

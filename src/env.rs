@@ -57,6 +57,11 @@ pub trait Port {
     fn recv(&mut self, wait: Duration) -> Result<Option<MavMessage>, EnvError>;
     /// A message already received, without waiting.
     fn try_recv(&mut self) -> Option<MavMessage>;
+    /// The vehicle's true mean wind (N, E), where the simulator is in reach (offline); None
+    /// over a link.
+    fn true_mean_wind(&self) -> Option<[f64; 2]> {
+        None
+    }
 }
 
 const OWN: MavHeader = MavHeader {
@@ -103,6 +108,9 @@ impl Port for MemPort {
     }
     fn try_recv(&mut self) -> Option<MavMessage> {
         self.queue.pop_front()
+    }
+    fn true_mean_wind(&self) -> Option<[f64; 2]> {
+        Some(self.fc.mean_wind_ne())
     }
 }
 
@@ -540,6 +548,11 @@ impl<P: Port> Env<P> {
             self.latency.on_timesync(self.target.0, t, 0);
         }
         self.tel.update(m);
+    }
+
+    /// The true mean wind now, where the simulator is in reach (offline).
+    pub fn true_mean_wind(&self) -> Option<[f64; 2]> {
+        self.port.true_mean_wind()
     }
 
     /// The companion's wind estimate now.

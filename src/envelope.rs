@@ -246,6 +246,8 @@ pub struct EnvelopeConfig {
     pub impact_model: ImpactModel,
     /// The air a payload falls through in every cell (`--gust-fall`).
     pub gust_fall: GustFall,
+    /// The SITL's sensor model in every cell (`--sensors`).
+    pub sensors: skydrop_sitl::sensors::SensorModel,
 }
 
 /// A per-cell setting of the companion given as fixed ms or `auto` (derived from the cell's
@@ -414,6 +416,17 @@ pub struct EnvelopeRow {
     /// Latency jitter of the cell, ms (SIM_LAT_JITTER; absent in files written before it: 0).
     #[serde(default)]
     pub latency_jitter_ms: f64,
+    /// Median error of the wind the impact predictor used at the releases against the true
+    /// mean wind, m/s (empty in files written before it).
+    #[serde(default)]
+    pub wind_error_median_m_s: Option<f64>,
+    /// Its 95th percentile, m/s.
+    #[serde(default)]
+    pub wind_error_p95_m_s: Option<f64>,
+    /// The SITL's sensor model in this cell (`truth` or `realistic`; absent in files written
+    /// before it: `truth`).
+    #[serde(default)]
+    pub sensors: skydrop_sitl::sensors::SensorModel,
 }
 
 /// An envelope.csv written before its `gust_fall` column was flown with the held gust.
@@ -485,6 +498,7 @@ pub fn run(
                 tangent_margin: TANGENT_MARGIN_TURN_RADII,
                 sim: SimParams {
                     gust_fall: c.gust_fall,
+                    sensors: c.sensors,
                     ..cell.sim()
                 },
                 release_lead_ms: lead_ms,
@@ -526,6 +540,9 @@ pub fn run(
                 link_latency_setting: link.to_string(),
                 link_latency_measured_ms: s.companion.link_latency_ms.measured_median,
                 latency_jitter_ms: cell.latency_jitter_ms,
+                wind_error_median_m_s: s.wind_error_at_release_m_s.and_then(|w| w.median),
+                wind_error_p95_m_s: s.wind_error_at_release_m_s.and_then(|w| w.p95),
+                sensors: c.sensors,
                 impact_model: c.impact_model,
                 gust_fall: c.gust_fall,
                 paired_missions: None,
@@ -936,6 +953,9 @@ mod tests {
             link_latency_setting: String::new(),
             link_latency_measured_ms: None,
             latency_jitter_ms: 0.0,
+            wind_error_median_m_s: None,
+            wind_error_p95_m_s: None,
+            sensors: Default::default(),
             impact_model: ImpactModel::Cached,
             gust_fall: GustFall::Held,
         }
@@ -1006,6 +1026,9 @@ mod tests {
         // link latency and the release lead columns too.
         let mut old = text.clone();
         for gone in [
+            "sensors",
+            "wind_error_p95_m_s",
+            "wind_error_median_m_s",
             "latency_jitter_ms",
             "link_latency_measured_ms",
             "link_latency_setting",
@@ -1109,6 +1132,7 @@ mod tests {
             latency_measured_median_ms: None,
             latency_measured_p95_ms: None,
             latency_compensated_ms: 0.0,
+            wind_error_at_release_m_s: None,
         }
     }
 

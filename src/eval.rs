@@ -311,6 +311,7 @@ fn fly_episode<P: Port>(
     let mut release: Option<(Kinematics, [f64; 2])> = None;
     let mut fall_time_s = None;
     let mut reported = None;
+    let mut wind_error = None;
     let (outcome, predicted, real, impact) = loop {
         let (k, d) = (
             *env.kinematics(),
@@ -340,6 +341,9 @@ fn fly_episode<P: Port>(
         let out = s.outcome.unwrap_or(mdp::Outcome::Timeout);
         if s.release_err.is_some() {
             release = Some((*env.telemetry_kinematics(), env.telemetry_wind()));
+            if let (Some(t), Some(g)) = (env.true_mean_wind(), env.geom()) {
+                wind_error = Some((g.wind_ne[0] - t[0]).hypot(g.wind_ne[1] - t[1]));
+            }
         }
         if let Some(e) = env.telemetry_min_edge() {
             min_edge = min_edge.min(e);
@@ -415,6 +419,7 @@ fn fly_episode<P: Port>(
         latency_measured_median_ms: lat.measured_median,
         latency_measured_p95_ms: lat.measured_p95,
         latency_compensated_ms: lat.compensated,
+        wind_error_at_release_m_s: wind_error,
     };
     let track = keep_track.then(|| {
         let g = env.geom();
@@ -652,6 +657,24 @@ pub fn table(s: &EvalSummary, wall_s: f64) -> String {
             "real_impact_error_m",
             p(r.median),
             p(r.p90)
+        ));
+    }
+    if let Some(w) = &s.wind_error_at_release_m_s {
+        t.push_str(&format!(
+            "{:<26} median {}  p95 {}\n",
+            "wind_error_at_release",
+            p(w.median),
+            p(w.p95)
+        ));
+    }
+    let l = &s.companion.link_latency_ms;
+    if let Some(m) = l.measured_median {
+        t.push_str(&format!(
+            "{:<26} measured {:.0} ms (p95 {:.0}), compensated {:.0} ms\n",
+            "link_latency",
+            m,
+            l.measured_p95.unwrap_or(m),
+            l.compensated
         ));
     }
     t.push_str(&format!("{:<26} {:.1} s\n", "wall time", wall_s));

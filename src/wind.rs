@@ -8,9 +8,11 @@
 //! exponentially forgotten window of [`WINDOW_S`] seconds of vehicle time (each fix weighted
 //! by the time it covers, so the fix rate does not matter), with a prior on k (k = 1 worth
 //! [`K_PRIOR_S`] seconds of data: in straight flight k and the along-heading wind are one
-//! unknown, a turn separates them) and the reported WIND as a weak measurement of the wind
-//! ([`WIND_WEIGHT`] of a second of triangle per second: it decides only where the triangle
-//! cannot, e.g. without an airspeed). Its uncertainty: the forgotten residual variance times
+//! unknown, a turn separates them) and the reported WIND as a measurement of the wind whose
+//! assumed error shrinks from 5.3 m/s at its first sample to 0.3 m/s ([`wind_weight`]): early
+//! the triangle carries the estimate (a WIND that starts wrong does not hold it), later the
+//! autopilot's converged WIND does (and with it the pitot's scale is found in straight flight
+//! too). Its uncertainty: the forgotten residual variance times
 //! the solution's covariance, stretched by the gusts' correlation time. The window makes it a
 //! mean-wind estimate that follows a wind shift within a few minutes. Pure: the drivers pass
 //! the fixes in.
@@ -20,15 +22,29 @@ use nalgebra::{Matrix3, Vector3};
 /// Forgetting time constant of the least squares, s of vehicle time.
 pub const WINDOW_S: f64 = 300.0;
 /// The prior k = 1 counts as this many seconds of data.
-pub const K_PRIOR_S: f64 = 60.0;
-/// The reported WIND's weight as a measurement of the wind, per second, against one second of
-/// wind triangle.
-pub const WIND_WEIGHT: f64 = 0.01;
+pub const K_PRIOR_S: f64 = 5.0;
+/// The triangle's noise, m/s per axis (gusts and airspeed noise), the unit of the weights.
+pub const TRIANGLE_SIGMA_M_S: f64 = 1.0;
+/// The reported WIND's assumed error at its first sample, m/s: an autopilot's estimate
+/// starts off (ArduPlane's near zero in a 5 m/s wind).
+pub const WIND_SIGMA0_M_S: f64 = 5.0;
+/// The time constant the reported WIND's error is assumed to shrink with, s of vehicle time
+/// since the first WIND (ArduPlane's estimate converges within minutes).
+pub const WIND_CONVERGE_S: f64 = 60.0;
+/// The reported WIND's error once converged, m/s.
+pub const WIND_SIGMA_FLOOR_M_S: f64 = 0.3;
 /// Correlation time the residuals are taken to have (the gusts'), s: the effective number of
 /// independent samples is the window over it.
 pub const RESIDUAL_TAU_S: f64 = 5.0;
 /// A gap between fixes longer than this (s) counts as this long (a link outage is not data).
 const MAX_DT_S: f64 = 2.0;
+
+/// The reported WIND's weight per second against one second of triangle, `age_s` after the
+/// first WIND: (sigma_triangle / sigma_WIND(age))^2, sigma_WIND = 5 e^(-age/60) + 0.3 m/s.
+pub fn wind_weight(age_s: f64) -> f64 {
+    let sigma = WIND_SIGMA0_M_S * (-age_s.max(0.0) / WIND_CONVERGE_S).exp() + WIND_SIGMA_FLOOR_M_S;
+    (TRIANGLE_SIGMA_M_S / sigma).powi(2)
+}
 
 /// The estimate at a fix.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -56,6 +72,8 @@ pub struct WindEstimator {
     last_ms: Option<u64>,
     /// The reported airspeed the k prior is scaled by (the first seen), m/s.
     v_ref: f64,
+    /// Vehicle time of the first WIND, ms: its assumed error shrinks from then on.
+    first_wind_ms: Option<u64>,
     /// The last solution.
     est: Option<WindEstimate>,
 }
@@ -76,6 +94,7 @@ impl WindEstimator {
             wsum: 0.0,
             last_ms: None,
             v_ref: 0.0,
+            first_wind_ms: None,
             est: None,
         }
     }
@@ -136,7 +155,9 @@ impl WindEstimator {
             }
         }
         if let Some(w) = wind_msg.filter(|w| finite(w)) {
-            let q = dt * WIND_WEIGHT;
+            let first = *self.first_wind_ms.get_or_insert(time_ms);
+            let age_s = time_ms.saturating_sub(first) as f64 / 1000.0;
+            let q = dt * wind_weight(age_s);
             self.a[(0, 0)] += q;
             self.a[(1, 1)] += q;
             self.b[0] += q * w[0];
@@ -213,7 +234,15 @@ mod tests {
         // k = 1, straight east at 22 m/s in a (3, -4) wind: ground (3, 18); with the k prior
         // at 1 the triangle is exact from the first fix.
         let mut e = WindEstimator::new();
-        let est = fly(&mut e, 0.0, 10.0, 1.0, [3.0, -4.0], |_| 1.5707963, |_| None);
+        let est = fly(
+            &mut e,
+            0.0,
+            10.0,
+            1.0,
+            [3.0, -4.0],
+            |_| std::f64::consts::FRAC_PI_2,
+            |_| None,
+        );
         assert!((est.wind_ne[0] - 3.0).abs() < 1e-6, "{est:?}");
         assert!((est.wind_ne[1] + 4.0).abs() < 1e-6, "{est:?}");
         assert!((est.airspeed_scale - 1.0).abs() < 1e-6);
@@ -222,28 +251,35 @@ mod tests {
 
     #[test]
     fn a_wind_that_starts_wrong_does_not_hold_the_estimate() {
-        // WIND reports zero for the whole flight (an estimate not converged), the truth is
-        // (0, 5): the triangle carries the estimate; WIND's weight (0.01 of the triangle's)
-        // moves it by about 1 % of the difference, 2 % with k free to take its share.
+        // WIND converges from zero to the true (0, 5) with a 60 s time constant (an autopilot's
+        // estimate after take-off): after 2 min of gentle turning the estimate is within
+        // 0.35 m/s (WIND's late samples, still 0.7-1 m/s off, weigh about as much as the
+        // triangle by then), where a flight-long mean of WIND is still about 2 m/s off.
         let mut e = WindEstimator::new();
         let est = fly(
             &mut e,
             0.0,
-            60.0,
+            120.0,
             1.0,
             [0.0, 5.0],
             |t| 0.05 * t,
-            |_| Some([0.0, 0.0]),
+            |t| Some([0.0, 5.0 * (1.0 - (-t / 60.0).exp())]),
         );
-        assert!((est.wind_ne[1] - 5.0).abs() < 0.1, "{est:?}");
-        assert!(est.wind_ne[0].abs() < 0.1, "{est:?}");
+        assert!((est.wind_ne[1] - 5.0).abs() < 0.35, "{est:?}");
+        assert!(est.wind_ne[0].abs() < 0.35, "{est:?}");
+        let mut mean = crate::mdp::MeanWind::new(600.0);
+        for i in 0..=1200u64 {
+            let t = i as f64 / 10.0;
+            mean.update([0.0, 5.0 * (1.0 - (-t / 60.0).exp())], i * 100);
+        }
+        assert!(mean.mean().expect("mean")[1] < 3.0);
     }
 
     #[test]
     fn a_turn_finds_a_pitot_that_reads_7_percent_low() {
         // k = 1.07 (22 m/s read as 20.56): flying circles at 3 deg/s separates k from the
-        // wind. The k prior (60 s of data) against t s of circling, forgotten over 300 s,
-        // leaves k short of 1.07 by 0.07 * 60 / (60 + 300 (1 - e^(-t/300))): 0.0112 after
+        // wind. The k prior (5 s of data) against t s of circling, forgotten over 300 s,
+        // leaves k short of 1.07 by 0.07 * 5 / (5 + 300 (1 - e^(-t/300))): 0.0013 after
         // 10 min, and the wind then within k's error times the air speed.
         let mut e = WindEstimator::new();
         let est = fly(
@@ -255,7 +291,7 @@ mod tests {
             |t| 0.0524 * t,
             |_| None,
         );
-        let want = 1.07 - 0.07 * 60.0 / (60.0 + 300.0 * (1.0 - (-2.0f64).exp()));
+        let want = 1.07 - 0.07 * 5.0 / (5.0 + 300.0 * (1.0 - (-2.0f64).exp()));
         assert!(
             (est.airspeed_scale - want).abs() < 0.003,
             "{est:?} vs {want}"

@@ -460,3 +460,50 @@ fn the_summary_says_what_was_flown_and_in_what_air() {
     assert_eq!(v["sim"]["gust_std_m_s"], 0.0, "{v}");
     assert_eq!(v["sim"]["eta_turn"], 1.0, "{v}");
 }
+
+#[test]
+fn a_wind_estimate_that_starts_wrong_misleads_the_filter_not_the_companions_estimate() {
+    // skydrop-sitl's realistic sensors: WIND starts at zero and converges over a minute, the
+    // airspeed reads 3 % low. The mean of WIND keeps its start (live-mean); the companion's
+    // own estimate (the wind triangle fused with WIND) does not.
+    let d = tempfile::tempdir().expect("tmp");
+    let run = |model: &str| {
+        eval_json(
+            &[
+                "eval",
+                "--task",
+                "mission",
+                "--preset",
+                "small",
+                "--policy",
+                "expert",
+                "--episodes",
+                "12",
+                "--seed-base",
+                "7000000",
+                "--wind",
+                "0,5",
+                "--sensors",
+                "realistic",
+                "--impact-model",
+                model,
+            ],
+            &d.path().join(format!("{model}.json")),
+        )
+    };
+    let filtered = run("live-mean");
+    let estimated = run("estimated");
+    let med = |v: &serde_json::Value, k: &str| v[k]["median"].as_f64().expect(k);
+    assert!(
+        med(&filtered, "wind_error_at_release_m_s") > 3.0,
+        "{filtered}"
+    );
+    assert!(
+        med(&estimated, "wind_error_at_release_m_s") < 1.0,
+        "{estimated}"
+    );
+    assert!(med(&filtered, "real_impact_error_m") > 4.0, "{filtered}");
+    assert!(med(&estimated, "real_impact_error_m") < 2.0, "{estimated}");
+    assert_eq!(estimated["sim"]["sensors"], "realistic", "{estimated}");
+    assert!(estimated["wind_error_at_release_m_s"]["p95"].is_number());
+}

@@ -192,6 +192,8 @@ def test_the_companions_settings_fly_as_skydrop_eval_flies_them(tmp_path, skydro
     mean = fly(link_latency_ms=100, impact_model="live-mean")
     assert mean == pytest.approx(evaluate("--link-latency-ms", "100", "--impact-model", "live-mean"), abs=1e-9)
     assert mean == pytest.approx(evaluate("--link-latency-ms", "100"), abs=1e-9)
+    estimated = fly(link_latency_ms=100, impact_model="estimated")
+    assert estimated == pytest.approx(evaluate("--link-latency-ms", "100", "--impact-model", "estimated"), abs=1e-9)
     assert mean != live
     venv = SkydropVectorEnv(2, "small", "aiming", sim=sim, link_latency_ms=100, impact_model="live")
     obs, _ = venv.reset(seed=7_000_000)

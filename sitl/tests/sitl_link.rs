@@ -992,15 +992,6 @@ async fn the_binarys_envelope_flags_set_the_sim_parameters() {
     }
     let _guard = Kill(child);
     let mut c = Client::new(format!("127.0.0.1:{port}").parse().unwrap()).await;
-    let read = |name: &'static str| {
-        let m = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
-            param_index: -1,
-            target_system: 1,
-            target_component: 1,
-            param_id: name.into(),
-        });
-        (m, name)
-    };
     let mut got = Vec::new();
     for name in [
         "SIM_LATENCY_MS",
@@ -1009,12 +1000,24 @@ async fn the_binarys_envelope_flags_set_the_sim_parameters() {
         "SIM_WSPD_MIN",
         "SIM_WSPD_MAX",
     ] {
-        let (m, name) = read(name);
-        let mut v = None;
-        // The binary may still be binding: ask again until it answers.
+        got.push(c.param_retrying(name).await.expect(name));
+    }
+    assert_eq!(got, vec![100.0, 0.5, 0.8, 3.0, 6.0]);
+}
+
+impl Client {
+    /// Reads parameter `name`, asking again until it answers (a binary that may still be
+    /// binding): its value, or None after 50 tries of 200 ms.
+    async fn param_retrying(&mut self, name: &str) -> Option<f32> {
+        let ask = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+            param_index: -1,
+            target_system: 1,
+            target_component: 1,
+            param_id: name.into(),
+        });
         for _ in 0..50 {
-            c.send(&m).await;
-            v = c
+            self.send(&ask).await;
+            let v = self
                 .until(Duration::from_millis(200), |m| match m {
                     MavMessage::PARAM_VALUE(p) if p.param_id.to_str().unwrap_or("") == name => {
                         Some(p.param_value)
@@ -1023,15 +1026,12 @@ async fn the_binarys_envelope_flags_set_the_sim_parameters() {
                 })
                 .await;
             if v.is_some() {
-                break;
+                return v;
             }
         }
-        got.push(v.expect(name));
+        None
     }
-    assert_eq!(got, vec![100.0, 0.5, 0.8, 3.0, 6.0]);
-}
 
-impl Client {
     /// Sends a TIMESYNC request (tc1 = 0) carrying `ts1`.
     async fn timesync(&mut self, ts1: i64) {
         self.send(&MavMessage::TIMESYNC(TIMESYNC_DATA {
@@ -1138,4 +1138,100 @@ async fn the_binarys_jitter_flag_sets_sim_lat_jitter() {
         }
     }
     assert_eq!(v, Some(40.0));
+}
+
+/// The air velocity (N, E) of the WIND in `d` (MAVLink's WIND says where it blows from).
+fn wind_in(d: &[MavMessage]) -> [f64; 2] {
+    let w = d
+        .iter()
+        .find_map(|m| match m {
+            MavMessage::WIND(w) => Some(w.clone()),
+            _ => None,
+        })
+        .expect("WIND in the burst");
+    skydrop_sitl::fc::params::wind_ne_from(w.speed as f64, w.direction as f64)
+}
+
+/// A realistic SITL (SIM_SENSORS 1) over UDP: its WIND starts at the configured estimate and
+/// converges to the true wind as ArduPlane's does; VFR_HUD's airspeed reads 3% low.
+#[tokio::test]
+async fn a_realistic_sitls_wind_starts_wrong_and_converges_to_the_truth() {
+    let mut cfg = lockstep_config();
+    cfg.fc.sim.wind_ne_m_s = [0.0, 5.0];
+    cfg.fc.sim.sensors = skydrop_sitl::sensors::SensorModel::Realistic;
+    cfg.fc.sim.wind_est_start_ne_m_s = [1.3, 0.0];
+    cfg.fc.sim.wind_est_noise_m_s = 0.0;
+    cfg.fc.sim.airspeed_noise_m_s = 0.0;
+    cfg.scenario = cfg.fc.generate(SEED as u64, StartKind::Guidance);
+    let v = cfg.scenario.airspeed_m_s;
+    let (a, _stop) = start(cfg).await;
+    let mut c = Client::new(a.udpin[0]).await;
+    c.set_mode(5).await; // FBWA: wings level, straight flight
+    let d = c.advance(1).await;
+    let w = wind_in(&d);
+    assert!((w[0] - 1.3).abs() < 0.01 && w[1].abs() < 0.01, "{w:?}");
+    let hud = |d: &[MavMessage]| {
+        d.iter()
+            .find_map(|m| match m {
+                MavMessage::VFR_HUD(h) => Some(h.airspeed as f64),
+                _ => None,
+            })
+            .expect("VFR_HUD in the burst")
+    };
+    assert!((hud(&d) - 0.97 * v).abs() < 1e-3, "{} vs {v}", hud(&d));
+    // One tau (60 s) of straight flight: e^-1 of the start's error is left,
+    // (1.3 e^-1, 5 (1 - e^-1)) = (0.478, 3.161).
+    let w = wind_in(&c.advance(2999).await);
+    assert!(
+        (w[0] - 0.478).abs() < 0.01 && (w[1] - 3.161).abs() < 0.01,
+        "{w:?}"
+    );
+    // Ten tau: there.
+    let w = wind_in(&c.advance(27_000).await);
+    assert!(w[0].abs() < 0.01 && (w[1] - 5.0).abs() < 0.01, "{w:?}");
+}
+
+/// `skydrop-sitl`'s sensor and wind-shift flags reach the vehicle's SIM_* parameters.
+#[tokio::test]
+async fn the_binarys_sensor_and_wind_shift_flags_set_their_parameters() {
+    let port = {
+        let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+        s.local_addr().expect("addr").port()
+    };
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_skydrop-sitl"))
+        .args(["--preset", "small", "--lockstep", "--udpin"])
+        .arg(format!("127.0.0.1:{port}"))
+        // Not the default TCP 5760: the other binary tests may hold it.
+        .args(["--tcp", "127.0.0.1:0"])
+        .args(["--sensors", "realistic", "--wind-est-start", "1.5,-0.5"])
+        .args(["--wind-est-tau", "45", "--wind-shift", "-2,3"])
+        .args(["--wind-shift-at", "20", "--wind-shift-over", "10"])
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .expect("start skydrop-sitl");
+    struct Kill(std::process::Child);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let _guard = Kill(child);
+    let mut c = Client::new(format!("127.0.0.1:{port}").parse().unwrap()).await;
+    let mut got = Vec::new();
+    for name in [
+        "SIM_SENSORS",
+        "SIM_WEST_N0",
+        "SIM_WEST_E0",
+        "SIM_WEST_TAU",
+        "SIM_WSHIFT_EN",
+        "SIM_WSHIFT_N",
+        "SIM_WSHIFT_E",
+        "SIM_WSHIFT_AT",
+        "SIM_WSHIFT_T",
+    ] {
+        got.push(c.param_retrying(name).await.expect(name));
+    }
+    assert_eq!(got, vec![1.0, 1.5, -0.5, 45.0, 1.0, -2.0, 3.0, 20.0, 10.0]);
 }

@@ -66,10 +66,11 @@ pub struct EnvelopeRunArgs {
     /// (what `auto` meant before the companion measured it), MS fixes it, 0 turns it off.
     #[arg(long, value_name = "auto|cell|MS", default_value = "auto", value_parser = CellLatency::parse)]
     pub link_latency_ms: CellLatency,
-    /// Impact predictor in every cell (as `fly --impact-model`): `cached` reads the wind and
-    /// the fall once at the start; `live` follows the newest WIND (the mean wind and the gust
-    /// of the moment) and recomputes the fall on every fix; `live-mean` does so in the mean
-    /// wind (the WIND low-pass filtered, 600 s).
+    /// Impact predictor (as `fly --impact-model`): `live-mean` (the default) recomputes the
+    /// fall on every fix in the WIND low-pass filtered (600 s); `estimated` does so in the
+    /// companion's own mean-wind estimate (the wind triangle fused with WIND); `live` in the
+    /// newest WIND (the gust of the moment included); `cached` reads the wind and the fall
+    /// once at the start.
     #[arg(long, value_enum, default_value_t = ImpactModelArg::LiveMean)]
     pub impact_model: ImpactModelArg,
     /// The air a released payload falls through in every cell (SIM_GUST_FALL): `evolving`,
@@ -82,6 +83,11 @@ pub struct EnvelopeRunArgs {
         default_value = "evolving"
     )]
     pub gust_fall: skydrop_sitl::scenario::GustFall,
+    /// The SITL's sensors in every cell (SIM_SENSORS): `truth` (exact telemetry, the
+    /// default) or `realistic` (WIND an estimate that starts wrong and converges, the airspeed
+    /// 3 % low with noise).
+    #[arg(long, value_enum, default_value = "truth")]
+    pub sensors: skydrop_sitl::sensors::SensorModel,
 }
 
 /// `skydrop envelope` (blocking).
@@ -176,6 +182,7 @@ fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
         link_latency: a.link_latency_ms,
         impact_model: a.impact_model,
         gust_fall: a.gust_fall,
+        sensors: a.sensors,
     };
     let cells = c.grid.cells().len();
     eprintln!(

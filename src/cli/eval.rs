@@ -66,10 +66,11 @@ pub struct EvalArgs {
     /// command acts.
     #[arg(long, value_name = "auto|MS", default_value = "auto", value_parser = crate::latency::LinkLatency::parse)]
     pub link_latency_ms: crate::latency::LinkLatency,
-    /// Impact predictor (as `fly --impact-model`): `cached` reads the wind and the fall once
-    /// at the start; `live` follows the newest WIND (the mean wind and the gust of the
-    /// moment) and recomputes the fall on every fix; `live-mean` does so in the mean wind (the
-    /// WIND low-pass filtered, 600 s).
+    /// Impact predictor (as `fly --impact-model`): `live-mean` (the default) recomputes the
+    /// fall on every fix in the WIND low-pass filtered (600 s); `estimated` does so in the
+    /// companion's own mean-wind estimate (the wind triangle fused with WIND); `live` in the
+    /// newest WIND (the gust of the moment included); `cached` reads the wind and the fall
+    /// once at the start.
     #[arg(long, value_enum, default_value_t = ImpactModelArg::LiveMean)]
     pub impact_model: ImpactModelArg,
     /// --policy tangent: the margin round every threat, in turn radii at N_z max (default 1).

@@ -63,10 +63,11 @@ pub struct FlyArgs {
     pub link_latency_ms: LinkLatency,
     /// Impact predictor: `live-mean` (the default: the fall recomputed on every fix from the
     /// air speed |v - wind| and the height, in the mean wind, the WIND low-pass filtered with
-    /// a 600 s time constant: a gust goes on through the fall, and the wind estimate of a real
-    /// autopilot, e.g. ArduPlane, settles in flight), `live` (the same in the newest WIND,
-    /// the gust of the moment included) or `cached` (the fall and wind read once at the
-    /// start, as training uses).
+    /// a 600 s time constant: a gust goes on through the fall), `estimated` (the same in the
+    /// companion's own mean-wind estimate, the wind triangle from ground velocity, heading and
+    /// airspeed fused with WIND over a 300 s window: robust to a WIND that starts wrong and
+    /// converges), `live` (in the newest WIND, the gust of the moment included) or `cached`
+    /// (the fall and wind read once at the start, as training uses).
     #[arg(long, value_enum, default_value = "live-mean")]
     pub impact_model: ImpactModelArg,
     /// Own MAVLink system id.

@@ -194,12 +194,15 @@ impl Flight<'_> {
     pub(crate) async fn release(&mut self, m: &Mission, k: Kinematics, predicted_err: f64) -> End {
         let (cmd, p) = self.release_command();
         // A lockstep vehicle is frozen meanwhile. A real one acks within a radio round trip:
-        // wait 250 ms of vehicle time (a sped-up SITL answers on loopback at once), so the
-        // tries fit in the time the release stays useful.
+        // wait that (twice the link latency compensated) and 250 ms of vehicle time more (a
+        // sped-up SITL answers on loopback at once), so the tries fit in the time the release
+        // stays useful and a slow radio's ack is not taken for a lost command (a retry would
+        // record the release state a retry late).
         let wait = match self.kin() {
             Some(k) if !self.lockstep => {
                 let rate = self.clock_rate(&k);
-                Duration::from_secs_f64((0.25 / rate).max(0.02))
+                let round_trip_s = 2.0 * self.compensated_ms / 1000.0;
+                Duration::from_secs_f64(((0.25 + round_trip_s) / rate).max(0.02))
             }
             _ => Duration::from_secs(1),
         };
@@ -567,6 +570,7 @@ pub(crate) async fn finish(
             latency_rate,
         ),
         release_lead_ms: cfg.release_lead_ms,
+        wind_estimate: f.wind_estimate.map(Into::into),
     };
     Ok(FlightReport {
         result,

@@ -218,6 +218,35 @@ pub struct FlightResult {
     /// The release lead (`--release-lead-ms`), ms.
     #[serde(default)]
     pub release_lead_ms: u32,
+    /// The companion's own wind estimate at the end (the release, or the last fix): `n`, `e`
+    /// (where the air moves to, m/s), `std_m_s` (1 sigma per axis), `airspeed_scale` (true /
+    /// reported airspeed); null when it had none, and in files written before it.
+    #[serde(default)]
+    pub wind_estimate: Option<WindEstimateOut>,
+}
+
+/// result.json's `wind_estimate`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct WindEstimateOut {
+    /// Wind north, m/s (where the air moves to).
+    pub n: f64,
+    /// Wind east, m/s.
+    pub e: f64,
+    /// 1-sigma uncertainty per axis, m/s.
+    pub std_m_s: f64,
+    /// The pitot's scale found (true / reported airspeed).
+    pub airspeed_scale: f64,
+}
+
+impl From<crate::wind::WindEstimate> for WindEstimateOut {
+    fn from(w: crate::wind::WindEstimate) -> Self {
+        Self {
+            n: w.wind_ne[0] + 0.0,
+            e: w.wind_ne[1] + 0.0,
+            std_m_s: w.std_m_s,
+            airspeed_scale: w.airspeed_scale,
+        }
+    }
 }
 
 /// serde_json writes non-finite floats as `null`; read that back as +infinity.
@@ -229,6 +258,27 @@ impl FlightResult {
     /// Writes `result.json` atomically.
     pub fn write_json(&self, path: &Path) -> Result<(), OutputError> {
         write_json_atomic(path, self)
+    }
+}
+
+/// Median and 95th percentile of a sample (null when empty).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct MedianP95 {
+    /// 50th percentile.
+    pub median: Option<f64>,
+    /// 95th percentile.
+    pub p95: Option<f64>,
+}
+
+impl MedianP95 {
+    /// Of `values` (NaN skipped).
+    pub fn of(values: &[f64]) -> Self {
+        let mut v: Vec<f64> = values.iter().copied().filter(|x| !x.is_nan()).collect();
+        v.sort_by(f64::total_cmp);
+        Self {
+            median: quantile_sorted(&v, 0.5),
+            p95: quantile_sorted(&v, 0.95),
+        }
     }
 }
 
@@ -367,6 +417,10 @@ pub struct EvalSummary {
     /// Impact error the SITL reported (task `mission` only), m: the figure that counts.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub real_impact_error_m: Option<Percentiles>,
+    /// At the releases, the error of the wind the impact predictor used against the true
+    /// mean wind, m/s (offline only: absent over a link, where the truth is unknown).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wind_error_at_release_m_s: Option<MedianP95>,
     /// The companion's settings flown: `impact_model`, `link_latency_ms`, `release_lead_ms`.
     #[serde(flatten)]
     pub companion: CompanionSettings,
@@ -396,6 +450,11 @@ impl EvalSummary {
             .iter()
             .filter_map(|r| r.predicted_impact_error_m)
             .collect();
+        let wind: Vec<f64> = rows
+            .iter()
+            .filter_map(|r| r.wind_error_at_release_m_s)
+            .collect();
+        let wind_error = (!wind.is_empty()).then(|| MedianP95::of(&wind));
         let real = (meta.task == "mission").then(|| {
             let v: Vec<f64> = rows.iter().filter_map(|r| r.real_impact_error_m).collect();
             percentiles(&v)
@@ -419,6 +478,7 @@ impl EvalSummary {
             flight_time_success_s: percentiles(&flight_success),
             predicted_impact_error_m: percentiles(&predicted),
             real_impact_error_m: real,
+            wind_error_at_release_m_s: wind_error,
             companion: meta.companion,
             sim: meta.sim,
         }
@@ -532,10 +592,14 @@ pub struct EpisodeRow {
     /// The link latency compensated at the episode's end, ms.
     #[serde(default)]
     pub latency_compensated_ms: f64,
+    /// At the release, the distance between the wind the impact predictor used and the true
+    /// mean wind, m/s (offline only, where the truth is known; empty without a release).
+    #[serde(default)]
+    pub wind_error_at_release_m_s: Option<f64>,
 }
 
 /// Column names of `episodes.csv`, in order.
-pub const EPISODE_CSV_COLUMNS: [&str; 23] = [
+pub const EPISODE_CSV_COLUMNS: [&str; 24] = [
     "episode",
     "seed",
     "outcome",
@@ -559,6 +623,7 @@ pub const EPISODE_CSV_COLUMNS: [&str; 23] = [
     "latency_measured_median_ms",
     "latency_measured_p95_ms",
     "latency_compensated_ms",
+    "wind_error_at_release_m_s",
 ];
 
 /// Streaming writer of `episodes.csv`: the header with the first row, then one row per
@@ -686,6 +751,12 @@ mod tests {
                 150.0,
             ),
             release_lead_ms: 40,
+            wind_estimate: Some(WindEstimateOut {
+                n: 0.5,
+                e: 4.75,
+                std_m_s: 0.25,
+                airspeed_scale: 1.0625,
+            }),
         }
     }
 
@@ -711,7 +782,12 @@ mod tests {
                 "impact_model",
                 "link_latency_ms",
                 "release_lead_ms",
+                "wind_estimate",
             ])
+        );
+        assert_eq!(
+            keys(&v["wind_estimate"]),
+            sorted(&["n", "e", "std_m_s", "airspeed_scale"])
         );
         assert_eq!(
             keys(&v["release"]),
@@ -795,10 +871,11 @@ mod tests {
             seed: None,
             release: None,
             min_threat_edge_m: f64::INFINITY,
+            wind_estimate: None,
             ..flight()
         };
         let v = serde_json::to_value(&r).expect("serialise");
-        assert_eq!(keys(&v).len(), 16);
+        assert_eq!(keys(&v).len(), 17);
         for k in [
             "impact_error_m",
             "predicted_impact_error_m",
@@ -806,6 +883,7 @@ mod tests {
             "model",
             "seed",
             "release",
+            "wind_estimate",
             "min_threat_edge_m",
         ] {
             assert!(v[k].is_null(), "{k} should be null");
@@ -880,6 +958,7 @@ mod tests {
             latency_measured_median_ms: None,
             latency_measured_p95_ms: None,
             latency_compensated_ms: 0.0,
+            wind_error_at_release_m_s: None,
         }
     }
 
@@ -1086,7 +1165,7 @@ mod tests {
                  release_n_m,release_e_m,release_alt_m,release_vn_m_s,release_ve_m_s,\
                  release_nz,release_wind_n_m_s,release_wind_e_m_s,real_impact_n_m,\
                  real_impact_e_m,fall_time_s,latency_measured_median_ms,\
-                 latency_measured_p95_ms,latency_compensated_ms"
+                 latency_measured_p95_ms,latency_compensated_ms,wind_error_at_release_m_s"
             )
         );
         let parsed: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
@@ -1095,7 +1174,7 @@ mod tests {
             parsed[2],
             [
                 "2", "7000002", "breach", "false", "402", "50.0", "", "", "120.5", "", "", "", "",
-                "", "", "", "", "", "", "", "", "", "0.0"
+                "", "", "", "", "", "", "", "", "", "0.0", ""
             ]
         );
         assert_eq!(

@@ -1524,9 +1524,9 @@ impl FlightController {
             let (mut rng, mut gust, mut steps) = (self.wind.rng.clone(), self.wind.gust, 0u64);
             let (a, b) = (self.wind.gust_a, self.wind.gust_b);
             let (base, shift) = (self.wind.base, self.wind.shift);
-            let (mean_now, t_now) = (
+            let (mean_now, elapsed) = (
                 self.wind.mean,
-                self.substeps.saturating_sub(self.wind.start) as f64 * timing::PHYSICS_DT,
+                self.substeps.saturating_sub(self.wind.start),
             );
             let wind_at = |t: f64| {
                 while ((steps + 1) as f64) * timing::PHYSICS_DT <= t + 1e-9 {
@@ -1536,7 +1536,8 @@ impl FlightController {
                     steps += 1;
                 }
                 let mean = match shift {
-                    Some(sh) => sh.mean_at(base, t_now + steps as f64 * timing::PHYSICS_DT),
+                    // Episode time as the aircraft's substeps count it (the same rounding).
+                    Some(sh) => sh.mean_at(base, (elapsed + steps) as f64 * timing::PHYSICS_DT),
                     None => mean_now,
                 };
                 [mean[0] + gust[0], mean[1] + gust[1]]

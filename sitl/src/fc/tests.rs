@@ -1168,7 +1168,10 @@ fn realistic_wind_starts_at_the_configured_start_and_approaches_the_truth() {
     noisy.advance(30_000, &mut Vec::new());
     let r = reported_wind(&noisy);
     assert!(close(noisy.wind_estimate_ne(), [0.0, 5.0], 0.01));
-    assert!(close(r, [0.0, 5.0], 1.0) && !close(r, [0.0, 5.0], 1e-4), "{r:?}");
+    assert!(
+        close(r, [0.0, 5.0], 1.0) && !close(r, [0.0, 5.0], 1e-4),
+        "{r:?}"
+    );
 }
 
 #[test]
@@ -1210,7 +1213,10 @@ fn realistic_airspeed_reads_about_0_97_of_the_truth_and_the_gps_is_exact_by_defa
         else {
             panic!("GLOBAL_POSITION_INT");
         };
-        assert_eq!((a.hdg, a.alt, a.relative_alt), (b.hdg, b.alt, b.relative_alt));
+        assert_eq!(
+            (a.hdg, a.alt, a.relative_alt),
+            (b.hdg, b.alt, b.relative_alt)
+        );
         let (pa, pb) = (
             f.origin().to_ned(geo::Geodetic {
                 lat_deg: geo::units::e7_to_deg(a.lat),
@@ -1267,13 +1273,19 @@ fn truth_telemetry_is_the_truth_whatever_the_sensor_numbers_and_draws_nothing() 
     assert_eq!(odd.sensor_rng, fresh, "nothing drawn");
     // What the bursts said: the true airspeed, the true wind of the instant described.
     let seen = plain.seen();
-    assert_eq!(reported_airspeed(&plain), plain.state().airspeed as f32 as f64);
+    assert_eq!(
+        reported_airspeed(&plain),
+        plain.state().airspeed as f32 as f64
+    );
     let (spd, dir) = params::wind_speed_dir(seen.wind);
     match plain.message(168) {
         Some(MavMessage::WIND(w)) => assert_eq!((w.speed, w.direction), (spd as f32, dir as f32)),
         m => panic!("{m:?}"),
     }
-    assert_eq!(plain.sensor_reading(), Reading::truth(plain.wind_ne(), plain.state().airspeed));
+    assert_eq!(
+        plain.sensor_reading(),
+        Reading::truth(plain.wind_ne(), plain.state().airspeed)
+    );
     assert_eq!(plain.wind_estimate_ne(), plain.wind_ne());
 }
 
@@ -1296,12 +1308,18 @@ fn a_delayed_emission_reports_the_readings_of_the_instant_it_describes() {
         if k >= 10 {
             let (w, p, h) = &past[k - 10];
             assert_eq!(&late.message(168), w, "WIND at {k}");
-            let (Some(MavMessage::GLOBAL_POSITION_INT(a)), Some(MavMessage::GLOBAL_POSITION_INT(b))) =
-                (late.message(33), p.clone())
+            let (
+                Some(MavMessage::GLOBAL_POSITION_INT(a)),
+                Some(MavMessage::GLOBAL_POSITION_INT(b)),
+            ) = (late.message(33), p.clone())
             else {
                 panic!("GLOBAL_POSITION_INT");
             };
-            assert_eq!((a.lat, a.lon, a.vx, a.vy), (b.lat, b.lon, b.vx, b.vy), "at {k}");
+            assert_eq!(
+                (a.lat, a.lon, a.vx, a.vy),
+                (b.lat, b.lon, b.vx, b.vy),
+                "at {k}"
+            );
             assert_eq!(&late.message(74), h, "VFR_HUD at {k}");
         }
         late.advance(1, &mut Vec::new());
@@ -1320,10 +1338,17 @@ fn a_wind_shift_moves_the_mean_linearly_and_the_estimate_follows() {
     f.advance(100, &mut Vec::new()); // 2 s: the shift begins
     assert_eq!(f.mean_wind_ne(), [0.0, 5.0]);
     f.advance(50, &mut Vec::new()); // 3 s: a quarter of the way, (1, 3)
-    assert!(close(f.mean_wind_ne(), [1.0, 3.0], 1e-12), "{:?}", f.mean_wind_ne());
+    assert!(
+        close(f.mean_wind_ne(), [1.0, 3.0], 1e-12),
+        "{:?}",
+        f.mean_wind_ne()
+    );
     f.advance(50, &mut Vec::new()); // 4 s: half way, (2, 1)
     assert!(close(f.mean_wind_ne(), [2.0, 1.0], 1e-12));
-    assert!(close(reported_wind(&f), [2.0, 1.0], 1e-5), "WIND: the truth");
+    assert!(
+        close(reported_wind(&f), [2.0, 1.0], 1e-5),
+        "WIND: the truth"
+    );
     assert_eq!(f.wind_ne(), f.mean_wind_ne(), "no gust");
     f.advance(100, &mut Vec::new()); // 6 s: there
     assert_eq!(f.mean_wind_ne(), [4.0, -3.0]);
@@ -1341,12 +1366,16 @@ fn a_wind_shift_moves_the_mean_linearly_and_the_estimate_follows() {
     let mut r = sensing(true, |s| {
         s.sensors = SensorModel::Realistic;
         s.wind_est_tau_s = 20.0;
+        s.wind_est_start_ne_m_s = [0.0, 5.0];
         s.wind_shift_ne_m_s = Some([4.0, -3.0]);
         s.wind_shift_at_s = 100.0;
         s.wind_shift_over_s = 0.0;
     });
-    r.advance(5000, &mut Vec::new()); // 100 s
-    assert!(close(r.wind_estimate_ne(), [0.0, 5.0], 0.01));
+    r.advance(4999, &mut Vec::new()); // 99.98 s: still the old wind
+    assert!(close(r.wind_estimate_ne(), [0.0, 5.0], 1e-9));
+    assert_eq!(r.mean_wind_ne(), [0.0, 5.0]);
+    r.advance(1, &mut Vec::new()); // 100 s: the step
+    assert_eq!(r.mean_wind_ne(), [4.0, -3.0]);
     r.advance(5000, &mut Vec::new());
     assert!(
         close(r.wind_estimate_ne(), [4.0, -3.0], 0.1),
@@ -1446,7 +1475,11 @@ fn sensor_and_wind_shift_parameters_act_as_documented() {
     set_param(&mut f, "SIM_WEST_NOISE", 0.0);
     assert_eq!(f.sensor_model(), SensorModel::Truth);
     assert!(close(reported_wind(&f), [0.0, 5.0], 1e-5));
-    assert_eq!(value(&set_param(&mut f, "SIM_SENSORS", 2.0)), 0.0, "refused");
+    assert_eq!(
+        value(&set_param(&mut f, "SIM_SENSORS", 2.0)),
+        0.0,
+        "refused"
+    );
     assert_eq!(value(&set_param(&mut f, "SIM_SENSORS", 1.0)), 1.0);
     assert_eq!(f.sensor_model(), SensorModel::Realistic);
     assert_eq!(f.sim_params().sensors, SensorModel::Realistic);
@@ -1456,7 +1489,11 @@ fn sensor_and_wind_shift_parameters_act_as_documented() {
         reported_wind(&f)
     );
     // Time constant and scale act at once on the running estimator.
-    assert_eq!(value(&set_param(&mut f, "SIM_WEST_TAU", 0.0)), 60.0, "refused");
+    assert_eq!(
+        value(&set_param(&mut f, "SIM_WEST_TAU", 0.0)),
+        60.0,
+        "refused"
+    );
     set_param(&mut f, "SIM_WEST_TAU", 30.0);
     set_param(&mut f, "SIM_ARSPD_NOISE", 0.0);
     set_param(&mut f, "SIM_ARSPD_SCALE", 0.9);
@@ -1471,7 +1508,10 @@ fn sensor_and_wind_shift_parameters_act_as_documented() {
     assert_eq!(f.sensor_model(), SensorModel::Realistic);
     assert!(close(reported_wind(&f), [2.0, -1.0], 1e-5));
     set_param(&mut f, "SIM_SENSORS", 0.0);
-    assert!(close(reported_wind(&f), [0.0, 5.0], 1e-5), "the truth again");
+    assert!(
+        close(reported_wind(&f), [0.0, 5.0], 1e-5),
+        "the truth again"
+    );
 
     // The wind shift: a step at episode time 0 (AT 0, T 0) is in force as soon as enabled.
     set_param(&mut f, "SIM_WSHIFT_N", 4.0);
@@ -1479,12 +1519,19 @@ fn sensor_and_wind_shift_parameters_act_as_documented() {
     set_param(&mut f, "SIM_WSHIFT_AT", 0.0);
     set_param(&mut f, "SIM_WSHIFT_T", 0.0);
     assert_eq!(f.mean_wind_ne(), [0.0, 5.0], "not enabled");
-    assert_eq!(value(&set_param(&mut f, "SIM_WSHIFT_EN", 2.0)), 0.0, "refused");
+    assert_eq!(
+        value(&set_param(&mut f, "SIM_WSHIFT_EN", 2.0)),
+        0.0,
+        "refused"
+    );
     set_param(&mut f, "SIM_WSHIFT_EN", 1.0);
     assert_eq!(f.mean_wind_ne(), [4.0, -3.0]);
     assert_eq!(f.sim_params().wind_shift_ne_m_s, Some([4.0, -3.0]));
     assert_eq!(
-        (f.sim_params().wind_shift_at_s, f.sim_params().wind_shift_over_s),
+        (
+            f.sim_params().wind_shift_at_s,
+            f.sim_params().wind_shift_over_s
+        ),
         (0.0, 0.0)
     );
     f.advance(10, &mut Vec::new());
