@@ -25,6 +25,10 @@ const PENDING: usize = 16;
 pub const MAX_SAMPLE_MS: f64 = 5000.0;
 /// Requests without a single valid reply after which the vehicle is taken not to answer.
 pub const UNANSWERED_AFTER: u32 = 6;
+/// The one warning a flight prints when the vehicle does not answer.
+pub const UNANSWERED_WARNING: &str = "warning: the vehicle does not answer TIMESYNC: the link \
+    latency is not measured and the flight goes on uncompensated (give --link-latency-ms MS to \
+    compensate a known one)";
 
 /// What `--link-latency-ms` says: measure it, or a fixed value.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

@@ -51,6 +51,16 @@ struct Client {
     verify: Option<SigningData>,
 }
 
+/// A spawned binary, killed and reaped when the test ends (also when it fails).
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 impl Client {
     async fn new(to: SocketAddr) -> Self {
         Self {
@@ -983,14 +993,7 @@ async fn the_binarys_envelope_flags_set_the_sim_parameters() {
         .stdout(std::process::Stdio::null())
         .spawn()
         .expect("start skydrop-sitl");
-    struct Kill(std::process::Child);
-    impl Drop for Kill {
-        fn drop(&mut self) {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-    let _guard = Kill(child);
+    let _guard = KillOnDrop(child);
     let mut c = Client::new(format!("127.0.0.1:{port}").parse().unwrap()).await;
     let mut got = Vec::new();
     for name in [
@@ -1104,14 +1107,7 @@ async fn the_binarys_jitter_flag_sets_sim_lat_jitter() {
         .stdout(std::process::Stdio::null())
         .spawn()
         .expect("start skydrop-sitl");
-    struct Kill(std::process::Child);
-    impl Drop for Kill {
-        fn drop(&mut self) {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-    let _guard = Kill(child);
+    let _guard = KillOnDrop(child);
     let mut c = Client::new(format!("127.0.0.1:{port}").parse().unwrap()).await;
     let ask = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
         param_index: -1,
@@ -1210,14 +1206,7 @@ async fn the_binarys_sensor_and_wind_shift_flags_set_their_parameters() {
         .stdout(std::process::Stdio::null())
         .spawn()
         .expect("start skydrop-sitl");
-    struct Kill(std::process::Child);
-    impl Drop for Kill {
-        fn drop(&mut self) {
-            let _ = self.0.kill();
-            let _ = self.0.wait();
-        }
-    }
-    let _guard = Kill(child);
+    let _guard = KillOnDrop(child);
     let mut c = Client::new(format!("127.0.0.1:{port}").parse().unwrap()).await;
     let mut got = Vec::new();
     for name in [

@@ -285,11 +285,7 @@ impl Flight<'_> {
             m.rules.link_latency_ms = self.latency_ms(&k);
             if !warned && self.cfg.link_latency.measures() && self.s.latency.unanswered() {
                 warned = true;
-                eprintln!(
-                    "warning: the vehicle does not answer TIMESYNC: the link latency is not \
-                     measured and the flight goes on uncompensated (give --link-latency-ms MS \
-                     to compensate a known one)"
-                );
+                eprintln!("{}", crate::latency::UNANSWERED_WARNING);
             }
             let tel = &self.s.tel;
             wind_est.update(

@@ -439,11 +439,7 @@ async fn fly_inner(
         }
     }
     if cfg.link_latency.measures() && !lockstep && s.latency.unanswered() {
-        eprintln!(
-            "warning: the vehicle does not answer TIMESYNC: the link latency is not measured \
-             and the flight goes on uncompensated (give --link-latency-ms MS to compensate a \
-             known one)"
-        );
+        eprintln!("{}", crate::latency::UNANSWERED_WARNING);
     }
     // Episode constants (airspeed, height, wind) and the mission area, as the envs read them.
     let geom = mission::geometry(
