@@ -40,6 +40,21 @@ pub struct Grid {
     /// from U[0, J]); absent in a grid file: [0], no jitter.
     #[serde(default = "no_jitter")]
     pub latency_jitter_ms: Vec<f64>,
+    /// How far the realistic WIND estimate starts from the true mean wind, m/s, short of it
+    /// along the wind (`--sensors realistic` only): an autopilot that has not yet seen the
+    /// wind. Absent or empty: the sensor model's own start in every cell (SIM_WEST_N0/E0).
+    #[serde(default)]
+    pub wind_est_start_error_m_s: Vec<f64>,
+    /// A mid-flight shift of the mean wind, m/s (0 = none): the mean wind moves by this much
+    /// at right angles to it (clockwise; east in calm air) from 60 s into the flight over
+    /// 30 s (SIM_WSHIFT_*). Absent: [0].
+    #[serde(default = "no_shift")]
+    pub wind_shift_m_s: Vec<f64>,
+}
+
+/// A grid file without `wind_shift_m_s`: no shift.
+fn no_shift() -> Vec<f64> {
+    vec![0.0]
 }
 
 /// A grid file without `latency_jitter_ms`: no jitter.
@@ -63,6 +78,8 @@ impl Grid {
             latency_ms: vec![0.0, 150.0],
             eta_turn: vec![0.6, 1.0],
             latency_jitter_ms: no_jitter(),
+            wind_est_start_error_m_s: Vec::new(),
+            wind_shift_m_s: no_shift(),
         }
     }
 
@@ -92,7 +109,17 @@ impl Grid {
                 MAX_LATENCY_MS,
             ),
         ];
-        for (name, v, lo, hi) in lists {
+        let optional = [("wind_est_start_error_m_s", &self.wind_est_start_error_m_s)];
+        let shift = [("wind_shift_m_s", &self.wind_shift_m_s, 0.0, 100.0)];
+        for (name, v) in optional {
+            if let Some(x) = v
+                .iter()
+                .find(|x| !(x.is_finite() && (0.0..=100.0).contains(*x)))
+            {
+                return Err(format!("field `{name}`: {x} is outside [0, 100]"));
+            }
+        }
+        for (name, v, lo, hi) in lists.into_iter().chain(shift) {
             if v.is_empty() {
                 return Err(format!("field `{name}`: give at least one value"));
             }
@@ -106,8 +133,17 @@ impl Grid {
         Ok(())
     }
 
-    /// The cells, in order: eta_turn, latency, jitter, gust, then the wind (calm first).
+    /// The cells, in order: eta_turn, latency, jitter, the WIND estimate's start error, the
+    /// wind shift, gust, then the wind (calm first).
     pub fn cells(&self) -> Vec<Cell> {
+        let starts: Vec<Option<f64>> = if self.wind_est_start_error_m_s.is_empty() {
+            vec![None]
+        } else {
+            self.wind_est_start_error_m_s
+                .iter()
+                .map(|&e| Some(e))
+                .collect()
+        };
         let mut winds: Vec<(f64, f64)> = Vec::new();
         for &s in &self.wind_speed_m_s {
             for &d in &self.wind_from_deg {
@@ -121,16 +157,22 @@ impl Grid {
         for &eta in &self.eta_turn {
             for &lat in &self.latency_ms {
                 for &jit in &self.latency_jitter_ms {
-                    for &gust in &self.gust_std_m_s {
-                        for &(s, d) in &winds {
-                            out.push(Cell {
-                                wind_speed_m_s: s,
-                                wind_from_deg: d,
-                                gust_std_m_s: gust,
-                                latency_ms: lat,
-                                eta_turn: eta,
-                                latency_jitter_ms: jit,
-                            });
+                    for &start in &starts {
+                        for &shift in &self.wind_shift_m_s {
+                            for &gust in &self.gust_std_m_s {
+                                for &(s, d) in &winds {
+                                    out.push(Cell {
+                                        wind_speed_m_s: s,
+                                        wind_from_deg: d,
+                                        gust_std_m_s: gust,
+                                        latency_ms: lat,
+                                        eta_turn: eta,
+                                        latency_jitter_ms: jit,
+                                        wind_est_start_error_m_s: start,
+                                        wind_shift_m_s: shift,
+                                    });
+                                }
+                            }
                         }
                     }
                 }
@@ -156,18 +198,42 @@ pub struct Cell {
     /// Latency jitter, ms.
     #[serde(default)]
     pub latency_jitter_ms: f64,
+    /// The realistic WIND estimate's start error, m/s (None: the sensor model's own start).
+    #[serde(default)]
+    pub wind_est_start_error_m_s: Option<f64>,
+    /// The mid-flight wind shift, m/s (0: none).
+    #[serde(default)]
+    pub wind_shift_m_s: f64,
 }
 
 impl Cell {
     /// The simulator parameters of the cell.
     pub fn sim(&self) -> SimParams {
+        let wind = wind_ne_from(self.wind_speed_m_s, self.wind_from_deg);
+        // The wind's direction of travel, north in calm air.
+        let s = wind[0].hypot(wind[1]);
+        let u = if s > 0.0 {
+            [wind[0] / s, wind[1] / s]
+        } else {
+            [1.0, 0.0]
+        };
+        let d = SimParams::default();
         SimParams {
             eta_turn: self.eta_turn,
-            wind_ne_m_s: wind_ne_from(self.wind_speed_m_s, self.wind_from_deg),
+            wind_ne_m_s: wind,
             gust_std_m_s: self.gust_std_m_s,
             latency_ms: self.latency_ms,
             latency_jitter_ms: self.latency_jitter_ms,
-            ..SimParams::default()
+            wind_est_start_ne_m_s: match self.wind_est_start_error_m_s {
+                Some(e) => [wind[0] - e * u[0], wind[1] - e * u[1]],
+                None => d.wind_est_start_ne_m_s,
+            },
+            // Clockwise at right angles to the wind: (N, E) -> (-E, N).
+            wind_shift_ne_m_s: (self.wind_shift_m_s > 0.0).then(|| {
+                let x = self.wind_shift_m_s;
+                [wind[0] - x * u[1], wind[1] + x * u[0]]
+            }),
+            ..d
         }
     }
 
@@ -188,8 +254,17 @@ impl Cell {
         } else {
             String::new()
         };
+        let start = self
+            .wind_est_start_error_m_s
+            .map(|e| format!(", WIND starts {e} off"))
+            .unwrap_or_default();
+        let shift = if self.wind_shift_m_s > 0.0 {
+            format!(", shift {}", self.wind_shift_m_s)
+        } else {
+            String::new()
+        };
         format!(
-            "gust {}, {}{jitter} ms, eta {}",
+            "gust {}, {}{jitter} ms, eta {}{start}{shift}",
             self.gust_std_m_s, self.latency_ms, self.eta_turn
         )
     }
@@ -427,6 +502,13 @@ pub struct EnvelopeRow {
     /// before it: `truth`).
     #[serde(default)]
     pub sensors: skydrop_sitl::sensors::SensorModel,
+    /// The realistic WIND's start error of the cell, m/s (empty: the sensor model's own
+    /// start, and in files written before it).
+    #[serde(default)]
+    pub wind_est_start_error_m_s: Option<f64>,
+    /// The cell's mid-flight wind shift, m/s (absent in files written before it: 0).
+    #[serde(default)]
+    pub wind_shift_m_s: f64,
 }
 
 /// An envelope.csv written before its `gust_fall` column was flown with the held gust.
@@ -468,6 +550,8 @@ impl EnvelopeRow {
             latency_ms: self.latency_ms,
             eta_turn: self.eta_turn,
             latency_jitter_ms: self.latency_jitter_ms,
+            wind_est_start_error_m_s: self.wind_est_start_error_m_s,
+            wind_shift_m_s: self.wind_shift_m_s,
         }
     }
 }
@@ -543,6 +627,8 @@ pub fn run(
                 wind_error_median_m_s: s.wind_error_at_release_m_s.and_then(|w| w.median),
                 wind_error_p95_m_s: s.wind_error_at_release_m_s.and_then(|w| w.p95),
                 sensors: c.sensors,
+                wind_est_start_error_m_s: cell.wind_est_start_error_m_s,
+                wind_shift_m_s: cell.wind_shift_m_s,
                 impact_model: c.impact_model,
                 gust_fall: c.gust_fall,
                 paired_missions: None,
@@ -781,7 +867,16 @@ pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
         ));
     }
     t.push('\n');
+    // The WIND start error and the wind shift get columns when some cell has them.
+    let starts = rows.iter().any(|r| r.wind_est_start_error_m_s.is_some());
+    let shifts = rows.iter().any(|r| r.wind_shift_m_s > 0.0);
     t.push_str("| wind m/s | gust m/s | latency ms | eta_turn |");
+    if starts {
+        t.push_str(" WIND start error m/s |");
+    }
+    if shifts {
+        t.push_str(" wind shift m/s |");
+    }
     for p in &policies {
         t.push_str(&format!(" {p} |"));
     }
@@ -789,6 +884,11 @@ pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
         t.push_str(" both delivered | bar |");
     }
     t.push_str("\n|---|---|---|---|");
+    for on in [starts, shifts] {
+        if on {
+            t.push_str("---|");
+        }
+    }
     for _ in &policies {
         t.push_str("---|");
     }
@@ -814,6 +914,16 @@ pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
             latency,
             c.eta_turn
         ));
+        if starts {
+            let e = c.wind_est_start_error_m_s;
+            t.push_str(&format!(
+                " {} |",
+                e.map_or("-".to_string(), |e| e.to_string())
+            ));
+        }
+        if shifts {
+            t.push_str(&format!(" {} |", c.wind_shift_m_s));
+        }
         for p in &policies {
             t.push_str(&format!(" {} |", fmt_cell(find(cell, p))));
         }
@@ -903,6 +1013,77 @@ mod tests {
     }
 
     #[test]
+    fn the_wind_estimate_start_and_the_shift_are_axes() {
+        // A grid file written before the axes: one cell per old cell, the model's own start,
+        // no shift.
+        let old: Grid = toml::from_str(
+            "wind_speed_m_s = [8]\nwind_from_deg = [270]\ngust_std_m_s = [0]\n\
+             latency_ms = [0]\neta_turn = [1]\n",
+        )
+        .expect("parse");
+        assert_eq!(old.cells().len(), 1);
+        let c = old.cells()[0];
+        assert_eq!((c.wind_est_start_error_m_s, c.wind_shift_m_s), (None, 0.0));
+        assert_eq!(
+            c.sim().wind_est_start_ne_m_s,
+            SimParams::default().wind_est_start_ne_m_s
+        );
+        assert_eq!(c.sim().wind_shift_ne_m_s, None);
+        // 8 m/s from 270 blows east (0, 8): a start 3 m/s short along it is (0, 5), a 4 m/s
+        // shift clockwise at right angles moves the mean to (-4, 8).
+        let g = Grid {
+            wind_est_start_error_m_s: vec![0.0, 3.0],
+            wind_shift_m_s: vec![0.0, 4.0],
+            ..old
+        };
+        let cells = g.cells();
+        assert_eq!(cells.len(), 4);
+        let c = cells[3];
+        assert_eq!(
+            (c.wind_est_start_error_m_s, c.wind_shift_m_s),
+            (Some(3.0), 4.0)
+        );
+        let sim = c.sim();
+        let s = sim.wind_est_start_ne_m_s;
+        assert!(s[0].abs() < 1e-9 && (s[1] - 5.0).abs() < 1e-9, "{s:?}");
+        let w = sim.wind_shift_ne_m_s.expect("a shift");
+        assert!(
+            (w[0] + 4.0).abs() < 1e-9 && (w[1] - 8.0).abs() < 1e-9,
+            "{w:?}"
+        );
+        assert_eq!(
+            c.rest_label(),
+            "gust 0, 0 ms, eta 1, WIND starts 3 off, shift 4"
+        );
+        // A start error of 0 is a WIND right from the start.
+        assert_eq!(
+            cells[0].sim().wind_est_start_ne_m_s,
+            cells[0].sim().wind_ne_m_s
+        );
+        // The rows carry them, the markdown shows them, a bad value names its field.
+        let mut r = row("learned", 1.0, Some(0.5));
+        r.wind_est_start_error_m_s = Some(3.0);
+        r.wind_shift_m_s = 4.0;
+        let md = markdown(Preset::Small, 10.0, std::slice::from_ref(&r));
+        assert!(
+            md.contains("| WIND start error m/s | wind shift m/s |"),
+            "{md}"
+        );
+        assert!(md.contains("| 3 | 4 |"), "{md}");
+        let mut bad = g.clone();
+        bad.wind_shift_m_s = vec![-1.0];
+        assert!(bad.check().unwrap_err().contains("wind_shift_m_s"));
+        bad.wind_shift_m_s = vec![];
+        assert!(bad.check().unwrap_err().contains("wind_shift_m_s"));
+        let mut bad = g;
+        bad.wind_est_start_error_m_s = vec![f64::NAN];
+        assert!(bad
+            .check()
+            .unwrap_err()
+            .contains("wind_est_start_error_m_s"));
+    }
+
+    #[test]
     fn bad_grids_name_the_field() {
         let mut g = Grid::default_for(Preset::Paper);
         g.latency_ms.clear();
@@ -956,6 +1137,8 @@ mod tests {
             wind_error_median_m_s: None,
             wind_error_p95_m_s: None,
             sensors: Default::default(),
+            wind_est_start_error_m_s: None,
+            wind_shift_m_s: 0.0,
             impact_model: ImpactModel::Cached,
             gust_fall: GustFall::Held,
         }
@@ -1026,6 +1209,8 @@ mod tests {
         // link latency and the release lead columns too.
         let mut old = text.clone();
         for gone in [
+            "wind_shift_m_s",
+            "wind_est_start_error_m_s",
             "sensors",
             "wind_error_p95_m_s",
             "wind_error_median_m_s",

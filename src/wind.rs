@@ -1,46 +1,60 @@
 //! The companion's own wind estimate: the wind triangle fused with the autopilot's WIND.
 //!
 //! A real autopilot's WIND is an estimate that starts wrong and converges in flight (ArduPlane
-//! starts near zero and needs minutes), so a filter of WIND alone keeps its first samples'
+//! starts near (1, 0) m/s whatever the wind, and once converged is still about 0.8 m/s off
+//! along the heading: its air speed is a few % low), so a filter of WIND alone keeps its
 //! error. The air vector is measured every fix: ground velocity = k * airspeed * (cos yaw,
-//! sin yaw) + wind, with `k` the pitot's scale (ArduPlane's VFR_HUD airspeed reads a few %
-//! low). This estimator solves that for (wind N, wind E, k) by least squares over an
+//! sin yaw) + wind, with `k` the pitot's scale (ArduPlane's VFR_HUD airspeed is an equivalent
+//! air speed and reads about 7 % under the true one at its field's height). A real heading
+//! also lags the velocity in a turn (ArduPlane's ATTITUDE yaw by about 0.2 s: the air vector
+//! at a fix is the one of L s later), which the triangle reads as a wind across the track
+//! unless it is modelled: yaw(t + L) = yaw + r L for the turn rate r, so
+//! ground = wind + k * airspeed * (cos, sin)(yaw) + k L * airspeed * r * (-sin, cos)(yaw),
+//! linear in (wind N, wind E, k, k L). This estimator solves that by least squares over an
 //! exponentially forgotten window of [`WINDOW_S`] seconds of vehicle time (each fix weighted
-//! by the time it covers, so the fix rate does not matter), with a prior on k (k = 1 worth
-//! [`K_PRIOR_S`] seconds of data: in straight flight k and the along-heading wind are one
-//! unknown, a turn separates them) and the reported WIND as a measurement of the wind whose
-//! assumed error shrinks from 5.3 m/s at its first sample to 0.3 m/s ([`wind_weight`]): early
-//! the triangle carries the estimate (a WIND that starts wrong does not hold it), later the
-//! autopilot's converged WIND does (and with it the pitot's scale is found in straight flight
-//! too). Its uncertainty: the forgotten residual variance times
-//! the solution's covariance, stretched by the gusts' correlation time. The window makes it a
+//! by the time it covers, so the fix rate does not matter), with weak priors (k = 1 worth
+//! [`K_PRIOR_S`] seconds of data, L = 0 worth [`LAG_PRIOR_S`]: in straight flight k and the
+//! along-heading wind are one unknown, a turn separates them) and the reported WIND as a
+//! measurement of the wind whose assumed error shrinks from 8 m/s at its first sample to
+//! 3 m/s ([`wind_weight`]): it carries the estimate only while the triangle cannot (no
+//! airspeed, no turn yet), because a converged autopilot estimate is biased, not noisy, and
+//! does not average down. Its uncertainty: the forgotten residual variance times the
+//! solution's covariance, stretched by the gusts' correlation time. The window makes it a
 //! mean-wind estimate that follows a wind shift within a few minutes. Pure: the drivers pass
-//! the fixes in.
+//! the fixes in. Measured on ArduPlane SITL's recorded flights (EXPERIMENTS section 10): 0.33
+//! m/s median error at the flight's end where the previous form (3 states, WIND trusted to
+//! 0.3 m/s, k prior 5 s) read 0.84.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix4, Vector4};
 
 /// Forgetting time constant of the least squares, s of vehicle time.
 pub const WINDOW_S: f64 = 300.0;
 /// The prior k = 1 counts as this many seconds of data.
-pub const K_PRIOR_S: f64 = 5.0;
+pub const K_PRIOR_S: f64 = 0.2;
+/// The prior L = 0 counts as this many seconds of data at a turn rate of 0.1 rad/s.
+pub const LAG_PRIOR_S: f64 = 5.0;
 /// The triangle's noise, m/s per axis (gusts and airspeed noise), the unit of the weights.
 pub const TRIANGLE_SIGMA_M_S: f64 = 1.0;
-/// The reported WIND's assumed error at its first sample, m/s: an autopilot's estimate
-/// starts off (ArduPlane's near zero in a 5 m/s wind).
+/// The reported WIND's assumed error at its first sample above the floor, m/s: an
+/// autopilot's estimate starts off (ArduPlane's near (1, 0) in a 5 m/s wind from the west).
 pub const WIND_SIGMA0_M_S: f64 = 5.0;
 /// The time constant the reported WIND's error is assumed to shrink with, s of vehicle time
 /// since the first WIND (ArduPlane's estimate converges within minutes).
 pub const WIND_CONVERGE_S: f64 = 60.0;
-/// The reported WIND's error once converged, m/s.
-pub const WIND_SIGMA_FLOOR_M_S: f64 = 0.3;
+/// The reported WIND's error once converged, m/s: large, because it is a bias that more
+/// samples do not shrink (ArduPlane's is 0.8 m/s along the heading in calm air).
+pub const WIND_SIGMA_FLOOR_M_S: f64 = 3.0;
 /// Correlation time the residuals are taken to have (the gusts'), s: the effective number of
 /// independent samples is the window over it.
 pub const RESIDUAL_TAU_S: f64 = 5.0;
 /// A gap between fixes longer than this (s) counts as this long (a link outage is not data).
 const MAX_DT_S: f64 = 2.0;
+/// The turn rate is the heading change since the previous fix over its interval, when that
+/// interval is at most this long (s); otherwise 0.
+const MAX_RATE_DT_S: f64 = 1.0;
 
 /// The reported WIND's weight per second against one second of triangle, `age_s` after the
-/// first WIND: (sigma_triangle / sigma_WIND(age))^2, sigma_WIND = 5 e^(-age/60) + 0.3 m/s.
+/// first WIND: (sigma_triangle / sigma_WIND(age))^2, sigma_WIND = 5 e^(-age/60) + 3 m/s.
 pub fn wind_weight(age_s: f64) -> f64 {
     let sigma = WIND_SIGMA0_M_S * (-age_s.max(0.0) / WIND_CONVERGE_S).exp() + WIND_SIGMA_FLOOR_M_S;
     (TRIANGLE_SIGMA_M_S / sigma).powi(2)
@@ -55,22 +69,26 @@ pub struct WindEstimate {
     pub std_m_s: f64,
     /// The pitot scale k (true air speed / reported), 1 without evidence.
     pub airspeed_scale: f64,
+    /// How long the heading lags the velocity, s (0 without evidence).
+    pub yaw_lag_s: f64,
 }
 
 /// Least squares over the forgotten window; see the module doc.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WindEstimator {
     /// The forgotten normal matrix (information) of the triangle and WIND measurements.
-    a: Matrix3<f64>,
+    a: Matrix4<f64>,
     /// The forgotten right-hand side.
-    b: Vector3<f64>,
+    b: Vector4<f64>,
     /// Forgotten sum of squared triangle residuals and of their weights.
     res2: f64,
     /// Forgotten total weight of the residuals.
     wsum: f64,
     /// Vehicle time of the last fix folded in, ms.
     last_ms: Option<u64>,
-    /// The reported airspeed the k prior is scaled by (the first seen), m/s.
+    /// The heading at the last fix that had one, and its time, for the turn rate.
+    last_yaw: Option<(u64, f64)>,
+    /// The reported airspeed the priors are scaled by (the first seen), m/s.
     v_ref: f64,
     /// Vehicle time of the first WIND, ms: its assumed error shrinks from then on.
     first_wind_ms: Option<u64>,
@@ -88,11 +106,12 @@ impl WindEstimator {
     /// An estimator with nothing folded in.
     pub fn new() -> Self {
         Self {
-            a: Matrix3::zeros(),
-            b: Vector3::zeros(),
+            a: Matrix4::zeros(),
+            b: Vector4::zeros(),
             res2: 0.0,
             wsum: 0.0,
             last_ms: None,
+            last_yaw: None,
             v_ref: 0.0,
             first_wind_ms: None,
             est: None,
@@ -126,24 +145,45 @@ impl WindEstimator {
         self.b *= keep;
         self.res2 *= keep;
         self.wsum *= keep;
-        let air = match (yaw, airspeed) {
-            (Some(y), Some(v)) if y.is_finite() && v.is_finite() && v > 1.0 => {
-                Some([v * y.cos(), v * y.sin()])
+        let yaw = yaw.filter(|y| y.is_finite());
+        // The turn rate from the previous heading (wrapped), 0 after a gap.
+        let rate = match (yaw, self.last_yaw) {
+            (Some(y), Some((t, y0))) if time_ms > t => {
+                let h = (time_ms - t) as f64 / 1000.0;
+                if h <= MAX_RATE_DT_S {
+                    let d = (y - y0 + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                        - std::f64::consts::PI;
+                    d / h
+                } else {
+                    0.0
+                }
             }
+            _ => 0.0,
+        };
+        if let Some(y) = yaw {
+            self.last_yaw = Some((time_ms, y));
+        }
+        let air = match (yaw, airspeed) {
+            (Some(y), Some(v)) if v.is_finite() && v > 1.0 => Some((v, y.cos(), y.sin())),
             _ => None,
         };
-        if let Some([an, ae]) = air {
+        if let Some((v, c, s)) = air {
             if self.v_ref == 0.0 {
-                self.v_ref = an.hypot(ae);
+                self.v_ref = v;
             }
-            // Rows [1, 0, an] and [0, 1, ae]; z = ground velocity.
+            // Rows [1, 0, v c, -v r s] and [0, 1, v s, v r c]; z = ground velocity.
             let rows = [
-                (Vector3::new(1.0, 0.0, an), ground_ne[0]),
-                (Vector3::new(0.0, 1.0, ae), ground_ne[1]),
+                (Vector4::new(1.0, 0.0, v * c, -v * rate * s), ground_ne[0]),
+                (Vector4::new(0.0, 1.0, v * s, v * rate * c), ground_ne[1]),
             ];
             if let Some(e) = self.est {
+                let x = Vector4::new(
+                    e.wind_ne[0],
+                    e.wind_ne[1],
+                    e.airspeed_scale,
+                    e.airspeed_scale * e.yaw_lag_s,
+                );
                 for (h, z) in &rows {
-                    let x = Vector3::new(e.wind_ne[0], e.wind_ne[1], e.airspeed_scale);
                     let r = z - h.dot(&x);
                     self.res2 += dt * r * r;
                     self.wsum += dt;
@@ -167,16 +207,18 @@ impl WindEstimator {
         self.est
     }
 
-    /// The normal equations with the k prior, solved; None before any measurement of the wind.
+    /// The normal equations with the priors, solved; None before any measurement of the wind.
     fn solve(&self) -> Option<WindEstimate> {
         if self.a[(0, 0)] <= 0.0 || self.a[(1, 1)] <= 0.0 {
             return None;
         }
-        let pk = K_PRIOR_S * self.v_ref.max(1.0).powi(2);
+        let v2 = self.v_ref.max(1.0).powi(2);
+        let pk = K_PRIOR_S * v2;
         let mut a = self.a;
         let mut b = self.b;
         a[(2, 2)] += pk;
         b[2] += pk;
+        a[(3, 3)] += LAG_PRIOR_S * v2 * 0.01;
         let inv = a.try_inverse()?;
         let x = inv * b;
         if !x.iter().all(|v| v.is_finite()) {
@@ -190,10 +232,12 @@ impl WindEstimator {
             0.25
         };
         let cov = 0.5 * (inv[(0, 0)] + inv[(1, 1)]) * var * RESIDUAL_TAU_S;
+        let k = x[2];
         Some(WindEstimate {
             wind_ne: [x[0], x[1]],
             std_m_s: cov.max(0.0).sqrt(),
-            airspeed_scale: x[2],
+            airspeed_scale: k,
+            yaw_lag_s: if k.abs() > 1e-6 { x[3] / k } else { 0.0 },
         })
     }
 
@@ -218,12 +262,29 @@ mod tests {
         yaw_of: impl Fn(f64) -> f64,
         wind_msg: impl Fn(f64) -> Option<[f64; 2]>,
     ) -> WindEstimate {
+        fly_lagged(e, t0, secs, k, 0.0, w, yaw_of, wind_msg)
+    }
+
+    /// As [`fly`], the reported heading lagging the air vector by `lag` s (the velocity at t
+    /// is the air along `yaw_of(t + lag)` plus the wind).
+    #[allow(clippy::too_many_arguments)]
+    fn fly_lagged(
+        e: &mut WindEstimator,
+        t0: f64,
+        secs: f64,
+        k: f64,
+        lag: f64,
+        w: [f64; 2],
+        yaw_of: impl Fn(f64) -> f64,
+        wind_msg: impl Fn(f64) -> Option<[f64; 2]>,
+    ) -> WindEstimate {
         let mut out = None;
         let n = (secs * 10.0) as u64;
         for i in 0..=n {
             let t = t0 + i as f64 / 10.0;
             let y = yaw_of(t);
-            let g = [22.0 * y.cos() + w[0], 22.0 * y.sin() + w[1]];
+            let ya = yaw_of(t + lag);
+            let g = [22.0 * ya.cos() + w[0], 22.0 * ya.sin() + w[1]];
             out = e.update((t * 1000.0) as u64, g, Some(y), Some(22.0 / k), wind_msg(t));
         }
         out.expect("an estimate")
@@ -253,8 +314,8 @@ mod tests {
     fn a_wind_that_starts_wrong_does_not_hold_the_estimate() {
         // WIND converges from zero to the true (0, 5) with a 60 s time constant (an autopilot's
         // estimate after take-off): after 2 min of gentle turning the estimate is within
-        // 0.35 m/s (WIND's late samples, still 0.7-1 m/s off, weigh about as much as the
-        // triangle by then), where a flight-long mean of WIND is still about 2 m/s off.
+        // 0.15 m/s (WIND's late samples, still 0.7-1 m/s off, weigh a tenth of the triangle),
+        // where a flight-long mean of WIND is still about 2 m/s off.
         let mut e = WindEstimator::new();
         let est = fly(
             &mut e,
@@ -265,8 +326,8 @@ mod tests {
             |t| 0.05 * t,
             |t| Some([0.0, 5.0 * (1.0 - (-t / 60.0).exp())]),
         );
-        assert!((est.wind_ne[1] - 5.0).abs() < 0.35, "{est:?}");
-        assert!(est.wind_ne[0].abs() < 0.35, "{est:?}");
+        assert!((est.wind_ne[1] - 5.0).abs() < 0.15, "{est:?}");
+        assert!(est.wind_ne[0].abs() < 0.15, "{est:?}");
         let mut mean = crate::mdp::MeanWind::new(600.0);
         for i in 0..=1200u64 {
             let t = i as f64 / 10.0;
@@ -278,8 +339,8 @@ mod tests {
     #[test]
     fn a_turn_finds_a_pitot_that_reads_7_percent_low() {
         // k = 1.07 (22 m/s read as 20.56): flying circles at 3 deg/s separates k from the
-        // wind. The k prior (5 s of data) against t s of circling, forgotten over 300 s,
-        // leaves k short of 1.07 by 0.07 * 5 / (5 + 300 (1 - e^(-t/300))): 0.0013 after
+        // wind. The k prior (0.2 s of data) against t s of circling, forgotten over 300 s,
+        // leaves k short of 1.07 by 0.07 * 0.2 / (0.2 + 300 (1 - e^(-t/300))): 5e-5 after
         // 10 min, and the wind then within k's error times the air speed.
         let mut e = WindEstimator::new();
         let est = fly(
@@ -291,12 +352,53 @@ mod tests {
             |t| 0.0524 * t,
             |_| None,
         );
-        let want = 1.07 - 0.07 * 5.0 / (5.0 + 300.0 * (1.0 - (-2.0f64).exp()));
+        let want = 1.07 - 0.07 * 0.2 / (0.2 + 300.0 * (1.0 - (-2.0f64).exp()));
         assert!(
-            (est.airspeed_scale - want).abs() < 0.003,
+            (est.airspeed_scale - want).abs() < 0.001,
             "{est:?} vs {want}"
         );
-        assert!((est.wind_ne[0] + 2.0).abs() < 0.3 && (est.wind_ne[1] - 4.0).abs() < 0.3);
+        assert!((est.wind_ne[0] + 2.0).abs() < 0.05 && (est.wind_ne[1] - 4.0).abs() < 0.05);
+    }
+
+    #[test]
+    fn a_heading_that_lags_in_turns_is_found_and_not_read_as_wind() {
+        // ArduPlane's ATTITUDE yaw lags the velocity by about 0.2 s. Legs of 20 s joined by
+        // 10 s turns at 9 deg/s: in a turn the lag turns the air vector by 0.2 * 0.157 = 1.8
+        // deg, 0.69 m/s across the track at 22 m/s. Modelled, the lag is found and the wind
+        // is exact to the linearisation; a pitot reading 7 % low is found alongside.
+        let yaw = |t: f64| {
+            let (cycle, phase) = ((t / 30.0).floor(), t.rem_euclid(30.0));
+            let turned = cycle * 1.571
+                + if phase > 20.0 {
+                    0.157 * (phase - 20.0)
+                } else {
+                    0.0
+                };
+            0.3 + turned
+        };
+        let mut e = WindEstimator::new();
+        let est = fly_lagged(&mut e, 0.0, 300.0, 1.07, 0.2, [1.0, 5.0], yaw, |_| None);
+        assert!((est.yaw_lag_s - 0.2).abs() < 0.01, "{est:?}");
+        assert!((est.airspeed_scale - 1.07).abs() < 0.002, "{est:?}");
+        let err = (est.wind_ne[0] - 1.0).hypot(est.wind_ne[1] - 5.0);
+        assert!(err < 0.05, "{est:?}");
+        // Without a lag the lag found is nil.
+        let mut e0 = WindEstimator::new();
+        let est0 = fly_lagged(&mut e0, 0.0, 300.0, 1.07, 0.0, [1.0, 5.0], yaw, |_| None);
+        assert!(est0.yaw_lag_s.abs() < 1e-3, "{est0:?}");
+    }
+
+    #[test]
+    fn a_converged_but_biased_wind_does_not_pull_the_estimate() {
+        // ArduPlane in calm air: WIND settles 0.8 m/s along the heading (its airspeed is low),
+        // the pitot 7 % low. Circling legs separate k; WIND's weight (3 m/s floor) leaves
+        // the estimate within 0.1 m/s of calm, where trusting WIND would read 0.8.
+        let yaw = |t: f64| 0.05 * t;
+        let mut e = WindEstimator::new();
+        let est = fly(&mut e, 0.0, 300.0, 1.07, [0.0, 0.0], yaw, |t| {
+            Some([0.8 * yaw(t).cos(), 0.8 * yaw(t).sin()])
+        });
+        assert!(est.wind_ne[0].hypot(est.wind_ne[1]) < 0.1, "{est:?}");
     }
 
     #[test]

@@ -131,16 +131,24 @@ pub struct SimParams {
     /// always fly the truth.
     pub sensors: SensorModel,
     /// Where the realistic wind estimate starts each episode, (N, E) m/s of air velocity
-    /// (SIM_WEST_N0, SIM_WEST_E0).
+    /// (SIM_WEST_N0, SIM_WEST_E0; ArduPlane SITL's WIND right after its take-off to the
+    /// north: (1.3, 0.0), whatever the wind).
     pub wind_est_start_ne_m_s: [f64; 2],
     /// The wind estimate's time constant in straight flight, s (SIM_WEST_TAU): its error
-    /// decays as exp(-t / tau), (1 + K_TURN |N_z| / N_z max) times faster in a turn.
+    /// decays as exp(-t / tau), (1 + K_TURN |N_z| / N_z max) times faster in a turn
+    /// (ArduPlane SITL's WIND goes from (1.3, 0) to within 0.6 m/s of a 5 m/s wind in the
+    /// first 5 s of a turning start: 10 s, 3.3 s at the bank limit).
     pub wind_est_tau_s: f64,
     /// Standard deviation of the reported wind's noise per axis, m/s (SIM_WEST_NOISE;
     /// Gauss-Markov, correlation time 10 s).
     pub wind_est_noise_m_s: f64,
-    /// Reported airspeed over the true airspeed (SIM_ARSPD_SCALE; ArduPlane's reads a few %
-    /// low).
+    /// The bias the realistic wind estimate settles to, as a fraction of the true airspeed
+    /// along the heading (SIM_WEST_HBIAS): it converges to the true wind plus this times the
+    /// air velocity. ArduPlane's WIND settles about 0.8 m/s along the heading at 23.6 m/s in
+    /// calm air (its own airspeed is low): 0.033.
+    pub wind_est_heading_bias: f64,
+    /// Reported airspeed over the true airspeed (SIM_ARSPD_SCALE; ArduPlane SITL's VFR_HUD
+    /// reads 1 / 1.068 of the true airspeed at its field's height: 0.936).
     pub airspeed_scale: f64,
     /// Standard deviation of the reported airspeed's noise, m/s (SIM_ARSPD_NOISE;
     /// Gauss-Markov, 2 s).
@@ -229,10 +237,11 @@ impl Default for SimParams {
             latency_range_ms: None,
             latency_jitter_ms: 0.0,
             sensors: SensorModel::Truth,
-            wind_est_start_ne_m_s: [0.0, 0.0],
-            wind_est_tau_s: 60.0,
+            wind_est_start_ne_m_s: [1.3, 0.0],
+            wind_est_tau_s: 10.0,
             wind_est_noise_m_s: 0.2,
-            airspeed_scale: 0.97,
+            wind_est_heading_bias: 0.033,
+            airspeed_scale: 0.936,
             airspeed_noise_m_s: 0.3,
             gps_noise_m: 0.0,
             gps_vel_noise_m_s: 0.0,

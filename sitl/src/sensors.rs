@@ -78,6 +78,8 @@ pub struct SensorConfig {
     pub wind_est_tau_s: f64,
     /// Standard deviation of the reported wind's noise per axis, m/s.
     pub wind_est_noise_m_s: f64,
+    /// The estimate settles to the truth plus this times the air velocity.
+    pub wind_est_heading_bias: f64,
     /// Reported airspeed over the true one.
     pub airspeed_scale: f64,
     /// Standard deviation of the reported airspeed's noise, m/s.
@@ -107,6 +109,7 @@ impl SensorConfig {
             wind_est_start_ne_m_s: sim.wind_est_start_ne_m_s.map(|v| finite_or(v, 0.0)),
             wind_est_tau_s: finite_or(sim.wind_est_tau_s, 60.0).max(1e-3),
             wind_est_noise_m_s: std_of(sim.wind_est_noise_m_s),
+            wind_est_heading_bias: finite_or(sim.wind_est_heading_bias, 0.0),
             airspeed_scale: finite_or(sim.airspeed_scale, 1.0),
             airspeed_noise_m_s: std_of(sim.airspeed_noise_m_s),
             gps_noise_m: std_of(sim.gps_noise_m),
@@ -284,15 +287,18 @@ impl Estimator {
         }
     }
 
-    /// Advances `dt` seconds of flight in the true wind `true_wind_ne` (mean and gust) at the
-    /// achieved load factor `nz` of an airframe whose limit is `nz_max`: the wind estimate
-    /// moves towards the truth exactly as the linear law over a step with these inputs held
-    /// (`1 - exp(-dt rate)` of the error), then each noise steps (same order as in
+    /// Advances `dt` seconds of flight in the true wind `true_wind_ne` (mean and gust) with
+    /// the true air velocity `air_ne` (N, E, m/s) at the achieved load factor `nz` of an
+    /// airframe whose limit is `nz_max`: the wind estimate moves towards the truth plus
+    /// `wind_est_heading_bias` times `air_ne` exactly as the linear law over a step with these
+    /// inputs held (`1 - exp(-dt rate)` of the error), then each noise steps (same order as in
     /// [`Estimator::new`]). With [`SensorModel::Truth`] nothing changes and nothing is drawn.
+    #[allow(clippy::too_many_arguments)]
     pub fn step(
         &mut self,
         dt: f64,
         true_wind_ne: [f64; 2],
+        air_ne: [f64; 2],
         nz: f64,
         nz_max: f64,
         rng: &mut impl rand::Rng,
@@ -307,8 +313,9 @@ impl Estimator {
         };
         let rate = (1.0 + K_TURN * turn) / self.cfg.wind_est_tau_s;
         let f = -(-dt * rate).exp_m1();
-        for (w, t) in self.wind_est.iter_mut().zip(true_wind_ne) {
-            *w += (t - *w) * f;
+        let b = self.cfg.wind_est_heading_bias;
+        for ((w, t), a) in self.wind_est.iter_mut().zip(true_wind_ne).zip(air_ne) {
+            *w += (t + b * a - *w) * f;
         }
         self.wind_noise.step(dt, rng);
         self.airspeed_noise.step(dt, rng);
@@ -363,6 +370,7 @@ mod tests {
             wind_est_start_ne_m_s: [0.0, 0.0],
             wind_est_tau_s: 60.0,
             wind_est_noise_m_s: 0.0,
+            wind_est_heading_bias: 0.0,
             airspeed_scale: 0.97,
             airspeed_noise_m_s: 0.0,
             gps_noise_m: 0.0,
@@ -375,7 +383,7 @@ mod tests {
         let mut r = rng();
         let mut e = Estimator::new(quiet(), &mut r);
         for _ in 0..(secs / DT).round() as usize {
-            e.step(DT, truth, nz, 1.0, &mut r);
+            e.step(DT, truth, [22.0, 0.0], nz, 1.0, &mut r);
         }
         e.wind_estimate()
     }
@@ -398,11 +406,34 @@ mod tests {
         );
         assert_eq!(e.reading([0.0, 5.0], 22.0).wind_ne_m_s, [1.3, 0.0]);
         for _ in 0..3000 {
-            e.step(DT, [0.0, 5.0], 0.0, 1.0, &mut r);
+            e.step(DT, [0.0, 5.0], [22.0, 0.0], 0.0, 1.0, &mut r);
         }
         let w = e.wind_estimate();
         assert!((w[0] - 0.478_243_273_522_875).abs() < 1e-9, "{w:?}");
         assert!((w[1] - 3.160_602_794_142_788).abs() < 1e-9, "{w:?}");
+    }
+
+    #[test]
+    fn the_estimate_settles_off_along_the_heading_by_the_bias() {
+        // ArduPlane's WIND in calm air: 0.033 x 23.6 m/s = 0.7788 m/s along the heading.
+        // From (0, 0), tau 60 s, 600 s straight north in calm air: 0.7788 (1 - e^-10).
+        let mut r = rng();
+        let mut e = Estimator::new(
+            SensorConfig {
+                wind_est_heading_bias: 0.033,
+                ..quiet()
+            },
+            &mut r,
+        );
+        for _ in 0..30_000 {
+            e.step(DT, [0.0, 0.0], [23.6, 0.0], 0.0, 1.0, &mut r);
+        }
+        let w = e.wind_estimate();
+        let want = 0.7788 * (1.0 - (-10.0f64).exp());
+        assert!(
+            (w[0] - want).abs() < 1e-9 && w[1].abs() < 1e-12,
+            "{w:?} vs {want}"
+        );
     }
 
     #[test]
@@ -428,7 +459,7 @@ mod tests {
         let mut r = rng();
         let mut e = Estimator::new(cfg, &mut r);
         for _ in 0..1000 {
-            e.step(DT, [1.0, -2.0], 0.7, 1.0, &mut r);
+            e.step(DT, [1.0, -2.0], [22.0, 0.0], 0.7, 1.0, &mut r);
         }
         assert_eq!(r, rng(), "no draw");
         assert_eq!(
@@ -438,7 +469,7 @@ mod tests {
         // Realistic with every noise at 0 draws nothing either.
         let mut e = Estimator::new(quiet(), &mut r);
         for _ in 0..1000 {
-            e.step(DT, [1.0, -2.0], 0.7, 1.0, &mut r);
+            e.step(DT, [1.0, -2.0], [22.0, 0.0], 0.7, 1.0, &mut r);
         }
         assert_eq!(r, rng(), "no draw for a zero std");
         assert_eq!(e.reading([0.0; 2], 20.0).airspeed_m_s, 0.97 * 20.0);
@@ -475,7 +506,7 @@ mod tests {
         let steps = 1_000_000; // 20000 s: 1000 wind-noise correlation times
         let (mut wn, mut asp, mut gp, mut gv) = (vec![], vec![], vec![], vec![]);
         for _ in 0..steps {
-            e.step(DT, truth, 0.0, 1.0, &mut r);
+            e.step(DT, truth, [22.0, 0.0], 0.0, 1.0, &mut r);
             let m = e.reading(truth, 20.0);
             wn.push(m.wind_ne_m_s[1] - truth[1]);
             asp.push(m.airspeed_m_s);
@@ -512,7 +543,7 @@ mod tests {
             let mut e = Estimator::new(cfg, &mut r);
             (0..500)
                 .map(|_| {
-                    e.step(DT, [0.0, 5.0], 0.3, 1.0, &mut r);
+                    e.step(DT, [0.0, 5.0], [22.0, 0.0], 0.3, 1.0, &mut r);
                     e.reading([0.0, 5.0], 20.0)
                 })
                 .collect::<Vec<_>>()
@@ -527,7 +558,7 @@ mod tests {
         });
         assert_eq!(e.model(), SensorModel::Realistic, "the model is kept");
         let before = r.clone();
-        e.step(DT, [0.0, 5.0], 0.0, 1.0, &mut r);
+        e.step(DT, [0.0, 5.0], [22.0, 0.0], 0.0, 1.0, &mut r);
         assert_eq!(r, before);
         assert_eq!(e.reading([0.0, 5.0], 20.0).wind_ne_m_s, e.wind_estimate());
     }

@@ -1158,6 +1158,11 @@ async fn a_realistic_sitls_wind_starts_wrong_and_converges_to_the_truth() {
     cfg.fc.sim.wind_est_start_ne_m_s = [1.3, 0.0];
     cfg.fc.sim.wind_est_noise_m_s = 0.0;
     cfg.fc.sim.airspeed_noise_m_s = 0.0;
+    // The numbers of the hand computation below (the defaults are ArduPlane's: tau 10 s, a
+    // 0.033 heading bias, the airspeed 0.936 x).
+    cfg.fc.sim.wind_est_tau_s = 60.0;
+    cfg.fc.sim.wind_est_heading_bias = 0.0;
+    cfg.fc.sim.airspeed_scale = 0.97;
     cfg.scenario = cfg.fc.generate(SEED as u64, StartKind::Guidance);
     let v = cfg.scenario.airspeed_m_s;
     let (a, _stop) = start(cfg).await;

@@ -70,6 +70,13 @@ pub struct FlyArgs {
     /// (the fall and wind read once at the start, as training uses).
     #[arg(long, value_enum, default_value = "live-mean")]
     pub impact_model: ImpactModelArg,
+    /// Before the mission, watch a real-time vehicle this long (s of vehicle time) for the
+    /// companion's wind estimate, or until its heading has swept two full turns: an
+    /// autopilot loitering in GUIDED shows the pitot's scale apart from the wind (the
+    /// triangle cannot tell them apart in straight flight). 0 (the default) starts at once;
+    /// ignored in lockstep. Useful with `--impact-model estimated` right after take-off.
+    #[arg(long, value_name = "S", default_value_t = 0.0)]
+    pub wind_observe_s: f64,
     /// Own MAVLink system id.
     #[arg(long, default_value_t = 255)]
     pub sysid: u8,
@@ -312,6 +319,11 @@ async fn fly(a: FlyArgs) -> Result<i32, CliError> {
     fc.release_lead_ms = a.release_lead_ms;
     fc.link_latency = a.link_latency_ms;
     fc.impact_model = a.impact_model;
+    fc.wind_observe_s = if a.wind_observe_s.is_finite() {
+        a.wind_observe_s.max(0.0)
+    } else {
+        0.0
+    };
     fc.threat_margin_m = a.threat_margin;
     fc.area_margin_m = a.area_margin;
     fc.link_timeout = Duration::from_secs_f64(a.link_timeout.max(1.0));

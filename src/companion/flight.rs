@@ -23,6 +23,8 @@ pub(crate) struct Flight<'a> {
     pub(crate) compensated_ms: f64,
     /// The companion's wind estimate at the newest fix (result.json).
     pub(crate) wind_estimate: Option<crate::wind::WindEstimate>,
+    /// The companion's own wind estimator, from the pre-flight on.
+    pub(crate) wind_est: crate::wind::WindEstimator,
 }
 
 /// Release tries before the flight ends `release_failed` (fewer once the release is no
@@ -68,6 +70,7 @@ impl<'a> Flight<'a> {
             stop,
             compensated_ms: 0.0,
             wind_estimate: None,
+            wind_est: crate::wind::WindEstimator::new(),
         }
     }
 }
@@ -270,7 +273,7 @@ impl Flight<'_> {
         // The mean wind from the flight's start (`--impact-model live-mean`).
         let mut wind_mean = MeanWind::new(WIND_MEAN_TAU_S);
         // The companion's own estimate (`--impact-model estimated`).
-        let mut wind_est = crate::wind::WindEstimator::new();
+        let mut wind_est = std::mem::take(&mut self.wind_est);
         loop {
             if self.stop.load(Ordering::SeqCst) {
                 eprintln!("interrupted: flight aborted");

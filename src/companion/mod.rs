@@ -115,6 +115,11 @@ pub struct FlyConfig {
     /// `live-mean` the same in the mean wind (WIND low-pass filtered, [`crate::mdp::MeanWind`]);
     /// `cached`: the episode constants read at the start, as the envs and training use.
     pub impact_model: crate::env::ImpactModel,
+    /// Before the mission, watch the vehicle this long (s of vehicle time) for the wind
+    /// estimate, or until its heading has swept two full turns (a loitering autopilot's
+    /// circles show the pitot's scale apart from the wind); 0 = start at once. Real time only
+    /// (a lockstep vehicle does not fly until stepped).
+    pub wind_observe_s: f64,
     /// Abort when closer than this to a threat's edge, m.
     pub threat_margin_m: f64,
     /// Abort when closer than this to the mission area's edge, m (outside: out_of_area).
@@ -143,6 +148,7 @@ impl FlyConfig {
             release_lead_ms: 0,
             link_latency: crate::latency::LinkLatency::Auto,
             impact_model: crate::env::ImpactModel::LiveMean,
+            wind_observe_s: 0.0,
             threat_margin_m: 0.0,
             area_margin_m: 0.0,
             link_timeout: Duration::from_secs(30),
@@ -262,12 +268,14 @@ async fn fly_inner(
         Some(l) => l,
         None => s.param("SIM_LOCKSTEP").await.is_some_and(|v| v > 0.5),
     };
-    // Streams: GLOBAL_POSITION_INT and ATTITUDE at 10 Hz, the rest at 2 Hz.
+    // Streams: GLOBAL_POSITION_INT, ATTITUDE and VFR_HUD at 10 Hz (the wind triangle pairs
+    // each fix's velocity with its heading and airspeed: a 2 Hz airspeed is stale by up to
+    // half a second, 0.5 m/s of triangle in a speed change), the rest at 2 Hz.
     let mut interval_ok = true;
     for (id, us) in [
         (33u32, 100_000f32),
         (30, 100_000.0),
-        (74, 500_000.0),
+        (74, 100_000.0),
         (168, 500_000.0),
         (242, 1_000_000.0),
     ] {
@@ -429,6 +437,18 @@ async fn fly_inner(
         )));
     }
 
+    // The wind estimate from the pre-flight on (a real-time vehicle may be watched loitering).
+    let wind_est = if lockstep || cfg.wind_observe_s <= 0.0 {
+        crate::wind::WindEstimator::new()
+    } else {
+        observe_wind(&mut s, cfg, &stop).await?
+    };
+    interrupted()?;
+    let k = s
+        .tel
+        .kinematics()
+        .ok_or_else(|| FlyError::Preflight("no position".into()))?;
+
     if cfg.status {
         let now = cfg.link_latency.compensate_ms(&s.latency, pre_rate);
         let r = crate::latency::LatencyReport::of(cfg.link_latency, &s.latency, now, pre_rate);
@@ -454,6 +474,7 @@ async fn fly_inner(
 
     if !cfg.no_mode_change {
         let mut f = Flight::new(s, cfg, lockstep, home, geom, stop.clone());
+        f.wind_est = wind_est;
         if !f.set_mode(mode::GUIDED).await {
             return Err(FlyError::Preflight("the vehicle refused GUIDED".into()));
         }
@@ -488,6 +509,73 @@ async fn fly_inner(
         }
         s.next(Duration::from_millis(500)).await;
     }
-    let f = Flight::new(s, cfg, lockstep, home, geom, stop.clone());
+    let mut f = Flight::new(s, cfg, lockstep, home, geom, stop.clone());
+    f.wind_est = wind_est;
     finish(f, guidance, aiming).await
+}
+
+/// `--wind-observe-s`: folds every fix of the next `cfg.wind_observe_s` seconds of vehicle
+/// time into a wind estimator while the vehicle flies as it was (ArduPlane in GUIDED
+/// loiters), ending early once the heading has swept two full turns. Says what it found.
+async fn observe_wind(
+    s: &mut Session,
+    cfg: &FlyConfig,
+    stop: &AtomicBool,
+) -> Result<crate::wind::WindEstimator, FlyError> {
+    let mut est = crate::wind::WindEstimator::new();
+    let Some(t0) = s.tel.time_ms() else {
+        return Ok(est);
+    };
+    let until = t0 + (cfg.wind_observe_s * 1000.0) as u64;
+    let wall = Instant::now();
+    let wall_max = Duration::from_secs_f64(cfg.wind_observe_s.min(600.0) + 30.0);
+    let mut last_fix = 0u64;
+    let (mut swept, mut last_yaw) = (0.0f64, None::<f64>);
+    while s.tel.time_ms().unwrap_or(t0) < until && swept < 4.0 * std::f64::consts::PI {
+        if stop.load(Ordering::SeqCst) {
+            return Err(FlyError::Interrupted);
+        }
+        if wall.elapsed() > wall_max {
+            break;
+        }
+        s.next(Duration::from_millis(200)).await;
+        let tel = &s.tel;
+        if tel.fixes == last_fix {
+            continue;
+        }
+        last_fix = tel.fixes;
+        let (Some(k), Some(t)) = (tel.kinematics(), tel.time_ms()) else {
+            continue;
+        };
+        if let (Some(y), Some(y0)) = (tel.yaw, last_yaw) {
+            let d = (y - y0 + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                - std::f64::consts::PI;
+            swept += d.abs();
+        }
+        last_yaw = tel.yaw.or(last_yaw);
+        est.update(
+            t,
+            [k.vn, k.ve],
+            tel.yaw,
+            tel.airspeed,
+            tel.wind_time_ms.map(|_| tel.wind_ne),
+        );
+    }
+    if cfg.status {
+        let secs = s.tel.time_ms().unwrap_or(t0).saturating_sub(t0) as f64 / 1000.0;
+        match est.estimate() {
+            Some(e) => eprintln!(
+                "wind observed for {secs:.0} s ({:.0} deg of heading): ({:.2}, {:.2}) N,E m/s \
+                 +- {:.2}, pitot scale {:.3}, heading lag {:.2} s",
+                swept.to_degrees(),
+                e.wind_ne[0],
+                e.wind_ne[1],
+                e.std_m_s,
+                e.airspeed_scale,
+                e.yaw_lag_s
+            ),
+            None => eprintln!("wind observed for {secs:.0} s: no estimate (no telemetry)"),
+        }
+    }
+    Ok(est)
 }

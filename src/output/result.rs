@@ -220,7 +220,8 @@ pub struct FlightResult {
     pub release_lead_ms: u32,
     /// The companion's own wind estimate at the end (the release, or the last fix): `n`, `e`
     /// (where the air moves to, m/s), `std_m_s` (1 sigma per axis), `airspeed_scale` (true /
-    /// reported airspeed); null when it had none, and in files written before it.
+    /// reported airspeed), `yaw_lag_s` (the heading's lag in turns); null when it had none,
+    /// and in files written before it.
     #[serde(default)]
     pub wind_estimate: Option<WindEstimateOut>,
 }
@@ -236,6 +237,10 @@ pub struct WindEstimateOut {
     pub std_m_s: f64,
     /// The pitot's scale found (true / reported airspeed).
     pub airspeed_scale: f64,
+    /// How long the heading was found to lag the velocity in turns, s (0 in files written
+    /// before it).
+    #[serde(default)]
+    pub yaw_lag_s: f64,
 }
 
 impl From<crate::wind::WindEstimate> for WindEstimateOut {
@@ -245,6 +250,7 @@ impl From<crate::wind::WindEstimate> for WindEstimateOut {
             e: w.wind_ne[1] + 0.0,
             std_m_s: w.std_m_s,
             airspeed_scale: w.airspeed_scale,
+            yaw_lag_s: w.yaw_lag_s,
         }
     }
 }
@@ -756,6 +762,7 @@ mod tests {
                 e: 4.75,
                 std_m_s: 0.25,
                 airspeed_scale: 1.0625,
+                yaw_lag_s: 0.2,
             }),
         }
     }
@@ -787,7 +794,7 @@ mod tests {
         );
         assert_eq!(
             keys(&v["wind_estimate"]),
-            sorted(&["n", "e", "std_m_s", "airspeed_scale"])
+            sorted(&["n", "e", "std_m_s", "airspeed_scale", "yaw_lag_s"])
         );
         assert_eq!(
             keys(&v["release"]),

@@ -327,10 +327,11 @@ impl FlightController {
                     self.params.value("SIM_WEST_E0"),
                 ];
             }
-            "SIM_WEST_TAU" | "SIM_WEST_NOISE" | "SIM_ARSPD_SCALE" | "SIM_ARSPD_NOISE"
-            | "SIM_GPS_NOISE" | "SIM_GPS_VNOISE" => {
+            "SIM_WEST_TAU" | "SIM_WEST_NOISE" | "SIM_WEST_HBIAS" | "SIM_ARSPD_SCALE"
+            | "SIM_ARSPD_NOISE" | "SIM_GPS_NOISE" | "SIM_GPS_VNOISE" => {
                 match name {
                     "SIM_WEST_TAU" => self.sim.wind_est_tau_s = v,
+                    "SIM_WEST_HBIAS" => self.sim.wind_est_heading_bias = v,
                     "SIM_WEST_NOISE" => self.sim.wind_est_noise_m_s = v,
                     "SIM_ARSPD_SCALE" => self.sim.airspeed_scale = v,
                     "SIM_ARSPD_NOISE" => self.sim.airspeed_noise_m_s = v,

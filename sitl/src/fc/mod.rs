@@ -722,6 +722,7 @@ impl FlightController {
             wind_est_start: sim.wind_est_start_ne_m_s,
             wind_est_tau: sim.wind_est_tau_s,
             wind_est_noise: sim.wind_est_noise_m_s,
+            wind_est_heading_bias: sim.wind_est_heading_bias,
             airspeed_scale: sim.airspeed_scale,
             airspeed_noise: sim.airspeed_noise_m_s,
             gps_noise: sim.gps_noise_m,
@@ -1360,9 +1361,12 @@ impl FlightController {
             self.integrator.step(&mut self.state, nz_cmd, wind);
             self.substeps += 1;
             if self.sensors.model() != SensorModel::Truth {
+                let s = &self.state;
+                let air = [s.airspeed * s.psi.cos(), s.airspeed * s.psi.sin()];
                 self.sensors.step(
                     timing::PHYSICS_DT,
                     wind,
+                    air,
                     self.state.nz,
                     self.cfg.preset.nz_max,
                     &mut self.sensor_rng,

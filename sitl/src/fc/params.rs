@@ -101,6 +101,8 @@ pub struct ParamDefaults {
     pub wind_est_tau: f64,
     /// Reported wind noise std per axis, m/s.
     pub wind_est_noise: f64,
+    /// Bias the wind estimate settles to, fraction of the airspeed along the heading.
+    pub wind_est_heading_bias: f64,
     /// Reported over true airspeed.
     pub airspeed_scale: f64,
     /// Reported airspeed noise std, m/s.
@@ -502,6 +504,15 @@ impl Params {
                 20.0,
                 "realistic: reported wind noise std per axis, m/s (Gauss-Markov, 10 s)",
             ),
+            p(
+                "SIM_WEST_HBIAS",
+                d.wind_est_heading_bias,
+                F32,
+                true,
+                -0.5,
+                0.5,
+                "realistic: the wind estimate settles this fraction of the airspeed off along the heading",
+            ),
             strict(p(
                 "SIM_ARSPD_SCALE",
                 d.airspeed_scale,
@@ -699,10 +710,11 @@ mod tests {
             latency_range: [0.0, 0.0],
             latency_jitter_ms: 0.0,
             sensors: 0.0,
-            wind_est_start: [0.0, 0.0],
-            wind_est_tau: 60.0,
+            wind_est_start: [1.3, 0.0],
+            wind_est_tau: 10.0,
             wind_est_noise: 0.2,
-            airspeed_scale: 0.97,
+            wind_est_heading_bias: 0.033,
+            airspeed_scale: 0.936,
             airspeed_noise: 0.3,
             gps_noise: 0.0,
             gps_vel_noise: 0.0,
@@ -773,11 +785,12 @@ mod tests {
         let mut p = Params::new(&defaults());
         for (name, v) in [
             ("SIM_SENSORS", 0.0),
-            ("SIM_WEST_N0", 0.0),
+            ("SIM_WEST_N0", 1.3f32 as f64),
             ("SIM_WEST_E0", 0.0),
-            ("SIM_WEST_TAU", 60.0),
+            ("SIM_WEST_TAU", 10.0),
             ("SIM_WEST_NOISE", 0.2f32 as f64),
-            ("SIM_ARSPD_SCALE", 0.97f32 as f64),
+            ("SIM_WEST_HBIAS", 0.033f32 as f64),
+            ("SIM_ARSPD_SCALE", 0.936f32 as f64),
             ("SIM_ARSPD_NOISE", 0.3f32 as f64),
             ("SIM_GPS_NOISE", 0.0),
             ("SIM_GPS_VNOISE", 0.0),

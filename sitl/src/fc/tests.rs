@@ -1093,6 +1093,13 @@ fn sensing(lockstep: bool, edit: impl FnOnce(&mut SimParams)) -> FlightControlle
     let mut cfg = FcConfig::new(Preset::Small);
     cfg.lockstep = lockstep;
     cfg.sim.wind_ne_m_s = [0.0, 5.0];
+    // The numbers these tests were computed with (the sensor model before its ArduPlane
+    // calibration): an estimate from (0, 0) with tau 60 s and no heading bias, the airspeed
+    // 0.97 x the truth.
+    cfg.sim.wind_est_start_ne_m_s = [0.0, 0.0];
+    cfg.sim.wind_est_tau_s = 60.0;
+    cfg.sim.wind_est_heading_bias = 0.0;
+    cfg.sim.airspeed_scale = 0.97;
     edit(&mut cfg.sim);
     let s = cfg.generate(11, StartKind::Guidance);
     FlightController::new(cfg, s)
@@ -1473,6 +1480,7 @@ fn sensor_and_wind_shift_parameters_act_as_documented() {
     set_param(&mut f, "SIM_WEST_N0", 2.0);
     set_param(&mut f, "SIM_WEST_E0", -1.0);
     set_param(&mut f, "SIM_WEST_NOISE", 0.0);
+    set_param(&mut f, "SIM_WEST_HBIAS", 0.0);
     assert_eq!(f.sensor_model(), SensorModel::Truth);
     assert!(close(reported_wind(&f), [0.0, 5.0], 1e-5));
     assert_eq!(
@@ -1491,7 +1499,7 @@ fn sensor_and_wind_shift_parameters_act_as_documented() {
     // Time constant and scale act at once on the running estimator.
     assert_eq!(
         value(&set_param(&mut f, "SIM_WEST_TAU", 0.0)),
-        60.0,
+        10.0,
         "refused"
     );
     set_param(&mut f, "SIM_WEST_TAU", 30.0);
@@ -1594,7 +1602,7 @@ fn the_sim_table_reads_the_sensor_and_shift_fields_and_defaults_them() {
     .expect("parse");
     assert_eq!(t.sim.sensors, SensorModel::Realistic);
     assert_eq!(t.sim.wind_est_start_ne_m_s, [1.3, 0.0]);
-    assert_eq!(t.sim.wind_est_tau_s, 60.0);
+    assert_eq!(t.sim.wind_est_tau_s, 10.0);
     assert_eq!(
         t.sim.wind_shift(),
         Some(scenario::WindShift {
@@ -1606,7 +1614,8 @@ fn the_sim_table_reads_the_sensor_and_shift_fields_and_defaults_them() {
     let d: T = toml::from_str("[sim]\n").expect("parse");
     assert_eq!(d.sim, SimParams::default());
     assert_eq!(d.sim.sensors, SensorModel::Truth);
-    assert_eq!(d.sim.airspeed_scale, 0.97);
+    assert_eq!(d.sim.airspeed_scale, 0.936);
+    assert_eq!(d.sim.wind_est_heading_bias, 0.033);
     assert!(toml::from_str::<T>("[sim]\nsensors = \"exact\"\n").is_err());
     assert!(toml::from_str::<T>("[sim]\nsensor = \"truth\"\n").is_err());
     // A resolved config round-trips.
