@@ -56,6 +56,8 @@ def main():
             if p.returncode not in (0, 1):
                 sys.exit(f"{name}: {' '.join(cmd)} exited {p.returncode}\n{p.stderr}")
             open(os.path.join(a.out, name + ".txt"), "w").write(p.stdout)
+        if not os.path.exists(js):
+            continue
         d = json.load(open(js))
         ci = d["success_ci95"]
         real = d["real_impact_error_m"]

@@ -782,8 +782,9 @@ fn companion_notes(rows: &[EnvelopeRow]) -> String {
         )),
         Some(ImpactModel::Estimated) => Some(
             "The impact predictor follows the vehicle in the companion's own mean-wind \
-             estimate: the wind triangle (ground velocity, heading, airspeed) fused with WIND \
-             over a 300 s window, and the fall recomputed (`--impact-model estimated`).\n"
+             estimate: a Kalman filter of the wind triangle (ground velocity, heading, airspeed, \
+             the pitot scale and the heading lag found) fused with WIND, the wind's memory \
+             300 s, 20 s while it shifts, and the fall recomputed (`--impact-model estimated`).\n"
                 .to_string(),
         ),
         Some(ImpactModel::Cached) | None => None,

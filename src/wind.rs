@@ -10,30 +10,48 @@
 //! at a fix is the one of L s later), which the triangle reads as a wind across the track
 //! unless it is modelled: yaw(t + L) = yaw + r L for the turn rate r, so
 //! ground = wind + k * airspeed * (cos, sin)(yaw) + k L * airspeed * r * (-sin, cos)(yaw),
-//! linear in (wind N, wind E, k, k L). This estimator solves that by least squares over an
-//! exponentially forgotten window of [`WINDOW_S`] seconds of vehicle time (each fix weighted
-//! by the time it covers, so the fix rate does not matter), with weak priors (k = 1 worth
-//! [`K_PRIOR_S`] seconds of data, L = 0 worth [`LAG_PRIOR_S`]: in straight flight k and the
-//! along-heading wind are one unknown, a turn separates them) and the reported WIND as a
-//! measurement of the wind whose assumed error shrinks from 8 m/s at its first sample to
-//! 3 m/s ([`wind_weight`]): it carries the estimate only while the triangle cannot (no
-//! airspeed, no turn yet), because a converged autopilot estimate is biased, not noisy, and
-//! does not average down. Its uncertainty: the forgotten residual variance times the
-//! solution's covariance, stretched by the gusts' correlation time. The window makes it a
-//! mean-wind estimate that follows a wind shift within a few minutes. Pure: the drivers pass
-//! the fixes in. Measured on ArduPlane SITL's recorded flights (EXPERIMENTS section 10): 0.33
-//! m/s median error at the flight's end where the previous form (3 states, WIND trusted to
-//! 0.3 m/s, k prior 5 s) read 0.84.
+//! linear in x = (wind N, wind E, k, k L).
+//!
+//! A Kalman filter over x: the wind a random walk whose memory is about [`WIND_MEMORY_S`]
+//! while it holds (gusts average out over it) and shortens to [`SHIFT_MEMORY_S`] while the
+//! last seconds' wind samples stand off the estimate by more than their spread explains (a
+//! shift is followed within a minute), k and k L constants of the airframe with a slow drift
+//! ([`CONST_MEMORY_S`]); each fix's triangle is
+//! two measurements of 1 m/s per second of data it covers (so the fix rate does not matter),
+//! and the reported WIND a measurement of the wind whose assumed error shrinks from 8 m/s at
+//! its first sample to 3 m/s ([`wind_weight`]): it carries the estimate only while the
+//! triangle cannot (no airspeed, no turn yet), because a converged autopilot estimate is
+//! biased, not noisy, and does not average down. Weak priors: k = 1 worth [`K_PRIOR_S`]
+//! seconds of data, L = 0 worth [`LAG_PRIOR_S`] (in straight flight k and the along-heading
+//! wind are one unknown; a turn separates them, and the constants then hold through the
+//! straight legs while the wind moves on). Its uncertainty: the filter's covariance times the
+//! forgotten residual variance, stretched by the gusts' correlation time. Pure: the drivers
+//! pass the fixes in. Measured on ArduPlane SITL's recorded flights and offline in EXPERIMENTS
+//! section 10.
 
-use nalgebra::{Matrix4, Vector4};
+use nalgebra::{Matrix2x4, Matrix4, Vector2, Vector4};
 
-/// Forgetting time constant of the least squares, s of vehicle time.
-pub const WINDOW_S: f64 = 300.0;
+/// The wind's memory while it holds steady, s of vehicle time: the wind random walk's rate is
+/// set so that the filter's steady state averages the triangle over about this long (gusts
+/// of correlation time tau average to sigma sqrt(2 tau / memory)).
+pub const WIND_MEMORY_S: f64 = 300.0;
+/// The wind's memory while it is shifting, s: when the mean of the last
+/// [`SHIFT_WINDOW_S`] of wind samples (the triangle with the constants found) stands off the
+/// estimate by more than 1.5 times its own expected spread, the memory shortens towards
+/// this, fully at three times the spread.
+pub const SHIFT_MEMORY_S: f64 = 20.0;
+/// The short mean a shift is seen in, s.
+pub const SHIFT_WINDOW_S: f64 = 20.0;
+/// The pitot scale's and the heading lag's memory, s of vehicle time (their slow drift).
+pub const CONST_MEMORY_S: f64 = 3600.0;
+/// Forgetting time constant of the residual variance, s of vehicle time.
+pub const RESIDUAL_WINDOW_S: f64 = 300.0;
 /// The prior k = 1 counts as this many seconds of data.
 pub const K_PRIOR_S: f64 = 0.2;
 /// The prior L = 0 counts as this many seconds of data at a turn rate of 0.1 rad/s.
 pub const LAG_PRIOR_S: f64 = 5.0;
-/// The triangle's noise, m/s per axis (gusts and airspeed noise), the unit of the weights.
+/// The triangle's noise, m/s per axis per second of data (gusts and airspeed noise), the unit
+/// of the weights.
 pub const TRIANGLE_SIGMA_M_S: f64 = 1.0;
 /// The reported WIND's assumed error at its first sample above the floor, m/s: an
 /// autopilot's estimate starts off (ArduPlane's near (1, 0) in a 5 m/s wind from the west).
@@ -45,8 +63,10 @@ pub const WIND_CONVERGE_S: f64 = 60.0;
 /// samples do not shrink (ArduPlane's is 0.8 m/s along the heading in calm air).
 pub const WIND_SIGMA_FLOOR_M_S: f64 = 3.0;
 /// Correlation time the residuals are taken to have (the gusts'), s: the effective number of
-/// independent samples is the window over it.
+/// independent samples is the memory over it.
 pub const RESIDUAL_TAU_S: f64 = 5.0;
+/// The wind's variance before any measurement, (m/s)^2: no prior on it.
+const WIND_P0: f64 = 1e6;
 /// A gap between fixes longer than this (s) counts as this long (a link outage is not data).
 const MAX_DT_S: f64 = 2.0;
 /// The turn rate is the heading change since the previous fix over its interval, when that
@@ -58,6 +78,14 @@ const MAX_RATE_DT_S: f64 = 1.0;
 pub fn wind_weight(age_s: f64) -> f64 {
     let sigma = WIND_SIGMA0_M_S * (-age_s.max(0.0) / WIND_CONVERGE_S).exp() + WIND_SIGMA_FLOOR_M_S;
     (TRIANGLE_SIGMA_M_S / sigma).powi(2)
+}
+
+/// The random walk's rate (variance per second) of a state whose information per second is
+/// `info_per_s` so that the filter's steady state remembers about `memory_s`: a random walk
+/// q measured at rate 1/R settles at P = sqrt(q R), a gain per second of sqrt(q / R) = 1 /
+/// memory.
+fn walk_rate(info_per_s: f64, memory_s: f64) -> f64 {
+    1.0 / (info_per_s * memory_s * memory_s)
 }
 
 /// The estimate at a fix.
@@ -73,14 +101,14 @@ pub struct WindEstimate {
     pub yaw_lag_s: f64,
 }
 
-/// Least squares over the forgotten window; see the module doc.
+/// The Kalman filter; see the module doc.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WindEstimator {
-    /// The forgotten normal matrix (information) of the triangle and WIND measurements.
-    a: Matrix4<f64>,
-    /// The forgotten right-hand side.
-    b: Vector4<f64>,
-    /// Forgotten sum of squared triangle residuals and of their weights.
+    /// State (wind N, wind E, k, k L).
+    x: Vector4<f64>,
+    /// Its covariance, in units of the triangle's variance.
+    p: Matrix4<f64>,
+    /// Forgotten sum of squared triangle innovations and of their weights.
     res2: f64,
     /// Forgotten total weight of the residuals.
     wsum: f64,
@@ -88,12 +116,16 @@ pub struct WindEstimator {
     last_ms: Option<u64>,
     /// The heading at the last fix that had one, and its time, for the turn rate.
     last_yaw: Option<(u64, f64)>,
-    /// The reported airspeed the priors are scaled by (the first seen), m/s.
+    /// The reported airspeed the priors and the constants' drift are scaled by (the first
+    /// seen), m/s; 0 before it.
     v_ref: f64,
     /// Vehicle time of the first WIND, ms: its assumed error shrinks from then on.
     first_wind_ms: Option<u64>,
-    /// The last solution.
-    est: Option<WindEstimate>,
+    /// Whether anything measured the wind yet.
+    measured: bool,
+    /// The short mean of the wind samples ([`SHIFT_WINDOW_S`]): forgotten weight and sum.
+    short_w: f64,
+    short_sum: [f64; 2],
 }
 
 impl Default for WindEstimator {
@@ -106,15 +138,17 @@ impl WindEstimator {
     /// An estimator with nothing folded in.
     pub fn new() -> Self {
         Self {
-            a: Matrix4::zeros(),
-            b: Vector4::zeros(),
+            x: Vector4::new(0.0, 0.0, 1.0, 0.0),
+            p: Matrix4::from_diagonal(&Vector4::new(WIND_P0, WIND_P0, 0.0, 0.0)),
             res2: 0.0,
             wsum: 0.0,
             last_ms: None,
             last_yaw: None,
             v_ref: 0.0,
             first_wind_ms: None,
-            est: None,
+            measured: false,
+            short_w: 0.0,
+            short_sum: [0.0; 2],
         }
     }
 
@@ -133,16 +167,14 @@ impl WindEstimator {
         let dt = match self.last_ms {
             None => 0.5,
             Some(t) if time_ms > t => ((time_ms - t) as f64 / 1000.0).min(MAX_DT_S),
-            Some(_) => return self.est,
+            Some(_) => return self.estimate(),
         };
         let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
         if !finite(&ground_ne) {
-            return self.est;
+            return self.estimate();
         }
         self.last_ms = Some(time_ms);
-        let keep = (-dt / WINDOW_S).exp();
-        self.a *= keep;
-        self.b *= keep;
+        let keep = (-dt / RESIDUAL_WINDOW_S).exp();
         self.res2 *= keep;
         self.wsum *= keep;
         let yaw = yaw.filter(|y| y.is_finite());
@@ -167,83 +199,132 @@ impl WindEstimator {
             (Some(y), Some(v)) if v.is_finite() && v > 1.0 => Some((v, y.cos(), y.sin())),
             _ => None,
         };
-        if let Some((v, c, s)) = air {
+        if let Some((v, _, _)) = air {
             if self.v_ref == 0.0 {
+                // The priors on the constants, in seconds of data at this airspeed.
                 self.v_ref = v;
+                let v2 = v * v;
+                self.p[(2, 2)] = 1.0 / (K_PRIOR_S * v2);
+                self.p[(3, 3)] = 1.0 / (LAG_PRIOR_S * v2 * 0.01);
             }
-            // Rows [1, 0, v c, -v r s] and [0, 1, v s, v r c]; z = ground velocity.
-            let rows = [
-                (Vector4::new(1.0, 0.0, v * c, -v * rate * s), ground_ne[0]),
-                (Vector4::new(0.0, 1.0, v * s, v * rate * c), ground_ne[1]),
-            ];
-            if let Some(e) = self.est {
-                let x = Vector4::new(
-                    e.wind_ne[0],
-                    e.wind_ne[1],
-                    e.airspeed_scale,
-                    e.airspeed_scale * e.yaw_lag_s,
-                );
-                for (h, z) in &rows {
-                    let r = z - h.dot(&x);
-                    self.res2 += dt * r * r;
-                    self.wsum += dt;
-                }
+        }
+        // Predict: the wind wanders (faster while it shifts), the constants drift slowly.
+        let keep_short = (-dt / SHIFT_WINDOW_S).exp();
+        self.short_w *= keep_short;
+        self.short_sum = self.short_sum.map(|v| v * keep_short);
+        let qw = walk_rate(1.0, self.wind_memory_s());
+        let v2 = self.v_ref.max(1.0).powi(2);
+        let qk = walk_rate(v2, CONST_MEMORY_S);
+        let ql = walk_rate(v2 * 0.01, CONST_MEMORY_S);
+        if self.v_ref > 0.0 {
+            self.p += Matrix4::from_diagonal(&Vector4::new(qw, qw, qk, ql)) * dt;
+        } else {
+            self.p[(0, 0)] += qw * dt;
+            self.p[(1, 1)] += qw * dt;
+        }
+        if let Some((v, c, s)) = air {
+            // Rows [1, 0, v c, -v r s] and [0, 1, v s, v r c]; z = ground velocity; R = 1 / dt.
+            let h = Matrix2x4::new(
+                1.0,
+                0.0,
+                v * c,
+                -v * rate * s,
+                0.0,
+                1.0,
+                v * s,
+                v * rate * c,
+            );
+            let z = Vector2::new(ground_ne[0], ground_ne[1]);
+            let innov = z - h * self.x;
+            if self.measured {
+                self.res2 += dt * innov.norm_squared();
+                self.wsum += 2.0 * dt;
+                // This fix's wind sample with the constants found, for the shift's short mean.
+                let (k, kl) = (self.x[2], self.x[3]);
+                let u = [
+                    ground_ne[0] - k * v * c + kl * v * rate * s,
+                    ground_ne[1] - k * v * s - kl * v * rate * c,
+                ];
+                self.short_w += dt;
+                self.short_sum[0] += dt * u[0];
+                self.short_sum[1] += dt * u[1];
             }
-            for (h, z) in rows {
-                self.a += dt * h * h.transpose();
-                self.b += dt * z * h;
-            }
+            self.correct(&h, innov, 1.0 / dt);
         }
         if let Some(w) = wind_msg.filter(|w| finite(w)) {
             let first = *self.first_wind_ms.get_or_insert(time_ms);
             let age_s = time_ms.saturating_sub(first) as f64 / 1000.0;
-            let q = dt * wind_weight(age_s);
-            self.a[(0, 0)] += q;
-            self.a[(1, 1)] += q;
-            self.b[0] += q * w[0];
-            self.b[1] += q * w[1];
+            let h = Matrix2x4::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0);
+            let innov = Vector2::new(w[0], w[1]) - h * self.x;
+            self.correct(&h, innov, 1.0 / (dt * wind_weight(age_s)));
         }
-        self.est = self.solve();
-        self.est
+        self.estimate()
     }
 
-    /// The normal equations with the priors, solved; None before any measurement of the wind.
-    fn solve(&self) -> Option<WindEstimate> {
-        if self.a[(0, 0)] <= 0.0 || self.a[(1, 1)] <= 0.0 {
-            return None;
+    /// The wind's memory now: [`WIND_MEMORY_S`], shortening towards [`SHIFT_MEMORY_S`] as the
+    /// short mean of the wind samples stands off the estimate by 1.5 to 3 times the spread that
+    /// mean has from the residuals alone (sigma sqrt(2 tau / window), tau the gusts'
+    /// correlation time).
+    fn wind_memory_s(&self) -> f64 {
+        if self.short_w < 0.5 * SHIFT_WINDOW_S || !self.measured {
+            return WIND_MEMORY_S;
         }
-        let v2 = self.v_ref.max(1.0).powi(2);
-        let pk = K_PRIOR_S * v2;
-        let mut a = self.a;
-        let mut b = self.b;
-        a[(2, 2)] += pk;
-        b[2] += pk;
-        a[(3, 3)] += LAG_PRIOR_S * v2 * 0.01;
-        let inv = a.try_inverse()?;
-        let x = inv * b;
-        if !x.iter().all(|v| v.is_finite()) {
+        let m = [
+            self.short_sum[0] / self.short_w,
+            self.short_sum[1] / self.short_w,
+        ];
+        let off = (m[0] - self.x[0]).hypot(m[1] - self.x[1]);
+        let sigma = if self.wsum > 1.0 {
+            (self.res2 / self.wsum).sqrt()
+        } else {
+            0.5
+        };
+        let spread = sigma * (2.0 * RESIDUAL_TAU_S / self.short_w).min(1.0).sqrt();
+        let f = ((off / spread.max(1e-3) - 1.5) / 1.5).clamp(0.0, 1.0);
+        let inv2 = (1.0 - f) / WIND_MEMORY_S.powi(2) + f / SHIFT_MEMORY_S.powi(2);
+        1.0 / inv2.sqrt()
+    }
+
+    /// The Kalman correction by two measurements `h` with innovation `innov` and variance `r`
+    /// each (a singular innovation covariance changes nothing).
+    fn correct(&mut self, h: &Matrix2x4<f64>, innov: Vector2<f64>, r: f64) {
+        let ph = self.p * h.transpose();
+        let s = h * ph + nalgebra::Matrix2::identity() * r;
+        let Some(s_inv) = s.try_inverse() else {
+            return;
+        };
+        let k = ph * s_inv;
+        let x = self.x + k * innov;
+        // Joseph form: stays symmetric and positive.
+        let i_kh = Matrix4::identity() - k * h;
+        let p = i_kh * self.p * i_kh.transpose() + k * k.transpose() * r;
+        if x.iter().all(|v| v.is_finite()) && p.iter().all(|v| v.is_finite()) {
+            self.x = x;
+            self.p = p;
+            self.measured = true;
+        }
+    }
+
+    /// The last estimate; None before any measurement of the wind.
+    pub fn estimate(&self) -> Option<WindEstimate> {
+        if !self.measured {
             return None;
         }
         // Residual variance per unit weight (a gust-free start: 0.5 m/s until there are
-        // residuals), the solution's variance stretched by the residuals' correlation.
+        // residuals), the filter's variance stretched by the residuals' correlation.
         let var = if self.wsum > 1.0 {
             self.res2 / self.wsum
         } else {
             0.25
         };
-        let cov = 0.5 * (inv[(0, 0)] + inv[(1, 1)]) * var * RESIDUAL_TAU_S;
-        let k = x[2];
+        let cov = 0.5 * (self.p[(0, 0)] + self.p[(1, 1)]) * var * RESIDUAL_TAU_S;
+        let k = self.x[2];
         Some(WindEstimate {
-            wind_ne: [x[0], x[1]],
+            wind_ne: [self.x[0], self.x[1]],
             std_m_s: cov.max(0.0).sqrt(),
             airspeed_scale: k,
-            yaw_lag_s: if k.abs() > 1e-6 { x[3] / k } else { 0.0 },
+            yaw_lag_s: if k.abs() > 1e-6 { self.x[3] / k } else { 0.0 },
         })
-    }
-
-    /// The last estimate.
-    pub fn estimate(&self) -> Option<WindEstimate> {
-        self.est
     }
 }
 
@@ -304,9 +385,10 @@ mod tests {
             |_| std::f64::consts::FRAC_PI_2,
             |_| None,
         );
-        assert!((est.wind_ne[0] - 3.0).abs() < 1e-6, "{est:?}");
-        assert!((est.wind_ne[1] + 4.0).abs() < 1e-6, "{est:?}");
-        assert!((est.airspeed_scale - 1.0).abs() < 1e-6);
+        // Exact to the filter's (negligible) prior on the wind.
+        assert!((est.wind_ne[0] - 3.0).abs() < 1e-4, "{est:?}");
+        assert!((est.wind_ne[1] + 4.0).abs() < 1e-4, "{est:?}");
+        assert!((est.airspeed_scale - 1.0).abs() < 1e-5);
         assert!(est.std_m_s < 0.01, "{est:?}");
     }
 
@@ -339,9 +421,9 @@ mod tests {
     #[test]
     fn a_turn_finds_a_pitot_that_reads_7_percent_low() {
         // k = 1.07 (22 m/s read as 20.56): flying circles at 3 deg/s separates k from the
-        // wind. The k prior (0.2 s of data) against t s of circling, forgotten over 300 s,
-        // leaves k short of 1.07 by 0.07 * 0.2 / (0.2 + 300 (1 - e^(-t/300))): 5e-5 after
-        // 10 min, and the wind then within k's error times the air speed.
+        // wind. The k prior (0.2 s of data) against 10 min of circling leaves k short of 1.07
+        // by about 0.07 * 0.2 / 600 (the constants' memory is an hour), and the wind within
+        // k's error times the air speed.
         let mut e = WindEstimator::new();
         let est = fly(
             &mut e,
@@ -352,7 +434,7 @@ mod tests {
             |t| 0.0524 * t,
             |_| None,
         );
-        let want = 1.07 - 0.07 * 0.2 / (0.2 + 300.0 * (1.0 - (-2.0f64).exp()));
+        let want = 1.07 - 0.07 * 0.2 / 600.0;
         assert!(
             (est.airspeed_scale - want).abs() < 0.001,
             "{est:?} vs {want}"
@@ -402,15 +484,28 @@ mod tests {
     }
 
     #[test]
-    fn a_wind_shift_is_followed_within_the_window() {
+    fn a_wind_shift_is_followed_with_the_winds_memory() {
+        // Circling at 0.1 rad/s (a 63 s circle, as a loiter), the wind turns from (0, 5) to
+        // (4, 0), a 6.4 m/s change: the shift is seen, the memory shortens and the error falls
+        // to 31 % in 60 s and 15 % in 120 s (a steady 300 s memory would leave 82 % and 67 %);
+        // once the offset is within what the spread explains the memory is long again and the
+        // last 7 % fade with it. The pitot scale and the lag stay near their truths (1, 0).
+        // (Circling three times slower, a step drags the lag towards 0.9 s for minutes: in a
+        // slow turn a lag and a wind change look alike.)
         let mut e = WindEstimator::new();
-        let turn = |t: f64| 0.03 * t;
+        let turn = |t: f64| 0.1 * t;
         fly(&mut e, 0.0, 120.0, 1.0, [0.0, 5.0], turn, |_| None);
-        // The wind turns to (4, 0): 2 windows later the old 120 s weigh
-        // (1 - e^-0.4) e^-2 / ((1 - e^-0.4) e^-2 + 1 - e^-2) = 5.2 % of the 6.4 m/s change.
-        let est = fly(&mut e, 120.1, 600.0, 1.0, [4.0, 0.0], turn, |_| None);
-        let err = (est.wind_ne[0] - 4.0).hypot(est.wind_ne[1]);
-        assert!(err < 0.06 * 6.4, "{est:?}");
+        for (t0, secs, within) in [
+            (120.1, 60.0, 0.35),
+            (180.2, 60.0, 0.17),
+            (240.3, 120.0, 0.08),
+        ] {
+            let est = fly(&mut e, t0, secs, 1.0, [4.0, 0.0], turn, |_| None);
+            let err = (est.wind_ne[0] - 4.0).hypot(est.wind_ne[1]);
+            assert!(err < within * 6.4, "after {} s: {est:?}", t0 + secs - 120.0);
+            assert!((est.airspeed_scale - 1.0).abs() < 0.01, "{est:?}");
+            assert!(est.yaw_lag_s.abs() < 0.15, "{est:?}");
+        }
     }
 
     #[test]
@@ -421,7 +516,7 @@ mod tests {
             est = e.update(i * 100, [20.0, 0.0], None, None, Some([1.0, 2.0]));
         }
         let est = est.expect("estimate");
-        assert!((est.wind_ne[0] - 1.0).abs() < 1e-9 && (est.wind_ne[1] - 2.0).abs() < 1e-9);
+        assert!((est.wind_ne[0] - 1.0).abs() < 1e-4 && (est.wind_ne[1] - 2.0).abs() < 1e-4);
         // Nothing at all: no estimate.
         let mut none = WindEstimator::new();
         assert_eq!(none.update(0, [20.0, 0.0], None, None, None), None);

@@ -65,9 +65,10 @@ pub struct FlyArgs {
     /// air speed |v - wind| and the height, in the mean wind, the WIND low-pass filtered with
     /// a 600 s time constant: a gust goes on through the fall), `estimated` (the same in the
     /// companion's own mean-wind estimate, the wind triangle from ground velocity, heading and
-    /// airspeed fused with WIND over a 300 s window: robust to a WIND that starts wrong and
-    /// converges), `live` (in the newest WIND, the gust of the moment included) or `cached`
-    /// (the fall and wind read once at the start, as training uses).
+    /// airspeed, with the pitot's scale and the heading's lag found, fused with WIND, the
+    /// wind's memory 300 s, 20 s while it shifts: robust to a WIND that starts wrong,
+    /// converges or is biased), `live` (in the newest WIND, the gust of the moment included)
+    /// or `cached` (the fall and wind read once at the start, as training uses).
     #[arg(long, value_enum, default_value = "live-mean")]
     pub impact_model: ImpactModelArg,
     /// Before the mission, watch a real-time vehicle this long (s of vehicle time) for the
