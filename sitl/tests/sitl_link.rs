@@ -1054,6 +1054,48 @@ fn timesync_in(d: &[MavMessage]) -> Option<TIMESYNC_DATA> {
     })
 }
 
+/// MAVLink FTP over UDP: a GCS's `@PARAM/param.pck` open is NAKed FileNotFound at once (a
+/// lockstep vehicle, not stepped: the answer does not wait for the vehicle's time), addressed
+/// to the requester; a request for another system is not answered.
+#[tokio::test]
+async fn an_ftp_request_is_naked_at_once_so_a_gcs_falls_back_to_the_parameter_protocol() {
+    let (addrs, _stop) = start(lockstep_config()).await;
+    let mut c = Client::new(addrs.udpin[0]).await;
+    let ftp = |target_system: u8, seq: u16| {
+        let mut payload = [0u8; 251];
+        payload[..2].copy_from_slice(&seq.to_le_bytes());
+        payload[3] = skydrop_sitl::fc::ftp::op::OPEN_FILE_RO;
+        let path = b"@PARAM/param.pck";
+        payload[4] = path.len() as u8;
+        payload[12..12 + path.len()].copy_from_slice(path);
+        MavMessage::FILE_TRANSFER_PROTOCOL(FILE_TRANSFER_PROTOCOL_DATA {
+            target_network: 0,
+            target_system,
+            target_component: 0,
+            payload,
+        })
+    };
+    let answer = |m: &MavMessage| match m {
+        MavMessage::FILE_TRANSFER_PROTOCOL(f) => Some(f.clone()),
+        _ => None,
+    };
+    c.send(&ftp(42, 9)).await;
+    assert!(
+        c.until(Duration::from_millis(300), answer).await.is_none(),
+        "another system's request"
+    );
+    c.send(&ftp(1, 9)).await;
+    let f = c
+        .until(Duration::from_secs(1), answer)
+        .await
+        .expect("an FTP answer");
+    assert_eq!((f.target_system, f.target_component), (255, 190));
+    assert_eq!(u16::from_le_bytes([f.payload[0], f.payload[1]]), 10);
+    assert_eq!(f.payload[3], skydrop_sitl::fc::ftp::op::NAK);
+    assert_eq!(f.payload[5], skydrop_sitl::fc::ftp::op::OPEN_FILE_RO);
+    assert_eq!(f.payload[12], skydrop_sitl::fc::ftp::err::FILE_NOT_FOUND);
+}
+
 /// TIMESYNC over UDP as ArduPilot answers it: ts1 echoed, tc1 = the vehicle time in ns, the
 /// requester as target; with SIM_LATENCY_MS the answer comes 2 L later, from the stepping.
 #[tokio::test]

@@ -117,6 +117,23 @@ impl FlightController {
                     SetOutcome::Unknown => {}
                 }
             }
+            MavMessage::FILE_TRANSFER_PROTOCOL(m) => {
+                // No file system: answered at once (a GCS falls back to the parameter
+                // protocol without waiting out its FTP time-outs).
+                if let Some(payload) = super::ftp::reply(&m.payload) {
+                    out.push(Outgoing {
+                        msg: MavMessage::FILE_TRANSFER_PROTOCOL(
+                            mavlink::dialects::ardupilotmega::FILE_TRANSFER_PROTOCOL_DATA {
+                                target_network: 0,
+                                target_system: from.system_id as u8,
+                                target_component: from.component_id,
+                                payload,
+                            },
+                        ),
+                        to: Dest::Reply,
+                    });
+                }
+            }
             MavMessage::REQUEST_DATA_STREAM(m) => {
                 let now = self.time_ms();
                 self.streams.request_stream(

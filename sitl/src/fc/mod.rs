@@ -73,6 +73,7 @@
 //! ignored.
 
 mod commands;
+pub mod ftp;
 pub mod mission;
 pub mod params;
 mod telemetry;
