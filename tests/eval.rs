@@ -463,9 +463,10 @@ fn the_summary_says_what_was_flown_and_in_what_air() {
 
 #[test]
 fn a_wind_estimate_that_starts_wrong_misleads_the_filter_not_the_companions_estimate() {
-    // skydrop-sitl's realistic sensors: WIND starts at zero and converges over a minute, the
-    // airspeed reads 3 % low. The mean of WIND keeps its start (live-mean); the companion's
-    // own estimate (the wind triangle fused with WIND) does not.
+    // skydrop-sitl's realistic sensors (ArduPlane's): WIND starts at (1.3, 0) and converges
+    // within seconds to 0.8 m/s off along the heading, the airspeed reads 1 / 1.068 of the
+    // truth. The mean of WIND keeps its start (live-mean); the companion's own estimate (the
+    // wind triangle fused with WIND) does not.
     let d = tempfile::tempdir().expect("tmp");
     let run = |model: &str| {
         eval_json(
