@@ -329,6 +329,47 @@ async fn a_real_time_sped_up_mission_releases_on_the_vehicle_clock() {
     assert!(r.result.success, "{:?}", r.result);
 }
 
+/// `--wind-observe-s` against a real-time SITL with ArduPlane-like sensors (WIND biased along
+/// the heading, the pitot 0.936 of the truth): watching the loiter the vehicle starts in (two
+/// circles) finds the pitot's scale and the wind before the mission, and the estimate at the
+/// release is close to both.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn watching_the_loiter_first_finds_the_pitot_scale_and_the_wind() {
+    let mut fc = FcConfig::new(Preset::Small);
+    fc.speedup = 10.0;
+    fc.sim.wind_ne_m_s = [0.0, 5.0];
+    fc.sim.sensors = skydrop_sitl::sensors::SensorModel::Realistic;
+    let sc = fc.generate(3, StartKind::Guidance);
+    let mut c = ServerConfig::new(fc, sc);
+    c.out = vec![];
+    c.udpin = vec!["127.0.0.1:0".parse().unwrap()];
+    let server = Server::bind(c).await.expect("bind");
+    let udp = server.addrs().udpin[0];
+    let (stop_tx, srv) = spawn(server);
+    let s = open(udp).await;
+    let pc = Preset::Small.config();
+    let (mut g, mut a) = experts(&pc);
+    let fc = FlyConfig {
+        wind_observe_s: 60.0,
+        impact_model: skydrop::env::ImpactModel::Estimated,
+        ..cfg(pc.clone(), 3)
+    };
+    let r = tokio::time::timeout(Duration::from_secs(90), fly(s, &fc, None, &mut g, &mut a))
+        .await
+        .expect("in time")
+        .expect("flown");
+    let _ = stop_tx.send(());
+    let _ = srv.await;
+    // Before the mission (the loiter's turns), and at the release.
+    let o = r.wind_observed.expect("an observation");
+    assert!((o.airspeed_scale - 1.0 / 0.936).abs() < 0.01, "{o:?}");
+    assert!(o.wind_ne[0].hypot(o.wind_ne[1] - 5.0) < 0.3, "{o:?}");
+    let w = r.result.wind_estimate.expect("an estimate");
+    assert!((w.airspeed_scale - 1.0 / 0.936).abs() < 0.01, "{w:?}");
+    assert!(w.n.hypot(w.e - 5.0) < 0.3, "{w:?}");
+    assert!(r.result.success, "{:?}", r.result);
+}
+
 /// A lockstep SITL on a UDP port, optionally signing.
 async fn lockstep_sitl(
     preset: Preset,

@@ -25,6 +25,8 @@ pub(crate) struct Flight<'a> {
     pub(crate) wind_estimate: Option<crate::wind::WindEstimate>,
     /// The companion's own wind estimator, from the pre-flight on.
     pub(crate) wind_est: crate::wind::WindEstimator,
+    /// What `--wind-observe-s` found before the mission.
+    pub(crate) wind_observed: Option<crate::wind::WindEstimate>,
 }
 
 /// Release tries before the flight ends `release_failed` (fewer once the release is no
@@ -71,6 +73,7 @@ impl<'a> Flight<'a> {
             compensated_ms: 0.0,
             wind_estimate: None,
             wind_est: crate::wind::WindEstimator::new(),
+            wind_observed: None,
         }
     }
 }
@@ -579,5 +582,6 @@ pub(crate) async fn finish(
         payload_path,
         impact_ne,
         setpoints_sent: f.s.sent_setpoints,
+        wind_observed: f.wind_observed,
     })
 }

@@ -177,6 +177,8 @@ pub struct FlightReport {
     pub impact_ne: Option<[f64; 2]>,
     /// Setpoints sent.
     pub setpoints_sent: u64,
+    /// The wind estimate `--wind-observe-s` found before the mission (None without it).
+    pub wind_observed: Option<crate::wind::WindEstimate>,
 }
 
 fn setpoint_msg(s: &Session, form: SetpointForm, nz: f64, v: f64, time_ms: u32) -> MavMessage {
@@ -438,10 +440,12 @@ async fn fly_inner(
     }
 
     // The wind estimate from the pre-flight on (a real-time vehicle may be watched loitering).
-    let wind_est = if lockstep || cfg.wind_observe_s <= 0.0 {
-        crate::wind::WindEstimator::new()
+    let (wind_est, wind_observed) = if lockstep || cfg.wind_observe_s <= 0.0 {
+        (crate::wind::WindEstimator::new(), None)
     } else {
-        observe_wind(&mut s, cfg, &stop).await?
+        let e = observe_wind(&mut s, cfg, &stop).await?;
+        let found = e.estimate();
+        (e, found)
     };
     interrupted()?;
     let k = s
@@ -475,6 +479,7 @@ async fn fly_inner(
     if !cfg.no_mode_change {
         let mut f = Flight::new(s, cfg, lockstep, home, geom, stop.clone());
         f.wind_est = wind_est;
+        f.wind_observed = wind_observed;
         if !f.set_mode(mode::GUIDED).await {
             return Err(FlyError::Preflight("the vehicle refused GUIDED".into()));
         }
@@ -511,6 +516,7 @@ async fn fly_inner(
     }
     let mut f = Flight::new(s, cfg, lockstep, home, geom, stop.clone());
     f.wind_est = wind_est;
+    f.wind_observed = wind_observed;
     finish(f, guidance, aiming).await
 }
 
