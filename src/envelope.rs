@@ -509,6 +509,10 @@ pub struct EnvelopeRow {
     /// The cell's mid-flight wind shift, m/s (absent in files written before it: 0).
     #[serde(default)]
     pub wind_shift_m_s: f64,
+    /// R95 of the real impacts about the target, m: the radius 95 % land within (CEP50 is
+    /// `real_impact_median_m`; empty in files written before it).
+    #[serde(default)]
+    pub real_impact_r95_m: Option<f64>,
 }
 
 /// An envelope.csv written before its `gust_fall` column was flown with the held gust.
@@ -629,6 +633,7 @@ pub fn run(
                 sensors: c.sensors,
                 wind_est_start_error_m_s: cell.wind_est_start_error_m_s,
                 wind_shift_m_s: cell.wind_shift_m_s,
+                real_impact_r95_m: s.real_impact_r95_m,
                 impact_model: c.impact_model,
                 gust_fall: c.gust_fall,
                 paired_missions: None,
@@ -828,6 +833,9 @@ fn fmt_cell(r: Option<&EnvelopeRow>) -> String {
                 r.real_impact_median_m
                     .map_or("-".to_string(), |m| format!("{m:.1} m"))
             );
+            if let Some(r95) = r.real_impact_r95_m {
+                e.push_str(&format!(" (R95 {r95:.1})"));
+            }
             if let Some(t) = r.flight_time_success_median_s {
                 e.push_str(&format!(" · {t:.1} s"));
             }
@@ -853,7 +861,8 @@ pub fn markdown(preset: Preset, r_fine_m: f64, rows: &[EnvelopeRow]) -> String {
     let mut t = format!(
         "Full missions, preset {preset}, {episodes} per cell and policy (seeds {seed}..{}), \
          the same seeds in every cell. Each entry: success rate · median real impact error \
-         · median flight time of the successful missions.\n",
+         (CEP50; R95: the radius 95 % land within) · median flight time of the successful \
+         missions.\n",
         seed + episodes.saturating_sub(1)
     );
     t.push_str(&companion_notes(rows));
@@ -1140,6 +1149,7 @@ mod tests {
             sensors: Default::default(),
             wind_est_start_error_m_s: None,
             wind_shift_m_s: 0.0,
+            real_impact_r95_m: None,
             impact_model: ImpactModel::Cached,
             gust_fall: GustFall::Held,
         }
@@ -1210,6 +1220,7 @@ mod tests {
         // link latency and the release lead columns too.
         let mut old = text.clone();
         for gone in [
+            "real_impact_r95_m",
             "wind_shift_m_s",
             "wind_est_start_error_m_s",
             "sensors",

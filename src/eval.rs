@@ -659,6 +659,14 @@ pub fn table(s: &EvalSummary, wall_s: f64) -> String {
             p(r.p90)
         ));
     }
+    if let (Some(c), Some(r)) = (s.real_impact_cep50_m, s.real_impact_r95_m) {
+        t.push_str(&format!(
+            "{:<26} CEP50 {}  R95 {}\n",
+            "real_impact_dispersion",
+            p(Some(c)),
+            p(Some(r))
+        ));
+    }
     if let Some(w) = &s.wind_error_at_release_m_s {
         t.push_str(&format!(
             "{:<26} median {}  p95 {}\n",

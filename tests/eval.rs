@@ -56,6 +56,13 @@ fn mission_eval_with_the_expert_reports_the_real_impact() {
             .is_some_and(|m| (0.0..50.0).contains(&m)),
         "{real}"
     );
+    // CEP50 is the median real impact error; R95 at least as large; the console says both.
+    assert_eq!(s["real_impact_cep50_m"], real["median"]);
+    assert!(s["real_impact_r95_m"].as_f64().expect("r95") >= real["median"].as_f64().expect("m"));
+    assert!(
+        table.contains("real_impact_dispersion") && table.contains("R95"),
+        "{table}"
+    );
     let rate = s["success_rate"].as_f64().expect("rate");
     assert!(rate >= 0.5, "the expert flies most small missions: {rate}");
     let ci = s["success_ci95"].as_array().expect("ci");

@@ -423,6 +423,13 @@ pub struct EvalSummary {
     /// Impact error the SITL reported (task `mission` only), m: the figure that counts.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub real_impact_error_m: Option<Percentiles>,
+    /// CEP50 of the real impacts about the target, m: the radius half of them land within
+    /// (the median above; named as airdrop accuracy is quoted). Task `mission` only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub real_impact_cep50_m: Option<f64>,
+    /// R95 of the real impacts about the target, m: the radius 95 % land within.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub real_impact_r95_m: Option<f64>,
     /// At the releases, the error of the wind the impact predictor used against the true
     /// mean wind, m/s (offline only: absent over a link, where the truth is unknown).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -461,10 +468,10 @@ impl EvalSummary {
             .filter_map(|r| r.wind_error_at_release_m_s)
             .collect();
         let wind_error = (!wind.is_empty()).then(|| MedianP95::of(&wind));
-        let real = (meta.task == "mission").then(|| {
-            let v: Vec<f64> = rows.iter().filter_map(|r| r.real_impact_error_m).collect();
-            percentiles(&v)
-        });
+        let real_v: Vec<f64> = rows.iter().filter_map(|r| r.real_impact_error_m).collect();
+        let mission = meta.task == "mission";
+        let real = mission.then(|| percentiles(&real_v));
+        let radii = MedianP95::of(&real_v);
         Self {
             task: meta.task,
             preset: meta.preset,
@@ -484,6 +491,8 @@ impl EvalSummary {
             flight_time_success_s: percentiles(&flight_success),
             predicted_impact_error_m: percentiles(&predicted),
             real_impact_error_m: real,
+            real_impact_cep50_m: radii.median.filter(|_| mission),
+            real_impact_r95_m: radii.p95.filter(|_| mission),
             wind_error_at_release_m_s: wind_error,
             companion: meta.companion,
             sim: meta.sim,
@@ -1024,6 +1033,8 @@ mod tests {
                 "flight_time_success_s",
                 "predicted_impact_error_m",
                 "real_impact_error_m",
+                "real_impact_cep50_m",
+                "real_impact_r95_m",
                 "impact_model",
                 "link_latency_ms",
                 "release_lead_ms",
@@ -1031,6 +1042,9 @@ mod tests {
             ])
         );
         assert_eq!(keys(&v["flight_time_s"]), sorted(&["median", "p90"]));
+        // Real impacts [3, 5, 41.5]: CEP50 the median 5, R95 at 1.9 -> 5 + 0.9 * 36.5.
+        assert_eq!(s.real_impact_cep50_m, Some(5.0));
+        assert!((s.real_impact_r95_m.expect("r95") - 37.85).abs() < 1e-9);
         assert_eq!(v["impact_model"], "live");
         assert_eq!(v["link_latency_ms"]["setting"], 150.0);
         assert_eq!(v["link_latency_ms"]["compensated"], 150.0);
@@ -1057,6 +1071,7 @@ mod tests {
         let g = EvalSummary::from_episodes(meta("guidance"), &rows());
         let v = serde_json::to_value(&g).expect("serialise");
         assert!(v.get("real_impact_error_m").is_none());
+        assert!(v.get("real_impact_r95_m").is_none());
         assert_eq!(keys(&v).len(), 17);
         let back: EvalSummary = serde_json::from_value(v).expect("deserialise");
         assert_eq!(back, g);
