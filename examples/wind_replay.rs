@@ -45,9 +45,7 @@ fn replay(path: &str) -> Result<Vec<Sample>, String> {
             MavMessage::VFR_HUD(v) => airspeed = Some(v.airspeed as f64),
             MavMessage::WIND(w) => {
                 // WIND's direction is where it blows from.
-                let d = (w.direction as f64).to_radians();
-                let s = w.speed as f64;
-                wind = [-s * d.cos(), -s * d.sin()];
+                wind = skydrop_sitl::fc::params::wind_ne_from(w.speed as f64, w.direction as f64);
                 fresh = true;
             }
             MavMessage::GLOBAL_POSITION_INT(g) => {

@@ -183,9 +183,7 @@ impl WindEstimator {
             (Some(y), Some((t, y0))) if time_ms > t => {
                 let h = (time_ms - t) as f64 / 1000.0;
                 if h <= MAX_RATE_DT_S {
-                    let d = (y - y0 + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
-                        - std::f64::consts::PI;
-                    d / h
+                    skydrop_sitl::geo::wrap_pi(y - y0) / h
                 } else {
                     0.0
                 }

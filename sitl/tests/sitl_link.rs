@@ -970,9 +970,9 @@ async fn an_unknown_command_id_is_answered_unsupported_over_udp_and_tcp() {
     }
 }
 
-/// `skydrop-sitl`'s envelope flags reach the vehicle: its SIM_* parameters say so.
-#[tokio::test]
-async fn the_binarys_envelope_flags_set_the_sim_parameters() {
+/// The skydrop-sitl binary in lockstep on a free loopback UDP port with `args` (TCP on port 0:
+/// the default 5760 may be held by another test): the guard that kills it, and a client.
+async fn lockstep_binary(args: &[&str]) -> (KillOnDrop, Client) {
     let port = {
         let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
         s.local_addr().expect("addr").port()
@@ -980,21 +980,30 @@ async fn the_binarys_envelope_flags_set_the_sim_parameters() {
     let child = std::process::Command::new(env!("CARGO_BIN_EXE_skydrop-sitl"))
         .args(["--preset", "small", "--lockstep", "--udpin"])
         .arg(format!("127.0.0.1:{port}"))
-        .args([
-            "--latency-ms",
-            "100",
-            "--gust-std",
-            "0.5",
-            "--eta-turn",
-            "0.8",
-        ])
-        .args(["--wind-speed", "3,6"])
+        .args(["--tcp", "127.0.0.1:0"])
+        .args(args)
         .env("RUST_LOG", "warn")
         .stdout(std::process::Stdio::null())
         .spawn()
         .expect("start skydrop-sitl");
-    let _guard = KillOnDrop(child);
-    let mut c = Client::new(format!("127.0.0.1:{port}").parse().unwrap()).await;
+    let c = Client::new(format!("127.0.0.1:{port}").parse().unwrap()).await;
+    (KillOnDrop(child), c)
+}
+
+/// `skydrop-sitl`'s envelope flags reach the vehicle: its SIM_* parameters say so.
+#[tokio::test]
+async fn the_binarys_envelope_flags_set_the_sim_parameters() {
+    let (_guard, mut c) = lockstep_binary(&[
+        "--latency-ms",
+        "100",
+        "--gust-std",
+        "0.5",
+        "--eta-turn",
+        "0.8",
+        "--wind-speed",
+        "3,6",
+    ])
+    .await;
     let mut got = Vec::new();
     for name in [
         "SIM_LATENCY_MS",
@@ -1135,46 +1144,9 @@ async fn a_timesync_request_over_udp_is_answered_with_ts1_echoed() {
 /// `skydrop-sitl --latency-jitter-ms J` sets SIM_LAT_JITTER.
 #[tokio::test]
 async fn the_binarys_jitter_flag_sets_sim_lat_jitter() {
-    let port = {
-        let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
-        s.local_addr().expect("addr").port()
-    };
-    let child = std::process::Command::new(env!("CARGO_BIN_EXE_skydrop-sitl"))
-        .args(["--preset", "small", "--lockstep", "--udpin"])
-        .arg(format!("127.0.0.1:{port}"))
-        // Not the default TCP 5760: the other binary test may hold it.
-        .args(["--tcp", "127.0.0.1:0"])
-        .args(["--latency-ms", "100", "--latency-jitter-ms", "40"])
-        .env("RUST_LOG", "warn")
-        .stdout(std::process::Stdio::null())
-        .spawn()
-        .expect("start skydrop-sitl");
-    let _guard = KillOnDrop(child);
-    let mut c = Client::new(format!("127.0.0.1:{port}").parse().unwrap()).await;
-    let ask = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
-        param_index: -1,
-        target_system: 1,
-        target_component: 1,
-        param_id: "SIM_LAT_JITTER".into(),
-    });
-    let mut v = None;
-    // The binary may still be binding: ask again until it answers.
-    for _ in 0..50 {
-        c.send(&ask).await;
-        v = c
-            .until(Duration::from_millis(200), |m| match m {
-                MavMessage::PARAM_VALUE(p)
-                    if p.param_id.to_str().unwrap_or("") == "SIM_LAT_JITTER" =>
-                {
-                    Some(p.param_value)
-                }
-                _ => None,
-            })
-            .await;
-        if v.is_some() {
-            break;
-        }
-    }
+    let (_guard, mut c) =
+        lockstep_binary(&["--latency-ms", "100", "--latency-jitter-ms", "40"]).await;
+    let v = c.param_retrying("SIM_LAT_JITTER").await;
     assert_eq!(v, Some(40.0));
 }
 
@@ -1237,24 +1209,21 @@ async fn a_realistic_sitls_wind_starts_wrong_and_converges_to_the_truth() {
 /// `skydrop-sitl`'s sensor and wind-shift flags reach the vehicle's SIM_* parameters.
 #[tokio::test]
 async fn the_binarys_sensor_and_wind_shift_flags_set_their_parameters() {
-    let port = {
-        let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
-        s.local_addr().expect("addr").port()
-    };
-    let child = std::process::Command::new(env!("CARGO_BIN_EXE_skydrop-sitl"))
-        .args(["--preset", "small", "--lockstep", "--udpin"])
-        .arg(format!("127.0.0.1:{port}"))
-        // Not the default TCP 5760: the other binary tests may hold it.
-        .args(["--tcp", "127.0.0.1:0"])
-        .args(["--sensors", "realistic", "--wind-est-start", "1.5,-0.5"])
-        .args(["--wind-est-tau", "45", "--wind-shift", "-2,3"])
-        .args(["--wind-shift-at", "20", "--wind-shift-over", "10"])
-        .env("RUST_LOG", "warn")
-        .stdout(std::process::Stdio::null())
-        .spawn()
-        .expect("start skydrop-sitl");
-    let _guard = KillOnDrop(child);
-    let mut c = Client::new(format!("127.0.0.1:{port}").parse().unwrap()).await;
+    let (_guard, mut c) = lockstep_binary(&[
+        "--sensors",
+        "realistic",
+        "--wind-est-start",
+        "1.5,-0.5",
+        "--wind-est-tau",
+        "45",
+        "--wind-shift",
+        "-2,3",
+        "--wind-shift-at",
+        "20",
+        "--wind-shift-over",
+        "10",
+    ])
+    .await;
     let mut got = Vec::new();
     for name in [
         "SIM_SENSORS",

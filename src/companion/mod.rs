@@ -554,9 +554,7 @@ async fn observe_wind(
             continue;
         };
         if let (Some(y), Some(y0)) = (tel.yaw, last_yaw) {
-            let d = (y - y0 + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
-                - std::f64::consts::PI;
-            swept += d.abs();
+            swept += skydrop_sitl::geo::wrap_pi(y - y0).abs();
         }
         last_yaw = tel.yaw.or(last_yaw);
         est.update(
