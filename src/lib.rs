@@ -6,6 +6,7 @@
 //!   heartbeat tasks, tlog, command/ack helpers).
 //! - [`latency`]: the link latency measured by TIMESYNC round trips (`--link-latency-ms auto`).
 //! - [`wind`]: the companion's own wind estimate (wind triangle fused with WIND).
+//! - [`autopilot`]: what differs between ArduPilot and PX4 (modes, OFFBOARD, wind message).
 //! - [`telemetry`]: vehicle state in local NED from what the autopilot sends.
 //! - [`mission`]: the mission written once (download, geometry, decision marks, lockstep step
 //!   plan, simulator commands, impact deadline, verdict), driven by the fly loop and the envs.
@@ -26,6 +27,7 @@
 //! - [`td3`]: PER-TD3 networks (Tables 2-5), the hand-written backward, checkpoints.
 //! - [`adam`]: Adam with weight decay 0 and checkpointable moments.
 pub mod adam;
+pub mod autopilot;
 pub mod cli;
 pub mod companion;
 pub mod demo;

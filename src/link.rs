@@ -436,7 +436,10 @@ impl Session {
         if let Some(t) = self.tlog.as_mut() {
             let _ = t.write_frame(unix_us(), &frame_bytes(&h, m));
         }
-        if matches!(m, MavMessage::SET_ATTITUDE_TARGET(_)) {
+        if matches!(
+            m,
+            MavMessage::SET_ATTITUDE_TARGET(_) | MavMessage::SET_POSITION_TARGET_GLOBAL_INT(_)
+        ) {
             self.sent_setpoints += 1;
         }
         // A send error (no peer yet on udpin, a closed TCP socket) is the link-loss
@@ -615,7 +618,9 @@ impl Session {
             })
             .await
         {
-            Some(MavMessage::PARAM_VALUE(p)) => Some(p.param_value),
+            Some(MavMessage::PARAM_VALUE(p)) => {
+                Some(self.tel.autopilot.param_number(p.param_value, p.param_type) as f32)
+            }
             _ => None,
         }
     }

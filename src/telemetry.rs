@@ -100,6 +100,11 @@ pub struct Telemetry {
     pub wind_time_ms: Option<u64>,
     /// Last HEARTBEAT custom mode.
     pub custom_mode: Option<u32>,
+    /// The autopilot family flown (how its modes read); set by the companion from
+    /// `autopilot_seen` or `--autopilot`.
+    pub autopilot: crate::autopilot::Autopilot,
+    /// The family the autopilot's HEARTBEAT names (its `autopilot` field), once heard.
+    pub autopilot_seen: Option<crate::autopilot::Autopilot>,
     /// Armed flag of the last HEARTBEAT.
     pub armed: bool,
     /// HEARTBEATs received from the autopilot.
@@ -119,6 +124,7 @@ impl Telemetry {
             MavMessage::HEARTBEAT(h) => {
                 self.custom_mode = Some(h.custom_mode);
                 self.armed = h.base_mode.bits() & 128 != 0;
+                self.autopilot_seen = Some(crate::autopilot::Autopilot::of_heartbeat(h.autopilot));
                 self.heartbeats += 1;
             }
             MavMessage::GLOBAL_POSITION_INT(g) => {
@@ -151,6 +157,13 @@ impl Telemetry {
                     let from = (w.direction as f64).to_radians();
                     let sp = w.speed as f64;
                     self.wind_ne = [-sp * from.cos(), -sp * from.sin()];
+                }
+                self.wind_time_ms = self.time_ms();
+            }
+            // PX4's wind estimate: wind_x / wind_y are where the air moves to (NED), m/s.
+            MavMessage::WIND_COV(w) => {
+                if w.wind_x.is_finite() && w.wind_y.is_finite() {
+                    self.wind_ne = [w.wind_x as f64, w.wind_y as f64];
                 }
                 self.wind_time_ms = self.time_ms();
             }
@@ -255,9 +268,17 @@ impl Telemetry {
         t
     }
 
-    /// True when the vehicle is in GUIDED.
+    /// True when the vehicle is in the mode the companion commands in (ArduPilot's GUIDED,
+    /// PX4's OFFBOARD).
     pub fn guided(&self) -> bool {
-        self.custom_mode == Some(mode::GUIDED)
+        self.custom_mode
+            .is_some_and(|m| self.autopilot.is_commanding(m))
+    }
+
+    /// The name of the vehicle's current mode.
+    pub fn mode_name(&self) -> &'static str {
+        self.custom_mode
+            .map_or("UNKNOWN", |m| self.autopilot.mode_name(m))
     }
 }
 

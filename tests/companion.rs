@@ -396,7 +396,7 @@ async fn yaw_rate_setpoints_and_servo_release_fly_a_mission() {
     let s = open(udp).await;
     let pc = Preset::Small.config();
     let mut c = cfg(pc.clone(), 6);
-    c.setpoint = SetpointForm::YawRate;
+    c.setpoint = Some(SetpointForm::YawRate);
     c.release = ReleaseMethod::Servo(9, 1100);
     let (mut g, mut a) = experts(&pc);
     let r = fly(s, &c, None, &mut g, &mut a).await.expect("flown");

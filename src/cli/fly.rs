@@ -43,8 +43,11 @@ pub struct FlyArgs {
     /// Never change the vehicle's mode (the operator selects GUIDED).
     #[arg(long)]
     pub no_mode_change: bool,
-    /// Turn setpoint form.
-    #[arg(long, value_enum, default_value = "bank")]
+    /// The autopilot: `auto` (its HEARTBEAT's `autopilot` field), `ardupilot` or `px4`.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub autopilot: AutopilotArg,
+    /// Turn setpoint form (`auto`: bank on ArduPilot, path on PX4).
+    #[arg(long, value_enum, default_value = "auto")]
     pub setpoint: SetpointArg,
     /// Release: `gripper` (MAV_CMD_DO_GRIPPER) or `servo:N:PWM` (MAV_CMD_DO_SET_SERVO).
     #[arg(long, default_value = "gripper", value_parser = parse_release)]
@@ -311,10 +314,16 @@ async fn fly(a: FlyArgs) -> Result<i32, CliError> {
     fc.target_seq = a.target_seq;
     fc.upload = upload;
     fc.no_mode_change = a.no_mode_change;
-    fc.setpoint = if a.setpoint == SetpointArg::Bank {
-        SetpointForm::Bank
-    } else {
-        SetpointForm::YawRate
+    fc.setpoint = match a.setpoint {
+        SetpointArg::Auto => None,
+        SetpointArg::Bank => Some(SetpointForm::Bank),
+        SetpointArg::YawRate => Some(SetpointForm::YawRate),
+        SetpointArg::Path => Some(SetpointForm::Path),
+    };
+    fc.autopilot = match a.autopilot {
+        AutopilotArg::Auto => None,
+        AutopilotArg::Ardupilot => Some(companion::Autopilot::Ardupilot),
+        AutopilotArg::Px4 => Some(companion::Autopilot::Px4),
     };
     fc.release = a.release;
     fc.release_lead_ms = a.release_lead_ms;

@@ -70,10 +70,26 @@ pub enum PolicyArg {
 /// Setpoint form.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum SetpointArg {
+    /// The autopilot's: `bank` on ArduPilot, `path` on PX4.
+    Auto,
     /// Coordinated-turn bank, SET_ATTITUDE_TARGET type_mask 254 (ArduPlane).
     Bank,
-    /// Body yaw rate (PX4 style).
+    /// Body yaw rate g N_z / V, SET_ATTITUDE_TARGET type_mask 128|64|2|1.
     YawRate,
+    /// PX4 fixed-wing offboard path: SET_POSITION_TARGET_GLOBAL_INT position + velocity +
+    /// the turn's lateral acceleration (PX4's altitude and airspeed control stay in charge).
+    Path,
+}
+
+/// `fly --autopilot`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum AutopilotArg {
+    /// As the vehicle's HEARTBEAT says (its `autopilot` field).
+    Auto,
+    /// ArduPilot (ArduPlane): GUIDED, WIND, bank setpoints.
+    Ardupilot,
+    /// PX4: OFFBOARD (entered with a setpoint stream running), WIND_COV, path setpoints.
+    Px4,
 }
 
 /// `fly`, `eval`, `envelope --impact-model` (and `train`'s `impact_model`).

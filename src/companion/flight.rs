@@ -27,6 +27,14 @@ pub(crate) struct Flight<'a> {
     pub(crate) wind_est: crate::wind::WindEstimator,
     /// What `--wind-observe-s` found before the mission.
     pub(crate) wind_observed: Option<crate::wind::WindEstimate>,
+    /// The autopilot family flown.
+    pub(crate) autopilot: Autopilot,
+    /// The turn setpoint form sent.
+    pub(crate) form: SetpointForm,
+    /// The altitude path setpoints hold, m AMSL (the height at the pre-flight).
+    pub(crate) hold_alt_amsl_m: f64,
+    /// Fix count when a setpoint was last streamed ([`Flight::keep_setpoint_fresh`]).
+    pub(crate) streamed_fix: u64,
 }
 
 /// Release tries before the flight ends `release_failed` (fewer once the release is no
@@ -59,7 +67,6 @@ impl<'a> Flight<'a> {
         stop: Arc<AtomicBool>,
     ) -> Self {
         Self {
-            s,
             cfg,
             lockstep,
             home,
@@ -74,6 +81,16 @@ impl<'a> Flight<'a> {
             wind_estimate: None,
             wind_est: crate::wind::WindEstimator::new(),
             wind_observed: None,
+            autopilot: s.tel.autopilot,
+            form: cfg
+                .setpoint
+                .unwrap_or_else(|| s.tel.autopilot.default_setpoint()),
+            hold_alt_amsl_m: s.tel.fix.map_or_else(
+                || home.geo.alt_m + s.tel.kinematics().map_or(0.0, |k| k.h),
+                |f| f64::from(f.alt_mm) / 1000.0,
+            ),
+            streamed_fix: 0,
+            s,
         }
     }
 }
@@ -118,7 +135,7 @@ impl Flight<'_> {
                 d_los,
                 edge,
                 nz,
-                mode::name(self.s.tel.custom_mode.unwrap_or(99))
+                self.s.tel.mode_name()
             );
         }
     }
@@ -185,11 +202,77 @@ impl Flight<'_> {
             self.s
                 .command(
                     MavCmd::MAV_CMD_DO_SET_MODE,
-                    [1.0, m as f32, 0.0, 0.0, 0.0, 0.0, 0.0]
+                    self.autopilot.set_mode_params(m)
                 )
                 .await,
             Ok(MavResult::MAV_RESULT_ACCEPTED)
         )
+    }
+
+    /// The turn setpoint for `nz` from state `k` in the flight's form.
+    pub(crate) fn setpoint_for(&self, k: &Kinematics, nz: f64) -> MavMessage {
+        match self.form {
+            SetpointForm::Path => path_setpoint(
+                self.s.target,
+                &self.home,
+                k,
+                self.hold_alt_amsl_m,
+                nz,
+                k.time_ms as u32,
+            ),
+            f => setpoint(self.s.target, f, nz, k.groundspeed(), k.time_ms as u32),
+        }
+    }
+
+    /// Switches to the commanding mode. PX4 enters OFFBOARD only with a setpoint stream
+    /// running: wings-level setpoints go first, each 100 ms for 1 s of wall time in real time;
+    /// a lockstep vehicle gets one (MAV_CMD_USER_2 k = 0 first: it acts without advancing).
+    pub(crate) async fn enter_commanding(&mut self) -> bool {
+        if self.autopilot.streams_setpoints() {
+            if self.lockstep {
+                let _ = self
+                    .s
+                    .command(cmd_id(MAV_CMD_USER_2), [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+                    .await;
+                if let Some(k) = self.kin() {
+                    let sp = self.setpoint_for(&k, 0.0);
+                    if !self.step(&sp).await {
+                        return false;
+                    }
+                }
+            } else {
+                let until = Instant::now() + Duration::from_secs(1);
+                while Instant::now() < until {
+                    if let Some(k) = self.kin() {
+                        let sp = self.setpoint_for(&k, 0.0);
+                        self.s.send(&sp).await;
+                    }
+                    let next = Instant::now() + Duration::from_millis(100);
+                    while Instant::now() < next {
+                        self.s
+                            .next(next.saturating_duration_since(Instant::now()))
+                            .await;
+                    }
+                }
+            }
+        }
+        self.set_mode(self.autopilot.commanding_mode()).await
+    }
+
+    /// An autopilot that needs a setpoint stream (PX4) gets a wings-level one from the newest
+    /// fix, once per fix (real time only: a lockstep vehicle's setpoints are its steps).
+    pub(crate) async fn keep_setpoint_fresh(&mut self) {
+        if !self.autopilot.streams_setpoints() || self.lockstep {
+            return;
+        }
+        if self.s.tel.fixes == self.streamed_fix {
+            return;
+        }
+        self.streamed_fix = self.s.tel.fixes;
+        if let Some(k) = self.kin() {
+            let sp = self.setpoint_for(&k, 0.0);
+            self.s.send(&sp).await;
+        }
     }
 
     /// Sends the release and retries while it is still useful (`m` says a release from the
@@ -215,7 +298,12 @@ impl Flight<'_> {
         let mut last = None;
         for attempt in 0..RELEASE_TRIES {
             last = self.s.command_once(cmd, p, attempt, wait).await;
-            if last == Some(MavResult::MAV_RESULT_ACCEPTED) {
+            // PX4's payload deliverer answers IN_PROGRESS as it opens the gripper, ACCEPTED
+            // once its PD_GRIPPER_TO has passed: the payload left at the first.
+            if matches!(
+                last,
+                Some(MavResult::MAV_RESULT_ACCEPTED | MavResult::MAV_RESULT_IN_PROGRESS)
+            ) {
                 return End::Released {
                     k: self.kin().unwrap_or(k),
                     predicted_err,
@@ -350,8 +438,7 @@ impl Flight<'_> {
                 }
             };
             self.status(m.task, &k, m.nz, d.d_los, d.min_edge);
-            let v = k.groundspeed();
-            let sp = setpoint_msg(&self.s, self.cfg.setpoint, m.nz, v, k.time_ms as u32);
+            let sp = self.setpoint_for(&k, m.nz);
             if self.cfg.link_latency.measures() && (self.lockstep || decide) && lost.is_none() {
                 // One round trip per decision (in lockstep, per step: the env's cadence).
                 self.s.timesync().await;
@@ -403,7 +490,10 @@ impl Flight<'_> {
                     return End::Failed(ResultOutcome::PilotOverride);
                 }
             } else {
-                if decide && lost.is_none() {
+                // PX4 streams the setpoint at every fix (its path point moves with the
+                // vehicle; OFFBOARD fails safe without a stream); ArduPlane gets one per
+                // decision.
+                if (decide || self.autopilot.streams_setpoints()) && lost.is_none() {
                     self.s.send(&sp).await;
                 }
                 // Aiming: follow the predicted error until the next fix (~100 ms) at the physics
@@ -498,10 +588,15 @@ pub(crate) async fn finish(
                 } else {
                     f.s.next(Duration::from_millis(200)).await;
                 }
-                // Keep the vehicle's last setpoint fresh while the payload falls (GUID_TIMEOUT).
-                if !f.lockstep && f.s.tel.guided() && wall.elapsed().as_millis() % 1000 < 200 {
-                    let sp = setpoint_msg(&f.s, cfg.setpoint, 0.0, 20.0, now as u32);
-                    f.s.send(&sp).await;
+                // Keep the vehicle's last setpoint fresh while the payload falls (GUID_TIMEOUT;
+                // PX4: the stream, every fix).
+                if !f.lockstep && f.s.tel.guided() {
+                    if f.autopilot.streams_setpoints() {
+                        f.keep_setpoint_fresh().await;
+                    } else if wall.elapsed().as_millis() % 1000 < 200 {
+                        let sp = setpoint(f.s.target, f.form, 0.0, 20.0, now as u32);
+                        f.s.send(&sp).await;
+                    }
                 }
             }
             // Give the remaining impact values a moment to arrive (same burst).
@@ -531,9 +626,9 @@ pub(crate) async fn finish(
         // After a release, or when the operator interrupted: LOITER where it is. After an
         // abort by a failsafe: RTL.
         let m = if release.is_some() || f.stop.load(Ordering::SeqCst) {
-            mode::LOITER
+            f.autopilot.loiter_mode()
         } else {
-            mode::RTL
+            f.autopilot.rtl_mode()
         };
         f.set_mode(m).await;
     }

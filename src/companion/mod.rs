@@ -20,6 +20,7 @@
 
 #![allow(deprecated)] // MISSION_REQUEST and REQUEST_DATA_STREAM: ArduPilot still uses both.
 
+pub use crate::autopilot::Autopilot;
 use crate::link::{LinkError, Session};
 use crate::mdp::{derive, Kinematics, MissionGeom, Task};
 use crate::mission::{self, Download, Failsafes, Mission, Next, Rules, StepPlan};
@@ -27,7 +28,6 @@ use crate::output::result::{
     FlightResult, ImpactSource, Outcome as ResultOutcome, PolicyKind, Release,
 };
 use crate::policy::TaskPolicy;
-use crate::telemetry::mode;
 use mavlink::dialects::ardupilotmega::*;
 use skydrop_sitl::atmosphere::G0;
 use skydrop_sitl::geo::{units, Geodetic, Ned, Origin};
@@ -54,8 +54,13 @@ pub use crate::mission::{cmd_id, MAV_CMD_USER_1, MAV_CMD_USER_2};
 pub enum SetpointForm {
     /// Coordinated-turn bank atan(N_z), SET_ATTITUDE_TARGET type_mask 254 (ArduPlane).
     Bank,
-    /// Body yaw rate g N_z / V (type_mask 128|64|2|1, PX4 style).
+    /// Body yaw rate g N_z / V (type_mask 128|64|2|1).
     YawRate,
+    /// PX4's fixed-wing offboard path: SET_POSITION_TARGET_GLOBAL_INT through the vehicle's
+    /// own (latency-predicted) position along its ground velocity at the held altitude, with
+    /// the coordinated turn's lateral acceleration g N_z across it (PX4 reads it as the path's
+    /// curvature; its altitude and airspeed control stay in charge). See [`path_setpoint`].
+    Path,
 }
 
 /// How the payload is released.
@@ -99,8 +104,10 @@ pub struct FlyConfig {
     pub upload: Option<(Ned, Vec<Threat>)>,
     /// Never change the vehicle's mode.
     pub no_mode_change: bool,
-    /// Turn setpoint form.
-    pub setpoint: SetpointForm,
+    /// Turn setpoint form; None = the autopilot's ([`Autopilot::default_setpoint`]).
+    pub setpoint: Option<SetpointForm>,
+    /// The autopilot family; None = as its HEARTBEAT says (`--autopilot auto`).
+    pub autopilot: Option<Autopilot>,
     /// Release method.
     pub release: ReleaseMethod,
     /// Release this much earlier than the predicted instant (latency), ms.
@@ -143,7 +150,8 @@ impl FlyConfig {
             target_seq: None,
             upload: None,
             no_mode_change: false,
-            setpoint: SetpointForm::Bank,
+            setpoint: None,
+            autopilot: None,
             release: ReleaseMethod::Gripper,
             release_lead_ms: 0,
             link_latency: crate::latency::LinkLatency::Auto,
@@ -181,15 +189,12 @@ pub struct FlightReport {
     pub wind_observed: Option<crate::wind::WindEstimate>,
 }
 
-fn setpoint_msg(s: &Session, form: SetpointForm, nz: f64, v: f64, time_ms: u32) -> MavMessage {
-    setpoint(s.target, form, nz, v, time_ms)
-}
-
 /// The turn setpoint for `nz` at groundspeed `v`: bank atan(N_z) (type_mask 254) or the
-/// yaw rate g N_z / V.
+/// yaw rate g N_z / V. ([`SetpointForm::Path`] needs the position: [`path_setpoint`]; given
+/// here it is sent as the bank.)
 pub fn setpoint(target: (u8, u8), form: SetpointForm, nz: f64, v: f64, time_ms: u32) -> MavMessage {
     let (q, mask, rate) = match form {
-        SetpointForm::Bank => {
+        SetpointForm::Bank | SetpointForm::Path => {
             // The attitude of a pure roll by the coordinated-turn bank, MAVLink order [w, x, y, z].
             let q = nalgebra::UnitQuaternion::from_euler_angles(nz.atan(), 0.0, 0.0);
             ([q.w as f32, q.i as f32, q.j as f32, q.k as f32], 254u8, 0.0)
@@ -211,6 +216,53 @@ pub fn setpoint(target: (u8, u8), form: SetpointForm, nz: f64, v: f64, time_ms: 
         target_component: target.1,
         type_mask: AttitudeTargetTypemask::from_bits_retain(mask),
         ..Default::default()
+    })
+}
+
+/// PX4's path setpoint for `nz` from state `k` (NED about `home`), holding `alt_amsl_m`:
+/// SET_POSITION_TARGET_GLOBAL_INT (MAV_FRAME_GLOBAL_INT, yaw and yaw rate ignored) through
+/// `k`'s position along its ground velocity, with the lateral acceleration g N_z across it.
+///
+/// PX4 turns the acceleration normal to the velocity into the path's curvature
+/// a / |v|^2 = g N_z / V^2, a turn rate of g N_z / V, the coordinated turn's. At the PX4 this
+/// was measured against (main @ 02e73e3b) it takes the acceleration's side with the opposite
+/// sign (FixedWingModeManager: direction = -v x a): an acceleration to the right turns it
+/// left (EXPERIMENTS.md section 11). So the acceleration is sent mirrored: to the left for a
+/// right turn (N_z > 0), which PX4 flies as a right turn.
+pub fn path_setpoint(
+    target: (u8, u8),
+    home: &Origin,
+    k: &Kinematics,
+    alt_amsl_m: f64,
+    nz: f64,
+    time_ms: u32,
+) -> MavMessage {
+    let g = home.to_geodetic(Ned {
+        n: k.n,
+        e: k.e,
+        d: -k.h,
+    });
+    let v = k.vn.hypot(k.ve).max(1.0);
+    let a = G0 * nz;
+    // The unit vector left of the velocity, (ve, -vn) / v: PX4 mirrors it into a right turn.
+    let (afx, afy) = (a * k.ve / v, -a * k.vn / v);
+    MavMessage::SET_POSITION_TARGET_GLOBAL_INT(SET_POSITION_TARGET_GLOBAL_INT_DATA {
+        time_boot_ms: time_ms,
+        lat_int: units::deg_to_e7(g.lat_deg),
+        lon_int: units::deg_to_e7(g.lon_deg),
+        alt: alt_amsl_m as f32,
+        vx: k.vn as f32,
+        vy: k.ve as f32,
+        vz: 0.0,
+        afx: afx as f32,
+        afy: afy as f32,
+        afz: 0.0,
+        yaw: 0.0,
+        yaw_rate: 0.0,
+        type_mask: PositionTargetTypemask::from_bits_retain(1024 | 2048),
+        target_system: target.0,
+        target_component: target.1,
+        coordinate_frame: MavFrame::MAV_FRAME_GLOBAL_INT,
     })
 }
 
@@ -265,6 +317,18 @@ async fn fly_inner(
     };
     s.wait_heartbeat(Duration::from_secs(10), "the link")
         .await?;
+    let autopilot = cfg.autopilot.or(s.tel.autopilot_seen).unwrap_or_default();
+    s.tel.autopilot = autopilot;
+    if cfg.status {
+        eprintln!(
+            "autopilot: {autopilot} ({})",
+            if cfg.autopilot.is_some() {
+                "--autopilot"
+            } else {
+                "from its HEARTBEAT"
+            }
+        );
+    }
     interrupted()?;
     let lockstep = match lockstep {
         Some(l) => l,
@@ -278,7 +342,7 @@ async fn fly_inner(
         (33u32, 100_000f32),
         (30, 100_000.0),
         (74, 100_000.0),
-        (168, 500_000.0),
+        (autopilot.wind_message_id(), 500_000.0),
         (242, 1_000_000.0),
     ] {
         match s
@@ -351,7 +415,7 @@ async fn fly_inner(
         // Nothing streams until the vehicle is stepped: ask for the fix, the attitude, and the
         // airspeed and wind the episode constants come from (as the envs read them from the
         // reset's burst), each answered right after its ack.
-        for id in [33u32, 30, 74, 168] {
+        for id in [33u32, 30, 74, autopilot.wind_message_id()] {
             let asked = s
                 .command(
                     MavCmd::MAV_CMD_REQUEST_MESSAGE,
@@ -476,12 +540,15 @@ async fn fly_inner(
         s.tel.wind_ne,
     );
 
+    let commanding = autopilot.mode_name(autopilot.commanding_mode());
     if !cfg.no_mode_change {
         let mut f = Flight::new(s, cfg, lockstep, home, geom, stop.clone());
         f.wind_est = wind_est;
         f.wind_observed = wind_observed;
-        if !f.set_mode(mode::GUIDED).await {
-            return Err(FlyError::Preflight("the vehicle refused GUIDED".into()));
+        if !f.enter_commanding().await {
+            return Err(FlyError::Preflight(format!(
+                "the vehicle refused {commanding}"
+            )));
         }
         if lockstep {
             // A lockstep vehicle's HEARTBEAT comes once a wall second: ask for one now.
@@ -492,31 +559,34 @@ async fn fly_inner(
                 )
                 .await;
         }
-        f.s.wait_for(
-            Duration::from_secs(3),
-            |m| matches!(m, MavMessage::HEARTBEAT(h) if h.custom_mode == mode::GUIDED),
-        )
-        .await;
+        let wall = Instant::now();
+        while !f.s.tel.guided() && wall.elapsed() < Duration::from_secs(3) {
+            // PX4 leaves OFFBOARD without a setpoint stream: keep it going meanwhile.
+            f.keep_setpoint_fresh().await;
+            f.s.next(Duration::from_millis(100)).await;
+        }
         if !f.s.tel.guided() {
-            return Err(FlyError::Preflight(
-                "the vehicle did not enter GUIDED".into(),
-            ));
+            return Err(FlyError::Preflight(format!(
+                "the vehicle did not enter {commanding}"
+            )));
         }
         return finish(f, guidance, aiming).await;
     }
-    // --no-mode-change: the operator puts the vehicle in GUIDED.
-    let wall = Instant::now();
-    while !s.tel.guided() {
-        if wall.elapsed() > Duration::from_secs(60) {
-            return Err(FlyError::Preflight(
-                "--no-mode-change: the vehicle never entered GUIDED".into(),
-            ));
-        }
-        s.next(Duration::from_millis(500)).await;
-    }
+    // --no-mode-change: the operator puts the vehicle in GUIDED (PX4: OFFBOARD, which it
+    // offers only while setpoints stream: wings level meanwhile).
     let mut f = Flight::new(s, cfg, lockstep, home, geom, stop.clone());
     f.wind_est = wind_est;
     f.wind_observed = wind_observed;
+    let wall = Instant::now();
+    while !f.s.tel.guided() {
+        if wall.elapsed() > Duration::from_secs(60) {
+            return Err(FlyError::Preflight(format!(
+                "--no-mode-change: the vehicle never entered {commanding}"
+            )));
+        }
+        f.keep_setpoint_fresh().await;
+        f.s.next(Duration::from_millis(100)).await;
+    }
     finish(f, guidance, aiming).await
 }
 

@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::Parser;
 use serde::Deserialize;
 use skydrop_sitl::envelope::EnvelopeArgs;
-use skydrop_sitl::fc::{default_loiter_radius, FcConfig};
+use skydrop_sitl::fc::{default_loiter_radius, FcConfig, Personality};
 use skydrop_sitl::geo::{Geodetic, Origin};
 use skydrop_sitl::preset::Preset;
 use skydrop_sitl::scenario::{ScenarioFile, SimParams, StartKind};
@@ -72,6 +72,20 @@ struct Cli {
     /// Simulator parameters file (TOML with a `[sim]` table of SimParams fields).
     #[arg(long, value_name = "FILE.toml")]
     config: Option<PathBuf>,
+    /// The autopilot it presents itself as: `ardupilot` (ArduPlane: GUIDED, WIND) or `px4`
+    /// (PX4 fixed-wing: OFFBOARD with its setpoint-stream rules, WIND_COV, bytewise integer
+    /// parameters, the payload deliverer's gripper acks).
+    #[arg(long, value_enum, default_value = "ardupilot")]
+    personality: PersonalityArg,
+}
+
+/// `--personality`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum PersonalityArg {
+    /// ArduPlane.
+    Ardupilot,
+    /// PX4 fixed-wing.
+    Px4,
 }
 
 /// `--config` file contents.
@@ -172,6 +186,10 @@ fn main() -> anyhow::Result<()> {
     fc.home = cli.home.unwrap_or(Origin::CMAC);
     fc.lockstep = cli.lockstep;
     fc.speedup = cli.speedup.unwrap_or(1.0);
+    fc.personality = match cli.personality {
+        PersonalityArg::Ardupilot => Personality::ArduPlane,
+        PersonalityArg::Px4 => Personality::Px4,
+    };
 
     let scenario = match &cli.scenario {
         Some(path) => {
@@ -235,6 +253,10 @@ fn main() -> anyhow::Result<()> {
             default_loiter_radius(&cfg.fc.preset),
         );
         let mode = if cfg.fc.lockstep { "lockstep".to_string() } else { format!("real time x{}", cfg.fc.speedup) };
+        let mode = match cfg.fc.personality {
+            Personality::ArduPlane => mode,
+            Personality::Px4 => format!("{mode}, as PX4"),
+        };
         let signed = cfg.signing_key.is_some();
         let outs = cfg.out.clone();
         let server = match Server::bind(cfg).await {

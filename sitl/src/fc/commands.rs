@@ -14,7 +14,7 @@
 use super::mission::Change;
 use super::params::{self, SetOutcome};
 use super::{
-    range_opt, statustext, Dest, FlightController, HeadingHold, Mode, Outgoing,
+    range_opt, statustext, Dest, FlightController, HeadingHold, Mode, Outgoing, Personality,
     MAX_ADVANCE_SUBSTEPS,
 };
 use crate::atmosphere::G0;
@@ -24,6 +24,7 @@ use crate::sensors::{SensorConfig, SensorModel};
 use mavlink::dialects::ardupilotmega::{
     MavCmd, MavMessage, MavMissionType, MavResult, MavSeverity, COMMAND_ACK_DATA,
     MESSAGE_INTERVAL_DATA, PARAM_VALUE_DATA, SET_ATTITUDE_TARGET_DATA,
+    SET_POSITION_TARGET_GLOBAL_INT_DATA,
 };
 use mavlink::MavHeader;
 
@@ -49,8 +50,23 @@ impl FlightController {
     pub(super) fn dispatch(&mut self, from: MavHeader, msg: &MavMessage, out: &mut Vec<Outgoing>) {
         match msg {
             MavMessage::SET_ATTITUDE_TARGET(m) => {
+                self.offboard_heard();
                 if self.mode == Mode::Guided {
                     self.apply_attitude_target(m);
+                }
+                if self.cfg.lockstep {
+                    let k = self
+                        .pending_advance
+                        .take()
+                        .unwrap_or(timing::SUBSTEPS_PER_DECISION);
+                    self.advance(k, out);
+                    self.burst(out);
+                }
+            }
+            MavMessage::SET_POSITION_TARGET_GLOBAL_INT(m) if self.is_px4_vehicle() => {
+                self.offboard_heard();
+                if self.mode == Mode::Guided {
+                    self.apply_position_target(m);
                 }
                 if self.cfg.lockstep {
                     let k = self
@@ -76,7 +92,17 @@ impl FlightController {
                 self.command(from, c.command, p, out);
             }
             MavMessage::SET_MODE(m) => {
-                let r = self.set_mode_common(m.base_mode.bits() as f32, m.custom_mode as f32, out);
+                let r = if self.is_px4_vehicle() {
+                    let c = m.custom_mode;
+                    self.set_mode_px4(
+                        m.base_mode.bits() as f32,
+                        ((c >> 16) & 0xFF) as f32,
+                        (c >> 24) as f32,
+                        out,
+                    )
+                } else {
+                    self.set_mode_common(m.base_mode.bits() as f32, m.custom_mode as f32, out)
+                };
                 self.ack(from, MavCmd::MAV_CMD_DO_SET_MODE, r, out);
             }
             MavMessage::PARAM_REQUEST_LIST(_) => {
@@ -102,7 +128,8 @@ impl FlightController {
             }
             MavMessage::PARAM_SET(m) => {
                 let name = m.param_id.to_str().unwrap_or("").to_string();
-                match self.params.set(&name, m.param_value) {
+                let value = self.param_from_wire(&name, m.param_value);
+                match self.params.set(&name, value) {
                     SetOutcome::Changed(i) => {
                         self.apply_param(&name);
                         out.push(Outgoing {
@@ -220,10 +247,80 @@ impl FlightController {
         self.arrive_setpoint(nz);
     }
 
+    fn is_px4_vehicle(&self) -> bool {
+        self.cfg.personality == Personality::Px4
+    }
+
+    /// PX4: any setpoint message keeps the OFFBOARD signal alive (as its
+    /// offboard_control_mode), on the vehicle's clock after the link's delay.
+    fn offboard_heard(&mut self) {
+        if self.is_px4_vehicle() {
+            self.offboard_seen_ms = Some(self.time_ms() + self.latency_ms());
+        }
+    }
+
+    /// PX4's fixed-wing offboard path (see [`super::px4`]): velocity and acceleration give
+    /// the curvature, flown as N_z = curvature V_ground^2 / g; position alone: circle it.
+    fn apply_position_target(&mut self, m: &SET_POSITION_TARGET_GLOBAL_INT_DATA) {
+        let mask = m.type_mask.bits();
+        let pos_used = mask & 0b111 == 0;
+        let vel_used = mask & 0b111_000 == 0;
+        let acc_used = mask & 0b111_000_000 == 0 && mask & 512 == 0;
+        let (vx, vy) = (m.vx as f64, m.vy as f64);
+        let (ax, ay) = (m.afx as f64, m.afy as f64);
+        if vel_used && acc_used {
+            if ![vx, vy, ax, ay].iter().all(|x| x.is_finite()) {
+                return;
+            }
+            let v2 = vx * vx + vy * vy;
+            if v2 < 1e-6 {
+                return;
+            }
+            // The acceleration's part normal to the velocity, and PX4's side of it.
+            let along = (ax * vx + ay * vy) / v2;
+            let (nx, ny) = (ax - along * vx, ay - along * vy);
+            let an = nx.hypot(ny);
+            let side = if an > 1e-9 {
+                -(vx * ny - vy * nx).signum()
+            } else {
+                0.0
+            };
+            let curvature = side * an / v2;
+            let g = self.ground_velocity();
+            let vg2 = g[0] * g[0] + g[1] * g[1];
+            let lim = self.nz_limit;
+            self.arrive_setpoint((curvature * vg2 / G0).clamp(-lim, lim));
+        } else if pos_used && m.lat_int != 0 {
+            let p = self.origin.to_ned(crate::geo::Geodetic {
+                lat_deg: crate::geo::units::e7_to_deg(m.lat_int),
+                lon_deg: crate::geo::units::e7_to_deg(m.lon_int),
+                alt_m: self.origin.geo.alt_m,
+            });
+            self.nav.setpoint = None;
+            self.nav.heading = None;
+            self.nav.guided_point = [p.n, p.e];
+        }
+    }
+
+    /// A PARAM_SET's value as a number: PX4 sends an integer parameter's raw bytes.
+    fn param_from_wire(&self, name: &str, v: f32) -> f32 {
+        match self.params.index_of(name).and_then(|i| self.params.get(i)) {
+            Some(p) if self.is_px4_vehicle() && p.ty != mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_REAL32 => v.to_bits() as i32 as f32,
+            _ => v,
+        }
+    }
+
     fn param_value(&self, i: usize) -> MavMessage {
         let p = self.params.get(i).expect("index from the table");
+        let value = if self.is_px4_vehicle()
+            && p.ty != mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_REAL32
+        {
+            f32::from_bits(p.value as i32 as u32)
+        } else {
+            p.value
+        };
         MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
-            param_value: p.value,
+            param_value: value,
             param_count: self.params.len() as u16,
             param_index: i as u16,
             param_id: p.name.into(),
@@ -239,6 +336,7 @@ impl FlightController {
                 self.rebuild_airframe(self.integrator.airframe);
             }
             "GUID_TIMEOUT" => self.guid_timeout_ms = (v * 1000.0).round() as u64,
+            "COM_OF_LOSS_T" => self.of_loss_ms = (v * 1000.0).round() as u64,
             "WP_LOITER_RAD" => self.loiter_rad = v,
             "WP_RADIUS" => self.wp_radius = v,
             "FENCE_ENABLE" => self.fence.enable = v != 0.0,
@@ -401,6 +499,44 @@ impl FlightController {
         }
     }
 
+    /// PX4's DO_SET_MODE (base, main, sub): see [`super::px4`].
+    fn set_mode_px4(
+        &mut self,
+        base: f32,
+        main: f32,
+        sub: f32,
+        out: &mut Vec<Outgoing>,
+    ) -> MavResult {
+        let (Some(base), Some(main), Some(sub)) = (
+            int_in(base, 0.0, 255.0),
+            int_in(main, 0.0, 255.0),
+            int_in(sub, 0.0, 255.0),
+        ) else {
+            return MavResult::MAV_RESULT_DENIED;
+        };
+        if base & 1 == 0 {
+            return MavResult::MAV_RESULT_TEMPORARILY_REJECTED;
+        }
+        match Mode::from_px4(main as u8, sub as u8) {
+            Some(Mode::Guided) if !self.offboard_signal() => {
+                self.text_warn("Switching to Offboard is currently not available", out);
+                MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+            }
+            Some(m) => {
+                self.set_mode(m, out);
+                MavResult::MAV_RESULT_ACCEPTED
+            }
+            None => MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+        }
+    }
+
+    fn text_warn(&self, s: &str, out: &mut Vec<Outgoing>) {
+        out.push(Outgoing {
+            msg: statustext(MavSeverity::MAV_SEVERITY_WARNING, s),
+            to: Dest::All,
+        });
+    }
+
     fn text(&self, s: &str, out: &mut Vec<Outgoing>) {
         out.push(Outgoing {
             msg: statustext(MavSeverity::MAV_SEVERITY_INFO, s),
@@ -425,7 +561,16 @@ impl FlightController {
     }
 
     fn command(&mut self, from: MavHeader, cmd: MavCmd, p: [f32; 7], out: &mut Vec<Outgoing>) {
-        let (result, post) = self.command_result(cmd, p, out);
+        let (mut result, post) = self.command_result(cmd, p, out);
+        if self.is_px4_vehicle()
+            && cmd == MavCmd::MAV_CMD_DO_GRIPPER
+            && result == MavResult::MAV_RESULT_ACCEPTED
+        {
+            // PX4's payload deliverer: IN_PROGRESS now, ACCEPTED after PD_GRIPPER_TO.
+            result = MavResult::MAV_RESULT_IN_PROGRESS;
+            self.gripper_acks
+                .push((self.time_ms() + super::px4::GRIPPER_ACK_MS, from));
+        }
         self.ack(from, cmd, result, out);
         match post {
             Post::None => {}
@@ -445,6 +590,9 @@ impl FlightController {
     ) -> (MavResult, Post) {
         use MavResult::*;
         let r = match cmd {
+            MavCmd::MAV_CMD_DO_SET_MODE if self.is_px4_vehicle() => {
+                self.set_mode_px4(p[0], p[1], p[2], out)
+            }
             MavCmd::MAV_CMD_DO_SET_MODE => self.set_mode_common(p[0], p[1], out),
             MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
                 if !p[0].is_finite() {
@@ -485,6 +633,9 @@ impl FlightController {
                     Some(((us / 1000.0).round() as u32).max(1))
                 };
                 let now = self.time_ms();
+                let Some(id) = self.stream_slot(id) else {
+                    return (MAV_RESULT_FAILED, Post::None);
+                };
                 if self.streams.set_interval(id, iv, now) {
                     MAV_RESULT_ACCEPTED
                 } else {
@@ -495,7 +646,8 @@ impl FlightController {
                 let Some(id) = int_in(p[0], 0.0, 65_535.0) else {
                     return (MAV_RESULT_DENIED, Post::None);
                 };
-                let interval_us = match self.streams.interval(id) {
+                let interval_us = match self.stream_slot(id).and_then(|i| self.streams.interval(i))
+                {
                     Some(0) => -1,
                     Some(ms) => ms as i32 * 1000,
                     None => 0,
@@ -635,11 +787,15 @@ impl FlightController {
                     return (MAV_RESULT_TEMPORARILY_REJECTED, Post::None);
                 }
                 let (Some(k), Some(mode)) = (
-                    int_in(p[0], 1.0, MAX_ADVANCE_SUBSTEPS as f64),
+                    int_in(p[0], 0.0, MAX_ADVANCE_SUBSTEPS as f64),
                     int_in(p[1], 0.0, 1.0),
                 ) else {
                     return (MAV_RESULT_DENIED, Post::None);
                 };
+                // k = 0 only as a one shot: the next setpoint acts without advancing.
+                if k == 0 && mode == 0 {
+                    return (MAV_RESULT_DENIED, Post::None);
+                }
                 if mode == 1 {
                     self.pending_advance = Some(k);
                     return (MAV_RESULT_ACCEPTED, Post::None);

@@ -188,6 +188,102 @@ impl Mode {
     }
 }
 
+/// Which autopilot the vehicle presents itself as (`skydrop-sitl --personality`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Personality {
+    /// ArduPlane (the default): see the module doc.
+    #[default]
+    ArduPlane,
+    /// PX4 fixed-wing: see [`px4`].
+    Px4,
+}
+
+/// PX4's side of the vehicle (`--personality px4`), as PX4 main @ 02e73e3b answers it
+/// (EXPERIMENTS.md section 11 compares the two item by item):
+/// - HEARTBEAT autopilot PX4 (12), base_mode 29 disarmed / 157 armed (CUSTOM_MODE_ENABLED,
+///   STABILIZE, GUIDED, AUTO; SAFETY_ARMED), custom_mode = main << 16 | sub << 24:
+///   LOITER flies as AUTO.LOITER (4/3, PX4's Hold), RTL as AUTO.RTL (4/5), AUTO as
+///   AUTO.MISSION (4/4), GUIDED as OFFBOARD (6).
+/// - MAV_CMD_DO_SET_MODE param2 = main, param3 = sub (SET_MODE: the packed custom_mode).
+///   Modes that need a pilot's sticks (MANUAL, ALTCTL, POSCTL, ACRO, STABILIZED; there is no
+///   RC) and unknown ones: TEMPORARILY_REJECTED, as PX4's commander answers a refused
+///   switch. OFFBOARD only with a setpoint stream running (the last setpoint, any kind,
+///   arrived within COM_OF_LOSS_T, default 1 s): else TEMPORARILY_REJECTED.
+/// - In OFFBOARD: SET_POSITION_TARGET_GLOBAL_INT with velocity and acceleration flies PX4's
+///   path: curvature = side * |a_n| / |v|^2 with PX4's side, -(v x a_n) (an acceleration to
+///   the right turns it left, as measured on PX4), as N_z = curvature * V_ground^2 / g;
+///   position only: circle the point; SET_ATTITUDE_TARGET: the quaternion's roll. No
+///   setpoint for COM_OF_LOSS_T: the failsafe, AUTO.LOITER (COM_OBL_RC_ACT 0, Position mode,
+///   falls back to Hold without RC), with a STATUSTEXT.
+/// - WIND_COV (231) instead of WIND, in the streams and the burst; no FENCE_STATUS
+///   (PX4 streams none).
+/// - Integer parameters travel as their raw bytes in PARAM_VALUE's float (PX4's
+///   PARAM_ENCODE_BYTEWISE), both ways; COM_OF_LOSS_T is added to the table.
+/// - MAV_CMD_DO_GRIPPER release: COMMAND_ACK IN_PROGRESS at once (the payload leaves), then
+///   ACCEPTED after PD_GRIPPER_TO (1 s), as PX4's payload deliverer.
+/// - In lockstep a SET_POSITION_TARGET_GLOBAL_INT steps the vehicle as SET_ATTITUDE_TARGET
+///   does.
+pub mod px4 {
+    /// Main mode MANUAL.
+    pub const MAIN_MANUAL: u8 = 1;
+    /// Main mode AUTO.
+    pub const MAIN_AUTO: u8 = 4;
+    /// Main mode OFFBOARD.
+    pub const MAIN_OFFBOARD: u8 = 6;
+    /// Main mode STABILIZED.
+    pub const MAIN_STABILIZED: u8 = 7;
+    /// AUTO sub mode LOITER.
+    pub const AUTO_LOITER: u8 = 3;
+    /// AUTO sub mode MISSION.
+    pub const AUTO_MISSION: u8 = 4;
+    /// AUTO sub mode RTL.
+    pub const AUTO_RTL: u8 = 5;
+    /// How long PX4's payload deliverer holds its gripper ack (PD_GRIPPER_TO), ms.
+    pub const GRIPPER_ACK_MS: u64 = 1000;
+
+    /// The packed custom_mode.
+    pub const fn custom_mode(main: u8, sub: u8) -> u32 {
+        ((main as u32) << 16) | ((sub as u32) << 24)
+    }
+}
+
+impl Mode {
+    /// PX4's custom_mode for this mode ([`px4`]).
+    pub const fn px4_custom_mode(self) -> u32 {
+        match self {
+            Mode::Manual => px4::custom_mode(px4::MAIN_MANUAL, 0),
+            Mode::Fbwa => px4::custom_mode(px4::MAIN_STABILIZED, 0),
+            Mode::Circle | Mode::Loiter => px4::custom_mode(px4::MAIN_AUTO, px4::AUTO_LOITER),
+            Mode::Auto => px4::custom_mode(px4::MAIN_AUTO, px4::AUTO_MISSION),
+            Mode::Rtl => px4::custom_mode(px4::MAIN_AUTO, px4::AUTO_RTL),
+            Mode::Guided => px4::custom_mode(px4::MAIN_OFFBOARD, 0),
+        }
+    }
+
+    /// The mode PX4's (main, sub) selects here, if it can be flown without RC.
+    pub fn from_px4(main: u8, sub: u8) -> Option<Self> {
+        match (main, sub) {
+            (px4::MAIN_AUTO, px4::AUTO_LOITER) => Some(Mode::Loiter),
+            (px4::MAIN_AUTO, px4::AUTO_RTL) => Some(Mode::Rtl),
+            (px4::MAIN_AUTO, 0) | (px4::MAIN_AUTO, px4::AUTO_MISSION) => Some(Mode::Auto),
+            (px4::MAIN_OFFBOARD, _) => Some(Mode::Guided),
+            _ => None,
+        }
+    }
+
+    /// PX4's name (as QGroundControl and pymavlink spell it).
+    pub fn px4_name(self) -> &'static str {
+        match self {
+            Mode::Manual => "MANUAL",
+            Mode::Fbwa => "STABILIZED",
+            Mode::Circle | Mode::Loiter => "AUTO.LOITER",
+            Mode::Auto => "AUTO.MISSION",
+            Mode::Rtl => "AUTO.RTL",
+            Mode::Guided => "OFFBOARD",
+        }
+    }
+}
+
 /// Everything a flight controller is built from.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FcConfig {
@@ -205,6 +301,8 @@ pub struct FcConfig {
     pub system_id: u8,
     /// MAVLink component id of the autopilot.
     pub component_id: u8,
+    /// The autopilot it presents itself as.
+    pub personality: Personality,
 }
 
 impl FcConfig {
@@ -218,6 +316,7 @@ impl FcConfig {
             speedup: 1.0,
             system_id: 1,
             component_id: 1,
+            personality: Personality::ArduPlane,
         }
     }
 
@@ -549,6 +648,12 @@ pub struct FlightController {
     sensor_rng: ChaCha8Rng,
     /// Id of the last chunked STATUSTEXT.
     text_id: u16,
+    /// PX4: vehicle time (ms) the last setpoint of any kind arrived (the OFFBOARD signal).
+    offboard_seen_ms: Option<u64>,
+    /// PX4: COM_OF_LOSS_T, ms.
+    of_loss_ms: u64,
+    /// PX4: the gripper's final COMMAND_ACKs, (due vehicle ms, requester).
+    gripper_acks: Vec<(u64, MavHeader)>,
 }
 
 /// Default WP_LOITER_RAD: 1.5 times the tightest turn of the preset's fastest airframe, rounded
@@ -744,7 +849,10 @@ impl FlightController {
             },
             sysid: cfg.system_id,
         };
-        let params = Params::new(&d);
+        let mut params = Params::new(&d);
+        if cfg.personality == Personality::Px4 {
+            params.add_px4();
+        }
         let mut fc = Self {
             mission: MissionProtocol::new(
                 mission_items(&origin, &scenario),
@@ -802,6 +910,9 @@ impl FlightController {
             sensors: Estimator::new(SensorConfig::default(), &mut ChaCha8Rng::seed_from_u64(0)),
             sensor_rng: ChaCha8Rng::seed_from_u64(0),
             text_id: 0,
+            offboard_seen_ms: None,
+            of_loss_ms: 1000,
+            gripper_acks: Vec::new(),
             params,
             origin,
             sim,
@@ -1385,6 +1496,7 @@ impl FlightController {
             if !self.payload.falls.is_empty() {
                 self.check_impacts(out);
             }
+            self.send_due_gripper_acks(out);
             let now = self.time_ms();
             if let Some(d) = self.mission.next_deadline_ms() {
                 if now >= d {
@@ -1595,6 +1707,19 @@ impl FlightController {
             Mode::Loiter | Mode::Circle => self.loiter_nz(self.nav.loiter_centre, self.loiter_rad),
             Mode::Rtl => self.loiter_nz([0.0, 0.0], self.loiter_rad),
             Mode::Guided => {
+                if self.cfg.personality == Personality::Px4 && !self.offboard_signal() {
+                    // PX4's offboard-loss failsafe: COM_OBL_RC_ACT 0 (Position) without RC
+                    // falls back to Hold.
+                    out.push(Outgoing {
+                        msg: statustext(
+                            MavSeverity::MAV_SEVERITY_WARNING,
+                            "Failsafe activated: offboard signal lost",
+                        ),
+                        to: Dest::All,
+                    });
+                    self.set_mode(Mode::Loiter, out);
+                    return self.loiter_nz(self.nav.loiter_centre, self.loiter_rad);
+                }
                 if let Some(sp) = self.nav.setpoint {
                     let now = self.time_ms();
                     if self.guid_timeout_ms == 0 || now < sp.at_ms + self.guid_timeout_ms {
@@ -1700,13 +1825,54 @@ impl FlightController {
         }
         let changed = m != self.mode;
         self.mode = m;
-        if changed {
+        if changed && self.cfg.personality == Personality::ArduPlane {
             out.push(Outgoing {
                 msg: statustext(
                     MavSeverity::MAV_SEVERITY_INFO,
                     &format!("Mode {}", m.name()),
                 ),
                 to: Dest::All,
+            });
+        }
+    }
+
+    /// PX4: a setpoint arrived within COM_OF_LOSS_T (the OFFBOARD signal is present).
+    pub(crate) fn offboard_signal(&self) -> bool {
+        self.offboard_seen_ms
+            .is_some_and(|t| self.time_ms() <= t + self.of_loss_ms)
+    }
+
+    /// The personality's custom_mode of `m`.
+    pub fn custom_mode_of(&self, m: Mode) -> u32 {
+        match self.cfg.personality {
+            Personality::ArduPlane => m.custom_mode(),
+            Personality::Px4 => m.px4_custom_mode(),
+        }
+    }
+
+    /// PX4: the gripper acks now due (ACCEPTED after PD_GRIPPER_TO).
+    fn send_due_gripper_acks(&mut self, out: &mut Vec<Outgoing>) {
+        if self.gripper_acks.is_empty() {
+            return;
+        }
+        let now = self.time_ms();
+        let (due, wait): (Vec<_>, Vec<_>) =
+            self.gripper_acks.drain(..).partition(|(t, _)| *t <= now);
+        self.gripper_acks = wait;
+        for (_, from) in due {
+            out.push(Outgoing {
+                msg: MavMessage::COMMAND_ACK(mavlink::dialects::ardupilotmega::COMMAND_ACK_DATA {
+                    command: MavCmd::MAV_CMD_DO_GRIPPER,
+                    result: mavlink::dialects::ardupilotmega::MavResult::MAV_RESULT_ACCEPTED,
+                    progress: 0,
+                    result_param2: 0,
+                    target_system: from.system_id as u8,
+                    target_component: from.component_id,
+                }),
+                to: Dest::Sys {
+                    system_id: from.system_id,
+                    component_id: from.component_id,
+                },
             });
         }
     }

@@ -616,6 +616,21 @@ impl Params {
         Self { list }
     }
 
+    /// Adds what the PX4 personality has beyond the shared table: COM_OF_LOSS_T (s without
+    /// a setpoint before OFFBOARD fails safe; PX4's default 1 s).
+    pub fn add_px4(&mut self) {
+        self.list.push(Param {
+            name: "COM_OF_LOSS_T",
+            value: 1.0,
+            ty: F32,
+            writable: true,
+            min: 0.0,
+            max: 60.0,
+            strict: false,
+            doc: "PX4: seconds without an offboard setpoint before the failsafe (AUTO.LOITER)",
+        });
+    }
+
     /// Number of parameters.
     pub fn len(&self) -> usize {
         self.list.len()

@@ -25,7 +25,8 @@ use mavlink::dialects::ardupilotmega::{
     MavProtocolCapability, MavState, MavSysStatusSensor, MavSysStatusSensorExtended, MavType,
     MissionState, ATTITUDE_DATA, AUTOPILOT_VERSION_DATA, FENCE_STATUS_DATA,
     GLOBAL_POSITION_INT_DATA, GPS_GLOBAL_ORIGIN_DATA, GPS_RAW_INT_DATA, HEARTBEAT_DATA,
-    HOME_POSITION_DATA, MISSION_CURRENT_DATA, SYS_STATUS_DATA, VFR_HUD_DATA, WIND_DATA,
+    HOME_POSITION_DATA, MISSION_CURRENT_DATA, SYS_STATUS_DATA, VFR_HUD_DATA, WIND_COV_DATA,
+    WIND_DATA,
 };
 
 /// Message ids of the burst, in burst order.
@@ -166,6 +167,11 @@ impl FlightController {
         let n = self.streams.take_due(now_ms, &mut due);
         self.age_telemetry();
         for &id in &due[..n] {
+            // PX4 streams WIND_COV in WIND's slot, and no FENCE_STATUS.
+            let id = match (self.is_px4(), id) {
+                (true, 168) => 231,
+                (_, id) => id,
+            };
             if let Some(msg) = self.message(id) {
                 out.push(super::Outgoing {
                     msg,
@@ -203,14 +209,21 @@ impl FlightController {
             msg: self.vfr_hud(),
             to: super::Dest::All,
         });
-        out.push(super::Outgoing {
-            msg: self.wind(),
-            to: super::Dest::All,
-        });
-        out.push(super::Outgoing {
-            msg: self.fence_status(),
-            to: super::Dest::All,
-        });
+        if self.cfg.personality == super::Personality::Px4 {
+            out.push(super::Outgoing {
+                msg: self.wind_cov(),
+                to: super::Dest::All,
+            });
+        } else {
+            out.push(super::Outgoing {
+                msg: self.wind(),
+                to: super::Dest::All,
+            });
+            out.push(super::Outgoing {
+                msg: self.fence_status(),
+                to: super::Dest::All,
+            });
+        }
     }
 
     /// The message `id` as the vehicle would send it now, if it can produce it
@@ -223,8 +236,9 @@ impl FlightController {
             33 => self.global_position_int(),
             30 => self.attitude(),
             74 => self.vfr_hud(),
-            168 => self.wind(),
-            162 => self.fence_status(),
+            168 if !self.is_px4() => self.wind(),
+            162 if !self.is_px4() => self.fence_status(),
+            231 if self.is_px4() => self.wind_cov(),
             42 => self.mission_current_msg(),
             242 => self.home_position(),
             49 => MavMessage::GPS_GLOBAL_ORIGIN(GPS_GLOBAL_ORIGIN_DATA {
@@ -238,13 +252,24 @@ impl FlightController {
         })
     }
 
-    /// HEARTBEAT as ArduPlane sends it.
+    /// HEARTBEAT as ArduPlane (or, with the PX4 personality, PX4) sends it.
     pub fn heartbeat(&self) -> MavMessage {
+        let px4 = self.cfg.personality == super::Personality::Px4;
+        let base = match (px4, self.armed) {
+            (false, true) => 217,
+            (false, false) => 81,
+            (true, true) => 157,
+            (true, false) => 29,
+        };
         MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-            custom_mode: self.mode.custom_mode(),
+            custom_mode: self.custom_mode_of(self.mode),
             mavtype: MavType::MAV_TYPE_FIXED_WING,
-            autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-            base_mode: MavModeFlag::from_bits_retain(if self.armed { 217 } else { 81 }),
+            autopilot: if px4 {
+                MavAutopilot::MAV_AUTOPILOT_PX4
+            } else {
+                MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA
+            },
+            base_mode: MavModeFlag::from_bits_retain(base),
             system_status: if self.armed {
                 MavState::MAV_STATE_ACTIVE
             } else {
@@ -385,6 +410,36 @@ impl FlightController {
         })
     }
 
+    /// The stream slot a requested message id sets (SET_MESSAGE_INTERVAL): PX4's WIND_COV
+    /// is WIND's slot, and PX4 has no WIND or FENCE_STATUS stream.
+    pub(super) fn stream_slot(&self, id: u32) -> Option<u32> {
+        match (self.is_px4(), id) {
+            (true, 231) => Some(168),
+            (true, 168 | 162) => None,
+            (_, id) => Some(id),
+        }
+    }
+
+    fn is_px4(&self) -> bool {
+        self.cfg.personality == super::Personality::Px4
+    }
+
+    /// PX4's wind estimate: where the air moves to (NED), of the same instant as WIND's.
+    fn wind_cov(&self) -> MavMessage {
+        let w = self.seen().sensed.wind_ne_m_s;
+        MavMessage::WIND_COV(WIND_COV_DATA {
+            time_usec: self.time_ms() * 1000,
+            wind_x: w[0] as f32,
+            wind_y: w[1] as f32,
+            wind_z: 0.0,
+            var_horiz: 0.1,
+            var_vert: 0.1,
+            wind_alt: f32::NAN,
+            horiz_accuracy: 0.0,
+            vert_accuracy: 0.0,
+        })
+    }
+
     pub(super) fn fence_status(&self) -> MavMessage {
         MavMessage::FENCE_STATUS(FENCE_STATUS_DATA {
             breach_time: self.fence.breach_time_ms,
@@ -448,8 +503,12 @@ impl FlightController {
             | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_MAVLINK2
             | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
             | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
-            | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
-            | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_GRIPPER;
+            | MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_GRIPPER
+            | if self.is_px4() {
+                MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+            } else {
+                MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+            };
         MavMessage::AUTOPILOT_VERSION(AUTOPILOT_VERSION_DATA {
             capabilities: caps,
             uid: 0x5359_4452_4f50, // "SKYDROP"-ish, stable
