@@ -97,12 +97,13 @@ EARTH_R = 6378137.0
 WGS84_E2 = 6.69437999014e-3
 
 
-def release_from_tlog(tlog, up_delay_s):
+def release_from_tlog(tlog, up_delay_s, accept=(0,)):
     """The vehicle's state when the accepted release command reached it, from the flight's
     tlog: (n, e, h, vn, ve, vd) with n, e from the vehicle's home (HOME_POSITION), and how
     long after its newest fix (ms). `up_delay_s`: wall time from the send to the vehicle
-    beyond the fixes' own least delivery delay. None when the tlog holds no accepted
-    release."""
+    beyond the fixes' own least delivery delay; `accept`: the COMMAND_ACK results that mean
+    the payload left (ArduPlane ACCEPTED; PX4's payload deliverer IN_PROGRESS first). None
+    when the tlog holds no accepted release."""
     from pymavlink import mavutil
     m = mavutil.mavlink_connection(tlog)
     fixes, sends, ack, home = [], [], None, None
@@ -120,7 +121,7 @@ def release_from_tlog(tlog, up_delay_s):
             home = (msg.latitude / 1e7, msg.longitude / 1e7)
         elif ty == "COMMAND_LONG" and msg.command == 211 and src != 1:
             sends.append(w)
-        elif (ty == "COMMAND_ACK" and msg.command == 211 and src == 1 and msg.result == 0
+        elif (ty == "COMMAND_ACK" and msg.command == 211 and src == 1 and msg.result in accept
               and ack is None):
             ack = w
     sends = [s for s in sends if ack is not None and s <= ack]

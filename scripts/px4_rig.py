@@ -59,6 +59,12 @@ class Px4:
         self.t_hb = 0.0
         self.stream = None
         self.texts = []
+        self.tlog = None  # a file: every message received is written to it (tlog format)
+
+    def record(self, path):
+        """Writes every message received from now on to `path` as a tlog (pymavlink's UDP
+        link does not honour setup_logfile)."""
+        self.tlog = open(path, "wb")
 
     def pump(self, seconds, until=None):
         end = time.time() + seconds
@@ -72,6 +78,8 @@ class Px4:
                 self.stream()
                 t_sp = now
             msg = self.m.recv_match(blocking=True, timeout=0.02)
+            if msg is not None and self.tlog is not None and msg.get_type() != "BAD_DATA":
+                self.tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + msg.get_msgbuf())
             if msg is not None:
                 t = msg.get_type()
                 if t == "HEARTBEAT" and msg.autopilot == mav.MAV_AUTOPILOT_PX4:

@@ -585,6 +585,27 @@ pub struct FilePoint {
 }
 
 impl ScenarioFile {
+    /// The file of a scenario (what `skydrop-sitl --write-scenario` writes): its airspeed,
+    /// height, start pose, target and threats; the wind is left to the simulator.
+    pub fn of_scenario(s: &Scenario) -> Self {
+        Self {
+            preset: s.preset,
+            airspeed_m_s: s.airspeed_m_s,
+            alt_m: s.alt_m,
+            start: FileStart {
+                n: s.start.n,
+                e: s.start.e,
+                course_deg: s.start.psi.to_degrees(),
+            },
+            target: FilePoint {
+                n: s.target[0],
+                e: s.target[1],
+            },
+            threats: s.threats.clone(),
+            wind_ne_m_s: None,
+        }
+    }
+
     /// Parses and checks a scenario file's text; `path` only names it in errors.
     pub fn parse(text: &str, path: &str) -> Result<Self, ScenarioError> {
         let f: ScenarioFile = toml::from_str(text).map_err(|e| ScenarioError::Parse {

@@ -35,8 +35,8 @@ fn free_udp_port() -> u16 {
         .port()
 }
 
-#[test]
-fn pymavlink_peer_against_the_binary() {
+/// Runs `tests/peers/<script>` against a real-time `skydrop-sitl` started with `args`.
+fn peer_against_the_binary(script: &str, args: &[&str]) {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
     let python = std::env::var_os("SKYDROP_PYTHON")
         .map(PathBuf::from)
@@ -59,7 +59,8 @@ fn pymavlink_peer_against_the_binary() {
     let port = free_tcp_port();
     let out = free_udp_port();
     let child = Command::new(env!("CARGO_BIN_EXE_skydrop-sitl"))
-        .args(["--preset", "small", "--seed", "5", "--speedup", "1"])
+        .args(["--preset", "small", "--seed", "5"])
+        .args(args)
         .args([
             "--tcp",
             &format!("127.0.0.1:{port}"),
@@ -81,11 +82,23 @@ fn pymavlink_peer_against_the_binary() {
         std::thread::sleep(Duration::from_millis(50));
     }
     let st = Command::new(&python)
-        .arg(root.join("tests/peers/sitl_peer.py"))
+        .arg(root.join("tests/peers").join(script))
         .arg(format!("tcp:127.0.0.1:{port}"))
         .env("MAVLINK20", "1")
         .env("MAVLINK_DIALECT", "ardupilotmega")
         .status()
-        .expect("run sitl_peer.py");
-    assert!(st.success(), "tests/peers/sitl_peer.py failed ({st})");
+        .unwrap_or_else(|e| panic!("run {script}: {e}"));
+    assert!(st.success(), "tests/peers/{script} failed ({st})");
+}
+
+#[test]
+fn pymavlink_peer_against_the_binary() {
+    peer_against_the_binary("sitl_peer.py", &["--speedup", "1"]);
+}
+
+/// The PX4 personality as a MAVSDK / QGC user meets it (tests/peers/px4_peer.py), sped up
+/// 4x so the offboard-loss failsafe (1 s of vehicle time) comes quickly.
+#[test]
+fn pymavlink_peer_against_the_px4_personality() {
+    peer_against_the_binary("px4_peer.py", &["--speedup", "4", "--personality", "px4"]);
 }

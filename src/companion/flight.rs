@@ -235,10 +235,15 @@ impl Flight<'_> {
                     .command(cmd_id(MAV_CMD_USER_2), [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
                     .await;
                 if let Some(k) = self.kin() {
+                    // It answers with a burst of the same time (its wind message ends it).
                     let sp = self.setpoint_for(&k, 0.0);
-                    if !self.step(&sp).await {
-                        return false;
-                    }
+                    self.s.send(&sp).await;
+                    let wind = self.autopilot.wind_message_id();
+                    self.s
+                        .wait_for(Duration::from_secs(3), |m| {
+                            mavlink::Message::message_id(m) == wind
+                        })
+                        .await;
                 }
             } else {
                 let until = Instant::now() + Duration::from_secs(1);

@@ -77,6 +77,10 @@ struct Cli {
     /// parameters, the payload deliverer's gripper acks).
     #[arg(long, value_enum, default_value = "ardupilot")]
     personality: PersonalityArg,
+    /// Write the scenario it would fly (`--seed`'s, or `--scenario`'s) to this TOML file, in
+    /// the `--scenario` / `skydrop fly --mission` format, and exit.
+    #[arg(long, value_name = "FILE.toml")]
+    write_scenario: Option<PathBuf>,
 }
 
 /// `--personality`.
@@ -214,6 +218,20 @@ fn main() -> anyhow::Result<()> {
         ),
     };
 
+    if let Some(path) = &cli.write_scenario {
+        let f = skydrop_sitl::scenario::ScenarioFile::of_scenario(&scenario);
+        let text = format!(
+            "# skydrop scenario: preset {}, seed {} (skydrop-sitl --write-scenario)\n{}",
+            scenario.preset,
+            scenario.seed,
+            toml::to_string(&f).unwrap_or_default()
+        );
+        if let Err(e) = std::fs::write(path, text) {
+            usage_exit(format!("cannot write {}: {e}", path.display()));
+        }
+        eprintln!("wrote {}", path.display());
+        return Ok(());
+    }
     let mut cfg = ServerConfig::new(fc, scenario);
     if !cli.tcp.is_empty() {
         cfg.tcp = cli.tcp.clone();

@@ -1907,3 +1907,5 @@ pub fn roll_quaternion(roll: f64) -> [f32; 4] {
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_px4;
