@@ -11,20 +11,22 @@
 //! companion's [`Download`], and release mid-period with MAV_CMD_USER_2 exactly as `fly`
 //! does; so the same seed and actions give bit-identical observations, rewards and flags.
 
-use crate::companion::{setpoint, SetpointForm};
+use crate::autopilot::Autopilot;
+use crate::companion::{path_setpoint, setpoint, SetpointForm};
 use crate::latency::{Clock, LatencyEstimator, LinkLatency};
 use crate::link::Conn;
 use crate::mdp::{
     self, derive, Derived, Kinematics, MissionGeom, ObsSpec, Outcome, RewardParams, Task,
 };
 use crate::mission::{
-    self, command_long, Download, Failsafes, Mission, Next, Rules, StepPlan, DOWNLOAD_TRIES,
+    self, cmd_id, command_long, Download, Failsafes, Mission, Next, Rules, StepPlan,
+    DOWNLOAD_TRIES, MAV_CMD_USER_2,
 };
 use crate::telemetry::{ImpactReport, Telemetry};
 use crate::wind::WindEstimator;
 use mavlink::dialects::ardupilotmega::*;
 use mavlink::MavHeader;
-use skydrop_sitl::fc::{FcConfig, FlightController, Outgoing};
+use skydrop_sitl::fc::{FcConfig, FlightController, Outgoing, Personality};
 use skydrop_sitl::preset::{Preset, PresetConfig};
 use skydrop_sitl::scenario::{SimParams, StartKind};
 use std::collections::VecDeque;
@@ -81,12 +83,22 @@ pub struct MemPort {
 }
 
 impl MemPort {
-    /// A lockstep vehicle of `preset` with simulator parameters `sim`.
+    /// A lockstep vehicle of `preset` with simulator parameters `sim`, as ArduPlane.
     pub fn new(preset: &PresetConfig, sim: &SimParams) -> Self {
+        Self::with_personality(preset, sim, Personality::ArduPlane)
+    }
+
+    /// [`MemPort::new`] presenting itself as `personality`.
+    pub fn with_personality(
+        preset: &PresetConfig,
+        sim: &SimParams,
+        personality: Personality,
+    ) -> Self {
         let mut cfg = FcConfig::new(preset.preset);
         cfg.preset = preset.clone();
         cfg.sim = sim.clone();
         cfg.lockstep = true;
+        cfg.personality = personality;
         let sc = cfg.generate(0, StartKind::Guidance);
         Self {
             fc: FlightController::new(cfg, sc),
@@ -346,6 +358,10 @@ pub struct EnvConfig {
     /// recomputed ([`MissionGeom::follow`]); `live-mean` the same in the filtered mean wind;
     /// `cached`: both read once at the reset.
     pub impact_model: ImpactModel,
+    /// The autopilot the offline vehicle presents itself as (a link SITL has its own): the
+    /// env flies PX4 as `fly` does (OFFBOARD entered with a setpoint, path setpoints,
+    /// WIND_COV, the gripper's IN_PROGRESS).
+    pub personality: Personality,
 }
 
 impl EnvConfig {
@@ -365,6 +381,7 @@ impl EnvConfig {
             release_lead_ms: 0.0,
             link_latency: LinkLatency::Fixed(0.0),
             impact_model: ImpactModel::Cached,
+            personality: Personality::ArduPlane,
         }
     }
 }
@@ -426,6 +443,8 @@ pub struct Env<P: Port> {
     /// The episode's wind estimate (`impact_model` estimated; kept for every model, so eval
     /// can report its error).
     wind_est: WindEstimator,
+    /// The altitude PX4 path setpoints hold, m AMSL (the reset's).
+    hold_alt_amsl_m: f64,
 }
 
 /// The offline environment.
@@ -436,7 +455,7 @@ pub type LinkEnv = Env<SocketPort>;
 impl OfflineEnv {
     /// An offline environment: the flight controller behind an in-memory queue.
     pub fn offline(cfg: EnvConfig) -> Self {
-        let port = MemPort::new(&cfg.preset, &cfg.sim);
+        let port = MemPort::with_personality(&cfg.preset, &cfg.sim, cfg.personality);
         Env::new(port, cfg)
     }
 }
@@ -468,6 +487,7 @@ impl<P: Port> Env<P> {
             wind_mean: mdp::MeanWind::new(mdp::WIND_MEAN_TAU_S),
             latency: LatencyEstimator::new(Clock::Vehicle, 1, OWN.system_id as u8),
             wind_est: WindEstimator::new(),
+            hold_alt_amsl_m: 0.0,
         }
     }
 
@@ -672,9 +692,28 @@ impl<P: Port> Env<P> {
         }
         let items = self.download(MavMissionType::MAV_MISSION_TYPE_MISSION)?;
         let fence = self.download(MavMissionType::MAV_MISSION_TYPE_FENCE)?;
-        let r = self.command(MavCmd::MAV_CMD_DO_SET_MODE, [1.0, 15.0, 0.0])?;
+        let ap = self.tel.autopilot_seen.unwrap_or_default();
+        self.tel.autopilot = ap;
+        if ap == Autopilot::Px4 {
+            // As `fly`: OFFBOARD only with a setpoint stream, so one wings-level path
+            // setpoint first, acting without advancing (MAV_CMD_USER_2 k = 0).
+            self.command(cmd_id(MAV_CMD_USER_2), [0.0, 1.0, 0.0])?;
+            self.hold_alt_amsl_m = self.tel.fix.map_or(0.0, |f| f64::from(f.alt_mm) / 1000.0);
+            let k = self
+                .tel
+                .kinematics()
+                .ok_or_else(|| EnvError::Vehicle("no position".into()))?;
+            let sp = self.setpoint_msg(&k, 0.0);
+            self.port.send(&sp)?;
+            self.wait_burst_at()?;
+        }
+        let p = ap.set_mode_params(ap.commanding_mode());
+        let r = self.command(MavCmd::MAV_CMD_DO_SET_MODE, [p[0], p[1], p[2]])?;
         if r != MavResult::MAV_RESULT_ACCEPTED {
-            return Err(EnvError::Vehicle(format!("GUIDED refused: {r:?}")));
+            return Err(EnvError::Vehicle(format!(
+                "{} refused: {r:?}",
+                ap.mode_name(ap.commanding_mode())
+            )));
         }
         let home = self
             .tel
@@ -795,13 +834,7 @@ impl<P: Port> Env<P> {
         }
         let k = self.k;
         let nz = m.act(action, k.time_ms);
-        let sp = setpoint(
-            self.target,
-            SetpointForm::Bank,
-            nz,
-            k.groundspeed(),
-            k.time_ms as u32,
-        );
+        let sp = self.setpoint_msg(&k, nz);
         let before = self.tel.time_ms();
         let mut end = None;
         let mut release_err = None;
@@ -879,7 +912,8 @@ impl<P: Port> Env<P> {
             return Ok(rep);
         }
         let r = self.command(MavCmd::MAV_CMD_DO_GRIPPER, [1.0, 0.0, 0.0])?;
-        if r != MavResult::MAV_RESULT_ACCEPTED {
+        // PX4's payload deliverer: IN_PROGRESS as the payload leaves.
+        if r != MavResult::MAV_RESULT_ACCEPTED && r != MavResult::MAV_RESULT_IN_PROGRESS {
             return Err(EnvError::Vehicle(format!("DO_GRIPPER refused: {r:?}")));
         }
         let fall_s = self.geom().map_or(60.0, |g| g.fall.fall_time_s);
@@ -900,6 +934,39 @@ impl<P: Port> Env<P> {
             );
             self.port.send(&m)?;
             self.wait_burst(before)?;
+        }
+    }
+
+    /// The turn setpoint for `nz` from state `k`: ArduPlane's bank, PX4's path (as `fly`).
+    fn setpoint_msg(&self, k: &Kinematics, nz: f64) -> MavMessage {
+        match (self.tel.autopilot, self.tel.home) {
+            (Autopilot::Px4, Some(home)) => path_setpoint(
+                self.target,
+                &home,
+                k,
+                self.hold_alt_amsl_m,
+                nz,
+                k.time_ms as u32,
+            ),
+            _ => setpoint(
+                self.target,
+                SetpointForm::Bank,
+                nz,
+                k.groundspeed(),
+                k.time_ms as u32,
+            ),
+        }
+    }
+
+    /// Waits for a burst that ends with the wind message, of any time (a setpoint that did
+    /// not advance the vehicle).
+    fn wait_burst_at(&mut self) -> Result<(), EnvError> {
+        let wind = self.tel.autopilot.wind_message_id();
+        loop {
+            let m = self.recv()?;
+            if mavlink::Message::message_id(&m) == wind {
+                return Ok(());
+            }
         }
     }
 

@@ -592,6 +592,7 @@ pub fn run(
                 release_lead_ms: lead_ms,
                 link_latency: link,
                 impact_model: c.impact_model,
+                personality: Default::default(),
             })?;
             let s = &e.summary;
             let count = |o: Outcome| s.failures.get(&o).copied().unwrap_or(0);

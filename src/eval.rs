@@ -94,6 +94,9 @@ pub struct EvalConfig {
     pub link_latency: crate::latency::LinkLatency,
     /// The impact predictor (`--impact-model`, as `fly`).
     pub impact_model: crate::env::ImpactModel,
+    /// The autopilot the offline vehicle presents itself as (`--personality`); a link
+    /// SITL has its own.
+    pub personality: skydrop_sitl::fc::Personality,
 }
 
 /// Errors of an evaluation (all exit 3 but [`EvalError::Usage`]).
@@ -451,6 +454,7 @@ fn env_config(c: &EvalConfig) -> EnvConfig {
     e.release_lead_ms = c.release_lead_ms;
     e.link_latency = c.link_latency;
     e.impact_model = c.impact_model;
+    e.personality = c.personality;
     if c.task == EvalTask::Mission {
         e.failsafes = Some(crate::mission::Failsafes {
             threat_margin_m: 0.0,

@@ -150,6 +150,7 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
             release_lead_ms: 0.0,
             link_latency: LinkLatency::Auto,
             impact_model: live,
+            personality: Default::default(),
         })
         .expect("evaluated");
         let row = &e.rows[0];

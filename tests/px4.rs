@@ -192,3 +192,48 @@ async fn a_pilot_switching_px4_to_hold_is_a_pilot_override() {
     let _ = stop.send(());
     let _ = srv.await;
 }
+
+/// The offline env as PX4 (`eval --personality px4`) and `fly` against a lockstep PX4 SITL
+/// are one flight, to the bit, as they are with ArduPlane (tests/one_flight.rs).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_offline_px4_mission_and_the_px4_flight_are_the_same_flight() {
+    use skydrop::eval::{evaluate, EvalConfig, EvalTask, PolicySource};
+    use skydrop::expert::Guide;
+    let seed = 7_000_011u64;
+    let (server, udp, _) = px4_sitl(seed, true, 1.0).await;
+    let (stop, srv) = spawn(server);
+    let (mut g, mut a) = experts();
+    let r = fly(open(udp).await, &config(seed), Some(true), &mut g, &mut a)
+        .await
+        .expect("flown");
+    let _ = stop.send(());
+    let _ = srv.await;
+    let c = config(seed);
+    let e = evaluate(&EvalConfig {
+        task: EvalTask::Mission,
+        preset: Preset::Small,
+        policy: PolicySource::Expert(Guide::Expert),
+        episodes: 1,
+        seed_base: seed,
+        link: None,
+        threads: 1,
+        tracks: 1,
+        tangent_margin: 1.0,
+        sim: Default::default(),
+        release_lead_ms: 0.0,
+        link_latency: c.link_latency,
+        impact_model: c.impact_model,
+        personality: Personality::Px4,
+    })
+    .expect("evaluated");
+    let row = &e.rows[0];
+    let track = &e.tracks.episodes[0].track;
+    assert_eq!(r.track.len() + 1, track.len());
+    for (i, (p, q)) in r.track.iter().zip(track).enumerate() {
+        assert!(p.n == q[0] && p.e == q[1], "step {i}: {p:?} vs {q:?}");
+    }
+    assert_eq!(r.result.reported_impact_error_m, row.real_impact_error_m);
+    assert_eq!(r.result.flight_time_s, row.flight_time_s);
+    assert_eq!(r.result.outcome, row.outcome);
+    assert!(r.result.success);
+}

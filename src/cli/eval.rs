@@ -76,6 +76,11 @@ pub struct EvalArgs {
     /// --policy tangent: the margin round every threat, in turn radii at N_z max (default 1).
     #[arg(long)]
     pub tangent_margin: Option<f64>,
+    /// The offline vehicle's autopilot: `ardupilot` (ArduPlane, the default) or `px4` (flown
+    /// as `fly` flies PX4: OFFBOARD, path setpoints, WIND_COV). A `--link` SITL has its own
+    /// (`skydrop-sitl --personality`).
+    #[arg(long, value_enum, default_value = "ardupilot")]
+    pub personality: crate::cli::AutopilotFamilyArg,
 }
 
 fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, CliError> {
@@ -181,6 +186,10 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
         release_lead_ms: a.release_lead_ms as f64,
         link_latency: a.link_latency_ms,
         impact_model: a.impact_model,
+        personality: match a.personality {
+            crate::cli::AutopilotFamilyArg::Ardupilot => skydrop_sitl::fc::Personality::ArduPlane,
+            crate::cli::AutopilotFamilyArg::Px4 => skydrop_sitl::fc::Personality::Px4,
+        },
     };
     let r = crate::eval::evaluate(&c).map_err(|e| CliError::Coded {
         message: e.to_string(),

@@ -81,6 +81,15 @@ pub enum SetpointArg {
     Path,
 }
 
+/// `eval --personality`: the offline vehicle's autopilot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum AutopilotFamilyArg {
+    /// ArduPlane.
+    Ardupilot,
+    /// PX4 fixed-wing.
+    Px4,
+}
+
 /// `fly --autopilot`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum AutopilotArg {
