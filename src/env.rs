@@ -445,6 +445,10 @@ pub struct Env<P: Port> {
     wind_est: WindEstimator,
     /// The altitude PX4 path setpoints hold, m AMSL (the reset's).
     hold_alt_amsl_m: f64,
+    /// The episode's WIND samples (the drop's odds).
+    wind_samples: crate::odds::WindSamples,
+    /// The odds predicted at the episode's release.
+    release_odds: Option<crate::odds::DropOdds>,
 }
 
 /// The offline environment.
@@ -488,7 +492,14 @@ impl<P: Port> Env<P> {
             latency: LatencyEstimator::new(Clock::Vehicle, 1, OWN.system_id as u8),
             wind_est: WindEstimator::new(),
             hold_alt_amsl_m: 0.0,
+            wind_samples: crate::odds::WindSamples::new(),
+            release_odds: None,
         }
+    }
+
+    /// The odds predicted at this episode's release ([`crate::odds`]), once released.
+    pub fn release_odds(&self) -> Option<crate::odds::DropOdds> {
+        self.release_odds
     }
 
     /// The observation dimension.
@@ -744,6 +755,8 @@ impl<P: Port> Env<P> {
         let mut m = Mission::new(geom, rules, Some(task), &k);
         self.wind_mean = mdp::MeanWind::new(mdp::WIND_MEAN_TAU_S);
         self.wind_est = WindEstimator::new();
+        self.wind_samples = crate::odds::WindSamples::new();
+        self.release_odds = None;
         self.follow(&mut m.geom, &k);
         self.k_tel = k;
         let k = m.seen(&k);
@@ -759,6 +772,7 @@ impl<P: Port> Env<P> {
     fn follow(&mut self, g: &mut MissionGeom, k: &Kinematics) {
         if let Some(t) = self.tel.wind_time_ms {
             self.wind_mean.update(self.tel.wind_ne, t);
+            self.wind_samples.push(t, self.tel.wind_ne);
         }
         self.wind_est.update(
             k.time_ms,
@@ -868,6 +882,9 @@ impl<P: Port> Env<P> {
             .ok_or_else(|| EnvError::Vehicle("no position".into()))?;
         let kt = self.k_tel;
         self.follow(&mut m.geom, &kt);
+        if release_err.is_some() {
+            self.release_odds = Some(crate::odds::of_release(&self.wind_samples, &kt, &m.geom));
+        }
         m.rules.link_latency_ms = self.cfg.link_latency.compensate_ms(&self.latency, 1.0);
         let k2 = m.seen(&self.k_tel);
         let d2 = derive(&k2, &m.geom);

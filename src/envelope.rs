@@ -1331,6 +1331,8 @@ mod tests {
             latency_measured_p95_ms: None,
             latency_compensated_ms: 0.0,
             wind_error_at_release_m_s: None,
+            predicted_p_hit: None,
+            predicted_cep50_m: None,
         }
     }
 

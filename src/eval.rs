@@ -423,6 +423,8 @@ fn fly_episode<P: Port>(
         latency_measured_p95_ms: lat.measured_p95,
         latency_compensated_ms: lat.compensated,
         wind_error_at_release_m_s: wind_error,
+        predicted_p_hit: release.and(env.release_odds()).map(|o| o.p_hit),
+        predicted_cep50_m: release.and(env.release_odds()).map(|o| o.cep50_m),
     };
     let track = keep_track.then(|| {
         let g = env.geom();
@@ -670,6 +672,12 @@ pub fn table(s: &EvalSummary, wall_s: f64) -> String {
             p(Some(c)),
             p(Some(r))
         ));
+    }
+    if let Some(c) = &s.hit_calibration {
+        if c.bins.iter().any(|b| b.count > 0) {
+            t.push_str("hit_calibration            predicted P(hit) against the hit rate\n");
+            t.push_str(&c.lines());
+        }
     }
     if let Some(w) = &s.wind_error_at_release_m_s {
         t.push_str(&format!(

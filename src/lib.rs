@@ -10,6 +10,7 @@
 //! - [`telemetry`]: vehicle state in local NED from what the autopilot sends.
 //! - [`mission`]: the mission written once (download, geometry, decision marks, lockstep step
 //!   plan, simulator commands, impact deadline, verdict), driven by the fly loop and the envs.
+//! - [`odds`]: the odds of a drop (predicted impact distribution, P(hit), calibration).
 //! - [`mdp`]: observations (Eq. 10-11), rewards (Eq. 13, 18-28), terminations, the release instant.
 //! - [`policy`]: model cards, the learned actor, the expert behind one trait.
 //! - [`shipped`]: where the shipped models are (beside the executable, else built in).
@@ -39,6 +40,7 @@ pub mod latency;
 pub mod link;
 pub mod mdp;
 pub mod mission;
+pub mod odds;
 pub mod output;
 pub mod per;
 pub mod policy;

@@ -434,6 +434,10 @@ pub struct EvalSummary {
     /// mean wind, m/s (offline only: absent over a link, where the truth is unknown).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub wind_error_at_release_m_s: Option<MedianP95>,
+    /// Task `mission`: the predicted P(hit) of the releases in ten bins against the observed
+    /// hit rate (a hit: the real impact within R_fine).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hit_calibration: Option<crate::odds::Calibration>,
     /// The companion's settings flown: `impact_model`, `link_latency_ms`, `release_lead_ms`.
     #[serde(flatten)]
     pub companion: CompanionSettings,
@@ -472,6 +476,13 @@ impl EvalSummary {
         let mission = meta.task == "mission";
         let real = mission.then(|| percentiles(&real_v));
         let radii = MedianP95::of(&real_v);
+        let r_fine = meta.preset.config().r_fine_m;
+        let hit_calibration = mission.then(|| {
+            crate::odds::Calibration::of(
+                rows.iter()
+                    .filter_map(|r| Some((r.predicted_p_hit?, r.real_impact_error_m? <= r_fine))),
+            )
+        });
         Self {
             task: meta.task,
             preset: meta.preset,
@@ -494,6 +505,7 @@ impl EvalSummary {
             real_impact_cep50_m: radii.median.filter(|_| mission),
             real_impact_r95_m: radii.p95.filter(|_| mission),
             wind_error_at_release_m_s: wind_error,
+            hit_calibration,
             companion: meta.companion,
             sim: meta.sim,
         }
@@ -611,10 +623,17 @@ pub struct EpisodeRow {
     /// mean wind, m/s (offline only, where the truth is known; empty without a release).
     #[serde(default)]
     pub wind_error_at_release_m_s: Option<f64>,
+    /// The probability of a hit (within R_fine) the companion predicted at the release
+    /// ([`crate::odds`]); empty without a release.
+    #[serde(default)]
+    pub predicted_p_hit: Option<f64>,
+    /// The CEP50 it predicted at the release, m.
+    #[serde(default)]
+    pub predicted_cep50_m: Option<f64>,
 }
 
 /// Column names of `episodes.csv`, in order.
-pub const EPISODE_CSV_COLUMNS: [&str; 24] = [
+pub const EPISODE_CSV_COLUMNS: [&str; 26] = [
     "episode",
     "seed",
     "outcome",
@@ -639,6 +658,8 @@ pub const EPISODE_CSV_COLUMNS: [&str; 24] = [
     "latency_measured_p95_ms",
     "latency_compensated_ms",
     "wind_error_at_release_m_s",
+    "predicted_p_hit",
+    "predicted_cep50_m",
 ];
 
 /// Streaming writer of `episodes.csv`: the header with the first row, then one row per
@@ -975,6 +996,8 @@ mod tests {
             latency_measured_p95_ms: None,
             latency_compensated_ms: 0.0,
             wind_error_at_release_m_s: None,
+            predicted_p_hit: None,
+            predicted_cep50_m: None,
         }
     }
 

@@ -1,0 +1,541 @@
+//! The odds of a drop (issue 39): the impact distribution predicted at the release, from the
+//! wind the vehicle reported during the flight.
+//!
+//! The model (per axis, the two axes alike and independent): the reported wind is a true
+//! mean μ plus a gust g, a Gauss-Markov process with standard deviation σ and correlation
+//! time τ, which goes on through the fall (skydrop-sitl's SIM_GUST_FALL evolving; real air).
+//! The payload drifts with the air: over a fall of T seconds the gust moves it by
+//! D = ∫ g dt, whose mean given the gust at the release g0 is k1 g0, k1 = τ (1 - e^(-T/τ)),
+//! and whose variance is Q = σ² τ² (2T/τ - 3 + 4 e^(-T/τ) - e^(-2T/τ)) (≈ σ² 2τT for
+//! T >> τ). The predictor aimed with a wind w (the `--impact-model`'s: the low-pass mean,
+//! the newest WIND, the reset's, or the companion's estimate), so the impact lands at the
+//! predicted point plus O = D + (μ - w) T. The companion estimates σ and τ from the flight's
+//! WIND samples (their spread about their average, the lag-one correlation of successive
+//! samples), and μ by their average A, whose error ε has the variance of an average of a
+//! Gauss-Markov series ([`WindSamples::mean_estimate`]); with g0 = WIND_now - A + ε:
+//! O = k1 (WIND_now - A) + (A - w) T + (D - k1 g0) + (k1 - T) ε, a mean offset and a spread
+//! σ_O² = Q + (k1 - T)² Var ε. The miss distance is then Rice distributed about the target,
+//! which gives P(hit) = P(miss <= R_fine), CEP50 and R95.
+//!
+//! Not modelled: GPS and airspeed errors, the release timing, the payload's own response to
+//! a changing wind (it is taken to move with the air), a mean wind that shifts. The
+//! calibration tables of `eval` show how well the numbers hold.
+
+/// The odds of one release.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DropOdds {
+    /// Probability that the payload lands within R_fine of the target.
+    pub p_hit: f64,
+    /// Radius about the target holding half the impacts, m.
+    pub cep50_m: f64,
+    /// Radius about the target holding 95 % of the impacts, m.
+    pub r95_m: f64,
+    /// Mean impact point minus the target, north, m.
+    pub mean_offset_n_m: f64,
+    /// Mean impact point minus the target, east, m.
+    pub mean_offset_e_m: f64,
+    /// Standard deviation of the impact point per axis, m.
+    pub sigma_m: f64,
+    /// The gust's standard deviation per axis as estimated from the flight's WIND, m/s.
+    pub gust_std_m_s: f64,
+    /// The gust's correlation time as estimated, s.
+    pub gust_tau_s: f64,
+}
+
+/// The flight's WIND samples (vehicle ms, where the air moves to N, E m/s), in order.
+#[derive(Debug, Clone, Default)]
+pub struct WindSamples {
+    samples: Vec<(u64, [f64; 2])>,
+}
+
+/// Correlation times an estimate is held to, s.
+const TAU_RANGE_S: [f64; 2] = [0.5, 120.0];
+
+impl WindSamples {
+    /// An empty record.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Records the WIND reported at `time_ms` (ignored unless newer than the last, and
+    /// finite).
+    pub fn push(&mut self, time_ms: u64, wind_ne: [f64; 2]) {
+        if !(wind_ne[0].is_finite() && wind_ne[1].is_finite()) {
+            return;
+        }
+        if self.samples.last().is_some_and(|&(t, _)| time_ms <= t) {
+            return;
+        }
+        self.samples.push((time_ms, wind_ne));
+    }
+
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.samples.len()
+    }
+
+    /// True without samples.
+    pub fn is_empty(&self) -> bool {
+        self.samples.is_empty()
+    }
+
+    /// The newest sample.
+    pub fn last(&self) -> Option<[f64; 2]> {
+        self.samples.last().map(|s| s.1)
+    }
+
+    /// (σ per axis m/s, τ s) of the gust: the samples' spread about their average, and the
+    /// lag-one correlation of successive residuals at their median spacing. (0, τ_min)
+    /// with fewer than three samples or no spread.
+    pub fn gust(&self) -> (f64, f64) {
+        let n = self.samples.len();
+        if n < 3 {
+            return (0.0, TAU_RANGE_S[0]);
+        }
+        let mut avg = [0.0; 2];
+        for (_, w) in &self.samples {
+            avg[0] += w[0] / n as f64;
+            avg[1] += w[1] / n as f64;
+        }
+        let r: Vec<[f64; 2]> = self
+            .samples
+            .iter()
+            .map(|(_, w)| [w[0] - avg[0], w[1] - avg[1]])
+            .collect();
+        let ss: f64 = r.iter().map(|x| x[0] * x[0] + x[1] * x[1]).sum();
+        let var = ss / (2.0 * (n as f64 - 1.0));
+        if var <= 1e-12 {
+            return (0.0, TAU_RANGE_S[0]);
+        }
+        let (mut num, mut den) = (0.0, 0.0);
+        for i in 1..n {
+            num += r[i][0] * r[i - 1][0] + r[i][1] * r[i - 1][1];
+            den += r[i - 1][0] * r[i - 1][0] + r[i - 1][1] * r[i - 1][1];
+        }
+        let mut dts: Vec<f64> = self
+            .samples
+            .windows(2)
+            .map(|w| (w[1].0 - w[0].0) as f64 / 1000.0)
+            .collect();
+        dts.sort_by(f64::total_cmp);
+        let dt = dts[dts.len() / 2];
+        let rho = if den > 0.0 { num / den } else { 0.0 };
+        let tau = if rho >= 0.999 {
+            TAU_RANGE_S[1]
+        } else if rho <= 0.01 {
+            TAU_RANGE_S[0]
+        } else {
+            -dt / rho.ln()
+        };
+        (var.sqrt(), tau.clamp(TAU_RANGE_S[0], TAU_RANGE_S[1]))
+    }
+
+    /// The samples' average, and the variance of that average as an estimate of the true
+    /// mean under a gust (σ, τ) at the samples' spacing (per axis).
+    pub fn mean_estimate(&self, sigma: f64, tau: f64) -> Option<([f64; 2], f64)> {
+        let n = self.samples.len();
+        if n == 0 {
+            return None;
+        }
+        let mut avg = [0.0; 2];
+        for (_, w) in &self.samples {
+            avg[0] += w[0] / n as f64;
+            avg[1] += w[1] / n as f64;
+        }
+        // Var(average) = σ² / n² Σ_i Σ_j ρ^|t_i - t_j|, the sum by the Markov recursion
+        // S_j = ρ_j (S_(j-1) + 1) over the samples before j.
+        let mut total = 0.0;
+        let mut back = 0.0;
+        for j in 0..n {
+            if j > 0 {
+                let dt = (self.samples[j].0 - self.samples[j - 1].0) as f64 / 1000.0;
+                back = (-dt / tau.max(1e-9)).exp() * (back + 1.0);
+            }
+            total += 1.0 + 2.0 * back;
+        }
+        Some((avg, sigma * sigma * total / (n as f64 * n as f64)))
+    }
+}
+
+/// The odds of a release whose predicted impact point misses the target by `pred_offset`
+/// (predicted minus target, N, E m), the payload falling `fall_s` seconds, with R_fine
+/// `r_fine_m`; `samples` the flight's WIND, `wind_used` the predictor's wind (whichever
+/// `--impact-model` chose it).
+pub fn odds(
+    samples: &WindSamples,
+    wind_used: [f64; 2],
+    pred_offset: [f64; 2],
+    fall_s: f64,
+    throw_tau_s: f64,
+    r_fine_m: f64,
+) -> DropOdds {
+    let (sigma, tau) = samples.gust();
+    let t = fall_s.max(0.0);
+    let s2 = sigma * sigma;
+    // The payload's response to the air: h(s) = 1 - e^(-(T - s)/tau_p) of a wind at time s
+    // of the fall; H = its integral (what a steady wind error moves the impact per m/s), kappa
+    // its integral against the gust's decay from g0, q the variance of the gust's drift given
+    // g0 (a grid of the fall).
+    let tp = throw_tau_s.max(1e-6);
+    let n = 80usize;
+    let ds = t / n as f64;
+    let mid: Vec<f64> = (0..n).map(|i| (i as f64 + 0.5) * ds).collect();
+    let h: Vec<f64> = mid.iter().map(|s| 1.0 - (-(t - s) / tp).exp()).collect();
+    let big_h: f64 = h.iter().sum::<f64>() * ds;
+    let kappa: f64 = mid
+        .iter()
+        .zip(&h)
+        .map(|(s, h)| h * (-s / tau).exp())
+        .sum::<f64>()
+        * ds;
+    let mut q = 0.0;
+    if s2 > 0.0 {
+        for i in 0..n {
+            for j in 0..n {
+                let k = (-(mid[i] - mid[j]).abs() / tau).exp() - (-(mid[i] + mid[j]) / tau).exp();
+                q += h[i] * h[j] * k;
+            }
+        }
+        q *= s2 * ds * ds;
+    }
+    // The true mean, estimated by the flight's average WIND A (error eps); the gust now is
+    // then g0 = WIND_now - A + eps. O = (mu - w) H + kappa g0 + (the drift's own spread).
+    let (avg, var_eps) = samples
+        .mean_estimate(sigma, tau)
+        .unwrap_or((wind_used, 0.0));
+    let now = samples.last().unwrap_or(wind_used);
+    let mean = [
+        pred_offset[0] + (avg[0] - wind_used[0]) * big_h + kappa * (now[0] - avg[0]),
+        pred_offset[1] + (avg[1] - wind_used[1]) * big_h + kappa * (now[1] - avg[1]),
+    ];
+    let var_cond = (kappa - big_h) * (kappa - big_h) * var_eps;
+    let sd = (q + var_cond).sqrt();
+    let nu = mean[0].hypot(mean[1]);
+    DropOdds {
+        p_hit: rice_cdf(r_fine_m, nu, sd),
+        cep50_m: rice_quantile(0.5, nu, sd),
+        r95_m: rice_quantile(0.95, nu, sd),
+        mean_offset_n_m: mean[0],
+        mean_offset_e_m: mean[1],
+        sigma_m: sd,
+        gust_std_m_s: sigma,
+        gust_tau_s: tau,
+    }
+}
+
+/// The odds of a release from state `k` under the mission geometry `g` (its predictor's
+/// wind, fall and R_fine).
+pub fn of_release(
+    samples: &WindSamples,
+    k: &crate::mdp::Kinematics,
+    g: &crate::mdp::MissionGeom,
+) -> DropOdds {
+    let p = skydrop_sitl::payload::predict_impact([k.n, k.e], [k.vn, k.ve], g.wind_ne, &g.fall);
+    let air = (k.vn - g.wind_ne[0]).hypot(k.ve - g.wind_ne[1]);
+    odds(
+        samples,
+        g.wind_ne,
+        [p[0] - g.target[0], p[1] - g.target[1]],
+        g.fall.fall_time_s,
+        throw_tau(g.fall.range_m, air, g.fall.fall_time_s),
+        g.r_fine_m,
+    )
+}
+
+/// The payload's horizontal response time: the tau_p with which a first-order drag
+/// u' = -u / tau_p carries air speed `air_m_s` `range_m` in `fall_s` seconds,
+/// range = V tau_p (1 - e^(-T/tau_p)) (bisection; 1e6 s for a throw without drag).
+pub fn throw_tau(range_m: f64, air_m_s: f64, fall_s: f64) -> f64 {
+    let (v, t) = (air_m_s.max(1e-6), fall_s.max(1e-6));
+    let f = |tp: f64| v * tp * (1.0 - (-t / tp).exp());
+    if range_m >= f(1e6) {
+        return 1e6;
+    }
+    let (mut lo, mut hi) = (1e-6f64, 1e6f64);
+    for _ in 0..100 {
+        let mid = (lo * hi).sqrt();
+        if f(mid) < range_m {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    (lo * hi).sqrt()
+}
+
+/// I0(x) e^(-x), the exponentially scaled modified Bessel function of order 0 (Abramowitz
+/// and Stegun 9.8.1-9.8.2, error under 2e-7 relative).
+pub fn bessel_i0e(x: f64) -> f64 {
+    let ax = x.abs();
+    if ax < 3.75 {
+        let y = (x / 3.75).powi(2);
+        let i0 = 1.0
+            + y * (3.515_622_9
+                + y * (3.089_942_4
+                    + y * (1.206_749_2 + y * (0.265_973_2 + y * (0.036_076_8 + y * 0.004_581_3)))));
+        i0 * (-ax).exp()
+    } else {
+        let y = 3.75 / ax;
+        (0.398_942_28
+            + y * (0.013_285_92
+                + y * (0.002_253_19
+                    + y * (-0.001_575_65
+                        + y * (0.009_162_81
+                            + y * (-0.020_577_06
+                                + y * (0.026_355_37 + y * (-0.016_476_33 + y * 0.003_923_77))))))))
+            / ax.sqrt()
+    }
+}
+
+/// P(|mu + N(0, sd^2 I)| <= r) in the plane, |mu| = `nu`: the Rice distribution's CDF, by
+/// Simpson's rule over [0, r] (a point mass at `nu` when sd is 0).
+pub fn rice_cdf(r: f64, nu: f64, sd: f64) -> f64 {
+    if r <= 0.0 {
+        return 0.0;
+    }
+    if sd <= 1e-9 {
+        return if nu <= r { 1.0 } else { 0.0 };
+    }
+    let s2 = sd * sd;
+    // Beyond nu + 10 sd nothing is left: integrate to there at most.
+    let top = r.min(nu + 10.0 * sd);
+    let lo = (nu - 10.0 * sd).max(0.0);
+    if top <= lo {
+        return if r >= nu + 10.0 * sd { 1.0 } else { 0.0 };
+    }
+    let n = 400;
+    let h = (top - lo) / n as f64;
+    let f = |x: f64| {
+        let z = x * nu / s2;
+        x / s2 * (-(x - nu) * (x - nu) / (2.0 * s2)).exp() * bessel_i0e(z)
+    };
+    let mut acc = f(lo) + f(top);
+    for i in 1..n {
+        let x = lo + h * i as f64;
+        acc += if i % 2 == 1 { 4.0 * f(x) } else { 2.0 * f(x) };
+    }
+    (acc * h / 3.0).clamp(0.0, 1.0)
+}
+
+/// The radius holding fraction `p` of the Rice distribution (bisection on [`rice_cdf`]).
+pub fn rice_quantile(p: f64, nu: f64, sd: f64) -> f64 {
+    if sd <= 1e-9 {
+        return nu;
+    }
+    let (mut lo, mut hi) = (0.0, nu + 10.0 * sd);
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if rice_cdf(mid, nu, sd) < p {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// Ten bins of predicted P(hit) against the observed hit rate.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Calibration {
+    /// Per bin [i/10, (i+1)/10): releases, mean predicted P(hit), observed hits.
+    pub bins: Vec<CalibrationBin>,
+}
+
+/// One bin of a [`Calibration`].
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CalibrationBin {
+    /// Lower edge of predicted P(hit).
+    pub p_lo: f64,
+    /// Upper edge.
+    pub p_hi: f64,
+    /// Releases in the bin.
+    pub count: u64,
+    /// Mean predicted P(hit) of those releases (0 when empty).
+    pub predicted: f64,
+    /// Their observed hit rate (0 when empty).
+    pub observed: f64,
+}
+
+impl Calibration {
+    /// The table of `(predicted P(hit), hit)` pairs.
+    pub fn of(pairs: impl IntoIterator<Item = (f64, bool)>) -> Self {
+        let mut n = [0u64; 10];
+        let mut sp = [0.0; 10];
+        let mut hits = [0u64; 10];
+        for (p, hit) in pairs {
+            if !p.is_finite() {
+                continue;
+            }
+            let i = ((p * 10.0).floor() as usize).min(9);
+            n[i] += 1;
+            sp[i] += p;
+            hits[i] += hit as u64;
+        }
+        Self {
+            bins: (0..10)
+                .map(|i| CalibrationBin {
+                    p_lo: i as f64 / 10.0,
+                    p_hi: (i + 1) as f64 / 10.0,
+                    count: n[i],
+                    predicted: if n[i] > 0 { sp[i] / n[i] as f64 } else { 0.0 },
+                    observed: if n[i] > 0 {
+                        hits[i] as f64 / n[i] as f64
+                    } else {
+                        0.0
+                    },
+                })
+                .collect(),
+        }
+    }
+
+    /// One line per non-empty bin, for the console.
+    pub fn lines(&self) -> String {
+        let mut s = String::new();
+        for b in self.bins.iter().filter(|b| b.count > 0) {
+            s.push_str(&format!(
+                "  P(hit) {:.1}-{:.1}: {:5} releases, predicted {:.3}, observed {:.3}\n",
+                b.p_lo, b.p_hi, b.count, b.predicted, b.observed
+            ));
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rice_reduces_to_rayleigh_and_to_a_point() {
+        // Rayleigh: P(r <= R) = 1 - exp(-R^2 / (2 sd^2)); CEP50 = sd sqrt(2 ln 2).
+        let sd: f64 = 3.0;
+        for r in [1.0f64, 3.0, 7.0] {
+            let want = 1.0 - (-r * r / (2.0 * sd * sd)).exp();
+            assert!((rice_cdf(r, 0.0, sd) - want).abs() < 1e-6, "{r}");
+        }
+        let cep = rice_quantile(0.5, 0.0, sd);
+        assert!((cep - sd * (2.0 * 2f64.ln()).sqrt()).abs() < 1e-4, "{cep}");
+        // R95 = sd sqrt(2 ln 20).
+        let r95 = rice_quantile(0.95, 0.0, sd);
+        assert!((r95 - sd * (2.0 * 20f64.ln()).sqrt()).abs() < 1e-4, "{r95}");
+        assert_eq!(rice_cdf(5.0, 4.0, 0.0), 1.0);
+        assert_eq!(rice_cdf(3.0, 4.0, 0.0), 0.0);
+        // Far off-centre it is nearly normal in the radial direction: P(r <= nu) ~ 1/2.
+        let p = rice_cdf(100.0, 100.0, 1.0);
+        assert!((p - 0.5).abs() < 0.01, "{p}");
+    }
+
+    #[test]
+    fn bessel_matches_tabulated_values() {
+        // I0(1) = 1.2660658, I0(5) = 27.239872.
+        assert!((bessel_i0e(1.0) * 1f64.exp() - 1.266_065_8).abs() < 1e-6);
+        assert!((bessel_i0e(5.0) * 5f64.exp() - 27.239_872).abs() < 1e-4);
+    }
+
+    fn samples(n: u64, f: impl Fn(u64) -> [f64; 2]) -> WindSamples {
+        let mut s = WindSamples::new();
+        for i in 0..n {
+            s.push(i * 500, f(i));
+        }
+        s
+    }
+
+    #[test]
+    fn calm_air_odds_are_the_prediction() {
+        let s = samples(100, |_| [0.0, 5.0]);
+        let o = odds(&s, [0.0, 5.0], [3.0, 4.0], 8.0, 5.0, 10.0);
+        assert_eq!(o.gust_std_m_s, 0.0);
+        assert_eq!(o.sigma_m, 0.0);
+        assert_eq!(o.p_hit, 1.0);
+        assert!((o.cep50_m - 5.0).abs() < 1e-9);
+        let far = odds(&s, [0.0, 5.0], [8.0, 8.0], 8.0, 5.0, 10.0);
+        assert_eq!(far.p_hit, 0.0);
+    }
+
+    #[test]
+    fn a_gust_estimate_recovers_spread_and_correlation_time() {
+        // An AR(1) sequence with rho = exp(-0.5 / 5): tau 5 s at 0.5 s; sd 2.
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let rho: f64 = (-0.1f64).exp();
+        let b = 2.0 * (1.0 - rho * rho).sqrt();
+        let mut g = [0.0f64; 2];
+        let mut s = WindSamples::new();
+        for i in 0..20_000u64 {
+            for gi in g.iter_mut() {
+                let z: f64 = {
+                    let u1: f64 = rng.random::<f64>().max(1e-12);
+                    let u2: f64 = rng.random();
+                    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+                };
+                *gi = rho * *gi + b * z;
+            }
+            s.push(i * 500, [1.0 + g[0], g[1]]);
+        }
+        let (sd, tau) = s.gust();
+        assert!((sd - 2.0).abs() < 0.1, "{sd}");
+        assert!((tau - 5.0).abs() < 0.5, "{tau}");
+    }
+
+    #[test]
+    fn a_payload_that_moves_with_the_air_drifts_by_the_gusts_integral() {
+        // tau_p -> 0: h = 1 over the fall, the drift is the integral of the gust, whose
+        // variance given g0 is sigma^2 tau^2 (2x - 3 + 4e^-x - e^-2x); the rest of the spread
+        // is the average's error through (kappa - H). tau_p -> infinity: no drag, no drift.
+        let s = samples(400, |i| [if i % 7 < 3 { 1.0 } else { -1.0 }, 0.0]);
+        let (sd, tau) = s.gust();
+        let (_, var_eps) = s.mean_estimate(sd, tau).unwrap();
+        let t: f64 = 40.0;
+        let o = odds(&s, [0.0, 0.0], [0.0, 0.0], t, 1e-6, 30.0);
+        let x = t / tau;
+        let q = sd * sd * tau * tau * (2.0 * x - 3.0 + 4.0 * (-x).exp() - (-2.0 * x).exp());
+        let k1 = tau * (1.0 - (-x).exp());
+        let want = (q + (k1 - t).powi(2) * var_eps).sqrt();
+        assert!(
+            (o.sigma_m - want).abs() < 0.05 * want,
+            "{} vs {want}",
+            o.sigma_m
+        );
+        let free = odds(&s, [0.0, 0.0], [0.0, 0.0], t, 1e6, 30.0);
+        assert!(free.sigma_m < 1e-3 * want, "{}", free.sigma_m);
+    }
+
+    #[test]
+    fn the_throws_response_time_gives_back_its_range() {
+        let tp = throw_tau(97.0, 24.0, 6.0);
+        assert!(
+            (24.0 * tp * (1.0 - (-6.0 / tp).exp()) - 97.0).abs() < 1e-6,
+            "{tp}"
+        );
+        assert!((tp - 7.0).abs() < 0.5, "{tp}");
+        assert_eq!(throw_tau(200.0, 24.0, 6.0), 1e6, "no drag reaches V T");
+    }
+
+    #[test]
+    fn the_average_of_correlated_samples_errs_by_the_markov_sum() {
+        // Uncorrelated (tau far below the spacing): sigma^2 / n; fully correlated: sigma^2.
+        let s = samples(100, |_| [0.0, 0.0]);
+        let (_, v) = s.mean_estimate(2.0, 1e-6).unwrap();
+        assert!((v - 4.0 / 100.0).abs() < 1e-12, "{v}");
+        let (_, v) = s.mean_estimate(2.0, 1e9).unwrap();
+        assert!((v - 4.0).abs() < 1e-6, "{v}");
+        // Two samples 0.5 s apart, tau 5 s: sigma^2 (2 + 2 rho) / 4.
+        let two = samples(2, |_| [0.0, 0.0]);
+        let (_, v) = two.mean_estimate(1.0, 5.0).unwrap();
+        assert!(
+            (v - (2.0 + 2.0 * (-0.1f64).exp()) / 4.0).abs() < 1e-12,
+            "{v}"
+        );
+    }
+
+    #[test]
+    fn calibration_bins_count_and_average() {
+        let c = Calibration::of([(0.05, false), (0.15, true), (0.95, true), (1.0, false)]);
+        assert_eq!(c.bins.len(), 10);
+        assert_eq!(c.bins[0].count, 1);
+        assert_eq!(c.bins[1].observed, 1.0);
+        assert_eq!(c.bins[9].count, 2);
+        assert!((c.bins[9].predicted - 0.975).abs() < 1e-12);
+        assert_eq!(c.bins[9].observed, 0.5);
+    }
+}
