@@ -35,6 +35,8 @@ pub(crate) struct Flight<'a> {
     pub(crate) hold_alt_amsl_m: f64,
     /// Fix count when a setpoint was last streamed ([`Flight::keep_setpoint_fresh`]).
     pub(crate) streamed_fix: u64,
+    /// The flight's WIND samples (the drop's odds).
+    pub(crate) wind_samples: crate::odds::WindSamples,
 }
 
 /// Release tries before the flight ends `release_failed` (fewer once the release is no
@@ -90,6 +92,7 @@ impl<'a> Flight<'a> {
                 |f| f64::from(f.alt_mm) / 1000.0,
             ),
             streamed_fix: 0,
+            wind_samples: crate::odds::WindSamples::new(),
             s,
         }
     }
@@ -380,6 +383,7 @@ impl Flight<'_> {
             };
             if let Some(t) = self.s.tel.wind_time_ms {
                 wind_mean.update(self.s.tel.wind_ne, t);
+                self.wind_samples.push(t, self.s.tel.wind_ne);
             }
             m.rules.link_latency_ms = self.latency_ms(&k);
             if !warned && self.cfg.link_latency.measures() && self.s.latency.unanswered() {
@@ -535,11 +539,20 @@ pub(crate) async fn finish(
     let mut release_ne = None;
     let mut payload_path = Vec::new();
     let mut predicted = None;
+    let mut release_odds = None;
     let outcome;
     let mut end_ms = f.kin().map(|k| k.time_ms).unwrap_or(f.start_ms);
     match end {
         End::Released { k, predicted_err } => {
             predicted = Some(predicted_err);
+            let odds = crate::odds::of_release(&f.wind_samples, &k, &f.geom);
+            if cfg.status {
+                eprintln!(
+                    "released: P(hit) {:.2}, predicted CEP50 {:.1} m, R95 {:.1} m (gust {:.1} m/s, {:.0} s)",
+                    odds.p_hit, odds.cep50_m, odds.r95_m, odds.gust_std_m_s, odds.gust_tau_s
+                );
+            }
+            release_odds = Some(odds);
             release_ne = Some([k.n, k.e]);
             let g = f.home.to_geodetic(Ned {
                 n: k.n,
@@ -673,6 +686,7 @@ pub(crate) async fn finish(
         ),
         release_lead_ms: cfg.release_lead_ms,
         wind_estimate: f.wind_estimate.map(Into::into),
+        release_odds,
     };
     Ok(FlightReport {
         result,

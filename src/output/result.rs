@@ -224,6 +224,11 @@ pub struct FlightResult {
     /// and in files written before it.
     #[serde(default)]
     pub wind_estimate: Option<WindEstimateOut>,
+    /// The odds the companion predicted at the release ([`crate::odds`]): `p_hit`,
+    /// `cep50_m`, `r95_m`, the mean offset and spread, the gust it estimated; null without a
+    /// release, and in files written before it.
+    #[serde(default)]
+    pub release_odds: Option<crate::odds::DropOdds>,
 }
 
 /// result.json's `wind_estimate`.
@@ -787,6 +792,7 @@ mod tests {
                 150.0,
             ),
             release_lead_ms: 40,
+            release_odds: None,
             wind_estimate: Some(WindEstimateOut {
                 n: 0.5,
                 e: 4.75,
@@ -909,6 +915,7 @@ mod tests {
             release: None,
             min_threat_edge_m: f64::INFINITY,
             wind_estimate: None,
+            release_odds: None,
             ..flight()
         };
         let v = serde_json::to_value(&r).expect("serialise");
