@@ -17,9 +17,11 @@ GCS link alive until killed (SIGTERM stops PX4 too).
 
 --probe flies, for each N_z in the list, --probe-s seconds of OFFBOARD with
 SET_POSITION_TARGET_GLOBAL_INT streamed at 20 Hz: position = the vehicle's own, velocity =
-its ground velocity, acceleration = g N_z across it (positive = to the right), and prints the
-turn rate and bank PX4 flew against the coordinated-turn rate g N_z / V. A line per N_z:
-`probe nz +0.30 cmd_rate +4.1 deg/s flown +4.0 deg/s roll +16.5 deg (atan 16.7) airspeed 18.1`.
+its ground velocity, acceleration = g N_z across it (positive = to the RIGHT of the
+velocity), and prints the turn rate and bank PX4 flew (positive = right, clockwise) against
+the coordinated-turn rate g N_z / V. PX4 main @ 02e73e3b flies the opposite side:
+`probe nz +0.30 cmd_rate +9.34 deg/s flown -9.06 deg/s roll -16.2 deg (atan +16.7) ...`
+(docs/results/px4/path-probe-*.txt), which is why the companion mirrors it.
 """
 import argparse
 import math
