@@ -563,8 +563,19 @@ impl EnvelopeRow {
 /// Flies the envelope; `progress` is told each (cell, policy) row as it is done.
 pub fn run(
     c: &EnvelopeConfig,
-    mut progress: impl FnMut(usize, usize, &EnvelopeRow),
+    progress: impl FnMut(usize, usize, &EnvelopeRow),
 ) -> Result<Vec<EnvelopeRow>, EvalError> {
+    run_calibrated(c, progress).map(|(rows, _)| rows)
+}
+
+/// [`run`], and per policy the calibration of the predicted P(hit) over all its releases in
+/// all cells ([`crate::odds::Calibration`]).
+pub fn run_calibrated(
+    c: &EnvelopeConfig,
+    mut progress: impl FnMut(usize, usize, &EnvelopeRow),
+) -> Result<(Vec<EnvelopeRow>, Vec<(String, crate::odds::Calibration)>), EvalError> {
+    let r_fine = c.preset.config().r_fine_m;
+    let mut pairs: Vec<Vec<(f64, bool)>> = vec![Vec::new(); c.policies.len()];
     let cells = c.grid.cells();
     let total = cells.len() * c.policies.len();
     let mut rows = Vec::with_capacity(total);
@@ -643,6 +654,12 @@ pub fn run(
             };
             progress(rows.len() + 1, total, &row);
             rows.push(row);
+            let k = episodes.len();
+            pairs[k].extend(
+                e.rows
+                    .iter()
+                    .filter_map(|r| Some((r.predicted_p_hit?, r.real_impact_error_m? <= r_fine))),
+            );
             episodes.push(e.rows);
         }
         if let Some(x) = c.policies.iter().position(|p| p.name == "expert") {
@@ -658,7 +675,33 @@ pub fn run(
             }
         }
     }
-    Ok(rows)
+    let cal = c
+        .policies
+        .iter()
+        .zip(pairs)
+        .map(|(p, v)| (p.name.clone(), crate::odds::Calibration::of(v)))
+        .collect();
+    Ok((rows, cal))
+}
+
+/// Writes `calibration.csv`: per policy and bin of predicted P(hit), the releases, the mean
+/// prediction and the observed hit rate (through tmp + rename).
+pub fn write_calibration(
+    path: &Path,
+    cal: &[(String, crate::odds::Calibration)],
+) -> Result<(), String> {
+    let mut t = String::from("policy,p_lo,p_hi,releases,predicted,observed\n");
+    for (name, c) in cal {
+        for b in &c.bins {
+            t.push_str(&format!(
+                "{name},{:.1},{:.1},{},{:.4},{:.4}\n",
+                b.p_lo, b.p_hi, b.count, b.predicted, b.observed
+            ));
+        }
+    }
+    let tmp = path.with_extension("csv.tmp");
+    std::fs::write(&tmp, t).map_err(|e| format!("cannot write {}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, path).map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
 
 /// The bar of issue 15 for a learned row against the expert's in the same cell: success >=

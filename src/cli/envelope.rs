@@ -192,7 +192,7 @@ fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
         c.seed_base
     );
     let t0 = std::time::Instant::now();
-    let rows = envelope::run(&c, |i, n, r| {
+    let (rows, calibration) = envelope::run_calibrated(&c, |i, n, r| {
         let c = r.cell();
         eprintln!(
             "[{i:>4}/{n}] {:<8} {:<12} {:<24} success {:.3}  impact {}",
@@ -208,7 +208,16 @@ fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
         message: e.to_string(),
         code: e.exit_code(),
     })?;
-    let files = envelope::write_outputs(&out, preset, &rows).map_err(CliError::cannot)?;
+    let mut files = envelope::write_outputs(&out, preset, &rows).map_err(CliError::cannot)?;
+    let cal_path = out.join("calibration.csv");
+    envelope::write_calibration(&cal_path, &calibration).map_err(CliError::cannot)?;
+    files.push(cal_path);
+    for (name, cal) in &calibration {
+        eprintln!(
+            "{name}: predicted P(hit) against the hit rate, all cells\n{}",
+            cal.lines()
+        );
+    }
     print!(
         "{}",
         envelope::markdown(preset, preset.config().r_fine_m, &rows)

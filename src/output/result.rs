@@ -826,6 +826,7 @@ mod tests {
                 "link_latency_ms",
                 "release_lead_ms",
                 "wind_estimate",
+                "release_odds",
             ])
         );
         assert_eq!(
@@ -919,7 +920,7 @@ mod tests {
             ..flight()
         };
         let v = serde_json::to_value(&r).expect("serialise");
-        assert_eq!(keys(&v).len(), 17);
+        assert_eq!(keys(&v).len(), 18);
         for k in [
             "impact_error_m",
             "predicted_impact_error_m",
@@ -928,6 +929,7 @@ mod tests {
             "seed",
             "release",
             "wind_estimate",
+            "release_odds",
             "min_threat_edge_m",
         ] {
             assert!(v[k].is_null(), "{k} should be null");
@@ -1065,6 +1067,7 @@ mod tests {
                 "real_impact_error_m",
                 "real_impact_cep50_m",
                 "real_impact_r95_m",
+                "hit_calibration",
                 "impact_model",
                 "link_latency_ms",
                 "release_lead_ms",
@@ -1217,7 +1220,8 @@ mod tests {
                  release_n_m,release_e_m,release_alt_m,release_vn_m_s,release_ve_m_s,\
                  release_nz,release_wind_n_m_s,release_wind_e_m_s,real_impact_n_m,\
                  real_impact_e_m,fall_time_s,latency_measured_median_ms,\
-                 latency_measured_p95_ms,latency_compensated_ms,wind_error_at_release_m_s"
+                 latency_measured_p95_ms,latency_compensated_ms,wind_error_at_release_m_s,\
+                 predicted_p_hit,predicted_cep50_m"
             )
         );
         let parsed: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
@@ -1226,7 +1230,7 @@ mod tests {
             parsed[2],
             [
                 "2", "7000002", "breach", "false", "402", "50.0", "", "", "120.5", "", "", "", "",
-                "", "", "", "", "", "", "", "", "", "0.0", ""
+                "", "", "", "", "", "", "", "", "", "0.0", "", "", ""
             ]
         );
         assert_eq!(
