@@ -882,11 +882,18 @@ impl<P: Port> Env<P> {
             .ok_or_else(|| EnvError::Vehicle("no position".into()))?;
         let kt = self.k_tel;
         self.follow(&mut m.geom, &kt);
-        if release_err.is_some() {
-            self.release_odds = Some(crate::odds::of_release(&self.wind_samples, &kt, &m.geom));
-        }
         m.rules.link_latency_ms = self.cfg.link_latency.compensate_ms(&self.latency, 1.0);
         let k2 = m.seen(&self.k_tel);
+        if release_err.is_some() {
+            // From the state the release was aimed from (over a latent link: where the
+            // vehicle is when it acts), at the predicted error.
+            self.release_odds = Some(crate::odds::of_release(
+                &self.wind_samples,
+                &k2,
+                &m.geom,
+                release_err,
+            ));
+        }
         let d2 = derive(&k2, &m.geom);
         let mut truncated = false;
         if end.is_none() {

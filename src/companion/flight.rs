@@ -48,6 +48,9 @@ pub(crate) enum End {
     /// The vehicle ACCEPTED the release in state `k`.
     Released {
         k: Kinematics,
+        /// The state the release was decided from (over a latent link, where the vehicle
+        /// is when it acts).
+        aim: Kinematics,
         predicted_err: f64,
     },
     /// The vehicle never ACCEPTED the release; `why` is its last answer.
@@ -314,6 +317,7 @@ impl Flight<'_> {
             ) {
                 return End::Released {
                     k: self.kin().unwrap_or(k),
+                    aim: k,
                     predicted_err,
                 };
             }
@@ -543,9 +547,13 @@ pub(crate) async fn finish(
     let outcome;
     let mut end_ms = f.kin().map(|k| k.time_ms).unwrap_or(f.start_ms);
     match end {
-        End::Released { k, predicted_err } => {
+        End::Released {
+            k,
+            aim,
+            predicted_err,
+        } => {
             predicted = Some(predicted_err);
-            let odds = crate::odds::of_release(&f.wind_samples, &k, &f.geom);
+            let odds = crate::odds::of_release(&f.wind_samples, &aim, &f.geom, Some(predicted_err));
             if cfg.status {
                 eprintln!(
                     "released: P(hit) {:.2}, predicted CEP50 {:.1} m, R95 {:.1} m (gust {:.1} m/s, {:.0} s)",
