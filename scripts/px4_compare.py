@@ -123,7 +123,7 @@ def ask(p, rows, speed):
     r = p.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, [168, 200000])
     got = p.pump(2, lambda: p.get("WIND") is not None)
     row("SET_MESSAGE_INTERVAL WIND (168)", f"{RESULT.get(r, r)}, WIND {'arrives' if got else 'absent'}")
-    for name in ("COM_OBL_RC_ACT", "SIM_DROP_PWM"):
+    for name in ("MAV_SYS_ID", "SIM_DROP_PWM"):
         p.last.pop("PARAM_VALUE", None)
         p.m.mav.param_request_read_send(1, 1, name.encode(), -1)
         if p.pump(2, lambda: p.get("PARAM_VALUE") is not None and p.get("PARAM_VALUE").param_id == name):
@@ -138,7 +138,9 @@ def ask(p, rows, speed):
     v = p.get("PARAM_VALUE")
     row("COM_OF_LOSS_T", f"{v.param_value:.2f} s" if v else "absent")
     r = p.command(mav.MAV_CMD_DO_SET_MODE, [1, 3, 0])
-    row("DO_SET_MODE POSCTL (needs RC)", RESULT.get(r, r))
+    p.pump(1)
+    row("DO_SET_MODE POSCTL (no RC)", f"{RESULT.get(r, r)}, mode {p.mode()}")
+    p.command(mav.MAV_CMD_DO_SET_MODE, [1, 4, 3])
     r = p.command(mav.MAV_CMD_DO_SET_MODE, [1, 6, 0])
     p.pump(1)
     row("DO_SET_MODE OFFBOARD, no setpoint stream", f"{RESULT.get(r, r)}, mode {p.mode()}")

@@ -568,12 +568,15 @@ pub fn run(
     run_calibrated(c, progress).map(|(rows, _)| rows)
 }
 
+/// Per policy (its name), the calibration of its releases' predicted P(hit).
+pub type PolicyCalibration = Vec<(String, crate::odds::Calibration)>;
+
 /// [`run`], and per policy the calibration of the predicted P(hit) over all its releases in
 /// all cells ([`crate::odds::Calibration`]).
 pub fn run_calibrated(
     c: &EnvelopeConfig,
     mut progress: impl FnMut(usize, usize, &EnvelopeRow),
-) -> Result<(Vec<EnvelopeRow>, Vec<(String, crate::odds::Calibration)>), EvalError> {
+) -> Result<(Vec<EnvelopeRow>, PolicyCalibration), EvalError> {
     let r_fine = c.preset.config().r_fine_m;
     let mut pairs: Vec<Vec<(f64, bool)>> = vec![Vec::new(); c.policies.len()];
     let cells = c.grid.cells();

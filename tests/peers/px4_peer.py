@@ -5,8 +5,8 @@ user does against PX4 SITL, done with pymavlink.
     px4_peer.py tcp:127.0.0.1:5760
 
 HEARTBEAT (autopilot PX4, AUTO.LOITER), pymavlink's set_mode('OFFBOARD') refused without a
-setpoint stream (TEMPORARILY_REJECTED) and accepted with one, the offboard-loss failsafe back
-to AUTO.LOITER, WIND_COV on request (and WIND refused), an integer parameter as its raw bytes,
+setpoint stream (TEMPORARILY_REJECTED) and accepted with one, the offboard-loss failsafe to
+AUTO.RTL, WIND_COV on request (and WIND refused), an integer parameter as its raw bytes,
 the full parameter download, MAV_CMD_DO_GRIPPER answered IN_PROGRESS then ACCEPTED.
 Exits 0 on success; otherwise prints what failed and exits 1.
 """
@@ -23,6 +23,7 @@ from pymavlink import mavutil  # noqa: E402
 mav = mavutil.mavlink
 OFFBOARD = 6 << 16
 HOLD = (4 << 16) | (3 << 24)
+RTL = (4 << 16) | (5 << 24)
 
 
 def fail(msg):
@@ -81,9 +82,9 @@ def main():
         fail(f"OFFBOARD with a stream: {a}")
     if recv(m, "HEARTBEAT", cond=lambda r: r.custom_mode == OFFBOARD, stream=setpoint) is None:
         fail("HEARTBEAT never showed OFFBOARD")
-    # The stream stops: the failsafe holds (COM_OF_LOSS_T 1 s of vehicle time).
-    if recv(m, "HEARTBEAT", timeout=8, cond=lambda r: r.custom_mode == HOLD) is None:
-        fail("no failsafe to AUTO.LOITER after the setpoints stopped")
+    # The stream stops: the failsafe returns (COM_OF_LOSS_T 1 s of vehicle time).
+    if recv(m, "HEARTBEAT", timeout=8, cond=lambda r: r.custom_mode == RTL) is None:
+        fail("no failsafe to AUTO.RTL after the setpoints stopped")
 
     # WIND_COV on request; PX4 has no WIND stream.
     m.mav.command_long_send(m.target_system, m.target_component, mav.MAV_CMD_SET_MESSAGE_INTERVAL,

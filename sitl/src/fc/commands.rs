@@ -517,6 +517,10 @@ impl FlightController {
         if base & 1 == 0 {
             return MavResult::MAV_RESULT_TEMPORARILY_REJECTED;
         }
+        if super::px4::is_manual(main as u8) {
+            // No sticks: the intention is kept, the vehicle flies on as it was.
+            return MavResult::MAV_RESULT_ACCEPTED;
+        }
         match Mode::from_px4(main as u8, sub as u8) {
             Some(Mode::Guided) if !self.offboard_signal() => {
                 self.text_warn("Switching to Offboard is currently not available", out);

@@ -205,16 +205,17 @@ pub enum Personality {
 ///   LOITER flies as AUTO.LOITER (4/3, PX4's Hold), RTL as AUTO.RTL (4/5), AUTO as
 ///   AUTO.MISSION (4/4), GUIDED as OFFBOARD (6).
 /// - MAV_CMD_DO_SET_MODE param2 = main, param3 = sub (SET_MODE: the packed custom_mode).
-///   Modes that need a pilot's sticks (MANUAL, ALTCTL, POSCTL, ACRO, STABILIZED; there is no
-///   RC) and unknown ones: TEMPORARILY_REJECTED, as PX4's commander answers a refused
-///   switch. OFFBOARD only with a setpoint stream running (the last setpoint, any kind,
-///   arrived within COM_OF_LOSS_T, default 1 s): else TEMPORARILY_REJECTED.
+///   The manual modes (MANUAL, ALTCTL, POSCTL, ACRO, STABILIZED) are ACCEPTED and not
+///   entered: without RC PX4 keeps the pilot's intention and its navigation state stays where
+///   it was (measured on PX4 SITL). Unknown modes: TEMPORARILY_REJECTED, as PX4's commander
+///   answers a refused switch; so is OFFBOARD unless a setpoint stream runs (the last
+///   setpoint, any kind, arrived within COM_OF_LOSS_T, PX4's default 1 s).
 /// - In OFFBOARD: SET_POSITION_TARGET_GLOBAL_INT with velocity and acceleration flies PX4's
 ///   path: curvature = side * |a_n| / |v|^2 with PX4's side, -(v x a_n) (an acceleration to
 ///   the right turns it left, as measured on PX4), as N_z = curvature * V_ground^2 / g;
 ///   position only: circle the point; SET_ATTITUDE_TARGET: the quaternion's roll. No
-///   setpoint for COM_OF_LOSS_T: the failsafe, AUTO.LOITER (COM_OBL_RC_ACT 0, Position mode,
-///   falls back to Hold without RC), with a STATUSTEXT.
+///   setpoint for COM_OF_LOSS_T: the failsafe, AUTO.RTL (COM_OBL_RC_ACT 0, Position mode,
+///   falls back to Return without RC, as PX4 SITL does), with a STATUSTEXT.
 /// - WIND_COV (231) instead of WIND, in the streams and the burst; no FENCE_STATUS
 ///   (PX4 streams none).
 /// - Integer parameters travel as their raw bytes in PARAM_VALUE's float (PX4's
@@ -245,6 +246,11 @@ pub mod px4 {
     pub const fn custom_mode(main: u8, sub: u8) -> u32 {
         ((main as u32) << 16) | ((sub as u32) << 24)
     }
+
+    /// MANUAL, ALTCTL, POSCTL, ACRO, STABILIZED: modes flown on a pilot's sticks.
+    pub const fn is_manual(main: u8) -> bool {
+        matches!(main, 1 | 2 | 3 | 5 | 7)
+    }
 }
 
 impl Mode {
@@ -260,7 +266,8 @@ impl Mode {
         }
     }
 
-    /// The mode PX4's (main, sub) selects here, if it can be flown without RC.
+    /// The mode PX4's (main, sub) selects here, if it can be flown without a pilot's sticks
+    /// (the manual modes are [`px4::is_manual`]).
     pub fn from_px4(main: u8, sub: u8) -> Option<Self> {
         match (main, sub) {
             (px4::MAIN_AUTO, px4::AUTO_LOITER) => Some(Mode::Loiter),
@@ -1708,17 +1715,17 @@ impl FlightController {
             Mode::Rtl => self.loiter_nz([0.0, 0.0], self.loiter_rad),
             Mode::Guided => {
                 if self.cfg.personality == Personality::Px4 && !self.offboard_signal() {
-                    // PX4's offboard-loss failsafe: COM_OBL_RC_ACT 0 (Position) without RC
-                    // falls back to Hold.
+                    // PX4's offboard-loss failsafe: COM_OBL_RC_ACT 0 (Position mode) falls
+                    // back to Return without a pilot's sticks (measured on PX4 SITL).
                     out.push(Outgoing {
                         msg: statustext(
                             MavSeverity::MAV_SEVERITY_WARNING,
-                            "Failsafe activated: offboard signal lost",
+                            "Failsafe activated: offboard signal lost, returning",
                         ),
                         to: Dest::All,
                     });
-                    self.set_mode(Mode::Loiter, out);
-                    return self.loiter_nz(self.nav.loiter_centre, self.loiter_rad);
+                    self.set_mode(Mode::Rtl, out);
+                    return self.loiter_nz([0.0, 0.0], self.loiter_rad);
                 }
                 if let Some(sp) = self.nav.setpoint {
                     let now = self.time_ms();

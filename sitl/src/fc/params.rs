@@ -627,7 +627,7 @@ impl Params {
             min: 0.0,
             max: 60.0,
             strict: false,
-            doc: "PX4: seconds without an offboard setpoint before the failsafe (AUTO.LOITER)",
+            doc: "PX4: seconds without an offboard setpoint before the failsafe (AUTO.RTL)",
         });
     }
 

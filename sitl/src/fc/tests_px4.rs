@@ -18,6 +18,7 @@ const GCS: MavHeader = MavHeader {
 
 const OFFBOARD: u32 = 6 << 16;
 const HOLD: u32 = (4 << 16) | (3 << 24);
+const RTL: u32 = (4 << 16) | (5 << 24);
 
 fn px4(lockstep: bool) -> FlightController {
     let mut cfg = FcConfig::new(Preset::Small);
@@ -114,7 +115,12 @@ fn presents_itself_as_px4_in_hold() {
     assert_eq!(h.base_mode.bits(), 157);
     assert_eq!(Mode::Loiter.px4_custom_mode(), 50_593_792);
     assert_eq!(Mode::from_px4(6, 0), Some(Mode::Guided));
-    assert_eq!(Mode::from_px4(3, 0), None, "POSCTL needs RC");
+    assert_eq!(
+        Mode::from_px4(3, 0),
+        Some(Mode::Fbwa),
+        "POSCTL holds wings level"
+    );
+    assert_eq!(Mode::from_px4(5, 0), None, "no ACRO");
 }
 
 #[test]
@@ -141,7 +147,7 @@ fn offboard_only_with_a_setpoint_stream_and_it_fails_safe_without() {
         f.advance(5, &mut out);
     }
     assert_eq!(f.mode(), Mode::Guided);
-    // The stream stops: COM_OF_LOSS_T (1 s) later it holds (AUTO.LOITER), and says so.
+    // The stream stops: COM_OF_LOSS_T (1 s) later it returns (AUTO.RTL), and says so.
     out.clear();
     f.advance(45, &mut out);
     assert_eq!(
@@ -150,8 +156,8 @@ fn offboard_only_with_a_setpoint_stream_and_it_fails_safe_without() {
         "0.9 s without a setpoint is within 1 s"
     );
     f.advance(10, &mut out);
-    assert_eq!(f.mode(), Mode::Loiter);
-    assert_eq!(heartbeat_of(&f).custom_mode, HOLD);
+    assert_eq!(f.mode(), Mode::Rtl);
+    assert_eq!(heartbeat_of(&f).custom_mode, RTL);
     assert!(out
         .iter()
         .any(|o| matches!(&o.msg, MavMessage::STATUSTEXT(t)
