@@ -98,6 +98,9 @@ pub struct TrainConfig {
     /// The anchor's weight past `anchor_phi_los_max_deg`, as a fraction of `td3.bc_anchor`, in
     /// [0, 1] (default 0: no anchor there).
     pub anchor_outside: f64,
+    /// The offline vehicle's autopilot, `ardupilot` (the default) or `px4`: the env flies it
+    /// as `fly` does (a link SITL has its own `--personality`).
+    pub personality: skydrop_sitl::fc::Personality,
     /// Reward: `kind` (sparse, base, advice), `potential_scale`, `lambda_adv`, `precision`; its `gamma`
     /// is always the learner's `td3.gamma`.
     pub reward: RewardParams,
@@ -133,6 +136,7 @@ impl Default for TrainConfig {
             aim_phi_los_max_deg: None,
             anchor_phi_los_max_deg: None,
             anchor_outside: 0.0,
+            personality: Default::default(),
             reward: RewardParams::default(),
             sim: SimParams::default(),
             td3: Td3Config::paper(),
@@ -511,6 +515,7 @@ impl TrainConfig {
         c.obs_spec = self.spec();
         c.link_latency = crate::latency::LinkLatency::Fixed(self.link_latency_ms);
         c.impact_model = self.impact_model;
+        c.personality = self.personality;
         if let Some(v) = self.aim_phi_los_max_deg {
             c.preset.aim_phi_los_max_deg = v;
         }

@@ -740,6 +740,25 @@ mod tests {
     }
 
     #[test]
+    fn the_offline_vehicle_may_be_px4() {
+        use skydrop_sitl::fc::Personality;
+        let c = resolve("personality = \"px4\"\n").expect("resolves");
+        assert_eq!(c.env_config().personality, Personality::Px4);
+        let again = resolve(&c.to_toml().expect("toml")).expect("resolves");
+        assert_eq!(again, c);
+        assert_eq!(
+            resolve("").expect("resolves").env_config().personality,
+            Personality::ArduPlane
+        );
+        assert!(resolve_err("personality = \"inav\"\n").contains("inav"));
+        // A few PX4 episodes train as ArduPlane's do.
+        let mut env = crate::env::OfflineEnv::offline(c.env_config());
+        env.reset(3).expect("reset");
+        let out = env.step(0.0).expect("step");
+        assert!(out.reward.is_finite());
+    }
+
+    #[test]
     fn wider_aiming_starts_reach_the_offline_scenarios_and_are_checked() {
         use skydrop_sitl::scenario::{generate, SimParams, StartKind};
         let c = resolve("task = \"aiming\"\naim_phi_los_max_deg = 180.0\n").expect("resolves");

@@ -188,13 +188,16 @@ impl Mode {
     }
 }
 
-/// Which autopilot the vehicle presents itself as (`skydrop-sitl --personality`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+/// Which autopilot the vehicle presents itself as (`skydrop-sitl --personality`; in a train
+/// config `personality = "ardupilot" | "px4"`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 pub enum Personality {
     /// ArduPlane (the default): see the module doc.
     #[default]
+    #[serde(rename = "ardupilot")]
     ArduPlane,
     /// PX4 fixed-wing: see [`px4`].
+    #[serde(rename = "px4")]
     Px4,
 }
 
