@@ -115,12 +115,8 @@ fn presents_itself_as_px4_in_hold() {
     assert_eq!(h.base_mode.bits(), 157);
     assert_eq!(Mode::Loiter.px4_custom_mode(), 50_593_792);
     assert_eq!(Mode::from_px4(6, 0), Some(Mode::Guided));
-    assert_eq!(
-        Mode::from_px4(3, 0),
-        Some(Mode::Fbwa),
-        "POSCTL holds wings level"
-    );
-    assert_eq!(Mode::from_px4(5, 0), None, "no ACRO");
+    assert_eq!(Mode::from_px4(3, 0), None, "POSCTL is flown on sticks");
+    assert!(px4::is_manual(3) && !px4::is_manual(6));
 }
 
 #[test]
@@ -132,9 +128,11 @@ fn offboard_only_with_a_setpoint_stream_and_it_fails_safe_without() {
         MavResult::MAV_RESULT_TEMPORARILY_REJECTED
     );
     assert_eq!(f.mode(), Mode::Loiter);
-    // Modes that need sticks are refused too (no RC); AUTO.RTL is not.
+    // POSCTL without RC: accepted, not entered; an unknown main mode: refused.
+    assert_eq!(set_mode(&mut f, 3.0, 0.0), MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(f.mode(), Mode::Loiter);
     assert_eq!(
-        set_mode(&mut f, 3.0, 0.0),
+        set_mode(&mut f, 9.0, 0.0),
         MavResult::MAV_RESULT_TEMPORARILY_REJECTED
     );
     let mut out = Vec::new();
