@@ -362,6 +362,9 @@ pub struct EnvConfig {
     /// env flies PX4 as `fly` does (OFFBOARD entered with a setpoint, path setpoints,
     /// WIND_COV, the gripper's IN_PROGRESS).
     pub personality: Personality,
+    /// `--min-hit-probability`: at the release instant, a predicted P(hit) below this keeps
+    /// the payload and ends the episode `no_drop` (0: every release is made).
+    pub min_hit_probability: f64,
 }
 
 impl EnvConfig {
@@ -382,6 +385,7 @@ impl EnvConfig {
             link_latency: LinkLatency::Fixed(0.0),
             impact_model: ImpactModel::Cached,
             personality: Personality::ArduPlane,
+            min_hit_probability: 0.0,
         }
     }
 }
@@ -858,7 +862,21 @@ impl<P: Port> Env<P> {
             let req = self.latency.request(now_ns, self.target.1);
             self.port.send(&req)?;
         }
-        match m.plan(&k) {
+        let mut plan = m.plan(&k);
+        if let StepPlan::Release { substeps, .. } = plan {
+            // `--min-hit-probability` decides on the odds of the state the payload will leave
+            // from as the companion's model predicts it (over a latent link, where the vehicle
+            // is when it acts), as `fly` does.
+            let at = m.release_state(&k, substeps);
+            let odds = crate::odds::of_release(&self.wind_samples, &at, &m.geom, None);
+            if odds.p_hit < self.cfg.min_hit_probability {
+                self.release_odds = Some(odds);
+                // No blind drop: keep the payload, fly the period out, end `no_drop`.
+                end = Some(Outcome::NoDrop);
+                plan = StepPlan::Full;
+            }
+        }
+        match plan {
             StepPlan::Release {
                 substeps,
                 predicted_err,
@@ -885,13 +903,13 @@ impl<P: Port> Env<P> {
         m.rules.link_latency_ms = self.cfg.link_latency.compensate_ms(&self.latency, 1.0);
         let k2 = m.seen(&self.k_tel);
         if release_err.is_some() {
-            // From the state the release was aimed from (over a latent link: where the
-            // vehicle is when it acts), at the predicted error.
+            // The odds reported for a release made: of the release state the telemetry shows
+            // right after it (over a latent link, brought to when the release acted).
             self.release_odds = Some(crate::odds::of_release(
                 &self.wind_samples,
                 &k2,
                 &m.geom,
-                release_err,
+                None,
             ));
         }
         let d2 = derive(&k2, &m.geom);

@@ -323,6 +323,8 @@ pub struct EnvelopeConfig {
     pub gust_fall: GustFall,
     /// The SITL's sensor model in every cell (`--sensors`).
     pub sensors: skydrop_sitl::sensors::SensorModel,
+    /// `--min-hit-probability` in every cell (0: always release).
+    pub min_hit_probability: f64,
 }
 
 /// A per-cell setting of the companion given as fixed ms or `auto` (derived from the cell's
@@ -513,6 +515,10 @@ pub struct EnvelopeRow {
     /// `real_impact_median_m`; empty in files written before it).
     #[serde(default)]
     pub real_impact_r95_m: Option<f64>,
+    /// Missions that kept the payload (`no_drop`: `--min-hit-probability`; 0 in files
+    /// written before the column).
+    #[serde(default)]
+    pub no_drops: u64,
 }
 
 /// An envelope.csv written before its `gust_fall` column was flown with the held gust.
@@ -607,13 +613,15 @@ pub fn run_calibrated(
                 link_latency: link,
                 impact_model: c.impact_model,
                 personality: Default::default(),
+                min_hit_probability: c.min_hit_probability,
             })?;
             let s = &e.summary;
             let count = |o: Outcome| s.failures.get(&o).copied().unwrap_or(0);
             let named = count(Outcome::Timeout)
                 + count(Outcome::Breach)
                 + count(Outcome::Missed)
-                + count(Outcome::OutOfArea);
+                + count(Outcome::OutOfArea)
+                + count(Outcome::NoDrop);
             let failed: u64 = s.failures.values().sum();
             let real = s.real_impact_error_m.as_ref();
             let row = EnvelopeRow {
@@ -649,6 +657,7 @@ pub fn run_calibrated(
                 wind_est_start_error_m_s: cell.wind_est_start_error_m_s,
                 wind_shift_m_s: cell.wind_shift_m_s,
                 real_impact_r95_m: s.real_impact_r95_m,
+                no_drops: count(Outcome::NoDrop),
                 impact_model: c.impact_model,
                 gust_fall: c.gust_fall,
                 paired_missions: None,

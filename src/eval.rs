@@ -97,6 +97,8 @@ pub struct EvalConfig {
     /// The autopilot the offline vehicle presents itself as (`--personality`); a link
     /// SITL has its own.
     pub personality: skydrop_sitl::fc::Personality,
+    /// `--min-hit-probability` (0: always release).
+    pub min_hit_probability: f64,
 }
 
 /// Errors of an evaluation (all exit 3 but [`EvalError::Usage`]).
@@ -423,8 +425,9 @@ fn fly_episode<P: Port>(
         latency_measured_p95_ms: lat.measured_p95,
         latency_compensated_ms: lat.compensated,
         wind_error_at_release_m_s: wind_error,
-        predicted_p_hit: release.and(env.release_odds()).map(|o| o.p_hit),
-        predicted_cep50_m: release.and(env.release_odds()).map(|o| o.cep50_m),
+        // A release's odds, or those of a release declined (`no_drop`).
+        predicted_p_hit: env.release_odds().map(|o| o.p_hit),
+        predicted_cep50_m: env.release_odds().map(|o| o.cep50_m),
     };
     let track = keep_track.then(|| {
         let g = env.geom();
@@ -457,6 +460,7 @@ fn env_config(c: &EvalConfig) -> EnvConfig {
     e.link_latency = c.link_latency;
     e.impact_model = c.impact_model;
     e.personality = c.personality;
+    e.min_hit_probability = c.min_hit_probability;
     if c.task == EvalTask::Mission {
         e.failsafes = Some(crate::mission::Failsafes {
             threat_margin_m: 0.0,

@@ -567,6 +567,21 @@ impl Mission {
         mdp::propagate(k, self.geom.wind_ne, nz_at, &self.rules.airframe, steps)
     }
 
+    /// The state the payload leaves from when the release planned `substeps` physics steps
+    /// after `k` (the decision state) is sent: `k` flown on under the N_z being flown by the
+    /// companion's model, through the release lead too ([`Mission::plan`],
+    /// [`Mission::release_ahead`]). The drop's odds are of this state.
+    pub fn release_state(&self, k: &Kinematics, substeps: u32) -> Kinematics {
+        let nz = self.nz;
+        mdp::propagate(
+            k,
+            self.geom.wind_ne,
+            |_| nz,
+            &self.rules.airframe,
+            substeps + self.lead_steps(),
+        )
+    }
+
     /// The release lead in whole physics steps.
     fn lead_steps(&self) -> u32 {
         steps_of(self.rules.release_lead_ms)

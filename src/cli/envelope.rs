@@ -88,6 +88,10 @@ pub struct EnvelopeRunArgs {
     /// 3 % low with noise).
     #[arg(long, value_enum, default_value = "truth")]
     pub sensors: skydrop_sitl::sensors::SensorModel,
+    /// As `fly --min-hit-probability`: keep the payload (`no_drop`) when the predicted P(hit)
+    /// at the release is below P; 0 (the default) always releases.
+    #[arg(long, value_name = "P", default_value_t = 0.0, value_parser = crate::cli::parse_probability)]
+    pub min_hit_probability: f64,
 }
 
 /// `skydrop envelope` (blocking).
@@ -183,6 +187,7 @@ fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
         impact_model: a.impact_model,
         gust_fall: a.gust_fall,
         sensors: a.sensors,
+        min_hit_probability: a.min_hit_probability,
     };
     let cells = c.grid.cells().len();
     eprintln!(

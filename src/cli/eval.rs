@@ -81,6 +81,10 @@ pub struct EvalArgs {
     /// (`skydrop-sitl --personality`).
     #[arg(long, value_enum, default_value = "ardupilot")]
     pub personality: crate::cli::AutopilotFamilyArg,
+    /// As `fly --min-hit-probability`: keep the payload (`no_drop`) when the predicted
+    /// P(hit) at the release is below P; 0 (the default) always releases.
+    #[arg(long, value_name = "P", default_value_t = 0.0, value_parser = crate::cli::parse_probability)]
+    pub min_hit_probability: f64,
 }
 
 fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, CliError> {
@@ -190,6 +194,7 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
             crate::cli::AutopilotFamilyArg::Ardupilot => skydrop_sitl::fc::Personality::ArduPlane,
             crate::cli::AutopilotFamilyArg::Px4 => skydrop_sitl::fc::Personality::Px4,
         },
+        min_hit_probability: a.min_hit_probability,
     };
     let r = crate::eval::evaluate(&c).map_err(|e| CliError::Coded {
         message: e.to_string(),

@@ -258,14 +258,16 @@ pub fn summary(r: &FlightResult) {
 fn exit_for(r: &FlightResult) -> i32 {
     if r.success {
         0
+    } else if r.outcome == crate::output::Outcome::NoDrop {
+        EXIT_NO_DROP
     } else {
         EXIT_FAILED
     }
 }
 
 fn fly_config(p: &PolicyArgs, pol: &Policies, cfg: PresetConfig) -> FlyConfig {
-    let _ = p;
     FlyConfig {
+        min_hit_probability: p.min_hit_probability,
         policy: pol.kind,
         model_desc: pol.desc.clone(),
         ..FlyConfig::new(cfg)

@@ -42,6 +42,9 @@ pub use train::{run_train, TrainArgs};
 
 /// Exit code: the mission was flown but failed.
 pub const EXIT_FAILED: i32 = 1;
+/// `fly` / `demo`: the payload was kept (`no_drop`: the odds stayed below
+/// `--min-hit-probability`).
+pub const EXIT_NO_DROP: i32 = 4;
 /// Exit code: usage error.
 pub const EXIT_USAGE: i32 = 2;
 /// Exit code: the mission could not be flown.
@@ -180,6 +183,19 @@ pub struct PolicyArgs {
     /// Output directory: result.json, trajectory.png, flight.tlog.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// No blind drops: at the release instant, keep the payload when the predicted P(hit)
+    /// (within R_fine) is below P; the flight ends `no_drop` (exit code 4). 0, the default,
+    /// always releases (docs/design.md says why).
+    #[arg(long, value_name = "P", default_value_t = 0.0, value_parser = parse_probability)]
+    pub min_hit_probability: f64,
+}
+
+/// A probability in [0, 1].
+pub fn parse_probability(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(p) if (0.0..=1.0).contains(&p) => Ok(p),
+        _ => Err(format!("`{s}`: expected a probability in [0, 1]")),
+    }
 }
 
 /// Preset names.

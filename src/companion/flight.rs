@@ -37,6 +37,10 @@ pub(crate) struct Flight<'a> {
     pub(crate) streamed_fix: u64,
     /// The flight's WIND samples (the drop's odds).
     pub(crate) wind_samples: crate::odds::WindSamples,
+    /// The odds of a release declined (`--min-hit-probability`).
+    pub(crate) declined_odds: Option<crate::odds::DropOdds>,
+    /// The odds of the release as planned (the state the payload leaves from).
+    pub(crate) planned_odds: Option<crate::odds::DropOdds>,
 }
 
 /// Release tries before the flight ends `release_failed` (fewer once the release is no
@@ -96,6 +100,8 @@ impl<'a> Flight<'a> {
             ),
             streamed_fix: 0,
             wind_samples: crate::odds::WindSamples::new(),
+            declined_odds: None,
+            planned_odds: None,
             s,
         }
     }
@@ -336,6 +342,25 @@ impl Flight<'_> {
         }
     }
 
+    /// `--min-hit-probability`: whether the release planned `substeps` physics steps after
+    /// the decision state `k` is declined; the odds are kept for result.json either way.
+    pub(crate) fn declines(&mut self, k: &Kinematics, m: &Mission, substeps: u32) -> bool {
+        let at = m.release_state(k, substeps);
+        let odds = crate::odds::of_release(&self.wind_samples, &at, &m.geom, None);
+        self.planned_odds = Some(odds);
+        let min = self.cfg.min_hit_probability;
+        if odds.p_hit >= min {
+            return false;
+        }
+        eprintln!(
+            "no drop: predicted P(hit) {:.2} < --min-hit-probability {min} (CEP50 {:.1} m, \
+             gust {:.1} m/s): the payload is kept",
+            odds.p_hit, odds.cep50_m, odds.gust_std_m_s
+        );
+        self.declined_odds = Some(odds);
+        true
+    }
+
     pub(crate) fn release_command(&self) -> (MavCmd, [f32; 7]) {
         match self.cfg.release {
             ReleaseMethod::Gripper => (
@@ -463,6 +488,9 @@ impl Flight<'_> {
                     predicted_err: err,
                 } = m.plan(&k)
                 {
+                    if self.declines(&k, &m, j) {
+                        return End::Failed(ResultOutcome::NoDrop);
+                    }
                     if j > 0 {
                         let _ = self
                             .s
@@ -512,6 +540,10 @@ impl Flight<'_> {
                 // Aiming: follow the predicted error until the next fix (~100 ms) at the physics
                 // rate, and time the release on the vehicle clock (wall = vehicle / rate).
                 if let Some((vehicle_ms, err)) = m.release_ahead(&k, 10) {
+                    let steps = (vehicle_ms / f64::from(timing::PHYSICS_DT_MS)).round() as u32;
+                    if self.declines(&k, &m, steps) {
+                        return End::Failed(ResultOutcome::NoDrop);
+                    }
                     let rate = self.clock_rate(&k);
                     if vehicle_ms > 0.0 {
                         tokio::time::sleep(Duration::from_secs_f64(vehicle_ms / 1000.0 / rate))
@@ -553,7 +585,9 @@ pub(crate) async fn finish(
             predicted_err,
         } => {
             predicted = Some(predicted_err);
-            let odds = crate::odds::of_release(&f.wind_samples, &aim, &f.geom, Some(predicted_err));
+            // The odds reported: of the release state the telemetry showed at the ACK.
+            let _ = aim;
+            let odds = crate::odds::of_release(&f.wind_samples, &k, &f.geom, None);
             if cfg.status {
                 eprintln!(
                     "released: P(hit) {:.2}, predicted CEP50 {:.1} m, R95 {:.1} m (gust {:.1} m/s, {:.0} s)",
@@ -694,7 +728,7 @@ pub(crate) async fn finish(
         ),
         release_lead_ms: cfg.release_lead_ms,
         wind_estimate: f.wind_estimate.map(Into::into),
-        release_odds,
+        release_odds: release_odds.or(f.declined_odds),
     };
     Ok(FlightReport {
         result,

@@ -127,6 +127,9 @@ pub struct FlyConfig {
     /// circles show the pitot's scale apart from the wind); 0 = start at once. Real time only
     /// (a lockstep vehicle does not fly until stepped).
     pub wind_observe_s: f64,
+    /// `--min-hit-probability`: at the release instant, a predicted P(hit) below this keeps
+    /// the payload and ends the flight `no_drop` ([`crate::odds`]); 0 = always release.
+    pub min_hit_probability: f64,
     /// Abort when closer than this to a threat's edge, m.
     pub threat_margin_m: f64,
     /// Abort when closer than this to the mission area's edge, m (outside: out_of_area).
@@ -157,6 +160,7 @@ impl FlyConfig {
             link_latency: crate::latency::LinkLatency::Auto,
             impact_model: crate::env::ImpactModel::LiveMean,
             wind_observe_s: 0.0,
+            min_hit_probability: 0.0,
             threat_margin_m: 0.0,
             area_margin_m: 0.0,
             link_timeout: Duration::from_secs(30),

@@ -72,6 +72,9 @@ pub enum Outcome {
     /// The vehicle never ACCEPTED the release command (no answer, DENIED, FAILED,
     /// UNSUPPORTED) while the release was still useful.
     ReleaseFailed,
+    /// The companion kept the payload: at the release the predicted P(hit) was below
+    /// `--min-hit-probability` (result.json's `release_odds` says what it was).
+    NoDrop,
 }
 
 impl Outcome {
@@ -87,6 +90,7 @@ impl Outcome {
             Outcome::PilotOverride => "pilot_override",
             Outcome::Aborted => "aborted",
             Outcome::ReleaseFailed => "release_failed",
+            Outcome::NoDrop => "no_drop",
         }
     }
 }
@@ -952,6 +956,7 @@ mod tests {
             (Outcome::PilotOverride, "pilot_override"),
             (Outcome::Aborted, "aborted"),
             (Outcome::ReleaseFailed, "release_failed"),
+            (Outcome::NoDrop, "no_drop"),
         ];
         for (o, s) in all {
             assert_eq!(serde_json::to_value(o).expect("ser"), s);

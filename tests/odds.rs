@@ -1,0 +1,114 @@
+//! The odds of a drop (issue 39): the prediction at every release, and no blind drops
+//! (`--min-hit-probability`) in the envs and in `fly`.
+
+use skydrop::companion::{fly, FlyConfig};
+use skydrop::eval::{evaluate, EvalConfig, EvalTask, PolicySource};
+use skydrop::expert::Guide;
+use skydrop::latency::LinkLatency;
+use skydrop::link::{Conn, Session};
+use skydrop::mdp::Task;
+use skydrop::output::Outcome;
+use skydrop::policy::ExpertPolicy;
+use skydrop_sitl::preset::Preset;
+use skydrop_sitl::scenario::SimParams;
+use std::time::Duration;
+
+fn gusty() -> SimParams {
+    SimParams {
+        gust_std_m_s: 2.0,
+        ..Default::default()
+    }
+}
+
+fn eval(min_hit: f64) -> skydrop::eval::EvalResult {
+    evaluate(&EvalConfig {
+        task: EvalTask::Mission,
+        preset: Preset::Small,
+        policy: PolicySource::Expert(Guide::Expert),
+        episodes: 60,
+        seed_base: 9_000_000,
+        link: None,
+        threads: 1,
+        tracks: 0,
+        tangent_margin: 1.0,
+        sim: gusty(),
+        release_lead_ms: 0.0,
+        link_latency: LinkLatency::Fixed(0.0),
+        impact_model: skydrop::env::ImpactModel::LiveMean,
+        personality: Default::default(),
+        min_hit_probability: min_hit,
+    })
+    .expect("evaluated")
+}
+
+/// Every release carries its predicted P(hit) and CEP50 (of the release state the telemetry
+/// shows after it); with a threshold the releases whose odds, as the companion predicted
+/// them before releasing, fall below it are kept (`no_drop`, no impact, the declined odds in
+/// the row), and every other mission flies as before to the bit.
+#[test]
+fn releases_below_the_threshold_are_kept_and_the_rest_are_unchanged() {
+    let all = eval(0.0);
+    let picky = eval(0.9);
+    let mut kept = 0;
+    for (a, b) in all.rows.iter().zip(&picky.rows) {
+        if a.real_impact_error_m.is_some() {
+            let p = a.predicted_p_hit.expect("a release has its odds");
+            assert!((0.0..=1.0).contains(&p));
+            assert!(a.predicted_cep50_m.is_some_and(|c| c >= 0.0));
+        }
+        if b.outcome == Outcome::NoDrop {
+            kept += 1;
+            assert!(a.real_impact_error_m.is_some(), "episode {}", a.episode);
+            assert!(
+                b.predicted_p_hit.is_some_and(|p| p < 0.9),
+                "episode {}",
+                b.episode
+            );
+            assert_eq!(b.real_impact_error_m, None);
+            assert!(!b.success);
+        } else {
+            assert_eq!(a.outcome, b.outcome, "episode {}", a.episode);
+            assert_eq!(a.real_impact_error_m, b.real_impact_error_m);
+            assert_eq!(a.predicted_p_hit, b.predicted_p_hit);
+        }
+    }
+    assert!(kept > 0, "a 2 m/s gust leaves some drops below 0.9");
+    let s = &picky.summary;
+    assert_eq!(s.failures.get(&Outcome::NoDrop).copied(), Some(kept));
+    assert!(s.success_rate <= all.summary.success_rate);
+}
+
+/// `fly` in the same gust with an impossible threshold keeps the payload: `no_drop`, no
+/// release, result.json's `release_odds` saying what the odds were.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fly_keeps_the_payload_when_the_odds_are_too_low() {
+    let seed = 9_000_001u32;
+    let sitl = skydrop::demo::start_sitl(Preset::Small, gusty(), seed)
+        .await
+        .expect("sitl");
+    let s = Session::open(
+        &Conn::parse(&sitl.conn).expect("conn"),
+        255,
+        191,
+        None,
+        None,
+    )
+    .await
+    .expect("open");
+    let pc = Preset::Small.config();
+    let c = FlyConfig {
+        min_hit_probability: 1.0,
+        link_timeout: Duration::from_secs(5),
+        seed: Some(seed as u64),
+        status: false,
+        ..FlyConfig::new(pc.clone())
+    };
+    let mut g = ExpertPolicy::expert(Task::Guidance, pc.nz_max);
+    let mut a = ExpertPolicy::expert(Task::Aiming, pc.nz_max);
+    let r = fly(s, &c, Some(true), &mut g, &mut a).await.expect("flown");
+    sitl.stop().await;
+    assert_eq!(r.result.outcome, Outcome::NoDrop, "{:?}", r.result);
+    assert!(r.result.release.is_none());
+    let odds = r.result.release_odds.expect("why it kept it");
+    assert!(odds.p_hit < 1.0 && odds.gust_std_m_s > 0.5, "{odds:?}");
+}
