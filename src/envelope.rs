@@ -1206,6 +1206,7 @@ mod tests {
             wind_est_start_error_m_s: None,
             wind_shift_m_s: 0.0,
             real_impact_r95_m: None,
+            no_drops: 0,
             impact_model: ImpactModel::Cached,
             gust_fall: GustFall::Held,
         }
