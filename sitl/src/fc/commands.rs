@@ -54,28 +54,14 @@ impl FlightController {
                 if self.mode == Mode::Guided {
                     self.apply_attitude_target(m);
                 }
-                if self.cfg.lockstep {
-                    let k = self
-                        .pending_advance
-                        .take()
-                        .unwrap_or(timing::SUBSTEPS_PER_DECISION);
-                    self.advance(k, out);
-                    self.burst(out);
-                }
+                self.setpoint_step(out);
             }
             MavMessage::SET_POSITION_TARGET_GLOBAL_INT(m) if self.is_px4_vehicle() => {
                 self.offboard_heard();
                 if self.mode == Mode::Guided {
                     self.apply_position_target(m);
                 }
-                if self.cfg.lockstep {
-                    let k = self
-                        .pending_advance
-                        .take()
-                        .unwrap_or(timing::SUBSTEPS_PER_DECISION);
-                    self.advance(k, out);
-                    self.burst(out);
-                }
+                self.setpoint_step(out);
             }
             // tc1 != 0 is an answer to someone's request: ArduPilot ignores it silently.
             MavMessage::TIMESYNC(t) if t.tc1 == 0 => self.arrive_timesync(from, t.ts1, out),
@@ -245,6 +231,19 @@ impl FlightController {
             return;
         };
         self.arrive_setpoint(nz);
+    }
+
+    /// Lockstep: a setpoint advances one decision period (or the one-shot
+    /// `MAV_CMD_USER_2` count) and is answered with a burst.
+    fn setpoint_step(&mut self, out: &mut Vec<Outgoing>) {
+        if self.cfg.lockstep {
+            let k = self
+                .pending_advance
+                .take()
+                .unwrap_or(timing::SUBSTEPS_PER_DECISION);
+            self.advance(k, out);
+            self.burst(out);
+        }
     }
 
     fn is_px4_vehicle(&self) -> bool {
