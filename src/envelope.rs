@@ -1277,6 +1277,7 @@ mod tests {
         // link latency and the release lead columns too.
         let mut old = text.clone();
         for gone in [
+            "no_drops",
             "real_impact_r95_m",
             "wind_shift_m_s",
             "wind_est_start_error_m_s",
