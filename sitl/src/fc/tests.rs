@@ -8,7 +8,7 @@ use mavlink::dialects::ardupilotmega::{
     SET_MODE_DATA,
 };
 
-const GCS: MavHeader = MavHeader {
+pub(super) const GCS: MavHeader = MavHeader {
     system_id: 255,
     component_id: 190,
     sequence: 0,
@@ -21,7 +21,8 @@ fn fc(lockstep: bool) -> FlightController {
     FlightController::new(cfg, s)
 }
 
-fn cmd(f: &mut FlightController, c: MavCmd, p: [f32; 7]) -> (MavResult, Vec<Outgoing>) {
+/// Sends COMMAND_LONG `c` from the GCS; its result and everything the vehicle sent.
+pub(super) fn cmd(f: &mut FlightController, c: MavCmd, p: [f32; 7]) -> (MavResult, Vec<Outgoing>) {
     let mut out = Vec::new();
     f.handle(
         GCS,

@@ -4,16 +4,11 @@
 // marks superseded by MAV_FRAME_GLOBAL (0); PX4 main @ 02e73e3b rejects 0.
 #![allow(deprecated)]
 
+use super::tests::{cmd, GCS};
 use super::*;
 use mavlink::dialects::ardupilotmega::{
-    MavParamType, MavResult, PositionTargetTypemask, COMMAND_LONG_DATA, PARAM_REQUEST_READ_DATA,
-    PARAM_SET_DATA, SET_POSITION_TARGET_GLOBAL_INT_DATA,
-};
-
-const GCS: MavHeader = MavHeader {
-    system_id: 255,
-    component_id: 191,
-    sequence: 0,
+    MavParamType, MavResult, PositionTargetTypemask, PARAM_REQUEST_READ_DATA, PARAM_SET_DATA,
+    SET_POSITION_TARGET_GLOBAL_INT_DATA,
 };
 
 const OFFBOARD: u32 = 6 << 16;
@@ -26,35 +21,6 @@ fn px4(lockstep: bool) -> FlightController {
     cfg.personality = Personality::Px4;
     let s = cfg.generate(11, StartKind::Guidance);
     FlightController::new(cfg, s)
-}
-
-fn cmd(f: &mut FlightController, c: MavCmd, p: [f32; 7]) -> (MavResult, Vec<Outgoing>) {
-    let mut out = Vec::new();
-    f.handle(
-        GCS,
-        &MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
-            param1: p[0],
-            param2: p[1],
-            param3: p[2],
-            param4: p[3],
-            param5: p[4],
-            param6: p[5],
-            param7: p[6],
-            command: c,
-            target_system: 1,
-            target_component: 1,
-            confirmation: 0,
-        }),
-        &mut out,
-    );
-    let r = out
-        .iter()
-        .find_map(|o| match &o.msg {
-            MavMessage::COMMAND_ACK(a) if a.command == c => Some(a.result),
-            _ => None,
-        })
-        .expect("every command is acked");
-    (r, out)
 }
 
 fn set_mode(f: &mut FlightController, main: f32, sub: f32) -> MavResult {
