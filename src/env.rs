@@ -863,12 +863,14 @@ impl<P: Port> Env<P> {
             self.port.send(&req)?;
         }
         let mut plan = m.plan(&k);
-        if let StepPlan::Release { substeps, .. } = plan {
+        if let (StepPlan::Release { substeps, .. }, true) =
+            (plan, self.cfg.min_hit_probability > 0.0)
+        {
             // `--min-hit-probability` decides on the odds of the state the payload will leave
             // from as the companion's model predicts it (over a latent link, where the vehicle
             // is when it acts), as `fly` does.
             let at = m.release_state(&k, substeps);
-            let odds = crate::odds::of_release(&self.wind_samples, &at, &m.geom, None);
+            let odds = crate::odds::of_release(&self.wind_samples, &at, &m.geom);
             if odds.p_hit < self.cfg.min_hit_probability {
                 self.release_odds = Some(odds);
                 // No blind drop: keep the payload, fly the period out, end `no_drop`.
@@ -905,12 +907,7 @@ impl<P: Port> Env<P> {
         if release_err.is_some() {
             // The odds reported for a release made: of the release state the telemetry shows
             // right after it (over a latent link, brought to when the release acted).
-            self.release_odds = Some(crate::odds::of_release(
-                &self.wind_samples,
-                &k2,
-                &m.geom,
-                None,
-            ));
+            self.release_odds = Some(crate::odds::of_release(&self.wind_samples, &k2, &m.geom));
         }
         let d2 = derive(&k2, &m.geom);
         let mut truncated = false;

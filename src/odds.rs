@@ -223,26 +223,15 @@ pub fn odds(
     }
 }
 
-/// The odds of a release decided from state `k` under the mission geometry `g` (its
-/// predictor's wind, fall and R_fine). `predicted_err`: the predicted impact error at the
-/// release instant, which may lie a little after `k` (the release followed at the physics
-/// rate): the offset keeps the direction `k`'s prediction has and takes that length.
+/// The odds of a release from state `k` (the state the payload leaves from) under the
+/// mission geometry `g` (its predictor's wind, fall and R_fine).
 pub fn of_release(
     samples: &WindSamples,
     k: &crate::mdp::Kinematics,
     g: &crate::mdp::MissionGeom,
-    predicted_err: Option<f64>,
 ) -> DropOdds {
     let p = skydrop_sitl::payload::predict_impact([k.n, k.e], [k.vn, k.ve], g.wind_ne, &g.fall);
-    let mut off = [p[0] - g.target[0], p[1] - g.target[1]];
-    if let Some(e) = predicted_err.filter(|e| e.is_finite()) {
-        let len = off[0].hypot(off[1]);
-        off = if len > 1e-9 {
-            [off[0] / len * e, off[1] / len * e]
-        } else {
-            [e, 0.0]
-        };
-    }
+    let off = [p[0] - g.target[0], p[1] - g.target[1]];
     let air = (k.vn - g.wind_ne[0]).hypot(k.ve - g.wind_ne[1]);
     odds(
         samples,

@@ -39,8 +39,6 @@ pub(crate) struct Flight<'a> {
     pub(crate) wind_samples: crate::odds::WindSamples,
     /// The odds of a release declined (`--min-hit-probability`).
     pub(crate) declined_odds: Option<crate::odds::DropOdds>,
-    /// The odds of the release as planned (the state the payload leaves from).
-    pub(crate) planned_odds: Option<crate::odds::DropOdds>,
 }
 
 /// Release tries before the flight ends `release_failed` (fewer once the release is no
@@ -52,9 +50,6 @@ pub(crate) enum End {
     /// The vehicle ACCEPTED the release in state `k`.
     Released {
         k: Kinematics,
-        /// The state the release was decided from (over a latent link, where the vehicle
-        /// is when it acts).
-        aim: Kinematics,
         predicted_err: f64,
     },
     /// The vehicle never ACCEPTED the release; `why` is its last answer.
@@ -101,7 +96,6 @@ impl<'a> Flight<'a> {
             streamed_fix: 0,
             wind_samples: crate::odds::WindSamples::new(),
             declined_odds: None,
-            planned_odds: None,
             s,
         }
     }
@@ -323,7 +317,6 @@ impl Flight<'_> {
             ) {
                 return End::Released {
                     k: self.kin().unwrap_or(k),
-                    aim: k,
                     predicted_err,
                 };
             }
@@ -343,12 +336,14 @@ impl Flight<'_> {
     }
 
     /// `--min-hit-probability`: whether the release planned `substeps` physics steps after
-    /// the decision state `k` is declined; the odds are kept for result.json either way.
+    /// the decision state `k` is declined (its odds then kept for result.json).
     pub(crate) fn declines(&mut self, k: &Kinematics, m: &Mission, substeps: u32) -> bool {
-        let at = m.release_state(k, substeps);
-        let odds = crate::odds::of_release(&self.wind_samples, &at, &m.geom, None);
-        self.planned_odds = Some(odds);
         let min = self.cfg.min_hit_probability;
+        if min <= 0.0 {
+            return false;
+        }
+        let at = m.release_state(k, substeps);
+        let odds = crate::odds::of_release(&self.wind_samples, &at, &m.geom);
         if odds.p_hit >= min {
             return false;
         }
@@ -579,15 +574,10 @@ pub(crate) async fn finish(
     let outcome;
     let mut end_ms = f.kin().map(|k| k.time_ms).unwrap_or(f.start_ms);
     match end {
-        End::Released {
-            k,
-            aim,
-            predicted_err,
-        } => {
+        End::Released { k, predicted_err } => {
             predicted = Some(predicted_err);
             // The odds reported: of the release state the telemetry showed at the ACK.
-            let _ = aim;
-            let odds = crate::odds::of_release(&f.wind_samples, &k, &f.geom, None);
+            let odds = crate::odds::of_release(&f.wind_samples, &k, &f.geom);
             if cfg.status {
                 eprintln!(
                     "released: P(hit) {:.2}, predicted CEP50 {:.1} m, R95 {:.1} m (gust {:.1} m/s, {:.0} s)",
