@@ -605,6 +605,7 @@ pub(crate) async fn finish(
                 nz: k.nz,
                 wind_n_m_s: f.s.tel.wind_ne[0] + 0.0, // -0 (calm) as 0
                 wind_e_m_s: f.s.tel.wind_ne[1] + 0.0,
+                predicted: Some(odds.into()),
             });
             let imp = payload::fall(
                 FallState {

@@ -174,6 +174,38 @@ pub struct Release {
     /// The reported wind, blowing east, m/s.
     #[serde(default)]
     pub wind_e_m_s: f64,
+    /// The impact distribution predicted for this release (the contract's
+    /// `release.predicted`; result.json's `release_odds` has the rest): null in files written
+    /// before it.
+    #[serde(default)]
+    pub predicted: Option<ReleasePredicted>,
+}
+
+/// result.json's `release.predicted`: the odds of the release ([`crate::odds::DropOdds`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ReleasePredicted {
+    /// Radius about the target holding half the impacts, m.
+    pub cep50_m: f64,
+    /// Radius holding 95 % of them, m.
+    pub r95_m: f64,
+    /// Probability of landing within R_fine.
+    pub p_hit: f64,
+    /// Mean impact point minus the target, north, m.
+    pub offset_n_m: f64,
+    /// Mean impact point minus the target, east, m.
+    pub offset_e_m: f64,
+}
+
+impl From<crate::odds::DropOdds> for ReleasePredicted {
+    fn from(o: crate::odds::DropOdds) -> Self {
+        Self {
+            cep50_m: o.cep50_m,
+            r95_m: o.r95_m,
+            p_hit: o.p_hit,
+            offset_n_m: o.mean_offset_n_m,
+            offset_e_m: o.mean_offset_e_m,
+        }
+    }
 }
 
 /// `result.json` of `fly` and `demo`.
@@ -295,6 +327,23 @@ impl MedianP95 {
             p95: quantile_sorted(&v, 0.95),
         }
     }
+}
+
+/// eval JSON's `real_impact_error_m`: median and p90 of the real impact errors, with their
+/// CEP50 and R95 (the radii half and 95 % of the impacts land within; the same as the
+/// top-level `real_impact_cep50_m` / `real_impact_r95_m`; null in files written before).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct RealImpactStats {
+    /// 50th percentile.
+    pub median: Option<f64>,
+    /// 90th percentile.
+    pub p90: Option<f64>,
+    /// CEP50, m.
+    #[serde(default)]
+    pub cep50: Option<f64>,
+    /// R95, m.
+    #[serde(default)]
+    pub r95: Option<f64>,
 }
 
 /// Median and 90th percentile of a sample (null when the sample is empty).
@@ -431,7 +480,7 @@ pub struct EvalSummary {
     pub predicted_impact_error_m: Percentiles,
     /// Impact error the SITL reported (task `mission` only), m: the figure that counts.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub real_impact_error_m: Option<Percentiles>,
+    pub real_impact_error_m: Option<RealImpactStats>,
     /// CEP50 of the real impacts about the target, m: the radius half of them land within
     /// (the median above; named as airdrop accuracy is quoted). Task `mission` only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -483,8 +532,16 @@ impl EvalSummary {
         let wind_error = (!wind.is_empty()).then(|| MedianP95::of(&wind));
         let real_v: Vec<f64> = rows.iter().filter_map(|r| r.real_impact_error_m).collect();
         let mission = meta.task == "mission";
-        let real = mission.then(|| percentiles(&real_v));
         let radii = MedianP95::of(&real_v);
+        let real = mission.then(|| {
+            let p = percentiles(&real_v);
+            RealImpactStats {
+                median: p.median,
+                p90: p.p90,
+                cep50: radii.median,
+                r95: radii.p95,
+            }
+        });
         let r_fine = meta.preset.config().r_fine_m;
         let hit_calibration = mission.then(|| {
             crate::odds::Calibration::of(
@@ -787,6 +844,13 @@ mod tests {
                 nz: 0.25,
                 wind_n_m_s: -1.5,
                 wind_e_m_s: 4.0,
+                predicted: Some(ReleasePredicted {
+                    cep50_m: 3.0,
+                    r95_m: 7.5,
+                    p_hit: 0.875,
+                    offset_n_m: 1.0,
+                    offset_e_m: -0.5,
+                }),
             }),
             min_threat_edge_m: 84.0,
             impact_model: crate::env::ImpactModel::LiveMean,
@@ -852,8 +916,13 @@ mod tests {
                 "vd_m_s",
                 "nz",
                 "wind_n_m_s",
-                "wind_e_m_s"
+                "wind_e_m_s",
+                "predicted"
             ])
+        );
+        assert_eq!(
+            keys(&v["release"]["predicted"]),
+            sorted(&["cep50_m", "r95_m", "p_hit", "offset_n_m", "offset_e_m"])
         );
         assert_eq!(v["outcome"], "success");
         assert_eq!(v["impact_error_source"], "vehicle");
@@ -1080,6 +1149,12 @@ mod tests {
             ])
         );
         assert_eq!(keys(&v["flight_time_s"]), sorted(&["median", "p90"]));
+        assert_eq!(
+            keys(&v["real_impact_error_m"]),
+            sorted(&["median", "p90", "cep50", "r95"])
+        );
+        assert_eq!(v["real_impact_error_m"]["cep50"], v["real_impact_cep50_m"]);
+        assert_eq!(v["real_impact_error_m"]["r95"], v["real_impact_r95_m"]);
         // Real impacts [3, 5, 41.5]: CEP50 the median 5, R95 at 1.9 -> 5 + 0.9 * 36.5.
         assert_eq!(s.real_impact_cep50_m, Some(5.0));
         assert!((s.real_impact_r95_m.expect("r95") - 37.85).abs() < 1e-9);
