@@ -365,6 +365,9 @@ pub struct EnvConfig {
     /// `--min-hit-probability`: at the release instant, a predicted P(hit) below this keeps
     /// the payload and ends the episode `no_drop` (0: every release is made).
     pub min_hit_probability: f64,
+    /// `--max-passes`: a declined release goes round for another pass while passes are left
+    /// ([`Mission::go_around`]; a mission episode only: the go-around is flown by guidance).
+    pub max_passes: u32,
 }
 
 impl EnvConfig {
@@ -386,6 +389,7 @@ impl EnvConfig {
             impact_model: ImpactModel::Cached,
             personality: Personality::ArduPlane,
             min_hit_probability: 0.0,
+            max_passes: 1,
         }
     }
 }
@@ -453,6 +457,8 @@ pub struct Env<P: Port> {
     wind_samples: crate::odds::WindSamples,
     /// The odds predicted at the episode's release.
     release_odds: Option<crate::odds::DropOdds>,
+    /// The odds of the releases declined this episode, one per pass.
+    declined: Vec<crate::odds::DropOdds>,
 }
 
 /// The offline environment.
@@ -498,12 +504,24 @@ impl<P: Port> Env<P> {
             hold_alt_amsl_m: 0.0,
             wind_samples: crate::odds::WindSamples::new(),
             release_odds: None,
+            declined: Vec::new(),
         }
     }
 
     /// The odds predicted at this episode's release ([`crate::odds`]), once released.
     pub fn release_odds(&self) -> Option<crate::odds::DropOdds> {
         self.release_odds
+    }
+
+    /// The odds of the releases declined this episode (`--min-hit-probability`), one per
+    /// pass, oldest first.
+    pub fn declined_odds(&self) -> &[crate::odds::DropOdds] {
+        &self.declined
+    }
+
+    /// Passes over the drop zone begun this episode.
+    pub fn passes(&self) -> u32 {
+        self.mission.as_ref().map_or(0, |m| m.passes)
     }
 
     /// The observation dimension.
@@ -754,6 +772,7 @@ impl<P: Port> Env<P> {
         let mut rules = Rules::episode(&self.cfg.preset);
         rules.failsafes = self.cfg.failsafes;
         rules.release_lead_ms = self.cfg.release_lead_ms;
+        rules.max_passes = self.cfg.max_passes.max(1);
         self.latency = LatencyEstimator::new(Clock::Vehicle, self.target.0, OWN.system_id as u8);
         rules.link_latency_ms = self.cfg.link_latency.compensate_ms(&self.latency, 1.0);
         let mut m = Mission::new(geom, rules, Some(task), &k);
@@ -761,6 +780,7 @@ impl<P: Port> Env<P> {
         self.wind_est = WindEstimator::new();
         self.wind_samples = crate::odds::WindSamples::new();
         self.release_odds = None;
+        self.declined.clear();
         self.follow(&mut m.geom, &k);
         self.k_tel = k;
         let k = m.seen(&k);
@@ -873,8 +893,12 @@ impl<P: Port> Env<P> {
             let odds = crate::odds::of_release(&self.wind_samples, &at, &m.geom);
             if odds.p_hit < self.cfg.min_hit_probability {
                 self.release_odds = Some(odds);
-                // No blind drop: keep the payload, fly the period out, end `no_drop`.
-                end = Some(Outcome::NoDrop);
+                self.declined.push(odds);
+                // No blind drop: keep the payload and fly the period out; go round for another
+                // pass when one is left (`--max-passes`), else end `no_drop`.
+                if !m.go_around() {
+                    end = Some(Outcome::NoDrop);
+                }
                 plan = StepPlan::Full;
             }
         }

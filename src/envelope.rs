@@ -325,6 +325,8 @@ pub struct EnvelopeConfig {
     pub sensors: skydrop_sitl::sensors::SensorModel,
     /// `--min-hit-probability` in every cell (0: always release).
     pub min_hit_probability: f64,
+    /// `--max-passes` in every cell.
+    pub max_passes: u32,
 }
 
 /// A per-cell setting of the companion given as fixed ms or `auto` (derived from the cell's
@@ -614,6 +616,7 @@ pub fn run_calibrated(
                 impact_model: c.impact_model,
                 personality: Default::default(),
                 min_hit_probability: c.min_hit_probability,
+                max_passes: c.max_passes,
             })?;
             let s = &e.summary;
             let count = |o: Outcome| s.failures.get(&o).copied().unwrap_or(0);
@@ -1390,6 +1393,7 @@ mod tests {
             wind_error_at_release_m_s: None,
             predicted_p_hit: None,
             predicted_cep50_m: None,
+            passes: 1,
         }
     }
 

@@ -99,6 +99,9 @@ pub struct EvalConfig {
     pub personality: skydrop_sitl::fc::Personality,
     /// `--min-hit-probability` (0: always release).
     pub min_hit_probability: f64,
+    /// `--max-passes` (`--task mission`: a declined release goes round while passes are
+    /// left; 1 = the first pass only).
+    pub max_passes: u32,
 }
 
 /// Errors of an evaluation (all exit 3 but [`EvalError::Usage`]).
@@ -428,6 +431,7 @@ fn fly_episode<P: Port>(
         // A release's odds, or those of a release declined (`no_drop`).
         predicted_p_hit: env.release_odds().map(|o| o.p_hit),
         predicted_cep50_m: env.release_odds().map(|o| o.cep50_m),
+        passes: env.passes(),
     };
     let track = keep_track.then(|| {
         let g = env.geom();
@@ -462,6 +466,7 @@ fn env_config(c: &EvalConfig) -> EnvConfig {
     e.personality = c.personality;
     e.min_hit_probability = c.min_hit_probability;
     if c.task == EvalTask::Mission {
+        e.max_passes = c.max_passes;
         e.failsafes = Some(crate::mission::Failsafes {
             threat_margin_m: 0.0,
             area_margin_m: 0.0,

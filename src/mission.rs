@@ -368,6 +368,10 @@ pub struct Rules {
     /// release is timed, from the state predicted for when a command sent now acts
     /// ([`Mission::seen`]); 0 = none (decide on the telemetry as it comes).
     pub link_latency_ms: f64,
+    /// Passes over the drop zone a mission may make (`--max-passes`): a release declined
+    /// (`--min-hit-probability`) on a pass before the last goes round for another
+    /// ([`Mission::go_around`]); 1 = the first pass only.
+    pub max_passes: u32,
 }
 
 impl Rules {
@@ -381,6 +385,7 @@ impl Rules {
             failsafes: None,
             release_lead_ms: 0.0,
             link_latency_ms: 0.0,
+            max_passes: 1,
         }
     }
 
@@ -434,6 +439,11 @@ pub struct Mission {
     pub task: Task,
     /// Decisions taken in the current task.
     pub steps: u32,
+    /// Passes over the drop zone begun (1 from the first hand-over to aiming; 0 before).
+    pub passes: u32,
+    /// A go-around's outbound leg: flown wings level until the vehicle has left R_tgt;
+    /// guidance then brings it back and hands over.
+    leaving: bool,
     /// The N_z being flown (the last decision's).
     pub nz: f64,
     /// The next decision mark (vehicle ms).
@@ -459,6 +469,8 @@ impl Mission {
             rules,
             task,
             steps: 0,
+            passes: u32::from(task == Task::Aiming),
+            leaving: false,
             nz: 0.0,
             mark_ms: k.time_ms,
             sent: VecDeque::new(),
@@ -469,6 +481,21 @@ impl Mission {
     pub fn hand_over(&mut self) {
         self.task = Task::Aiming;
         self.steps = 0;
+        self.passes += 1;
+    }
+
+    /// A release declined on this pass: when a pass is left (`rules.max_passes`), go round:
+    /// the guidance task (its step count afresh) flies out of R_tgt and back in, and hands over to
+    /// aiming for the next pass: the outbound leg wings level ([`Mission::act`]). False on the
+    /// last pass (the mission then ends `no_drop`).
+    pub fn go_around(&mut self) -> bool {
+        if self.task != Task::Aiming || self.passes >= self.rules.max_passes {
+            return false;
+        }
+        self.task = Task::Guidance;
+        self.steps = 0;
+        self.leaving = true;
+        true
     }
 
     /// One fix `k` (with `d` = derive(k)): the failsafes, then at a decision mark the
@@ -506,8 +533,19 @@ impl Mission {
         if k.time_ms < self.mark_ms {
             return Next::Hold;
         }
+        if self.leaving && d.d_los > self.geom.r_tgt_m {
+            self.leaving = false;
+        }
         let max = self.rules.max_steps;
         match standing(self.task, self.steps, max, k, &self.geom, d) {
+            // A go-around's outbound leg inside R_tgt: guidance flies on (to its step limit).
+            Standing::Terminal(Outcome::Success) if self.leaving => {
+                if self.steps >= max {
+                    Next::Truncated
+                } else {
+                    Next::Decide(self.task)
+                }
+            }
             Standing::Terminal(Outcome::Success)
                 if self.task == Task::Guidance && self.rules.hand_over =>
             {
@@ -523,7 +561,15 @@ impl Mission {
     /// The decision at vehicle time `now_ms`: the normalised action in [-1, 1] (f32, as
     /// every env steps with); returns the N_z to fly until the next one.
     pub fn act(&mut self, action: f32, now_ms: u64) -> f64 {
-        self.nz = mdp::action_nz(action, self.rules.nz_max);
+        // A go-around's outbound leg is flown wings level (the guidance policies are trained
+        // from outside R_tgt in; inside it they circle the target), straight out of R_tgt:
+        // the threats are placed clear of the target by more than R_tgt
+        // (`threat_clear_target_m`), the mission area's edge further still.
+        self.nz = if self.leaving {
+            0.0
+        } else {
+            mdp::action_nz(action, self.rules.nz_max)
+        };
         if self.sent.len() == SENT_KEPT {
             self.sent.pop_front();
         }
@@ -885,6 +931,67 @@ mod tests {
             fix(&mut e, at(0.0, 3100.0, 0)),
             Next::Terminal(Outcome::OutOfArea)
         );
+    }
+
+    #[test]
+    fn a_declined_pass_goes_round_out_of_r_tgt_and_back_until_the_last() {
+        let cfg = PresetConfig::small();
+        let fall = payload::FallSummary {
+            range_m: 100.0,
+            fall_time_s: 5.0,
+        };
+        // Target 3 km north, R_tgt 200 m.
+        let g = MissionGeom::new(
+            &cfg,
+            [3000.0, 0.0],
+            vec![],
+            [0.0, 0.0],
+            3000.0,
+            fall,
+            [0.0; 2],
+        );
+        let at = |n: f64, t: u64| Kinematics {
+            n,
+            vn: 20.0,
+            h: 100.0,
+            time_ms: t,
+            ..Default::default()
+        };
+        let margins = Failsafes {
+            threat_margin_m: 0.0,
+            area_margin_m: 0.0,
+        };
+        let mut rules = Rules::flight(&cfg, margins);
+        rules.max_passes = 2;
+        let mut m = Mission::new(g, rules, None, &at(0.0, 0));
+        let fix = |m: &mut Mission, k: Kinematics| m.on_fix(&k, &derive(&k, &m.geom), false);
+        assert_eq!(m.passes, 0);
+        // Not in aiming: nothing to go round from.
+        assert!(!m.go_around());
+        assert_eq!(fix(&mut m, at(2850.0, 0)), Next::Decide(Task::Aiming));
+        assert_eq!(m.passes, 1);
+        m.act(0.5, 0);
+        // Pass 1 declined: guidance, its steps afresh, flown wings level whatever it asks.
+        assert!(m.go_around());
+        assert_eq!((m.task, m.steps), (Task::Guidance, 0));
+        assert_eq!(fix(&mut m, at(2900.0, 500)), Next::Decide(Task::Guidance));
+        assert_eq!(m.act(1.0, 500), 0.0);
+        // Out of R_tgt (200 m beyond the target): guidance's own N_z again ...
+        assert_eq!(fix(&mut m, at(3250.0, 1000)), Next::Decide(Task::Guidance));
+        assert_eq!(m.act(1.0, 1000), cfg.nz_max);
+        // ... and back in: the hand-over to pass 2, the last one.
+        assert_eq!(fix(&mut m, at(3100.0, 1500)), Next::Decide(Task::Aiming));
+        assert_eq!((m.task, m.passes), (Task::Aiming, 2));
+        assert!(!m.go_around());
+        assert_eq!(m.task, Task::Aiming);
+        // An outbound leg that never leaves R_tgt ends at the step limit.
+        let mut rules = Rules::flight(&cfg, margins);
+        rules.max_passes = 3;
+        let g = m.geom.clone();
+        let mut m = Mission::new(g, rules, Some(Task::Aiming), &at(2850.0, 0));
+        assert!(m.go_around());
+        m.steps = cfg.max_steps;
+        assert_eq!(fix(&mut m, at(2900.0, 0)), Next::Truncated);
     }
 
     #[test]

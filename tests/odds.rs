@@ -20,8 +20,8 @@ fn gusty() -> SimParams {
     }
 }
 
-fn eval(min_hit: f64) -> skydrop::eval::EvalResult {
-    evaluate(&EvalConfig {
+fn config(min_hit: f64) -> EvalConfig {
+    EvalConfig {
         task: EvalTask::Mission,
         preset: Preset::Small,
         policy: PolicySource::Expert(Guide::Expert),
@@ -37,8 +37,12 @@ fn eval(min_hit: f64) -> skydrop::eval::EvalResult {
         impact_model: skydrop::env::ImpactModel::LiveMean,
         personality: Default::default(),
         min_hit_probability: min_hit,
-    })
-    .expect("evaluated")
+        max_passes: 1,
+    }
+}
+
+fn eval(min_hit: f64) -> skydrop::eval::EvalResult {
+    evaluate(&config(min_hit)).expect("evaluated")
 }
 
 /// Every release carries its predicted P(hit) and CEP50 (of the release state the telemetry
@@ -78,8 +82,9 @@ fn releases_below_the_threshold_are_kept_and_the_rest_are_unchanged() {
     assert!(s.success_rate <= all.summary.success_rate);
 }
 
-/// `fly` in the same gust with an impossible threshold keeps the payload: `no_drop`, no
-/// release, result.json's `release_odds` saying what the odds were.
+/// `fly` in the same gust with an impossible threshold goes round once (`--max-passes 2`)
+/// and keeps the payload: `no_drop`, no release, result.json's `release_odds` saying what the
+/// odds were and `passes` what they were on each pass.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn fly_keeps_the_payload_when_the_odds_are_too_low() {
     let seed = 9_000_001u32;
@@ -98,6 +103,7 @@ async fn fly_keeps_the_payload_when_the_odds_are_too_low() {
     let pc = Preset::Small.config();
     let c = FlyConfig {
         min_hit_probability: 1.0,
+        max_passes: 2,
         link_timeout: Duration::from_secs(5),
         seed: Some(seed as u64),
         status: false,
@@ -111,4 +117,40 @@ async fn fly_keeps_the_payload_when_the_odds_are_too_low() {
     assert!(r.result.release.is_none());
     let odds = r.result.release_odds.expect("why it kept it");
     assert!(odds.p_hit < 1.0 && odds.gust_std_m_s > 0.5, "{odds:?}");
+    let passes = &r.result.passes;
+    assert_eq!(passes.len(), 2, "{passes:?}");
+    for (i, p) in passes.iter().enumerate() {
+        assert_eq!((p.pass, p.released), (i as u32 + 1, false));
+        assert!(
+            p.p_hit < 1.0 && p.cep50_m > 0.0 && p.r95_m > p.cep50_m,
+            "{p:?}"
+        );
+    }
+    assert_eq!(passes[1].p_hit, odds.p_hit);
+}
+
+/// `eval --max-passes 3`: a release declined on a pass goes round; missions then release on
+/// a later pass, and a `no_drop` has used all three.
+#[test]
+fn declined_passes_go_round_for_another() {
+    let mut c = config(0.9);
+    c.max_passes = 3;
+    let e = evaluate(&c).expect("evaluated");
+    let later = e
+        .rows
+        .iter()
+        .filter(|r| r.passes >= 2 && r.real_impact_error_m.is_some())
+        .count();
+    assert!(later > 0, "some missions release on a later pass");
+    for r in &e.rows {
+        assert!(
+            (1..=3).contains(&r.passes),
+            "episode {}: {}",
+            r.episode,
+            r.passes
+        );
+        if r.outcome == Outcome::NoDrop {
+            assert_eq!(r.passes, 3, "episode {}", r.episode);
+        }
+    }
 }

@@ -225,6 +225,7 @@ async fn the_offline_px4_mission_and_the_px4_flight_are_the_same_flight() {
         impact_model: c.impact_model,
         personality: Personality::Px4,
         min_hit_probability: 0.0,
+        max_passes: 1,
     })
     .expect("evaluated");
     let row = &e.rows[0];

@@ -92,6 +92,9 @@ pub struct EnvelopeRunArgs {
     /// at the release is below P; 0 (the default) always releases.
     #[arg(long, value_name = "P", default_value_t = 0.0, value_parser = crate::cli::parse_probability)]
     pub min_hit_probability: f64,
+    /// As `fly --max-passes`.
+    #[arg(long, value_name = "N", default_value_t = crate::cli::DEFAULT_MAX_PASSES, value_parser = crate::cli::parse_passes)]
+    pub max_passes: u32,
 }
 
 /// `skydrop envelope` (blocking).
@@ -188,6 +191,7 @@ fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
         gust_fall: a.gust_fall,
         sensors: a.sensors,
         min_hit_probability: a.min_hit_probability,
+        max_passes: a.max_passes,
     };
     let cells = c.grid.cells().len();
     eprintln!(

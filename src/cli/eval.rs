@@ -85,6 +85,9 @@ pub struct EvalArgs {
     /// P(hit) at the release is below P; 0 (the default) always releases.
     #[arg(long, value_name = "P", default_value_t = 0.0, value_parser = crate::cli::parse_probability)]
     pub min_hit_probability: f64,
+    /// As `fly --max-passes` (`--task mission`).
+    #[arg(long, value_name = "N", default_value_t = crate::cli::DEFAULT_MAX_PASSES, value_parser = crate::cli::parse_passes)]
+    pub max_passes: u32,
 }
 
 fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, CliError> {
@@ -195,6 +198,7 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
             crate::cli::AutopilotFamilyArg::Px4 => skydrop_sitl::fc::Personality::Px4,
         },
         min_hit_probability: a.min_hit_probability,
+        max_passes: a.max_passes,
     };
     let r = crate::eval::evaluate(&c).map_err(|e| CliError::Coded {
         message: e.to_string(),

@@ -268,6 +268,7 @@ fn exit_for(r: &FlightResult) -> i32 {
 fn fly_config(p: &PolicyArgs, pol: &Policies, cfg: PresetConfig) -> FlyConfig {
     FlyConfig {
         min_hit_probability: p.min_hit_probability,
+        max_passes: p.max_passes,
         policy: pol.kind,
         model_desc: pol.desc.clone(),
         ..FlyConfig::new(cfg)

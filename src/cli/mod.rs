@@ -188,6 +188,22 @@ pub struct PolicyArgs {
     /// always releases (docs/design.md says why).
     #[arg(long, value_name = "P", default_value_t = 0.0, value_parser = parse_probability)]
     pub min_hit_probability: f64,
+    /// With --min-hit-probability: passes over the drop zone before the flight ends
+    /// `no_drop`; a release declined on an earlier pass goes round (guidance flies out of
+    /// R_tgt and back) for another.
+    #[arg(long, value_name = "N", default_value_t = DEFAULT_MAX_PASSES, value_parser = parse_passes)]
+    pub max_passes: u32,
+}
+
+/// `--max-passes`' default (docs/design.md says why).
+pub const DEFAULT_MAX_PASSES: u32 = 3;
+
+/// A pass count: a whole number from 1.
+pub fn parse_passes(s: &str) -> Result<u32, String> {
+    match s.parse::<u32>() {
+        Ok(n) if n >= 1 => Ok(n),
+        _ => Err(format!("`{s}` is not a pass count (a whole number from 1)")),
+    }
 }
 
 /// A probability in [0, 1].

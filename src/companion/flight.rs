@@ -37,13 +37,21 @@ pub(crate) struct Flight<'a> {
     pub(crate) streamed_fix: u64,
     /// The flight's WIND samples (the drop's odds).
     pub(crate) wind_samples: crate::odds::WindSamples,
-    /// The odds of a release declined (`--min-hit-probability`).
-    pub(crate) declined_odds: Option<crate::odds::DropOdds>,
+    /// The odds of the releases declined (`--min-hit-probability`), one per pass.
+    pub(crate) declined_odds: Vec<crate::odds::DropOdds>,
 }
 
 /// Release tries before the flight ends `release_failed` (fewer once the release is no
 /// longer useful).
 pub const RELEASE_TRIES: u8 = 5;
+
+/// A release declined (`--min-hit-probability`).
+pub(crate) enum Declined {
+    /// A pass is left: the mission goes round.
+    GoAround,
+    /// The last pass: the flight ends `no_drop`.
+    NoDrop,
+}
 
 /// What ended the flight before or at the release.
 pub(crate) enum End {
@@ -95,7 +103,7 @@ impl<'a> Flight<'a> {
             ),
             streamed_fix: 0,
             wind_samples: crate::odds::WindSamples::new(),
-            declined_odds: None,
+            declined_odds: Vec::new(),
             s,
         }
     }
@@ -336,24 +344,44 @@ impl Flight<'_> {
     }
 
     /// `--min-hit-probability`: whether the release planned `substeps` physics steps after
-    /// the decision state `k` is declined (its odds then kept for result.json).
-    pub(crate) fn declines(&mut self, k: &Kinematics, m: &Mission, substeps: u32) -> bool {
+    /// the decision state `k` is declined (its odds then kept for result.json), and if so,
+    /// whether the mission goes round for another pass (`--max-passes`) or ends `no_drop`.
+    pub(crate) fn declines(
+        &mut self,
+        k: &Kinematics,
+        m: &mut Mission,
+        substeps: u32,
+    ) -> Option<Declined> {
         let min = self.cfg.min_hit_probability;
         if min <= 0.0 {
-            return false;
+            return None;
         }
         let at = m.release_state(k, substeps);
         let odds = crate::odds::of_release(&self.wind_samples, &at, &m.geom);
         if odds.p_hit >= min {
-            return false;
+            return None;
         }
+        self.declined_odds.push(odds);
+        let pass = m.passes;
+        let around = m.go_around();
         eprintln!(
-            "no drop: predicted P(hit) {:.2} < --min-hit-probability {min} (CEP50 {:.1} m, \
-             gust {:.1} m/s): the payload is kept",
-            odds.p_hit, odds.cep50_m, odds.gust_std_m_s
+            "pass {pass} of {}: predicted P(hit) {:.2} < --min-hit-probability {min} (CEP50 \
+             {:.1} m, gust {:.1} m/s): {}",
+            m.rules.max_passes,
+            odds.p_hit,
+            odds.cep50_m,
+            odds.gust_std_m_s,
+            if around {
+                "no drop, going round"
+            } else {
+                "the payload is kept"
+            }
         );
-        self.declined_odds = Some(odds);
-        true
+        Some(if around {
+            Declined::GoAround
+        } else {
+            Declined::NoDrop
+        })
     }
 
     pub(crate) fn release_command(&self) -> (MavCmd, [f32; 7]) {
@@ -389,6 +417,7 @@ impl Flight<'_> {
         let mut rules = Rules::flight(&self.cfg.preset, failsafes);
         rules.release_lead_ms = self.cfg.release_lead_ms as f64;
         rules.link_latency_ms = self.latency_ms(&k0);
+        rules.max_passes = self.cfg.max_passes.max(1);
         let mut m = Mission::new(self.geom.clone(), rules, None, &k0);
         // Pre-flight already warned of a real-time vehicle that does not answer.
         let mut warned = !self.lockstep && self.s.latency.unanswered();
@@ -478,14 +507,17 @@ impl Flight<'_> {
             }
             if self.lockstep {
                 // One decision period per step; a release inside it advances only to its substep.
-                if let StepPlan::Release {
-                    substeps: j,
-                    predicted_err: err,
-                } = m.plan(&k)
-                {
-                    if self.declines(&k, &m, j) {
-                        return End::Failed(ResultOutcome::NoDrop);
+                let plan = m.plan(&k);
+                let release = if let StepPlan::Release { substeps: j, .. } = plan {
+                    match self.declines(&k, &mut m, j) {
+                        Some(Declined::NoDrop) => return End::Failed(ResultOutcome::NoDrop),
+                        Some(Declined::GoAround) => None,
+                        None => Some(j),
                     }
+                } else {
+                    None
+                };
+                if let Some(j) = release {
                     if j > 0 {
                         let _ = self
                             .s
@@ -498,7 +530,10 @@ impl Flight<'_> {
                             return End::Failed(ResultOutcome::LinkLost);
                         }
                     }
-                    return self.release(&m, k, err).await;
+                    let StepPlan::Release { predicted_err, .. } = plan else {
+                        unreachable!("a release is planned");
+                    };
+                    return self.release(&m, k, predicted_err).await;
                 }
                 if !self.step(&sp).await {
                     // The burst never came: wait for the vehicle to come back, then re-step.
@@ -534,11 +569,16 @@ impl Flight<'_> {
                 }
                 // Aiming: follow the predicted error until the next fix (~100 ms) at the physics
                 // rate, and time the release on the vehicle clock (wall = vehicle / rate).
-                if let Some((vehicle_ms, err)) = m.release_ahead(&k, 10) {
+                let mut ahead = m.release_ahead(&k, 10);
+                if let Some((vehicle_ms, _)) = ahead {
                     let steps = (vehicle_ms / f64::from(timing::PHYSICS_DT_MS)).round() as u32;
-                    if self.declines(&k, &m, steps) {
-                        return End::Failed(ResultOutcome::NoDrop);
+                    match self.declines(&k, &mut m, steps) {
+                        Some(Declined::NoDrop) => return End::Failed(ResultOutcome::NoDrop),
+                        Some(Declined::GoAround) => ahead = None,
+                        None => {}
                     }
+                }
+                if let Some((vehicle_ms, err)) = ahead {
                     let rate = self.clock_rate(&k);
                     if vehicle_ms > 0.0 {
                         tokio::time::sleep(Duration::from_secs_f64(vehicle_ms / 1000.0 / rate))
@@ -692,6 +732,16 @@ pub(crate) async fn finish(
         predicted,
         cfg.preset.r_fine_m,
     );
+    let mut passes: Vec<_> = (f.declined_odds.iter().enumerate())
+        .map(|(i, o)| crate::output::PassOut::new(i as u32 + 1, false, o))
+        .collect();
+    if let Some(o) = &release_odds {
+        passes.push(crate::output::PassOut::new(
+            passes.len() as u32 + 1,
+            true,
+            o,
+        ));
+    }
     let result = FlightResult {
         outcome,
         success,
@@ -719,7 +769,8 @@ pub(crate) async fn finish(
         ),
         release_lead_ms: cfg.release_lead_ms,
         wind_estimate: f.wind_estimate.map(Into::into),
-        release_odds: release_odds.or(f.declined_odds),
+        release_odds: release_odds.or(f.declined_odds.last().copied()),
+        passes,
     };
     Ok(FlightReport {
         result,

@@ -130,6 +130,9 @@ pub struct FlyConfig {
     /// `--min-hit-probability`: at the release instant, a predicted P(hit) below this keeps
     /// the payload and ends the flight `no_drop` ([`crate::odds`]); 0 = always release.
     pub min_hit_probability: f64,
+    /// `--max-passes`: a release declined on a pass before this one goes round for another
+    /// ([`crate::mission::Mission::go_around`]).
+    pub max_passes: u32,
     /// Abort when closer than this to a threat's edge, m.
     pub threat_margin_m: f64,
     /// Abort when closer than this to the mission area's edge, m (outside: out_of_area).
@@ -161,6 +164,7 @@ impl FlyConfig {
             impact_model: crate::env::ImpactModel::LiveMean,
             wind_observe_s: 0.0,
             min_hit_probability: 0.0,
+            max_passes: 1,
             threat_margin_m: 0.0,
             area_margin_m: 0.0,
             link_timeout: Duration::from_secs(30),

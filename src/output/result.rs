@@ -265,6 +265,40 @@ pub struct FlightResult {
     /// release, and in files written before it.
     #[serde(default)]
     pub release_odds: Option<crate::odds::DropOdds>,
+    /// Every pass over the drop zone that came to a release decision, in order: its number,
+    /// whether the payload was released on it and the odds predicted there
+    /// (`--min-hit-probability` declines below its threshold; `--max-passes` bounds them);
+    /// empty without a release decision, and in files written before it.
+    #[serde(default)]
+    pub passes: Vec<PassOut>,
+}
+
+/// One pass of result.json's `passes`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PassOut {
+    /// The pass, from 1.
+    pub pass: u32,
+    /// The payload was released on it.
+    pub released: bool,
+    /// The predicted P(hit) (within R_fine) of the release (declined: as decided on).
+    pub p_hit: f64,
+    /// Its predicted CEP50, m.
+    pub cep50_m: f64,
+    /// Its predicted R95, m.
+    pub r95_m: f64,
+}
+
+impl PassOut {
+    /// Pass `pass`'s record from its odds.
+    pub fn new(pass: u32, released: bool, o: &crate::odds::DropOdds) -> Self {
+        Self {
+            pass,
+            released,
+            p_hit: o.p_hit,
+            cep50_m: o.cep50_m,
+            r95_m: o.r95_m,
+        }
+    }
 }
 
 /// result.json's `wind_estimate`.
@@ -696,10 +730,13 @@ pub struct EpisodeRow {
     /// The CEP50 it predicted at the release, m.
     #[serde(default)]
     pub predicted_cep50_m: Option<f64>,
+    /// Passes over the drop zone begun (`--max-passes`; 0 when aiming was never reached).
+    #[serde(default)]
+    pub passes: u32,
 }
 
 /// Column names of `episodes.csv`, in order.
-pub const EPISODE_CSV_COLUMNS: [&str; 26] = [
+pub const EPISODE_CSV_COLUMNS: [&str; 27] = [
     "episode",
     "seed",
     "outcome",
@@ -726,6 +763,7 @@ pub const EPISODE_CSV_COLUMNS: [&str; 26] = [
     "wind_error_at_release_m_s",
     "predicted_p_hit",
     "predicted_cep50_m",
+    "passes",
 ];
 
 /// Streaming writer of `episodes.csv`: the header with the first row, then one row per
@@ -861,6 +899,7 @@ mod tests {
             ),
             release_lead_ms: 40,
             release_odds: None,
+            passes: Vec::new(),
             wind_estimate: Some(WindEstimateOut {
                 n: 0.5,
                 e: 4.75,
@@ -895,6 +934,7 @@ mod tests {
                 "release_lead_ms",
                 "wind_estimate",
                 "release_odds",
+                "passes",
             ])
         );
         assert_eq!(
@@ -1081,6 +1121,7 @@ mod tests {
             wind_error_at_release_m_s: None,
             predicted_p_hit: None,
             predicted_cep50_m: None,
+            passes: 0,
         }
     }
 
@@ -1301,7 +1342,7 @@ mod tests {
                  release_nz,release_wind_n_m_s,release_wind_e_m_s,real_impact_n_m,\
                  real_impact_e_m,fall_time_s,latency_measured_median_ms,\
                  latency_measured_p95_ms,latency_compensated_ms,wind_error_at_release_m_s,\
-                 predicted_p_hit,predicted_cep50_m"
+                 predicted_p_hit,predicted_cep50_m,passes"
             )
         );
         let parsed: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
@@ -1310,7 +1351,7 @@ mod tests {
             parsed[2],
             [
                 "2", "7000002", "breach", "false", "402", "50.0", "", "", "120.5", "", "", "", "",
-                "", "", "", "", "", "", "", "", "", "0.0", "", "", ""
+                "", "", "", "", "", "", "", "", "", "0.0", "", "", "", "0"
             ]
         );
         assert_eq!(
