@@ -368,6 +368,11 @@ pub struct EnvConfig {
     /// `--max-passes`: a declined release goes round for another pass while passes are left
     /// ([`Mission::go_around`]; a mission episode only: the go-around is flown by guidance).
     pub max_passes: u32,
+    /// `drop_alt_min_m` / `drop_alt_max_m` (above home, m): guidance picks the drop height
+    /// with the best odds in this range and commands it (ArduPlane:
+    /// MAV_CMD_GUIDED_CHANGE_ALTITUDE; PX4: the path setpoints' altitude), aiming waits until
+    /// the vehicle is there ([`Mission::drop_height`]); None = the height flown.
+    pub drop_alt: crate::mission::DropAlt,
 }
 
 impl EnvConfig {
@@ -390,6 +395,7 @@ impl EnvConfig {
             personality: Personality::ArduPlane,
             min_hit_probability: 0.0,
             max_passes: 1,
+            drop_alt: Default::default(),
         }
     }
 }
@@ -630,11 +636,28 @@ impl<P: Port> Env<P> {
         self.command_msg(command_long(self.target, cmd, p))
     }
 
-    /// Sends a COMMAND_LONG and waits for its ack (3 tries on a link).
+    /// The drop height `h_m` above home (ground `ground_amsl_m`) commanded: ArduPlane's
+    /// MAV_CMD_GUIDED_CHANGE_ALTITUDE (refused: an error), PX4's path setpoints' altitude.
+    fn command_height(&mut self, h_m: f64, ground_amsl_m: f64) -> Result<(), EnvError> {
+        if self.tel.autopilot == Autopilot::Px4 {
+            self.hold_alt_amsl_m = ground_amsl_m + h_m;
+            return Ok(());
+        }
+        let r = self.command_msg(mission::change_altitude(self.target, h_m))?;
+        if r != MavResult::MAV_RESULT_ACCEPTED {
+            return Err(EnvError::Vehicle(format!(
+                "GUIDED_CHANGE_ALTITUDE to {h_m:.0} m refused: {r:?}"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Sends a COMMAND_LONG or COMMAND_INT and waits for its ack (3 tries on a link).
     fn command_msg(&mut self, m: MavMessage) -> Result<MavResult, EnvError> {
         let cmd = match &m {
             MavMessage::COMMAND_LONG(c) => c.command,
-            _ => return Err(EnvError::Vehicle("not a COMMAND_LONG".into())),
+            MavMessage::COMMAND_INT(c) => c.command,
+            _ => return Err(EnvError::Vehicle("not a command".into())),
         };
         for _ in 0..3 {
             self.port.send(&m)?;
@@ -773,6 +796,7 @@ impl<P: Port> Env<P> {
         rules.failsafes = self.cfg.failsafes;
         rules.release_lead_ms = self.cfg.release_lead_ms;
         rules.max_passes = self.cfg.max_passes.max(1);
+        rules.drop_alt = self.cfg.drop_alt;
         self.latency = LatencyEstimator::new(Clock::Vehicle, self.target.0, OWN.system_id as u8);
         rules.link_latency_ms = self.cfg.link_latency.compensate_ms(&self.latency, 1.0);
         let mut m = Mission::new(geom, rules, Some(task), &k);
@@ -926,6 +950,13 @@ impl<P: Port> Env<P> {
             .ok_or_else(|| EnvError::Vehicle("no position".into()))?;
         let kt = self.k_tel;
         self.follow(&mut m.geom, &kt);
+        if let Some(home) = self.tel.home {
+            if let Some(h) =
+                m.drop_height(&kt, &self.wind_samples, &self.cfg.preset, home.geo.alt_m)
+            {
+                self.command_height(h, home.geo.alt_m)?;
+            }
+        }
         m.rules.link_latency_ms = self.cfg.link_latency.compensate_ms(&self.latency, 1.0);
         let k2 = m.seen(&self.k_tel);
         if release_err.is_some() {

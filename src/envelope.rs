@@ -327,6 +327,8 @@ pub struct EnvelopeConfig {
     pub min_hit_probability: f64,
     /// `--max-passes` in every cell.
     pub max_passes: u32,
+    /// `--drop-alt-min-m` / `--drop-alt-max-m` in every cell.
+    pub drop_alt: crate::mission::DropAlt,
 }
 
 /// A per-cell setting of the companion given as fixed ms or `auto` (derived from the cell's
@@ -617,6 +619,7 @@ pub fn run_calibrated(
                 personality: Default::default(),
                 min_hit_probability: c.min_hit_probability,
                 max_passes: c.max_passes,
+                drop_alt: c.drop_alt,
             })?;
             let s = &e.summary;
             let count = |o: Outcome| s.failures.get(&o).copied().unwrap_or(0);

@@ -102,6 +102,8 @@ pub struct EvalConfig {
     /// `--max-passes` (`--task mission`: a declined release goes round while passes are
     /// left; 1 = the first pass only).
     pub max_passes: u32,
+    /// `--drop-alt-min-m` / `--drop-alt-max-m` (`--task mission`): the drop heights allowed.
+    pub drop_alt: crate::mission::DropAlt,
 }
 
 /// Errors of an evaluation (all exit 3 but [`EvalError::Usage`]).
@@ -467,6 +469,7 @@ fn env_config(c: &EvalConfig) -> EnvConfig {
     e.min_hit_probability = c.min_hit_probability;
     if c.task == EvalTask::Mission {
         e.max_passes = c.max_passes;
+        e.drop_alt = c.drop_alt;
         e.failsafes = Some(crate::mission::Failsafes {
             threat_margin_m: 0.0,
             area_margin_m: 0.0,

@@ -541,6 +541,29 @@ impl Session {
         Err(LinkError::NoAnswer(format!("{cmd:?}"), 3))
     }
 
+    /// Sends a COMMAND_INT (or any command message) and waits for its COMMAND_ACK: up to 3
+    /// tries, 1 s each.
+    pub async fn command_int(&mut self, m: &MavMessage) -> Result<MavResult, LinkError> {
+        let cmd = match m {
+            MavMessage::COMMAND_INT(c) => c.command,
+            MavMessage::COMMAND_LONG(c) => c.command,
+            _ => return Err(LinkError::NoAnswer("not a command".into(), 0)),
+        };
+        for _ in 0..3u8 {
+            self.send(m).await;
+            let ack = self
+                .wait_for(
+                    Duration::from_secs(1),
+                    |x| matches!(x, MavMessage::COMMAND_ACK(a) if a.command == cmd),
+                )
+                .await;
+            if let Some(MavMessage::COMMAND_ACK(a)) = ack {
+                return Ok(a.result);
+            }
+        }
+        Err(LinkError::NoAnswer(format!("{cmd:?}"), 3))
+    }
+
     /// Sends COMMAND_LONG once (`confirmation` = the try number) and waits up to `wait` for
     /// its COMMAND_ACK; telemetry keeps updating meanwhile.
     pub async fn command_once(

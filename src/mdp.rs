@@ -269,6 +269,11 @@ pub struct MissionGeom {
     /// The falls [`MissionGeom::follow`] integrated, on its grid of air speeds and heights.
     #[serde(skip)]
     pub fall_grid: FallGrid,
+    /// The drop height chosen (m above home, [`crate::mission::Mission::drop_height`]):
+    /// while the vehicle climbs or sinks to it, [`MissionGeom::follow`] predicts the fall from
+    /// there, not from the height it passes through.
+    #[serde(default)]
+    pub drop_h_m: Option<f64>,
 }
 
 /// Still-air falls integrated at the nodes of a grid, every [`FALL_GRID_AIR_M_S`] of air
@@ -432,6 +437,7 @@ impl MissionGeom {
             wind_ne,
             d_los0_m: (target[0] - start[0]).hypot(target[1] - start[1]),
             fall_grid: FallGrid::default(),
+            drop_h_m: None,
         }
     }
     /// From a SITL scenario (offline env, tests): the same numbers a download would give.
@@ -469,7 +475,19 @@ impl MissionGeom {
             return;
         }
         self.wind_ne = wind_ne;
-        self.fall = self.fall_grid.fall(air, k.h, preset, home_alt_amsl_m);
+        let h = match self.drop_h_m {
+            Some(d) if (k.h - d).abs() > crate::mission::height_tolerance_m(d) => d,
+            _ => k.h,
+        };
+        self.fall = self.fall_grid.fall(air, h, preset, home_alt_amsl_m);
+    }
+
+    /// The fall of another drop height (or air speed): R_tgt and e_max follow its throw, as
+    /// a scenario drawn at that height would have them.
+    pub fn set_fall(&mut self, cfg: &PresetConfig, fall: FallSummary) {
+        self.fall = fall;
+        self.r_tgt_m = cfg.r_tgt_factor * fall.range_m;
+        self.e_max_m = cfg.e_max_factor * fall.range_m;
     }
 
     /// a_payload, m.

@@ -279,6 +279,31 @@ pub fn command_long(target: (u8, u8), cmd: MavCmd, p: [f32; 3]) -> MavMessage {
     })
 }
 
+/// ArduPlane's MAV_CMD_GUIDED_CHANGE_ALTITUDE to `target`: climb or sink to `h_m` above home
+/// at the vehicle's own rate (COMMAND_INT, MAV_FRAME_GLOBAL_RELATIVE_ALT: ArduPlane reads
+/// it only as COMMAND_INT, and only in GUIDED).
+pub fn change_altitude(target: (u8, u8), h_m: f64) -> MavMessage {
+    MavMessage::COMMAND_INT(COMMAND_INT_DATA {
+        z: h_m as f32,
+        command: MavCmd::MAV_CMD_GUIDED_CHANGE_ALTITUDE,
+        frame: MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT,
+        target_system: target.0,
+        target_component: target.1,
+        ..Default::default()
+    })
+}
+
+/// How close to the drop height the vehicle must be before aiming begins, m: 1 m plus
+/// 0.2 % of the height (a 0.1 % error in the fall time, well under a metre at the paper
+/// preset's ranges).
+pub fn height_tolerance_m(h_m: f64) -> f64 {
+    1.0 + 0.002 * h_m.abs()
+}
+
+/// How often, in vehicle ms, guidance weighs the drop height again (as the gust estimate
+/// grows).
+pub const DROP_HEIGHT_EVERY_MS: u64 = 30_000;
+
 /// MAV_CMD_USER_2: advance a lockstep SITL by `substeps` (one burst after), or with
 /// `next_setpoint_only` set, make the next SET_ATTITUDE_TARGET advance only `substeps`.
 pub fn advance(target: (u8, u8), substeps: u32, next_setpoint_only: bool) -> MavMessage {
@@ -372,6 +397,54 @@ pub struct Rules {
     /// (`--min-hit-probability`) on a pass before the last goes round for another
     /// ([`Mission::go_around`]); 1 = the first pass only.
     pub max_passes: u32,
+    /// The heights the payload may be dropped from: guidance picks the one with the best
+    /// odds ([`Mission::drop_height`]) and aiming waits until the vehicle is there.
+    pub drop_alt: DropAlt,
+}
+
+/// `drop_alt_min_m` / `drop_alt_max_m`: the drop heights allowed, m above home. A bound not
+/// given is the height the mission starts at (so neither = that height only, today's drop;
+/// only a floor = from it up to the start height or the floor itself if higher).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct DropAlt {
+    /// Lowest drop height, m above home.
+    pub min_m: Option<f64>,
+    /// Highest drop height, m above home.
+    pub max_m: Option<f64>,
+}
+
+impl DropAlt {
+    /// The range for a mission that starts at height `h0` (None: neither bound given).
+    pub fn range(&self, h0: f64) -> Option<[f64; 2]> {
+        match (self.min_m, self.max_m) {
+            (None, None) => None,
+            (Some(lo), None) => Some([lo, h0.max(lo)]),
+            (None, Some(hi)) => Some([h0.min(hi), hi]),
+            (Some(lo), Some(hi)) => Some([lo.min(hi), hi.max(lo)]),
+        }
+    }
+
+    /// The bounds checked: finite, positive, min <= max.
+    pub fn checked(self) -> Result<Self, String> {
+        for (name, v) in [
+            ("drop_alt_min_m", self.min_m),
+            ("drop_alt_max_m", self.max_m),
+        ] {
+            if let Some(v) = v {
+                if !(v.is_finite() && v > 0.0) {
+                    return Err(format!(
+                        "{name} must be a height above home in m (> 0), not {v}"
+                    ));
+                }
+            }
+        }
+        if let (Some(lo), Some(hi)) = (self.min_m, self.max_m) {
+            if lo > hi {
+                return Err(format!("drop_alt_min_m {lo} is above drop_alt_max_m {hi}"));
+            }
+        }
+        Ok(self)
+    }
 }
 
 impl Rules {
@@ -386,6 +459,7 @@ impl Rules {
             release_lead_ms: 0.0,
             link_latency_ms: 0.0,
             max_passes: 1,
+            drop_alt: DropAlt::default(),
         }
     }
 
@@ -444,6 +518,12 @@ pub struct Mission {
     /// A go-around's outbound leg: flown wings level until the vehicle has left R_tgt;
     /// guidance then brings it back and hands over.
     leaving: bool,
+    /// The drop heights allowed (`rules.drop_alt` at the start height), low to high.
+    pub drop_range: Option<[f64; 2]>,
+    /// The drop height chosen (above home, m), once [`Mission::drop_height`] chose one.
+    pub drop_h_m: Option<f64>,
+    /// When guidance weighs the drop height next (vehicle ms).
+    next_height_ms: u64,
     /// The N_z being flown (the last decision's).
     pub nz: f64,
     /// The next decision mark (vehicle ms).
@@ -464,6 +544,7 @@ impl Mission {
                 Task::Guidance
             }
         });
+        let drop_range = rules.drop_alt.range(k.h);
         Self {
             geom,
             rules,
@@ -471,6 +552,9 @@ impl Mission {
             steps: 0,
             passes: u32::from(task == Task::Aiming),
             leaving: false,
+            drop_range,
+            drop_h_m: None,
+            next_height_ms: 0,
             nz: 0.0,
             mark_ms: k.time_ms,
             sent: VecDeque::new(),
@@ -536,10 +620,16 @@ impl Mission {
         if self.leaving && d.d_los > self.geom.r_tgt_m {
             self.leaving = false;
         }
+        let off_height = self
+            .drop_h_m
+            .is_some_and(|h| (k.h - h).abs() > height_tolerance_m(h));
         let max = self.rules.max_steps;
         match standing(self.task, self.steps, max, k, &self.geom, d) {
-            // A go-around's outbound leg inside R_tgt: guidance flies on (to its step limit).
-            Standing::Terminal(Outcome::Success) if self.leaving => {
+            // A go-around's outbound leg inside R_tgt, or not yet at the drop height: guidance
+            // flies on (to its step limit; inside R_tgt it circles the target).
+            Standing::Terminal(Outcome::Success)
+                if self.task == Task::Guidance && (self.leaving || off_height) =>
+            {
                 if self.steps >= max {
                     Next::Truncated
                 } else {
@@ -556,6 +646,65 @@ impl Mission {
             Standing::Terminal(o) => Next::Terminal(o),
             Standing::Truncated => Next::Truncated,
         }
+    }
+
+    /// `rules.drop_alt`: in guidance, every [`DROP_HEIGHT_EVERY_MS`] of vehicle time from
+    /// the first fix, the drop height with the best odds under the flight's WIND `samples`
+    /// ([`crate::odds::best_drop_height`], at the air speed `k` shows); the geometry's fall,
+    /// R_tgt and e_max become that height's. Returns the height when the choice is new (the
+    /// driver then commands it), None otherwise.
+    pub fn drop_height(
+        &mut self,
+        k: &Kinematics,
+        samples: &crate::odds::WindSamples,
+        preset: &PresetConfig,
+        ground_amsl_m: f64,
+    ) -> Option<f64> {
+        let range = self.drop_range?;
+        if self.task != Task::Guidance || k.time_ms < self.next_height_ms {
+            return None;
+        }
+        self.next_height_ms = k.time_ms + DROP_HEIGHT_EVERY_MS;
+        let w = self.geom.wind_ne;
+        let air = (k.vn - w[0]).hypot(k.ve - w[1]);
+        if !(air.is_finite() && air > 1.0) {
+            return None;
+        }
+        let grid = &mut self.geom.fall_grid;
+        let (h, _) = crate::odds::best_drop_height(
+            samples,
+            w,
+            air,
+            range,
+            self.drop_h_m.unwrap_or(k.h),
+            |h| grid.fall(air, h, preset, ground_amsl_m),
+            self.geom.r_fine_m,
+        );
+        if (self.drop_h_m.unwrap_or(k.h) - h).abs() < 0.5 {
+            // Where it is (or was sent): nothing to command.
+            self.drop_h_m.get_or_insert(h);
+            return None;
+        }
+        self.drop_h_m = Some(h);
+        self.geom.drop_h_m = Some(h);
+        let fall = self.geom.fall_grid.fall(air, h, preset, ground_amsl_m);
+        self.geom.set_fall(preset, fall);
+        Some(h)
+    }
+
+    /// A drop height the vehicle refused: the mission drops from `h_m` (where it is) instead.
+    pub fn hold_height(
+        &mut self,
+        h_m: f64,
+        air_m_s: f64,
+        preset: &PresetConfig,
+        ground_amsl_m: f64,
+    ) {
+        self.drop_range = Some([h_m, h_m]);
+        self.drop_h_m = Some(h_m);
+        self.geom.drop_h_m = Some(h_m);
+        let fall = payload::still_air_fall(air_m_s, h_m, &preset.payload, ground_amsl_m);
+        self.geom.set_fall(preset, fall);
     }
 
     /// The decision at vehicle time `now_ms`: the normalised action in [-1, 1] (f32, as

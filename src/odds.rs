@@ -169,6 +169,43 @@ pub fn odds(
     throw_tau_s: f64,
     r_fine_m: f64,
 ) -> DropOdds {
+    let s = spread(samples, wind_used, pred_offset, fall_s, throw_tau_s);
+    let nu = s.mean[0].hypot(s.mean[1]);
+    DropOdds {
+        p_hit: rice_cdf(r_fine_m, nu, s.sd),
+        cep50_m: rice_quantile(0.5, nu, s.sd),
+        r95_m: rice_quantile(0.95, nu, s.sd),
+        mean_offset_n_m: s.mean[0],
+        mean_offset_e_m: s.mean[1],
+        sigma_m: s.sd,
+        gust_std_m_s: s.gust_std,
+        gust_tau_s: s.gust_tau,
+    }
+}
+
+/// The impact distribution of [`odds`] before its radii: the mean offset from the target,
+/// the spread per axis and the gust estimate behind them.
+struct Spread {
+    mean: [f64; 2],
+    sd: f64,
+    gust_std: f64,
+    gust_tau: f64,
+}
+
+impl Spread {
+    /// P(hit) alone (the radii cost a hundred times more).
+    fn p_hit(&self, r_fine_m: f64) -> f64 {
+        rice_cdf(r_fine_m, self.mean[0].hypot(self.mean[1]), self.sd)
+    }
+}
+
+fn spread(
+    samples: &WindSamples,
+    wind_used: [f64; 2],
+    pred_offset: [f64; 2],
+    fall_s: f64,
+    throw_tau_s: f64,
+) -> Spread {
     let (sigma, tau) = samples.gust();
     let t = fall_s.max(0.0);
     let s2 = sigma * sigma;
@@ -209,17 +246,11 @@ pub fn odds(
         pred_offset[1] + (avg[1] - wind_used[1]) * big_h + kappa * (now[1] - avg[1]),
     ];
     let var_cond = (kappa - big_h) * (kappa - big_h) * var_eps;
-    let sd = (q + var_cond).sqrt();
-    let nu = mean[0].hypot(mean[1]);
-    DropOdds {
-        p_hit: rice_cdf(r_fine_m, nu, sd),
-        cep50_m: rice_quantile(0.5, nu, sd),
-        r95_m: rice_quantile(0.95, nu, sd),
-        mean_offset_n_m: mean[0],
-        mean_offset_e_m: mean[1],
-        sigma_m: sd,
-        gust_std_m_s: sigma,
-        gust_tau_s: tau,
+    Spread {
+        mean,
+        sd: (q + var_cond).sqrt(),
+        gust_std: sigma,
+        gust_tau: tau,
     }
 }
 
@@ -241,6 +272,59 @@ pub fn of_release(
         throw_tau(g.fall.range_m, air, g.fall.fall_time_s),
         g.r_fine_m,
     )
+}
+
+/// How many heights [`best_drop_height`] weighs across a range (ends included).
+pub const DROP_HEIGHT_GRID: usize = 11;
+
+/// The drop height chosen within `range` (heights above the origin, m, low to high): the one
+/// whose release, aimed at the target (the predicted offset zero), has the highest P(hit)
+/// under the flight's WIND `samples` (the predictor's wind `wind_used`), at air speed
+/// `air_m_s`, the still-air fall from height h being `fall_at(h)`, with R_fine `r_fine_m`.
+/// [`DROP_HEIGHT_GRID`] heights across the range and `current_h` (when inside it) are
+/// weighed; within 0.001 of the best, the height nearest `current_h` wins (no height change
+/// for nothing: in calm air every height hits, and the vehicle stays). Returns the height and
+/// its P(hit) (P(hit) alone: [`odds`]' radii cost a hundred times more).
+pub fn best_drop_height(
+    samples: &WindSamples,
+    wind_used: [f64; 2],
+    air_m_s: f64,
+    range: [f64; 2],
+    current_h: f64,
+    mut fall_at: impl FnMut(f64) -> skydrop_sitl::payload::FallSummary,
+    r_fine_m: f64,
+) -> (f64, f64) {
+    let (lo, hi) = (range[0].min(range[1]), range[0].max(range[1]));
+    let n = DROP_HEIGHT_GRID;
+    let mut hs: Vec<f64> = (0..n)
+        .map(|i| lo + (hi - lo) * i as f64 / (n - 1) as f64)
+        .collect();
+    if (lo..=hi).contains(&current_h) {
+        hs.push(current_h);
+    }
+    let falls: Vec<(f64, f64, f64)> = hs
+        .iter()
+        .map(|&h| {
+            let f = fall_at(h);
+            (
+                h,
+                f.fall_time_s,
+                throw_tau(f.range_m, air_m_s, f.fall_time_s),
+            )
+        })
+        .collect();
+    let p: Vec<f64> = falls
+        .iter()
+        .map(|&(_, t, tau)| spread(samples, wind_used, [0.0, 0.0], t, tau).p_hit(r_fine_m))
+        .collect();
+    let best = p.iter().copied().fold(f64::MIN, f64::max);
+    falls
+        .iter()
+        .zip(&p)
+        .filter(|(_, &p)| p >= best - 1e-3)
+        .map(|(f, &p)| (f.0, p))
+        .min_by(|a, b| (a.0 - current_h).abs().total_cmp(&(b.0 - current_h).abs()))
+        .expect("at least the grid")
 }
 
 /// The payload's horizontal response time: the tau_p with which a first-order drag
@@ -499,6 +583,50 @@ mod tests {
         );
         let free = odds(&s, [0.0, 0.0], [0.0, 0.0], t, 1e6, 30.0);
         assert!(free.sigma_m < 1e-3 * want, "{}", free.sigma_m);
+    }
+
+    #[test]
+    fn the_drop_height_is_the_lowest_in_a_gust_and_unchanged_in_calm_air() {
+        let pc = skydrop_sitl::preset::PresetConfig::paper();
+        let fall = |h| skydrop_sitl::payload::still_air_fall(100.0, h, &pc.payload, 0.0);
+        // A gusty record (sd ~1 m/s, tau under 1 s) against R_fine 5 m.
+        let gusty = samples(400, |i| [if i % 7 < 3 { 1.0 } else { -1.0 }, 0.0]);
+        let (h, o) = best_drop_height(
+            &gusty,
+            [0.0, 0.0],
+            100.0,
+            [1000.0, 4000.0],
+            3000.0,
+            fall,
+            5.0,
+        );
+        assert_eq!(h, 1000.0, "the shortest fall drifts least");
+        // Its odds are those of a release aimed from there.
+        let f = skydrop_sitl::payload::still_air_fall(100.0, 1000.0, &pc.payload, 0.0);
+        let tau = throw_tau(f.range_m, 100.0, f.fall_time_s);
+        assert_eq!(
+            o,
+            odds(&gusty, [0.0, 0.0], [0.0; 2], f.fall_time_s, tau, 5.0).p_hit
+        );
+        let high = best_drop_height(
+            &gusty,
+            [0.0, 0.0],
+            100.0,
+            [4000.0, 4000.0],
+            3000.0,
+            fall,
+            5.0,
+        );
+        assert!(high.1 < o && high.0 == 4000.0, "{high:?}");
+        // Calm: every height hits; the vehicle stays where it is (inside the range) or goes
+        // to the nearest end.
+        let calm = samples(100, |_| [0.0, 5.0]);
+        let at = |cur: f64| {
+            best_drop_height(&calm, [0.0, 5.0], 100.0, [1000.0, 4000.0], cur, fall, 30.0).0
+        };
+        assert_eq!(at(3000.0), 3000.0);
+        assert_eq!(at(5000.0), 4000.0);
+        assert_eq!(at(500.0), 1000.0);
     }
 
     #[test]

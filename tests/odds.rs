@@ -38,6 +38,7 @@ fn config(min_hit: f64) -> EvalConfig {
         personality: Default::default(),
         min_hit_probability: min_hit,
         max_passes: 1,
+        drop_alt: Default::default(),
     }
 }
 

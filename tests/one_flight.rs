@@ -153,6 +153,7 @@ async fn the_fly_loop_and_the_offline_mission_are_the_same_flight() {
             personality: Default::default(),
             min_hit_probability: 0.0,
             max_passes: 1,
+            drop_alt: Default::default(),
         })
         .expect("evaluated");
         let row = &e.rows[0];

@@ -226,6 +226,7 @@ async fn the_offline_px4_mission_and_the_px4_flight_are_the_same_flight() {
         personality: Personality::Px4,
         min_hit_probability: 0.0,
         max_passes: 1,
+        drop_alt: Default::default(),
     })
     .expect("evaluated");
     let row = &e.rows[0];

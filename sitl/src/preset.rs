@@ -97,7 +97,39 @@ pub struct PresetConfig {
     pub aim_phi_los_max_deg: f64,
 }
 
+/// How the vehicle changes height in GUIDED (ArduPlane's TECS): a first-order approach to
+/// the target height with time constant `tau_s` (TECS_TIME_CONST), its vertical speed held
+/// to `climb_max_m_s` up (TECS_CLMB_MAX) and `sink_max_m_s` down (TECS_SINK_MAX); the
+/// airspeed and the turn dynamics are those of level flight.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Vertical {
+    /// Largest climb rate, m/s.
+    pub climb_max_m_s: f64,
+    /// Largest sink rate, m/s.
+    pub sink_max_m_s: f64,
+    /// Time constant of the approach to the target height, s.
+    pub tau_s: f64,
+}
+
 impl PresetConfig {
+    /// The preset's height changes: `small` ArduPlane's defaults (TECS_CLMB_MAX 5 m/s,
+    /// TECS_SINK_MAX 5 m/s, TECS_TIME_CONST 5 s), `paper` a transport's (10 m/s both ways,
+    /// 8 s).
+    pub fn vertical(&self) -> Vertical {
+        match self.preset {
+            Preset::Small => Vertical {
+                climb_max_m_s: 5.0,
+                sink_max_m_s: 5.0,
+                tau_s: 5.0,
+            },
+            Preset::Paper => Vertical {
+                climb_max_m_s: 10.0,
+                sink_max_m_s: 10.0,
+                tau_s: 8.0,
+            },
+        }
+    }
+
     /// docs/design.md's `paper` column.
     pub fn paper() -> Self {
         Self {

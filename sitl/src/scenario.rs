@@ -560,6 +560,13 @@ pub struct ScenarioFile {
     /// Mean wind (N, E) m/s, overriding the simulator's.
     #[serde(default)]
     pub wind_ne_m_s: Option<[f64; 2]>,
+    /// The lowest height above home the payload may be dropped from, m (read by
+    /// `skydrop fly --mission`; the simulator flies the height it is commanded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drop_alt_min_m: Option<f64>,
+    /// The highest drop height above home, m (as `drop_alt_min_m`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drop_alt_max_m: Option<f64>,
 }
 
 /// Start pose in a scenario file.
@@ -603,6 +610,8 @@ impl ScenarioFile {
             },
             threats: s.threats.clone(),
             wind_ne_m_s: None,
+            drop_alt_min_m: None,
+            drop_alt_max_m: None,
         }
     }
 
@@ -655,6 +664,22 @@ impl ScenarioFile {
         if let Some(w) = self.wind_ne_m_s {
             finite(w[0], "wind_ne_m_s")?;
             finite(w[1], "wind_ne_m_s")?;
+        }
+        for (field, v) in [
+            ("drop_alt_min_m", self.drop_alt_min_m),
+            ("drop_alt_max_m", self.drop_alt_max_m),
+        ] {
+            if let Some(v) = v {
+                finite(v, field)?;
+                if v <= 0.0 {
+                    return Err(bad(field, "must be > 0 (height above home)"));
+                }
+            }
+        }
+        if let (Some(lo), Some(hi)) = (self.drop_alt_min_m, self.drop_alt_max_m) {
+            if lo > hi {
+                return Err(bad("drop_alt_min_m", "must not be above drop_alt_max_m"));
+            }
         }
         for (i, t) in self.threats.iter().enumerate() {
             finite(t.n, &format!("threats[{i}].n"))?;

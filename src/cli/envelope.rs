@@ -95,6 +95,8 @@ pub struct EnvelopeRunArgs {
     /// As `fly --max-passes`.
     #[arg(long, value_name = "N", default_value_t = crate::cli::DEFAULT_MAX_PASSES, value_parser = crate::cli::parse_passes)]
     pub max_passes: u32,
+    #[command(flatten)]
+    pub drop_alt: crate::cli::DropAltArgs,
 }
 
 /// `skydrop envelope` (blocking).
@@ -192,6 +194,7 @@ fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
         sensors: a.sensors,
         min_hit_probability: a.min_hit_probability,
         max_passes: a.max_passes,
+        drop_alt: a.drop_alt.drop_alt()?,
     };
     let cells = c.grid.cells().len();
     eprintln!(

@@ -88,6 +88,8 @@ pub struct EvalArgs {
     /// As `fly --max-passes` (`--task mission`).
     #[arg(long, value_name = "N", default_value_t = crate::cli::DEFAULT_MAX_PASSES, value_parser = crate::cli::parse_passes)]
     pub max_passes: u32,
+    #[command(flatten)]
+    pub drop_alt: crate::cli::DropAltArgs,
 }
 
 fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, CliError> {
@@ -199,6 +201,7 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
         },
         min_hit_probability: a.min_hit_probability,
         max_passes: a.max_passes,
+        drop_alt: a.drop_alt.drop_alt()?,
     };
     let r = crate::eval::evaluate(&c).map_err(|e| CliError::Coded {
         message: e.to_string(),

@@ -297,9 +297,12 @@ async fn fly(a: FlyArgs) -> Result<i32, CliError> {
     let conn = Conn::parse(&a.connect).map_err(CliError::usage)?;
     let preset: Preset = a.p.preset.into();
     let cfg = preset.config();
+    let mut drop_alt = crate::mission::DropAlt::default();
     let upload = match &a.mission {
         Some(path) => {
             let f = ScenarioFile::load(path).map_err(CliError::usage)?;
+            drop_alt.min_m = f.drop_alt_min_m;
+            drop_alt.max_m = f.drop_alt_max_m;
             Some((
                 Ned {
                     n: f.target.n,
@@ -313,7 +316,12 @@ async fn fly(a: FlyArgs) -> Result<i32, CliError> {
     };
     let mut pol = load_policies(&a.p, &cfg).map_err(CliError::cannot)?;
     let tlog = prepare_out(&a.p.out).map_err(CliError::cannot)?;
+    // The flags over the mission file's keys, bound by bound.
+    drop_alt.min_m = a.p.drop_alt.min_m.or(drop_alt.min_m);
+    drop_alt.max_m = a.p.drop_alt.max_m.or(drop_alt.max_m);
+    let drop_alt = drop_alt.checked().map_err(CliError::Usage)?;
     let mut fc = fly_config(&a.p, &pol, cfg);
+    fc.drop_alt = drop_alt;
     fc.target_seq = a.target_seq;
     fc.upload = upload;
     fc.no_mode_change = a.no_mode_change;
@@ -394,6 +402,7 @@ async fn demo(a: DemoArgs) -> Result<i32, CliError> {
         a.seed, sitl.conn
     );
     let mut fc = fly_config(&a.p, &pol, cfg);
+    fc.drop_alt = a.p.drop_alt.drop_alt()?;
     fc.seed = Some(a.seed as u64);
     fc.release_lead_ms = a.release_lead_ms;
     fc.link_latency = a.link_latency_ms;

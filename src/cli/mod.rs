@@ -193,6 +193,34 @@ pub struct PolicyArgs {
     /// R_tgt and back) for another.
     #[arg(long, value_name = "N", default_value_t = DEFAULT_MAX_PASSES, value_parser = parse_passes)]
     pub max_passes: u32,
+    #[command(flatten)]
+    pub drop_alt: DropAltArgs,
+}
+
+/// `--drop-alt-min-m` / `--drop-alt-max-m` (fly, demo, eval, envelope).
+#[derive(Debug, Clone, Copy, clap::Args)]
+pub struct DropAltArgs {
+    /// The lowest height above home the payload may be dropped from (m; the mission file's
+    /// `drop_alt_min_m`): in guidance the companion picks the height in the range with the
+    /// best predicted P(hit), climbs or sinks to it (ArduPlane: GUIDED_CHANGE_ALTITUDE; PX4:
+    /// the path setpoint's altitude) and aims from there. Not given: the start height.
+    #[arg(long = "drop-alt-min-m", value_name = "M")]
+    pub min_m: Option<f64>,
+    /// The highest drop height above home (m; `drop_alt_max_m`). Not given: the start height.
+    #[arg(long = "drop-alt-max-m", value_name = "M")]
+    pub max_m: Option<f64>,
+}
+
+impl DropAltArgs {
+    /// The range, checked (a usage error otherwise).
+    pub fn drop_alt(&self) -> Result<crate::mission::DropAlt, CliError> {
+        crate::mission::DropAlt {
+            min_m: self.min_m,
+            max_m: self.max_m,
+        }
+        .checked()
+        .map_err(CliError::Usage)
+    }
 }
 
 /// `--max-passes`' default (docs/design.md says why).

@@ -37,6 +37,10 @@ pub(crate) struct Flight<'a> {
     pub(crate) streamed_fix: u64,
     /// The flight's WIND samples (the drop's odds).
     pub(crate) wind_samples: crate::odds::WindSamples,
+    /// The drop heights allowed and the one chosen (`--drop-alt-min-m` /
+    /// `--drop-alt-max-m`), m above home.
+    pub(crate) drop_h_m: Option<f64>,
+    pub(crate) drop_range: Option<[f64; 2]>,
     /// The odds of the releases declined (`--min-hit-probability`), one per pass.
     pub(crate) declined_odds: Vec<crate::odds::DropOdds>,
 }
@@ -104,6 +108,8 @@ impl<'a> Flight<'a> {
             streamed_fix: 0,
             wind_samples: crate::odds::WindSamples::new(),
             declined_odds: Vec::new(),
+            drop_h_m: None,
+            drop_range: None,
             s,
         }
     }
@@ -343,6 +349,38 @@ impl Flight<'_> {
         }
     }
 
+    /// The drop height `h_m` above home commanded (ArduPlane: MAV_CMD_GUIDED_CHANGE_ALTITUDE
+    /// as COMMAND_INT; PX4: the path setpoints' altitude from now on); false when the vehicle
+    /// refused it or never answered (the mission then drops from where it is).
+    pub(crate) async fn command_height(&mut self, h_m: f64, k: &Kinematics) -> bool {
+        let from = k.h;
+        if self.autopilot == crate::autopilot::Autopilot::Px4 {
+            self.hold_alt_amsl_m = self.home.geo.alt_m + h_m;
+            eprintln!("drop height: {h_m:.0} m (from {from:.0} m; the path setpoints' altitude)");
+            return true;
+        }
+        let msg = crate::mission::change_altitude(self.s.target, h_m);
+        match self.s.command_int(&msg).await {
+            Ok(MavResult::MAV_RESULT_ACCEPTED) => {
+                eprintln!("drop height: {h_m:.0} m (from {from:.0} m; GUIDED_CHANGE_ALTITUDE)");
+                true
+            }
+            Ok(r) => {
+                eprintln!(
+                    "warning: GUIDED_CHANGE_ALTITUDE to {h_m:.0} m refused ({r:?}): dropping from \
+                     {from:.0} m"
+                );
+                false
+            }
+            Err(e) => {
+                eprintln!(
+                    "warning: GUIDED_CHANGE_ALTITUDE to {h_m:.0} m: {e}: dropping from {from:.0} m"
+                );
+                false
+            }
+        }
+    }
+
     /// `--min-hit-probability`: whether the release planned `substeps` physics steps after
     /// the decision state `k` is declined (its odds then kept for result.json), and if so,
     /// whether the mission goes round for another pass (`--max-passes`) or ends `no_drop`.
@@ -418,7 +456,9 @@ impl Flight<'_> {
         rules.release_lead_ms = self.cfg.release_lead_ms as f64;
         rules.link_latency_ms = self.latency_ms(&k0);
         rules.max_passes = self.cfg.max_passes.max(1);
+        rules.drop_alt = self.cfg.drop_alt;
         let mut m = Mission::new(self.geom.clone(), rules, None, &k0);
+        self.drop_range = m.drop_range;
         // Pre-flight already warned of a real-time vehicle that does not answer.
         let mut warned = !self.lockstep && self.s.latency.unanswered();
         let mut lost: Option<Instant> = None;
@@ -461,6 +501,17 @@ impl Flight<'_> {
                     .follow(&k, wind, &self.cfg.preset, self.home.geo.alt_m);
                 self.geom.wind_ne = m.geom.wind_ne;
                 self.geom.fall = m.geom.fall;
+            }
+            let ground = self.home.geo.alt_m;
+            if let Some(h) = m.drop_height(&k, &self.wind_samples, &self.cfg.preset, ground) {
+                if !self.command_height(h, &k).await {
+                    let air = (k.vn - m.geom.wind_ne[0]).hypot(k.ve - m.geom.wind_ne[1]);
+                    m.hold_height(k.h, air, &self.cfg.preset, ground);
+                }
+                self.geom.fall = m.geom.fall;
+                self.geom.r_tgt_m = m.geom.r_tgt_m;
+                self.geom.e_max_m = m.geom.e_max_m;
+                self.drop_h_m = m.drop_h_m;
             }
             self.track.push(TrackPoint {
                 n: k.n,
@@ -771,6 +822,11 @@ pub(crate) async fn finish(
         wind_estimate: f.wind_estimate.map(Into::into),
         release_odds: release_odds.or(f.declined_odds.last().copied()),
         passes,
+        drop_height: f.drop_range.map(|r| crate::output::DropHeightOut {
+            min_m: r[0],
+            max_m: r[1],
+            chosen_m: f.drop_h_m,
+        }),
     };
     Ok(FlightReport {
         result,

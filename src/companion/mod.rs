@@ -133,6 +133,9 @@ pub struct FlyConfig {
     /// `--max-passes`: a release declined on a pass before this one goes round for another
     /// ([`crate::mission::Mission::go_around`]).
     pub max_passes: u32,
+    /// `--drop-alt-min-m` / `--drop-alt-max-m` (or the mission file's `drop_alt_min_m` /
+    /// `drop_alt_max_m`): the drop heights allowed ([`crate::mission::DropAlt`]).
+    pub drop_alt: crate::mission::DropAlt,
     /// Abort when closer than this to a threat's edge, m.
     pub threat_margin_m: f64,
     /// Abort when closer than this to the mission area's edge, m (outside: out_of_area).
@@ -165,6 +168,10 @@ impl FlyConfig {
             wind_observe_s: 0.0,
             min_hit_probability: 0.0,
             max_passes: 1,
+            drop_alt: crate::mission::DropAlt {
+                min_m: None,
+                max_m: None,
+            },
             threat_margin_m: 0.0,
             area_margin_m: 0.0,
             link_timeout: Duration::from_secs(30),

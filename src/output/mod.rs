@@ -19,7 +19,8 @@ pub use plot::{
 };
 pub use result::{
     percentiles, read_episodes_csv, sha256_file, wilson_ci95, write_atomic, write_episodes_csv,
-    write_json_atomic, CompanionSettings, EpisodeCsvWriter, EpisodeRow, EvalMeta, EvalSummary,
-    FlightResult, ImpactSource, Outcome, OutputError, PassOut, Percentiles, PolicyKind, Release,
+    write_json_atomic, CompanionSettings, DropHeightOut, EpisodeCsvWriter, EpisodeRow, EvalMeta,
+    EvalSummary, FlightResult, ImpactSource, Outcome, OutputError, PassOut, Percentiles,
+    PolicyKind, Release,
 };
 pub use tlog::{unix_us, TlogError, TlogReader, TlogRecord, TlogWriter};

@@ -271,6 +271,23 @@ pub struct FlightResult {
     /// empty without a release decision, and in files written before it.
     #[serde(default)]
     pub passes: Vec<PassOut>,
+    /// The drop height (`--drop-alt-min-m` / `--drop-alt-max-m`, the mission file's
+    /// `drop_alt_min_m` / `drop_alt_max_m`): `min_m`, `max_m` (above home) and `chosen_m`,
+    /// the height with the best predicted odds that the vehicle was sent to; null without a
+    /// range, and in files written before it.
+    #[serde(default)]
+    pub drop_height: Option<DropHeightOut>,
+}
+
+/// result.json's `drop_height`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DropHeightOut {
+    /// The lowest height allowed, m above home.
+    pub min_m: f64,
+    /// The highest height allowed, m above home.
+    pub max_m: f64,
+    /// The height chosen, m above home (null: none chosen before the flight ended).
+    pub chosen_m: Option<f64>,
 }
 
 /// One pass of result.json's `passes`.
@@ -900,6 +917,7 @@ mod tests {
             release_lead_ms: 40,
             release_odds: None,
             passes: Vec::new(),
+            drop_height: None,
             wind_estimate: Some(WindEstimateOut {
                 n: 0.5,
                 e: 4.75,
@@ -935,6 +953,7 @@ mod tests {
                 "wind_estimate",
                 "release_odds",
                 "passes",
+                "drop_height",
             ])
         );
         assert_eq!(

@@ -22,7 +22,7 @@ use crate::preset::timing;
 use crate::scenario::{GustFall, StartKind};
 use crate::sensors::{SensorConfig, SensorModel};
 use mavlink::dialects::ardupilotmega::{
-    MavCmd, MavMessage, MavMissionType, MavResult, MavSeverity, COMMAND_ACK_DATA,
+    MavCmd, MavFrame, MavMessage, MavMissionType, MavResult, MavSeverity, COMMAND_ACK_DATA,
     MESSAGE_INTERVAL_DATA, PARAM_VALUE_DATA, SET_ATTITUDE_TARGET_DATA,
     SET_POSITION_TARGET_GLOBAL_INT_DATA,
 };
@@ -70,6 +70,13 @@ impl FlightController {
                     c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,
                 ];
                 self.command(from, c.command, p, out);
+            }
+            MavMessage::COMMAND_INT(c)
+                if c.command == MavCmd::MAV_CMD_GUIDED_CHANGE_ALTITUDE
+                    && !self.is_px4_vehicle() =>
+            {
+                let r = self.change_altitude(c.frame, c.z, c.param3);
+                self.ack(from, c.command, r, out);
             }
             MavMessage::COMMAND_INT(c) => {
                 let p = [
@@ -233,6 +240,37 @@ impl FlightController {
         self.arrive_setpoint(nz);
     }
 
+    /// ArduPlane's MAV_CMD_GUIDED_CHANGE_ALTITUDE (COMMAND_INT only): GUIDED only (else
+    /// FAILED); `z` the altitude in `frame` (AMSL or above home; terrain frames read as above
+    /// home over the flat SITL ground), 0 and -1 DENIED as ArduPlane does; `rate` the vertical
+    /// speed asked for (0: the vehicle's largest).
+    fn change_altitude(&mut self, frame: MavFrame, z: f32, rate: f32) -> MavResult {
+        use MavFrame::*;
+        if self.mode != Mode::Guided {
+            return MavResult::MAV_RESULT_FAILED;
+        }
+        if !(z.is_finite() && rate.is_finite()) || z == 0.0 || z == -1.0 {
+            return MavResult::MAV_RESULT_DENIED;
+        }
+        let h = match frame {
+            MAV_FRAME_GLOBAL | MAV_FRAME_GLOBAL_INT => f64::from(z) - self.origin.geo.alt_m,
+            MAV_FRAME_GLOBAL_RELATIVE_ALT
+            | MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+            | MAV_FRAME_GLOBAL_TERRAIN_ALT
+            | MAV_FRAME_GLOBAL_TERRAIN_ALT_INT => f64::from(z),
+            _ => return MavResult::MAV_RESULT_DENIED,
+        };
+        self.nav.alt_target = Some(super::AltTarget {
+            h_m: h,
+            rate_m_s: if rate == 0.0 {
+                f64::INFINITY
+            } else {
+                f64::from(rate.abs())
+            },
+        });
+        MavResult::MAV_RESULT_ACCEPTED
+    }
+
     /// Lockstep: a setpoint advances one decision period (or the one-shot
     /// `MAV_CMD_USER_2` count) and is answered with a burst.
     fn setpoint_step(&mut self, out: &mut Vec<Outgoing>) {
@@ -267,6 +305,19 @@ impl FlightController {
         let acc_used = mask & 0b111_000_000 == 0 && mask & 512 == 0;
         let (vx, vy) = (m.vx as f64, m.vy as f64);
         let (ax, ay) = (m.afx as f64, m.afy as f64);
+        if mask & 0b100 == 0 && m.alt.is_finite() {
+            // The path's altitude: PX4's TECS climbs or sinks to it.
+            let h = match m.coordinate_frame {
+                MavFrame::MAV_FRAME_GLOBAL | MavFrame::MAV_FRAME_GLOBAL_INT => {
+                    f64::from(m.alt) - self.origin.geo.alt_m
+                }
+                _ => f64::from(m.alt),
+            };
+            self.nav.alt_target = Some(super::AltTarget {
+                h_m: h,
+                rate_m_s: f64::INFINITY,
+            });
+        }
         if vel_used && acc_used {
             if ![vx, vy, ax, ay].iter().all(|x| x.is_finite()) {
                 return;

@@ -388,6 +388,15 @@ struct Setpoint {
     at_ms: u64,
 }
 
+/// A height to climb or sink to.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct AltTarget {
+    /// Height above the origin, m.
+    pub(crate) h_m: f64,
+    /// The vertical speed asked for, m/s (infinite: the vehicle's own limits).
+    pub(crate) rate_m_s: f64,
+}
+
 /// A GUIDED_CHANGE_HEADING hold.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct HeadingHold {
@@ -547,6 +556,8 @@ pub(crate) struct Seen {
     pub(crate) wind: [f64; 2],
     /// The sensors' readings of that instant (the truth with SIM_SENSORS 0).
     pub(crate) sensed: Reading,
+    /// The vertical speed, m/s up.
+    pub(crate) climb_m_s: f64,
 }
 
 /// Where the vehicle is told to go: GUIDED setpoints, LOITER / CIRCLE centres, AUTO progress.
@@ -560,6 +571,9 @@ struct Navigation {
     setpoint: Option<Setpoint>,
     /// Current GUIDED heading hold.
     heading: Option<HeadingHold>,
+    /// The height GUIDED climbs or sinks to (MAV_CMD_GUIDED_CHANGE_ALTITUDE, PX4's path
+    /// setpoint altitude); None holds the height.
+    alt_target: Option<AltTarget>,
     /// MISSION_CURRENT seq.
     mission_current: u16,
     /// AUTO has reached its last waypoint (circles it).
@@ -613,6 +627,8 @@ pub struct FlightController {
     scenario: Scenario,
     /// Aircraft state in local NED.
     state: AircraftState,
+    /// Vertical speed, m/s up (a height change, [`FlightController::step_height`]).
+    climb_m_s: f64,
     /// Physics at 20 ms.
     integrator: Integrator,
     /// Substeps since boot (the vehicle clock).
@@ -868,6 +884,7 @@ impl FlightController {
                 mission_items(&origin, &scenario),
                 fence_items(&origin, &scenario),
             ),
+            climb_m_s: 0.0,
             integrator: Integrator::new(scenario.airframe, timing::PHYSICS_DT),
             state: AircraftState::default(),
             substeps: 0,
@@ -894,6 +911,7 @@ impl FlightController {
                 guided_point: [0.0; 2],
                 setpoint: None,
                 heading: None,
+                alt_target: None,
                 mission_current: 1,
                 auto_done: false,
                 prev_wp_dist: f64::INFINITY,
@@ -959,6 +977,8 @@ impl FlightController {
         self.nav.guided_point = self.nav.loiter_centre;
         self.nav.setpoint = None;
         self.nav.heading = None;
+        self.nav.alt_target = None;
+        self.climb_m_s = 0.0;
         self.nav.mission_current = 1;
         self.nav.auto_done = false;
         self.nav.prev_wp_dist = f64::INFINITY;
@@ -1070,6 +1090,7 @@ impl FlightController {
             state: self.state,
             wind,
             sensed: self.sensors.reading(wind, self.state.airspeed),
+            climb_m_s: self.climb_m_s,
         }
     }
 
@@ -1481,6 +1502,7 @@ impl FlightController {
             }
             let wind = self.wind_ne();
             self.integrator.step(&mut self.state, nz_cmd, wind);
+            self.step_height();
             self.substeps += 1;
             if self.sensors.model() != SensorModel::Truth {
                 let s = &self.state;
@@ -1517,6 +1539,28 @@ impl FlightController {
                 self.emit_streams(now, out);
             }
         }
+    }
+
+    /// One physics step of the height: toward the target height (GUIDED only, else held) at
+    /// the preset's [`crate::preset::Vertical`] rates.
+    fn step_height(&mut self) {
+        let target = self.nav.alt_target.filter(|_| self.mode == Mode::Guided);
+        self.climb_m_s = match target {
+            Some(t) => {
+                let v = self.cfg.preset.vertical();
+                let err = t.h_m - self.state.h;
+                let up = v.climb_max_m_s.min(t.rate_m_s);
+                let down = v.sink_max_m_s.min(t.rate_m_s);
+                if err.abs() < 0.005 {
+                    // Held (a target at the height it has: no creep from float rounding).
+                    0.0
+                } else {
+                    (err / v.tau_s.max(timing::PHYSICS_DT)).clamp(-down, up)
+                }
+            }
+            None => 0.0,
+        };
+        self.state.h += self.climb_m_s * timing::PHYSICS_DT;
     }
 
     /// The mean wind at substep count `substep` (the shift's, else the base).
@@ -1640,7 +1684,7 @@ impl FlightController {
         let v = self.state.ground_velocity(wind);
         let release = FallState {
             pos: [self.state.n, self.state.e, -self.state.h],
-            vel: [v[0], v[1], 0.0],
+            vel: [v[0], v[1], -self.climb_m_s],
         };
         let (payload, alt) = (&self.cfg.preset.payload, self.cfg.home.alt_m);
         let evolving = self.sim.gust_fall == GustFall::Evolving && self.wind.gust_b > 0.0;

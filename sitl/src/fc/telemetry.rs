@@ -367,7 +367,7 @@ impl FlightController {
             relative_alt: units::m_to_mm(s.h),
             vx: units::m_s_to_cm_s(v[0]),
             vy: units::m_s_to_cm_s(v[1]),
-            vz: 0,
+            vz: units::m_s_to_cm_s(-self.seen().climb_m_s),
             hdg: units::rad_to_cdeg_heading(s.psi),
         })
     }
@@ -393,7 +393,7 @@ impl FlightController {
             airspeed: seen.sensed.airspeed_m_s as f32,
             groundspeed: v[0].hypot(v[1]) as f32,
             alt: (self.origin.geo.alt_m + s.h) as f32,
-            climb: 0.0,
+            climb: seen.climb_m_s as f32,
             heading: (units::rad_to_cdeg_heading(s.psi) / 100) as i16,
             throttle: if self.armed { 60 } else { 0 },
         })

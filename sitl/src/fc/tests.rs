@@ -211,6 +211,100 @@ fn guided_bank_is_clamped_and_times_out_to_the_guided_point() {
     assert_eq!(f.mode(), Mode::Guided);
 }
 
+/// Sends COMMAND_INT MAV_CMD_GUIDED_CHANGE_ALTITUDE (`z` in `frame`, `rate` m/s); its result.
+fn change_alt(f: &mut FlightController, frame: MavFrame, z: f32, rate: f32) -> MavResult {
+    let mut out = Vec::new();
+    f.handle(
+        GCS,
+        &MavMessage::COMMAND_INT(mavlink::dialects::ardupilotmega::COMMAND_INT_DATA {
+            param3: rate,
+            z,
+            command: MavCmd::MAV_CMD_GUIDED_CHANGE_ALTITUDE,
+            frame,
+            target_system: 1,
+            target_component: 1,
+            ..Default::default()
+        }),
+        &mut out,
+    );
+    out.iter()
+        .find_map(|o| match &o.msg {
+            MavMessage::COMMAND_ACK(a) if a.command == MavCmd::MAV_CMD_GUIDED_CHANGE_ALTITUDE => {
+                Some(a.result)
+            }
+            _ => None,
+        })
+        .expect("acked")
+}
+
+#[test]
+fn guided_change_altitude_climbs_and_sinks_at_the_preset_rates() {
+    use mavlink::dialects::ardupilotmega::MavFrame::*;
+    let mut f = fc(false);
+    let h0 = f.state().h;
+    // GUIDED only, as ArduPlane; 0 and -1 are refused.
+    assert_eq!(
+        change_alt(&mut f, MAV_FRAME_GLOBAL_RELATIVE_ALT, 100.0, 0.0),
+        MavResult::MAV_RESULT_FAILED
+    );
+    cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 15.0));
+    for z in [0.0, -1.0, f32::NAN] {
+        assert_eq!(
+            change_alt(&mut f, MAV_FRAME_GLOBAL_RELATIVE_ALT, z, 0.0),
+            MavResult::MAV_RESULT_DENIED
+        );
+    }
+    assert_eq!(
+        change_alt(&mut f, MAV_FRAME_LOCAL_NED, 50.0, 0.0),
+        MavResult::MAV_RESULT_DENIED
+    );
+    let v = f.config().preset.vertical();
+    // 60 m down above home: at the sink limit while far, then the first-order approach.
+    let target = h0 - 60.0;
+    assert_eq!(
+        change_alt(
+            &mut f,
+            MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+            target as f32,
+            0.0
+        ),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    let mut out = Vec::new();
+    f.advance(50, &mut out); // 1 s
+    assert!(
+        (f.state().h - (h0 - v.sink_max_m_s)).abs() < 1e-6,
+        "{}",
+        f.state().h
+    );
+    f.advance(50 * 60, &mut out);
+    assert!((f.state().h - target).abs() < 0.05, "{}", f.state().h);
+    // AMSL, at a rate asked for below the limit: 2 m/s up.
+    let amsl = f.config().home.alt_m + h0;
+    assert_eq!(
+        change_alt(&mut f, MAV_FRAME_GLOBAL, amsl as f32, 2.0),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    let before = f.state().h;
+    f.advance(50, &mut out);
+    assert!((f.state().h - before - 2.0).abs() < 1e-6);
+    // The telemetry says it: GLOBAL_POSITION_INT vz (down) and VFR_HUD climb.
+    let mut out = Vec::new();
+    f.burst(&mut out);
+    for o in &out {
+        match &o.msg {
+            MavMessage::GLOBAL_POSITION_INT(g) => assert_eq!(g.vz, -200),
+            MavMessage::VFR_HUD(h) => assert!((h.climb - 2.0).abs() < 1e-6),
+            _ => {}
+        }
+    }
+    // Out of GUIDED the height is held.
+    cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 12.0));
+    let held = f.state().h;
+    f.advance(100, &mut out);
+    assert_eq!(f.state().h, held);
+}
+
 #[test]
 fn yaw_rate_form_and_change_heading() {
     let mut f = fc(false);
