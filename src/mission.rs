@@ -1144,6 +1144,111 @@ mod tests {
     }
 
     #[test]
+    fn a_drop_range_is_resolved_against_the_start_height_and_checked() {
+        let r = |lo, hi| DropAlt {
+            min_m: lo,
+            max_m: hi,
+        };
+        assert_eq!(r(None, None).range(200.0), None);
+        assert_eq!(r(Some(80.0), None).range(200.0), Some([80.0, 200.0]));
+        assert_eq!(r(Some(250.0), None).range(200.0), Some([250.0, 250.0]));
+        assert_eq!(r(None, Some(150.0)).range(200.0), Some([150.0, 150.0]));
+        assert_eq!(r(None, Some(300.0)).range(200.0), Some([200.0, 300.0]));
+        assert_eq!(r(Some(80.0), Some(90.0)).range(200.0), Some([80.0, 90.0]));
+        assert!(r(Some(90.0), Some(80.0)).checked().is_err());
+        assert!(r(Some(0.0), None).checked().is_err());
+        assert!(r(None, Some(f64::NAN)).checked().is_err());
+        assert!(r(Some(80.0), Some(80.0)).checked().is_ok());
+    }
+
+    #[test]
+    fn aiming_waits_for_the_drop_height_and_the_geometry_is_that_heights() {
+        let cfg = PresetConfig::small();
+        let fall = payload::still_air_fall(22.0, 200.0, &cfg.payload, 0.0);
+        let g = MissionGeom::new(
+            &cfg,
+            [3000.0, 0.0],
+            vec![],
+            [0.0, 0.0],
+            3000.0,
+            fall,
+            [0.0; 2],
+        );
+        let at = |n: f64, h: f64, t: u64| Kinematics {
+            n,
+            vn: 22.0,
+            h,
+            time_ms: t,
+            ..Default::default()
+        };
+        let margins = Failsafes {
+            threat_margin_m: 0.0,
+            area_margin_m: 0.0,
+        };
+        let mut rules = Rules::flight(&cfg, margins);
+        rules.drop_alt = DropAlt {
+            min_m: Some(80.0),
+            max_m: Some(80.0),
+        };
+        let mut m = Mission::new(g, rules, None, &at(0.0, 200.0, 0));
+        assert_eq!(m.drop_range, Some([80.0, 80.0]));
+        let samples = crate::odds::WindSamples::new();
+        // The first fix chooses (the range's one height), and the geometry becomes its fall's.
+        assert_eq!(
+            m.drop_height(&at(0.0, 200.0, 0), &samples, &cfg, 0.0),
+            Some(80.0)
+        );
+        let low = payload::still_air_fall(22.0, 80.0, &cfg.payload, 0.0);
+        assert!(
+            (m.geom.fall.range_m - low.range_m).abs() < 0.05,
+            "{:?}",
+            m.geom.fall
+        );
+        assert!((m.geom.r_tgt_m - cfg.r_tgt_factor * m.geom.fall.range_m).abs() < 1e-9);
+        assert!(m.geom.r_tgt_m < 2.0 * fall.range_m);
+        // Not again until 30 s on, and then nothing new.
+        assert_eq!(
+            m.drop_height(&at(0.0, 150.0, 1000), &samples, &cfg, 0.0),
+            None
+        );
+        assert_eq!(
+            m.drop_height(&at(0.0, 100.0, 30_000), &samples, &cfg, 0.0),
+            None
+        );
+        let fix = |m: &mut Mission, k: Kinematics| m.on_fix(&k, &derive(&k, &m.geom), false);
+        // Inside R_tgt 20 m above the drop height: guidance flies on.
+        let inside = 3000.0 - 0.5 * m.geom.r_tgt_m;
+        assert_eq!(
+            fix(&mut m, at(inside, 100.0, 0)),
+            Next::Decide(Task::Guidance)
+        );
+        m.act(0.0, 0);
+        // Within the tolerance (1 m + 0.2 %): the hand-over.
+        assert!(height_tolerance_m(80.0) > 1.1);
+        assert_eq!(
+            fix(&mut m, at(inside, 81.1, 500)),
+            Next::Decide(Task::Aiming)
+        );
+        // No range: no choice, no wait.
+        let g = MissionGeom::new(
+            &cfg,
+            [3000.0, 0.0],
+            vec![],
+            [0.0, 0.0],
+            3000.0,
+            fall,
+            [0.0; 2],
+        );
+        let mut m = Mission::new(g, Rules::flight(&cfg, margins), None, &at(0.0, 200.0, 0));
+        assert_eq!(m.drop_height(&at(0.0, 200.0, 0), &samples, &cfg, 0.0), None);
+        let inside = 3000.0 - 0.5 * m.geom.r_tgt_m;
+        assert_eq!(
+            fix(&mut m, at(inside, 100.0, 0)),
+            Next::Decide(Task::Aiming)
+        );
+    }
+
+    #[test]
     fn a_compensated_latency_sees_the_state_a_command_acts_from() {
         let cfg = PresetConfig::small();
         let fall = payload::FallSummary {

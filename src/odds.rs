@@ -278,12 +278,13 @@ pub fn of_release(
 pub const DROP_HEIGHT_GRID: usize = 11;
 
 /// The drop height chosen within `range` (heights above the origin, m, low to high): the one
-/// whose release, aimed at the target (the predicted offset zero), has the highest P(hit)
+/// whose release, aimed at the target (the predicted offset zero), has the least spread and
+/// so the highest P(hit)
 /// under the flight's WIND `samples` (the predictor's wind `wind_used`), at air speed
 /// `air_m_s`, the still-air fall from height h being `fall_at(h)`, with R_fine `r_fine_m`.
 /// [`DROP_HEIGHT_GRID`] heights across the range and `current_h` (when inside it) are
-/// weighed; within 0.001 of the best, the height nearest `current_h` wins (no height change
-/// for nothing: in calm air every height hits, and the vehicle stays). Returns the height and
+/// weighed; of equal spreads the height nearest `current_h` wins (no height change for
+/// nothing: in calm air nothing spreads, and the vehicle stays). Returns the height and
 /// its P(hit) (P(hit) alone: [`odds`]' radii cost a hundred times more).
 pub fn best_drop_height(
     samples: &WindSamples,
@@ -313,18 +314,24 @@ pub fn best_drop_height(
             )
         })
         .collect();
-    let p: Vec<f64> = falls
+    // Aimed at the target, P(hit) falls as the spread grows (and saturates at 1 where the
+    // spread is well inside R_fine): the least spread is the best height.
+    let spreads: Vec<Spread> = falls
         .iter()
-        .map(|&(_, t, tau)| spread(samples, wind_used, [0.0, 0.0], t, tau).p_hit(r_fine_m))
+        .map(|&(_, t, tau)| spread(samples, wind_used, [0.0, 0.0], t, tau))
         .collect();
-    let best = p.iter().copied().fold(f64::MIN, f64::max);
-    falls
+    let least = spreads.iter().map(|s| s.sd).fold(f64::INFINITY, f64::min);
+    let (h, s) = falls
         .iter()
-        .zip(&p)
-        .filter(|(_, &p)| p >= best - 1e-3)
-        .map(|(f, &p)| (f.0, p))
-        .min_by(|a, b| (a.0 - current_h).abs().total_cmp(&(b.0 - current_h).abs()))
-        .expect("at least the grid")
+        .zip(&spreads)
+        .filter(|(_, s)| s.sd <= least * (1.0 + 1e-9) + 1e-12)
+        .min_by(|a, b| {
+            (a.0 .0 - current_h)
+                .abs()
+                .total_cmp(&(b.0 .0 - current_h).abs())
+        })
+        .expect("at least the grid");
+    (h.0, s.p_hit(r_fine_m))
 }
 
 /// The payload's horizontal response time: the tau_p with which a first-order drag

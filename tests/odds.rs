@@ -155,3 +155,76 @@ fn declined_passes_go_round_for_another() {
         }
     }
 }
+
+/// `eval --drop-alt-min-m` at the small preset's floor in a 2 m/s gust: guidance sinks to
+/// it (the shortest fall drifts least), every release is made from there, and the impacts
+/// scatter less than from the heights the missions started at.
+#[test]
+fn a_drop_height_floor_releases_from_the_floor_and_tightens_the_impacts() {
+    let mut c = config(0.0);
+    c.episodes = 40;
+    let fixed = evaluate(&c).expect("evaluated");
+    c.drop_alt = skydrop::mission::DropAlt {
+        min_m: Some(80.0),
+        max_m: None,
+    };
+    let low = evaluate(&c).expect("evaluated");
+    let mut released = 0;
+    for (a, b) in fixed.rows.iter().zip(&low.rows) {
+        if let (Some(h0), Some(h)) = (a.release_alt_m, b.release_alt_m) {
+            released += 1;
+            assert!(h0 > 85.0, "episode {}: started at {h0}", a.episode);
+            assert!(
+                (h - 80.0).abs() <= skydrop::mission::height_tolerance_m(80.0),
+                "{h}"
+            );
+        }
+    }
+    assert!(released >= 30, "{released}");
+    let cep = |e: &skydrop::eval::EvalResult| e.summary.real_impact_cep50_m.expect("cep50");
+    assert!(cep(&low) < cep(&fixed), "{} vs {}", cep(&low), cep(&fixed));
+}
+
+/// `fly` with a drop height range: the vehicle (skydrop-sitl in lockstep, ArduPlane's
+/// GUIDED_CHANGE_ALTITUDE) is sent to the chosen height and releases there; result.json's
+/// `drop_height` says so.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fly_sinks_to_the_drop_height_before_aiming() {
+    let seed = 9_000_002u32;
+    let sitl = skydrop::demo::start_sitl(Preset::Small, gusty(), seed)
+        .await
+        .expect("sitl");
+    let s = Session::open(
+        &Conn::parse(&sitl.conn).expect("conn"),
+        255,
+        191,
+        None,
+        None,
+    )
+    .await
+    .expect("open");
+    let pc = Preset::Small.config();
+    let c = FlyConfig {
+        drop_alt: skydrop::mission::DropAlt {
+            min_m: Some(90.0),
+            max_m: Some(90.0),
+        },
+        link_timeout: Duration::from_secs(5),
+        seed: Some(seed as u64),
+        status: false,
+        ..FlyConfig::new(pc.clone())
+    };
+    let mut g = ExpertPolicy::expert(Task::Guidance, pc.nz_max);
+    let mut a = ExpertPolicy::expert(Task::Aiming, pc.nz_max);
+    let r = fly(s, &c, Some(true), &mut g, &mut a).await.expect("flown");
+    sitl.stop().await;
+    let d = r.result.drop_height.expect("drop_height");
+    assert_eq!((d.min_m, d.max_m, d.chosen_m), (90.0, 90.0, Some(90.0)));
+    let rel = r.result.release.as_ref().expect("released");
+    // alt_m is above home.
+    assert!(
+        (rel.alt_m - 90.0).abs() <= skydrop::mission::height_tolerance_m(90.0),
+        "{}",
+        rel.alt_m
+    );
+}

@@ -916,6 +916,25 @@ radius_m = 200.0
             e.to_string().contains("huge") || e.to_string().contains("preset"),
             "{e}"
         );
+        // The drop heights, for `skydrop fly --mission`: optional, checked, not written when
+        // absent.
+        assert_eq!((f.drop_alt_min_m, f.drop_alt_max_m), (None, None));
+        let with = good.replace("alt_m = 150.0\n", "alt_m = 150.0\ndrop_alt_min_m = 80.0\n");
+        let f = ScenarioFile::parse(&with, "x.toml").expect("parses");
+        assert_eq!((f.drop_alt_min_m, f.drop_alt_max_m), (Some(80.0), None));
+        let e = ScenarioFile::parse(
+            &with.replace(
+                "drop_alt_min_m = 80.0",
+                "drop_alt_min_m = 80.0\ndrop_alt_max_m = 60.0",
+            ),
+            "x.toml",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("drop_alt_min_m"), "{e}");
+        let e = ScenarioFile::parse(&with.replace("= 80.0", "= -5.0"), "x.toml").unwrap_err();
+        assert!(e.to_string().contains("drop_alt_min_m"), "{e}");
+        let text = toml::to_string(&ScenarioFile::of_scenario(&s)).expect("writes");
+        assert!(!text.contains("drop_alt"), "{text}");
     }
 }
 
