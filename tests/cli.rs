@@ -74,8 +74,43 @@ fn unknown_flags_and_bad_values_exit_2_and_help_exits_0() {
         "--sysid",
         "--compid",
         "--signing-key",
+        "--min-hit-probability",
+        "--max-passes",
+        "--drop-alt-min-m",
+        "--drop-alt-max-m",
     ] {
         assert!(help.contains(flag), "fly --help lacks {flag}");
+    }
+}
+
+#[test]
+fn bad_passes_and_drop_heights_exit_2_naming_them() {
+    for (args, says) in [
+        (&["--max-passes", "0"][..], "pass count"),
+        (&["--drop-alt-min-m", "-5"][..], "drop_alt_min_m"),
+        (
+            &["--drop-alt-min-m", "200", "--drop-alt-max-m", "100"][..],
+            "drop_alt_min_m",
+        ),
+    ] {
+        for cmd in ["demo", "eval"] {
+            let mut c = skydrop();
+            c.arg(cmd);
+            if cmd == "eval" {
+                c.args([
+                    "--task",
+                    "mission",
+                    "--episodes",
+                    "1",
+                    "--seed-base",
+                    "7000000",
+                ]);
+            }
+            let o = c.args(args).output().expect("runs");
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert_eq!(o.status.code(), Some(2), "{cmd} {args:?}: {err}");
+            assert!(err.contains(says), "{cmd} {args:?}: {err}");
+        }
     }
 }
 

@@ -388,6 +388,7 @@ pub async fn run_demo(a: DemoArgs) -> i32 {
 }
 
 async fn demo(a: DemoArgs) -> Result<i32, CliError> {
+    let drop_alt = a.p.drop_alt.drop_alt()?;
     let preset: Preset = a.p.preset.into();
     let cfg = preset.config();
     let mut pol = load_policies(&a.p, &cfg).map_err(CliError::cannot)?;
@@ -402,7 +403,7 @@ async fn demo(a: DemoArgs) -> Result<i32, CliError> {
         a.seed, sitl.conn
     );
     let mut fc = fly_config(&a.p, &pol, cfg);
-    fc.drop_alt = a.p.drop_alt.drop_alt()?;
+    fc.drop_alt = drop_alt;
     fc.seed = Some(a.seed as u64);
     fc.release_lead_ms = a.release_lead_ms;
     fc.link_latency = a.link_latency_ms;

@@ -204,10 +204,18 @@ pub struct DropAltArgs {
     /// `drop_alt_min_m`): in guidance the companion picks the height in the range with the
     /// best predicted P(hit), climbs or sinks to it (ArduPlane: GUIDED_CHANGE_ALTITUDE; PX4:
     /// the path setpoint's altitude) and aims from there. Not given: the start height.
-    #[arg(long = "drop-alt-min-m", value_name = "M")]
+    #[arg(
+        long = "drop-alt-min-m",
+        value_name = "M",
+        allow_negative_numbers = true
+    )]
     pub min_m: Option<f64>,
     /// The highest drop height above home (m; `drop_alt_max_m`). Not given: the start height.
-    #[arg(long = "drop-alt-max-m", value_name = "M")]
+    #[arg(
+        long = "drop-alt-max-m",
+        value_name = "M",
+        allow_negative_numbers = true
+    )]
     pub max_m: Option<f64>,
 }
 

@@ -1178,7 +1178,8 @@ fn success_colour(s: f64) -> RGBColor {
 
 /// Draws an envelope (`skydrop envelope`'s rows) into a PNG at `path`: one panel per policy,
 /// a square per cell (columns the wind, rows gust / latency / eta_turn), coloured by the
-/// success rate and labelled with it and the median real impact error.
+/// success rate and labelled with it and the CEP50 of the real impacts (their median
+/// distance from the target, `real_impact_median_m`).
 pub fn plot_envelope(
     path: &Path,
     title: &str,
@@ -1216,7 +1217,7 @@ pub fn plot_envelope(
         let left = Pos::new(HPos::Left, VPos::Center);
         let centre = Pos::new(HPos::Center, VPos::Center);
         put(
-            &format!("{title}: success rate (colour, top) and median real impact error (bottom) per cell"),
+            &format!("{title}: success rate (colour, top) and CEP50 of the real impacts (bottom) per cell"),
             (12, title_h / 2),
             18,
             TARGET,
@@ -1254,7 +1255,7 @@ pub fn plot_envelope(
                     )?;
                     let imp = r
                         .real_impact_median_m
-                        .map_or("-".to_string(), |m| format!("{m:.1} m"));
+                        .map_or("-".to_string(), |m| format!("CEP50 {m:.1} m"));
                     put(
                         &imp,
                         (x + cell_w / 2, y + cell_h / 2 + 9),
