@@ -98,7 +98,7 @@ pub struct PresetConfig {
 }
 
 /// How the vehicle changes height in GUIDED (ArduPlane's TECS): a first-order approach to
-/// the target height with time constant `tau_s` (TECS_TIME_CONST), its vertical speed held
+/// the target height with time constant `tau_s`, its vertical speed held
 /// to `climb_max_m_s` up (TECS_CLMB_MAX) and `sink_max_m_s` down (TECS_SINK_MAX); the
 /// airspeed and the turn dynamics are those of level flight.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -112,20 +112,21 @@ pub struct Vertical {
 }
 
 impl PresetConfig {
-    /// The preset's height changes: `small` ArduPlane's defaults (TECS_CLMB_MAX 5 m/s,
-    /// TECS_SINK_MAX 5 m/s, TECS_TIME_CONST 5 s), `paper` a transport's (10 m/s both ways,
-    /// 8 s).
+    /// The preset's height changes: `small` as ArduPlane SITL flies GUIDED_CHANGE_ALTITUDE
+    /// (docs/results/arduplane/alt-change-probe.txt: TECS_CLMB_MAX / TECS_SINK_MAX 5 m/s,
+    /// 4.7-4.9 m/s held, the last metres closing with a 2.2-2.4 s time constant), `paper` a
+    /// transport's guess (10 m/s both ways, 4.5 s).
     pub fn vertical(&self) -> Vertical {
         match self.preset {
             Preset::Small => Vertical {
                 climb_max_m_s: 5.0,
                 sink_max_m_s: 5.0,
-                tau_s: 5.0,
+                tau_s: 2.2,
             },
             Preset::Paper => Vertical {
                 climb_max_m_s: 10.0,
                 sink_max_m_s: 10.0,
-                tau_s: 8.0,
+                tau_s: 4.5,
             },
         }
     }

@@ -65,6 +65,14 @@ impl FlightController {
             }
             // tc1 != 0 is an answer to someone's request: ArduPilot ignores it silently.
             MavMessage::TIMESYNC(t) if t.tc1 == 0 => self.arrive_timesync(from, t.ts1, out),
+            // ArduPilot runs a COMMAND_LONG GUIDED_CHANGE_ALTITUDE as a COMMAND_INT in
+            // MAV_FRAME_GLOBAL_RELATIVE_ALT with z = param7 (GCS_Common.cpp).
+            MavMessage::COMMAND_LONG(c)
+                if c.command == MavCmd::MAV_CMD_GUIDED_CHANGE_ALTITUDE && !self.is_px4_vehicle() =>
+            {
+                let r = self.change_altitude(MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT, c.param7, c.param3);
+                self.ack(from, c.command, r, out);
+            }
             MavMessage::COMMAND_LONG(c) => {
                 let p = [
                     c.param1, c.param2, c.param3, c.param4, c.param5, c.param6, c.param7,

@@ -298,6 +298,15 @@ fn guided_change_altitude_climbs_and_sinks_at_the_preset_rates() {
             _ => {}
         }
     }
+    // COMMAND_LONG as ArduPilot runs it: a COMMAND_INT above home, z = param7.
+    let (r, _) = cmd(
+        &mut f,
+        MavCmd::MAV_CMD_GUIDED_CHANGE_ALTITUDE,
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, (h0 + 10.0) as f32],
+    );
+    assert_eq!(r, MavResult::MAV_RESULT_ACCEPTED);
+    f.advance(50 * 30, &mut out);
+    assert!((f.state().h - h0 - 10.0).abs() < 0.05, "{}", f.state().h);
     // Out of GUIDED the height is held.
     cmd(&mut f, MavCmd::MAV_CMD_DO_SET_MODE, p2(1.0, 12.0));
     let held = f.state().h;
