@@ -525,6 +525,11 @@ impl<P: Port> Env<P> {
         &self.declined
     }
 
+    /// The ground's height AMSL (home's; 0 before HOME_POSITION).
+    fn ground_amsl_m(&self) -> f64 {
+        self.tel.home.map_or(0.0, |h| h.geo.alt_m)
+    }
+
     /// Passes over the drop zone begun this episode.
     pub fn passes(&self) -> u32 {
         self.mission.as_ref().map_or(0, |m| m.passes)
@@ -914,7 +919,7 @@ impl<P: Port> Env<P> {
             // from as the companion's model predicts it (over a latent link, where the vehicle
             // is when it acts), as `fly` does.
             let at = m.release_state(&k, substeps);
-            let odds = crate::odds::of_release(&self.wind_samples, &at, &m.geom);
+            let odds = crate::odds::of_release(&self.wind_samples, &at, &m.geom, &self.cfg.preset.payload, self.ground_amsl_m());
             if odds.p_hit < self.cfg.min_hit_probability {
                 self.release_odds = Some(odds);
                 self.declined.push(odds);
@@ -962,7 +967,7 @@ impl<P: Port> Env<P> {
         if release_err.is_some() {
             // The odds reported for a release made: of the release state the telemetry shows
             // right after it (over a latent link, brought to when the release acted).
-            self.release_odds = Some(crate::odds::of_release(&self.wind_samples, &k2, &m.geom));
+            self.release_odds = Some(crate::odds::of_release(&self.wind_samples, &k2, &m.geom, &self.cfg.preset.payload, self.ground_amsl_m()));
         }
         let d2 = derive(&k2, &m.geom);
         let mut truncated = false;

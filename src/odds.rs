@@ -157,6 +157,61 @@ impl WindSamples {
     }
 }
 
+/// How the payload follows the air during its fall: the weight h(s) with which the wind at
+/// time s of a fall of T seconds moves the impact (a steady wind error of 1 m/s from s on
+/// moves it by the integral of h from s).
+#[derive(Debug, Clone, Copy)]
+pub enum Response<'a> {
+    /// A first-order lag of `tau_p` s throughout: h(s) = 1 - e^(-(T - s) / tau_p).
+    Lag(f64),
+    /// The payload's own rate of following the air, 1/s, every `dt` s from the release
+    /// ([`skydrop_sitl::payload::horizontal_response`]): h(s) = k(s) times the integral
+    /// from s to T of e^(-(K(t) - K(s))) dt, K the integral of k.
+    Rates {
+        /// Step of the table, s.
+        dt: f64,
+        /// The rates, 1/s.
+        k: &'a [f64],
+    },
+}
+
+impl Response<'_> {
+    /// h at the fall's grid points `mid` (ascending, spacing `mid[1] - mid[0]`) of a fall of
+    /// `t` s.
+    fn weights(&self, mid: &[f64], t: f64) -> Vec<f64> {
+        match *self {
+            Response::Lag(tp) => {
+                let tp = tp.max(1e-6);
+                mid.iter().map(|s| 1.0 - (-(t - s) / tp).exp()).collect()
+            }
+            Response::Rates { dt, k } => {
+                let n = mid.len();
+                let ds = if n > 0 { t / n as f64 } else { 0.0 };
+                let rate = |s: f64| {
+                    let i = if dt > 0.0 { (s / dt) as usize } else { 0 };
+                    k.get(i.min(k.len().saturating_sub(1))).copied().unwrap_or(0.0)
+                };
+                let r: Vec<f64> = mid.iter().map(|&s| rate(s)).collect();
+                // Cumulative K at the grid points (midpoint rule), then for each s the decay
+                // of a velocity kick to each later point, integrated to the ground.
+                let mut big_k = vec![0.0; n];
+                for i in 1..n {
+                    big_k[i] = big_k[i - 1] + 0.5 * (r[i - 1] + r[i]) * ds;
+                }
+                (0..n)
+                    .map(|i| {
+                        let tail: f64 = (i..n)
+                            .map(|j| (-(big_k[j] - big_k[i])).exp())
+                            .sum::<f64>()
+                            - 0.5;
+                        (r[i] * tail * ds).min(t - mid[i] + 0.5 * ds)
+                    })
+                    .collect()
+            }
+        }
+    }
+}
+
 /// The odds of a release whose predicted impact point misses the target by `pred_offset`
 /// (predicted minus target, N, E m), the payload falling `fall_s` seconds, with R_fine
 /// `r_fine_m`; `samples` the flight's WIND, `wind_used` the predictor's wind (whichever
@@ -166,10 +221,10 @@ pub fn odds(
     wind_used: [f64; 2],
     pred_offset: [f64; 2],
     fall_s: f64,
-    throw_tau_s: f64,
+    response: Response<'_>,
     r_fine_m: f64,
 ) -> DropOdds {
-    let s = spread(samples, wind_used, pred_offset, fall_s, throw_tau_s);
+    let s = spread(samples, wind_used, pred_offset, fall_s, response);
     let nu = s.mean[0].hypot(s.mean[1]);
     DropOdds {
         p_hit: rice_cdf(r_fine_m, nu, s.sd),
@@ -204,7 +259,7 @@ fn spread(
     wind_used: [f64; 2],
     pred_offset: [f64; 2],
     fall_s: f64,
-    throw_tau_s: f64,
+    response: Response<'_>,
 ) -> Spread {
     let (sigma, tau) = samples.gust();
     let t = fall_s.max(0.0);
@@ -213,11 +268,10 @@ fn spread(
     // of the fall; H = its integral (what a steady wind error moves the impact per m/s), kappa
     // its integral against the gust's decay from g0, q the variance of the gust's drift given
     // g0 (a grid of the fall).
-    let tp = throw_tau_s.max(1e-6);
     let n = 80usize;
     let ds = t / n as f64;
     let mid: Vec<f64> = (0..n).map(|i| (i as f64 + 0.5) * ds).collect();
-    let h: Vec<f64> = mid.iter().map(|s| 1.0 - (-(t - s) / tp).exp()).collect();
+    let h = response.weights(&mid, t);
     let big_h: f64 = h.iter().sum::<f64>() * ds;
     let kappa: f64 = mid
         .iter()
@@ -260,16 +314,24 @@ pub fn of_release(
     samples: &WindSamples,
     k: &crate::mdp::Kinematics,
     g: &crate::mdp::MissionGeom,
+    payload: &skydrop_sitl::payload::PayloadParams,
+    ground_amsl_m: f64,
 ) -> DropOdds {
     let p = skydrop_sitl::payload::predict_impact([k.n, k.e], [k.vn, k.ve], g.wind_ne, &g.fall);
     let off = [p[0] - g.target[0], p[1] - g.target[1]];
     let air = (k.vn - g.wind_ne[0]).hypot(k.ve - g.wind_ne[1]);
+    // The payload's own response along the fall from this height (the drop's: a fall
+    // from the telemetry's height at the air speed the release leaves with).
+    let rates = skydrop_sitl::payload::horizontal_response(air, k.h, payload, ground_amsl_m);
     odds(
         samples,
         g.wind_ne,
         off,
         g.fall.fall_time_s,
-        throw_tau(g.fall.range_m, air, g.fall.fall_time_s),
+        Response::Rates {
+            dt: skydrop_sitl::payload::FALL_DT,
+            k: &rates,
+        },
         g.r_fine_m,
     )
 }
@@ -318,7 +380,9 @@ pub fn best_drop_height(
     // spread is well inside R_fine): the least spread is the best height.
     let spreads: Vec<Spread> = falls
         .iter()
-        .map(|&(_, t, tau)| spread(samples, wind_used, [0.0, 0.0], t, tau))
+        // (The throw's first-order lag: it orders the heights as the payload's own response
+        // does, for a fraction of the cost.)
+        .map(|&(_, t, tau)| spread(samples, wind_used, [0.0, 0.0], t, Response::Lag(tau)))
         .collect();
     let least = spreads.iter().map(|s| s.sd).fold(f64::INFINITY, f64::min);
     let (h, s) = falls
@@ -535,12 +599,12 @@ mod tests {
     #[test]
     fn calm_air_odds_are_the_prediction() {
         let s = samples(100, |_| [0.0, 5.0]);
-        let o = odds(&s, [0.0, 5.0], [3.0, 4.0], 8.0, 5.0, 10.0);
+        let o = odds(&s, [0.0, 5.0], [3.0, 4.0], 8.0, Response::Lag(5.0), 10.0);
         assert_eq!(o.gust_std_m_s, 0.0);
         assert_eq!(o.sigma_m, 0.0);
         assert_eq!(o.p_hit, 1.0);
         assert!((o.cep50_m - 5.0).abs() < 1e-9);
-        let far = odds(&s, [0.0, 5.0], [8.0, 8.0], 8.0, 5.0, 10.0);
+        let far = odds(&s, [0.0, 5.0], [8.0, 8.0], 8.0, Response::Lag(5.0), 10.0);
         assert_eq!(far.p_hit, 0.0);
     }
 
@@ -578,7 +642,7 @@ mod tests {
         let (sd, tau) = s.gust();
         let (_, var_eps) = s.mean_estimate(sd, tau).unwrap();
         let t: f64 = 40.0;
-        let o = odds(&s, [0.0, 0.0], [0.0, 0.0], t, 1e-6, 30.0);
+        let o = odds(&s, [0.0, 0.0], [0.0, 0.0], t, Response::Lag(1e-6), 30.0);
         let x = t / tau;
         let q = sd * sd * tau * tau * (2.0 * x - 3.0 + 4.0 * (-x).exp() - (-2.0 * x).exp());
         let k1 = tau * (1.0 - (-x).exp());
@@ -588,7 +652,7 @@ mod tests {
             "{} vs {want}",
             o.sigma_m
         );
-        let free = odds(&s, [0.0, 0.0], [0.0, 0.0], t, 1e6, 30.0);
+        let free = odds(&s, [0.0, 0.0], [0.0, 0.0], t, Response::Lag(1e6), 30.0);
         assert!(free.sigma_m < 1e-3 * want, "{}", free.sigma_m);
     }
 
@@ -613,7 +677,7 @@ mod tests {
         let tau = throw_tau(f.range_m, 100.0, f.fall_time_s);
         assert_eq!(
             o,
-            odds(&gusty, [0.0, 0.0], [0.0; 2], f.fall_time_s, tau, 5.0).p_hit
+            odds(&gusty, [0.0, 0.0], [0.0; 2], f.fall_time_s, Response::Lag(tau), 5.0).p_hit
         );
         let high = best_drop_height(
             &gusty,
@@ -634,6 +698,36 @@ mod tests {
         assert_eq!(at(3000.0), 3000.0);
         assert_eq!(at(5000.0), 4000.0);
         assert_eq!(at(500.0), 1000.0);
+    }
+
+    #[test]
+    fn a_constant_response_rate_is_the_first_order_lag_and_the_payloads_own_is_quicker_late() {
+        let mid: Vec<f64> = (0..80).map(|i| (i as f64 + 0.5) * 0.25).collect();
+        let lag = Response::Lag(4.0).weights(&mid, 20.0);
+        let k = vec![0.25; 400];
+        let rates = Response::Rates { dt: 0.05, k: &k }.weights(&mid, 20.0);
+        for (a, b) in lag.iter().zip(&rates) {
+            assert!((a - b).abs() < 0.02, "{a} vs {b}");
+        }
+        // The paper payload from 1 km at 100 m/s: fast at the release (~100 m/s of air), then
+        // its terminal velocity over g, about 8 s, where the throw's fit says 9.3 s; the late
+        // weights, and so the drift, are larger than the fit's.
+        let pc = skydrop_sitl::preset::PresetConfig::paper();
+        let r = skydrop_sitl::payload::horizontal_response(100.0, 1000.0, &pc.payload, 0.0);
+        let f = skydrop_sitl::payload::still_air_fall(100.0, 1000.0, &pc.payload, 0.0);
+        assert!((r.len() as f64 * 0.05 - f.fall_time_s).abs() < 0.06, "{}", r.len());
+        let late = 1.0 / r[r.len() - 1];
+        assert!((7.5..8.8).contains(&late), "{late}");
+        assert!(r[0] > 1.5 * r[r.len() - 1], "{} {}", r[0], r[r.len() - 1]);
+        let tp = throw_tau(f.range_m, 100.0, f.fall_time_s);
+        assert!((9.0..9.6).contains(&tp), "{tp}");
+        let t = f.fall_time_s;
+        let mid: Vec<f64> = (0..80).map(|i| (i as f64 + 0.5) * t / 80.0).collect();
+        let own = Response::Rates { dt: 0.05, k: &r }.weights(&mid, t);
+        let fit = Response::Lag(tp).weights(&mid, t);
+        let (a, b): (f64, f64) = (own.iter().sum(), fit.iter().sum());
+        assert!(a > 1.1 * b, "{a} vs {b}");
+        assert!(own.iter().zip(&mid).all(|(h, s)| *h <= t - s + t / 80.0 && *h >= 0.0));
     }
 
     #[test]

@@ -112,6 +112,45 @@ pub fn fall(
     fall_in(release, |_| wind_ne, params, origin_alt_m, path)
 }
 
+/// How fast the payload of a level still-air release at `airspeed` from `height_m` follows
+/// a change of the horizontal wind, step by step of its fall ([`FALL_DT`] apart, from the
+/// release): the quadratic drag linearised about the fall, d(drag) / d(horizontal air
+/// velocity) per unit mass = k rho (|v| + v_h^2 / (2 |v|)) (1/s; the two horizontal axes
+/// averaged: along the motion the drag stiffens with the speed, across it not). Fast at the
+/// release, the payload then lags a gust by its terminal velocity over g (about 8 s for the
+/// paper preset's payload) where a first-order fit of the whole throw says 9-12 s.
+pub fn horizontal_response(
+    airspeed: f64,
+    height_m: f64,
+    params: &PayloadParams,
+    origin_alt_m: f64,
+) -> Vec<f64> {
+    let k = if params.mass_kg > 0.0 {
+        0.5 * params.cda_m2.max(0.0) / params.mass_kg
+    } else {
+        0.0
+    };
+    let mut s = FallState {
+        pos: [0.0, 0.0, -height_m],
+        vel: [airspeed, 0.0, 0.0],
+    };
+    let mut out = Vec::new();
+    let mut t = 0.0;
+    while s.pos[2] < 0.0 && t < MAX_FALL_S {
+        let v = Vector3::from(s.vel);
+        let (speed, vh2) = (v.norm(), v[0] * v[0] + v[1] * v[1]);
+        let rate = if speed > 0.0 {
+            k * atmosphere::density(origin_alt_m - s.pos[2]) * (speed + vh2 / (2.0 * speed))
+        } else {
+            0.0
+        };
+        out.push(rate);
+        s = rk4(&s, FALL_DT, [0.0, 0.0], k, origin_alt_m);
+        t += FALL_DT;
+    }
+    out
+}
+
 /// [`fall`] in a wind that changes during the fall: `wind_at(t)` is the wind (N, E) of the
 /// step starting `t` s after the release, held over that 0.05 s step. It is asked for at
 /// increasing `t`, once per step; a constant gives exactly [`fall`].
