@@ -306,7 +306,11 @@ def analyse(info, rows):
             and (out["t63_s"] is not None and x[0] >= out["t63_s"])]
     sl = linfit([x[0] for x in tail], [math.log(abs(tgt - x[1])) for x in tail])
     out["tail_tau_s"] = (-1.0 / sl) if sl is not None and sl < 0 else None
-    # with no change asked for, the overall motion
+    if abs(dh) < 3.0:
+        # no real change asked for (b_release): only the motion, roll and airspeed below
+        for k in ("t_move_1m_s", "t10_s", "t63_s", "t90_s", "t_within_2m_s", "t_settled_2m_s",
+                  "overshoot_m", "rate_fit_m_s", "climb_median_mid_m_s", "tail_tau_s"):
+            out[k] = None
     if post:
         out["moved_m"] = post[-1][1] - h0
     rolls = [x[3] for x in post]
@@ -453,9 +457,9 @@ def write(a, cmdline, params, results, rows, texts, mode_end, wall0):
             "climb_median_mid_m_s", "climb_peak_m_s", "tail_tau_s", "moved_m", "roll_mean_deg",
             "roll_sd_deg", "roll_min_deg", "roll_max_deg", "alt_min_m", "alt_max_m", "airspeed_min_m_s",
             "airspeed_max_m_s", "duration_s"]
-    o.append("  " + "case".ljust(20) + "".join(r["case"].rjust(11) for r in results))
+    o.append("  " + "case".ljust(20) + "".join(r["case"].rjust(14) for r in results))
     for k in keys:
-        o.append("  " + k.ljust(20) + "".join(fmt(r.get(k)).rjust(11) for r in results))
+        o.append("  " + k.ljust(20) + "".join(fmt(r.get(k)).rjust(14) for r in results))
     o += ["", "ack: MAV_RESULT (0 ACCEPTED); SET_POSITION_TARGET_GLOBAL_INT has no ACK (n/a); "
           "ack_delay_s is quantised to the 0.1 s fixes (0.00: within one fix).",
           "b_release: no command; the bank stream stops at t = 0 (GUIDED's loiter takes the "
@@ -464,7 +468,7 @@ def write(a, cmdline, params, results, rows, texts, mode_end, wall0):
           "tail_tau: time constant of |error| from 10 m to 2 m (ln|e| slope).", ""]
     if texts:
         o += ["## STATUSTEXT during the probe", ""]
-        o += [f"  {fmt(t, 1)} s boot: {s}" for t, s in texts]
+        o += [f"  {fmt(t, 1)} s boot: {s}" for t, s in texts] + [""]
     o += ["## what the source says (ArduPilot " + SRC_COMMIT[:8] + ")", "", SOURCE_NOTES, ""]
     open(a.out + ".txt", "w").write("\n".join(o) + "\n")
     print(f"wrote {a.out}.csv ({len(keep) - 1} rows, step {step}) and {a.out}.txt")
