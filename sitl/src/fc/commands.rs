@@ -68,9 +68,14 @@ impl FlightController {
             // ArduPilot runs a COMMAND_LONG GUIDED_CHANGE_ALTITUDE as a COMMAND_INT in
             // MAV_FRAME_GLOBAL_RELATIVE_ALT with z = param7 (GCS_Common.cpp).
             MavMessage::COMMAND_LONG(c)
-                if c.command == MavCmd::MAV_CMD_GUIDED_CHANGE_ALTITUDE && !self.is_px4_vehicle() =>
+                if c.command == MavCmd::MAV_CMD_GUIDED_CHANGE_ALTITUDE
+                    && !self.is_px4_vehicle() =>
             {
-                let r = self.change_altitude(MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT, c.param7, c.param3);
+                let r = self.change_altitude(
+                    MavFrame::MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                    c.param7,
+                    c.param3,
+                );
                 self.ack(from, c.command, r, out);
             }
             MavMessage::COMMAND_LONG(c) => {
@@ -250,8 +255,10 @@ impl FlightController {
 
     /// ArduPlane's MAV_CMD_GUIDED_CHANGE_ALTITUDE (COMMAND_INT only): GUIDED only (else
     /// FAILED); `z` the altitude in `frame` (AMSL or above home; terrain frames read as above
-    /// home over the flat SITL ground), 0 and -1 DENIED as ArduPlane does; `rate` the vertical
-    /// speed asked for (0: the vehicle's largest).
+    /// home over the flat SITL ground), 0 and -1 DENIED as ArduPlane does; `rate` (param3) 0
+    /// climbs or sinks at the vehicle's limits, and a rate asked for moves it at about a 30th
+    /// of it, as ArduPlane 4.7 SITL does (its interim target steps rate x 0.1 s, which TECS's
+    /// filter mostly absorbs: 2 m/s gave 0.06, docs/results/arduplane/alt-change-probe.txt).
     fn change_altitude(&mut self, frame: MavFrame, z: f32, rate: f32) -> MavResult {
         use MavFrame::*;
         if self.mode != Mode::Guided {
@@ -273,7 +280,7 @@ impl FlightController {
             rate_m_s: if rate == 0.0 {
                 f64::INFINITY
             } else {
-                f64::from(rate.abs())
+                f64::from(rate.abs()) / 30.0
             },
         });
         MavResult::MAV_RESULT_ACCEPTED

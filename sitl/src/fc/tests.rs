@@ -279,22 +279,25 @@ fn guided_change_altitude_climbs_and_sinks_at_the_preset_rates() {
     );
     f.advance(50 * 60, &mut out);
     assert!((f.state().h - target).abs() < 0.05, "{}", f.state().h);
-    // AMSL, at a rate asked for below the limit: 2 m/s up.
+    // AMSL, at a rate asked for: ArduPlane's crawl, a 30th of it (3 m/s asked: 0.1 m/s).
     let amsl = f.config().home.alt_m + h0;
     assert_eq!(
-        change_alt(&mut f, MAV_FRAME_GLOBAL, amsl as f32, 2.0),
+        change_alt(&mut f, MAV_FRAME_GLOBAL, amsl as f32, 3.0),
         MavResult::MAV_RESULT_ACCEPTED
     );
     let before = f.state().h;
     f.advance(50, &mut out);
-    assert!((f.state().h - before - 2.0).abs() < 1e-6);
-    // The telemetry says it: GLOBAL_POSITION_INT vz (down) and VFR_HUD climb.
+    assert!((f.state().h - before - 0.1).abs() < 1e-6);
+    // At the limit (rate 0): the telemetry says it, GLOBAL_POSITION_INT vz (down) and
+    // VFR_HUD climb.
+    change_alt(&mut f, MAV_FRAME_GLOBAL, amsl as f32, 0.0);
+    f.advance(1, &mut out);
     let mut out = Vec::new();
     f.burst(&mut out);
     for o in &out {
         match &o.msg {
-            MavMessage::GLOBAL_POSITION_INT(g) => assert_eq!(g.vz, -200),
-            MavMessage::VFR_HUD(h) => assert!((h.climb - 2.0).abs() < 1e-6),
+            MavMessage::GLOBAL_POSITION_INT(g) => assert_eq!(g.vz, -500),
+            MavMessage::VFR_HUD(h) => assert!((h.climb - 5.0).abs() < 1e-6),
             _ => {}
         }
     }
