@@ -919,7 +919,13 @@ impl<P: Port> Env<P> {
             // from as the companion's model predicts it (over a latent link, where the vehicle
             // is when it acts), as `fly` does.
             let at = m.release_state(&k, substeps);
-            let odds = crate::odds::of_release(&self.wind_samples, &at, &m.geom, &self.cfg.preset.payload, self.ground_amsl_m());
+            let odds = crate::odds::of_release(
+                &self.wind_samples,
+                &at,
+                &m.geom,
+                &self.cfg.preset.payload,
+                self.ground_amsl_m(),
+            );
             if odds.p_hit < self.cfg.min_hit_probability {
                 self.release_odds = Some(odds);
                 self.declined.push(odds);
@@ -967,7 +973,13 @@ impl<P: Port> Env<P> {
         if release_err.is_some() {
             // The odds reported for a release made: of the release state the telemetry shows
             // right after it (over a latent link, brought to when the release acted).
-            self.release_odds = Some(crate::odds::of_release(&self.wind_samples, &k2, &m.geom, &self.cfg.preset.payload, self.ground_amsl_m()));
+            self.release_odds = Some(crate::odds::of_release(
+                &self.wind_samples,
+                &k2,
+                &m.geom,
+                &self.cfg.preset.payload,
+                self.ground_amsl_m(),
+            ));
         }
         let d2 = derive(&k2, &m.geom);
         let mut truncated = false;

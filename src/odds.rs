@@ -189,7 +189,9 @@ impl Response<'_> {
                 let ds = if n > 0 { t / n as f64 } else { 0.0 };
                 let rate = |s: f64| {
                     let i = if dt > 0.0 { (s / dt) as usize } else { 0 };
-                    k.get(i.min(k.len().saturating_sub(1))).copied().unwrap_or(0.0)
+                    k.get(i.min(k.len().saturating_sub(1)))
+                        .copied()
+                        .unwrap_or(0.0)
                 };
                 let r: Vec<f64> = mid.iter().map(|&s| rate(s)).collect();
                 // Cumulative K at the grid points (midpoint rule), then for each s the decay
@@ -200,10 +202,8 @@ impl Response<'_> {
                 }
                 (0..n)
                     .map(|i| {
-                        let tail: f64 = (i..n)
-                            .map(|j| (-(big_k[j] - big_k[i])).exp())
-                            .sum::<f64>()
-                            - 0.5;
+                        let tail: f64 =
+                            (i..n).map(|j| (-(big_k[j] - big_k[i])).exp()).sum::<f64>() - 0.5;
                         (r[i] * tail * ds).min(t - mid[i] + 0.5 * ds)
                     })
                     .collect()
@@ -677,7 +677,15 @@ mod tests {
         let tau = throw_tau(f.range_m, 100.0, f.fall_time_s);
         assert_eq!(
             o,
-            odds(&gusty, [0.0, 0.0], [0.0; 2], f.fall_time_s, Response::Lag(tau), 5.0).p_hit
+            odds(
+                &gusty,
+                [0.0, 0.0],
+                [0.0; 2],
+                f.fall_time_s,
+                Response::Lag(tau),
+                5.0
+            )
+            .p_hit
         );
         let high = best_drop_height(
             &gusty,
@@ -715,7 +723,11 @@ mod tests {
         let pc = skydrop_sitl::preset::PresetConfig::paper();
         let r = skydrop_sitl::payload::horizontal_response(100.0, 1000.0, &pc.payload, 0.0);
         let f = skydrop_sitl::payload::still_air_fall(100.0, 1000.0, &pc.payload, 0.0);
-        assert!((r.len() as f64 * 0.05 - f.fall_time_s).abs() < 0.06, "{}", r.len());
+        assert!(
+            (r.len() as f64 * 0.05 - f.fall_time_s).abs() < 0.06,
+            "{}",
+            r.len()
+        );
         let late = 1.0 / r[r.len() - 1];
         assert!((7.5..8.8).contains(&late), "{late}");
         assert!(r[0] > 1.5 * r[r.len() - 1], "{} {}", r[0], r[r.len() - 1]);
@@ -727,7 +739,10 @@ mod tests {
         let fit = Response::Lag(tp).weights(&mid, t);
         let (a, b): (f64, f64) = (own.iter().sum(), fit.iter().sum());
         assert!(a > 1.1 * b, "{a} vs {b}");
-        assert!(own.iter().zip(&mid).all(|(h, s)| *h <= t - s + t / 80.0 && *h >= 0.0));
+        assert!(own
+            .iter()
+            .zip(&mid)
+            .all(|(h, s)| *h <= t - s + t / 80.0 && *h >= 0.0));
     }
 
     #[test]

@@ -395,7 +395,13 @@ impl Flight<'_> {
             return None;
         }
         let at = m.release_state(k, substeps);
-        let odds = crate::odds::of_release(&self.wind_samples, &at, &m.geom, &self.cfg.preset.payload, self.home.geo.alt_m);
+        let odds = crate::odds::of_release(
+            &self.wind_samples,
+            &at,
+            &m.geom,
+            &self.cfg.preset.payload,
+            self.home.geo.alt_m,
+        );
         if odds.p_hit >= min {
             return None;
         }
@@ -668,7 +674,13 @@ pub(crate) async fn finish(
         End::Released { k, predicted_err } => {
             predicted = Some(predicted_err);
             // The odds reported: of the release state the telemetry showed at the ACK.
-            let odds = crate::odds::of_release(&f.wind_samples, &k, &f.geom, &f.cfg.preset.payload, f.home.geo.alt_m);
+            let odds = crate::odds::of_release(
+                &f.wind_samples,
+                &k,
+                &f.geom,
+                &f.cfg.preset.payload,
+                f.home.geo.alt_m,
+            );
             if cfg.status {
                 eprintln!(
                     "released: P(hit) {:.2}, predicted CEP50 {:.1} m, R95 {:.1} m (gust {:.1} m/s, {:.0} s)",
