@@ -523,6 +523,12 @@ pub struct EnvelopeRow {
     /// written before the column).
     #[serde(default)]
     pub no_drops: u64,
+    /// Payloads released (with a real impact; empty in files written before the column).
+    #[serde(default)]
+    pub releases: Option<u64>,
+    /// Of them, those within R_fine of the target.
+    #[serde(default)]
+    pub release_hits: Option<u64>,
 }
 
 /// An envelope.csv written before its `gust_fall` column was flown with the held gust.
@@ -630,6 +636,7 @@ pub fn run_calibrated(
                 + count(Outcome::NoDrop);
             let failed: u64 = s.failures.values().sum();
             let real = s.real_impact_error_m.as_ref();
+            let released: Vec<f64> = e.rows.iter().filter_map(|r| r.real_impact_error_m).collect();
             let row = EnvelopeRow {
                 cell: i,
                 wind_speed_m_s: cell.wind_speed_m_s,
@@ -664,6 +671,8 @@ pub fn run_calibrated(
                 wind_shift_m_s: cell.wind_shift_m_s,
                 real_impact_r95_m: s.real_impact_r95_m,
                 no_drops: count(Outcome::NoDrop),
+                releases: Some(released.len() as u64),
+                release_hits: Some(released.iter().filter(|&&x| x <= r_fine).count() as u64),
                 impact_model: c.impact_model,
                 gust_fall: c.gust_fall,
                 paired_missions: None,
@@ -1213,6 +1222,8 @@ mod tests {
             wind_shift_m_s: 0.0,
             real_impact_r95_m: None,
             no_drops: 0,
+            releases: None,
+            release_hits: None,
             impact_model: ImpactModel::Cached,
             gust_fall: GustFall::Held,
         }
@@ -1283,6 +1294,8 @@ mod tests {
         // link latency and the release lead columns too.
         let mut old = text.clone();
         for gone in [
+            "release_hits",
+            "releases",
             "no_drops",
             "real_impact_r95_m",
             "wind_shift_m_s",
