@@ -636,7 +636,11 @@ pub fn run_calibrated(
                 + count(Outcome::NoDrop);
             let failed: u64 = s.failures.values().sum();
             let real = s.real_impact_error_m.as_ref();
-            let released: Vec<f64> = e.rows.iter().filter_map(|r| r.real_impact_error_m).collect();
+            let released: Vec<f64> = e
+                .rows
+                .iter()
+                .filter_map(|r| r.real_impact_error_m)
+                .collect();
             let row = EnvelopeRow {
                 cell: i,
                 wind_speed_m_s: cell.wind_speed_m_s,
