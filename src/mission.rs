@@ -293,11 +293,11 @@ pub fn change_altitude(target: (u8, u8), h_m: f64) -> MavMessage {
     })
 }
 
-/// How close to the drop height the vehicle must be before aiming begins, m: 1 m plus
-/// 0.2 % of the height (a 0.1 % error in the fall time, well under a metre at the paper
-/// preset's ranges).
+/// How close to the drop height the vehicle must be before aiming begins, m: 2 m plus
+/// 0.5 % of the height (PX4 SIH holds its path setpoint's altitude within about 2 m; within the
+/// tolerance the live predictors take the fall from the height the vehicle is at).
 pub fn height_tolerance_m(h_m: f64) -> f64 {
-    1.0 + 0.002 * h_m.abs()
+    2.0 + 0.005 * h_m.abs()
 }
 
 /// How often, in vehicle ms, guidance weighs the drop height again (as the gust estimate
@@ -626,10 +626,15 @@ impl Mission {
         let max = self.rules.max_steps;
         match standing(self.task, self.steps, max, k, &self.geom, d) {
             // A go-around's outbound leg inside R_tgt, or not yet at the drop height: guidance
-            // flies on (to its step limit; inside R_tgt it circles the target).
+            // flies on (to its step limit). Off the height the vehicle goes round as after a
+            // declined pass (a run-in from R_tgt when it comes back, not an aim begun deep
+            // inside it wherever the height was reached).
             Standing::Terminal(Outcome::Success)
                 if self.task == Task::Guidance && (self.leaving || off_height) =>
             {
+                if off_height {
+                    self.leaving = true;
+                }
                 if self.steps >= max {
                     Next::Truncated
                 } else {
@@ -1216,17 +1221,29 @@ mod tests {
             None
         );
         let fix = |m: &mut Mission, k: Kinematics| m.on_fix(&k, &derive(&k, &m.geom), false);
-        // Inside R_tgt 20 m above the drop height: guidance flies on.
+        // Inside R_tgt 20 m above the drop height: guidance flies on, going round (wings level
+        // out of R_tgt) ...
         let inside = 3000.0 - 0.5 * m.geom.r_tgt_m;
         assert_eq!(
             fix(&mut m, at(inside, 100.0, 0)),
             Next::Decide(Task::Guidance)
         );
-        m.act(0.0, 0);
-        // Within the tolerance (1 m + 0.2 %): the hand-over.
-        assert!(height_tolerance_m(80.0) > 1.1);
+        assert_eq!(m.act(1.0, 0), 0.0);
         assert_eq!(
-            fix(&mut m, at(inside, 81.1, 500)),
+            fix(&mut m, at(inside, 82.3, 500)),
+            Next::Decide(Task::Guidance)
+        );
+        m.act(1.0, 500);
+        let outside = 3000.0 + 1.1 * m.geom.r_tgt_m;
+        assert_eq!(
+            fix(&mut m, at(outside, 82.3, 1000)),
+            Next::Decide(Task::Guidance)
+        );
+        assert_eq!(m.act(1.0, 1000), cfg.nz_max);
+        // ... and back in within the tolerance (2 m + 0.5 %): the hand-over.
+        assert!(height_tolerance_m(80.0) > 2.3);
+        assert_eq!(
+            fix(&mut m, at(inside, 82.3, 1500)),
             Next::Decide(Task::Aiming)
         );
         // No range: no choice, no wait.
