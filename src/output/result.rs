@@ -1052,7 +1052,7 @@ mod tests {
             ..flight()
         };
         let v = serde_json::to_value(&r).expect("serialise");
-        assert_eq!(keys(&v).len(), 18);
+        assert_eq!(keys(&v).len(), 20);
         for k in [
             "impact_error_m",
             "predicted_impact_error_m",
@@ -1062,10 +1062,12 @@ mod tests {
             "release",
             "wind_estimate",
             "release_odds",
+            "drop_height",
             "min_threat_edge_m",
         ] {
             assert!(v[k].is_null(), "{k} should be null");
         }
+        assert_eq!(v["passes"], serde_json::json!([]));
         assert_eq!(v["outcome"], "link_lost");
         assert_eq!(v["impact_error_source"], "predicted");
         let back: FlightResult = serde_json::from_value(v).expect("deserialise");
