@@ -829,6 +829,29 @@ impl Mission {
 mod tests {
     use super::*;
 
+    /// The tests' mission: target 3 km north of the start, no threats, a 6 km area,
+    /// a_payload 100 m (R_tgt 200 m, e_max 250 m).
+    fn north_3km(cfg: &PresetConfig) -> MissionGeom {
+        let fall = payload::FallSummary {
+            range_m: 100.0,
+            fall_time_s: 5.0,
+        };
+        MissionGeom::new(
+            cfg,
+            [3000.0, 0.0],
+            vec![],
+            [0.0, 0.0],
+            3000.0,
+            fall,
+            [0.0; 2],
+        )
+    }
+
+    const NO_MARGINS: Failsafes = Failsafes {
+        threat_margin_m: 0.0,
+        area_margin_m: 0.0,
+    };
+
     #[test]
     fn a_two_item_download() {
         let ty = MavMissionType::MAV_MISSION_TYPE_FENCE;
@@ -958,20 +981,8 @@ mod tests {
     #[test]
     fn standing_is_the_terminal_condition_then_the_step_limit() {
         let cfg = PresetConfig::small();
-        let fall = payload::FallSummary {
-            range_m: 100.0,
-            fall_time_s: 5.0,
-        };
         // Target 3 km north; R_tgt = 2 a_payload = 200 m; e_max = 250 m.
-        let g = MissionGeom::new(
-            &cfg,
-            [3000.0, 0.0],
-            vec![],
-            [0.0, 0.0],
-            3000.0,
-            fall,
-            [0.0; 2],
-        );
+        let g = north_3km(&cfg);
         let at = |n: f64| Kinematics {
             n,
             vn: 20.0,
@@ -1090,20 +1101,8 @@ mod tests {
     #[test]
     fn a_declined_pass_goes_round_out_of_r_tgt_and_back_until_the_last() {
         let cfg = PresetConfig::small();
-        let fall = payload::FallSummary {
-            range_m: 100.0,
-            fall_time_s: 5.0,
-        };
         // Target 3 km north, R_tgt 200 m.
-        let g = MissionGeom::new(
-            &cfg,
-            [3000.0, 0.0],
-            vec![],
-            [0.0, 0.0],
-            3000.0,
-            fall,
-            [0.0; 2],
-        );
+        let g = north_3km(&cfg);
         let at = |n: f64, t: u64| Kinematics {
             n,
             vn: 20.0,
@@ -1111,10 +1110,7 @@ mod tests {
             time_ms: t,
             ..Default::default()
         };
-        let margins = Failsafes {
-            threat_margin_m: 0.0,
-            area_margin_m: 0.0,
-        };
+        let margins = NO_MARGINS;
         let mut rules = Rules::flight(&cfg, margins);
         rules.max_passes = 2;
         let mut m = Mission::new(g, rules, None, &at(0.0, 0));
@@ -1170,15 +1166,12 @@ mod tests {
     fn aiming_waits_for_the_drop_height_and_the_geometry_is_that_heights() {
         let cfg = PresetConfig::small();
         let fall = payload::still_air_fall(22.0, 200.0, &cfg.payload, 0.0);
-        let g = MissionGeom::new(
-            &cfg,
-            [3000.0, 0.0],
-            vec![],
-            [0.0, 0.0],
-            3000.0,
-            fall,
-            [0.0; 2],
-        );
+        let geom = || {
+            let mut g = north_3km(&cfg);
+            g.set_fall(&cfg, fall);
+            g
+        };
+        let g = geom();
         let at = |n: f64, h: f64, t: u64| Kinematics {
             n,
             vn: 22.0,
@@ -1186,10 +1179,7 @@ mod tests {
             time_ms: t,
             ..Default::default()
         };
-        let margins = Failsafes {
-            threat_margin_m: 0.0,
-            area_margin_m: 0.0,
-        };
+        let margins = NO_MARGINS;
         let mut rules = Rules::flight(&cfg, margins);
         rules.drop_alt = DropAlt {
             min_m: Some(80.0),
@@ -1247,15 +1237,7 @@ mod tests {
             Next::Decide(Task::Aiming)
         );
         // No range: no choice, no wait.
-        let g = MissionGeom::new(
-            &cfg,
-            [3000.0, 0.0],
-            vec![],
-            [0.0, 0.0],
-            3000.0,
-            fall,
-            [0.0; 2],
-        );
+        let g = geom();
         let mut m = Mission::new(g, Rules::flight(&cfg, margins), None, &at(0.0, 200.0, 0));
         assert_eq!(m.drop_height(&at(0.0, 200.0, 0), &samples, &cfg, 0.0), None);
         let inside = 3000.0 - 0.5 * m.geom.r_tgt_m;

@@ -83,12 +83,12 @@ fn releases_below_the_threshold_are_kept_and_the_rest_are_unchanged() {
     assert!(s.success_rate <= all.summary.success_rate);
 }
 
-/// `fly` in the same gust with an impossible threshold goes round once (`--max-passes 2`)
-/// and keeps the payload: `no_drop`, no release, result.json's `release_odds` saying what the
-/// odds were and `passes` what they were on each pass.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn fly_keeps_the_payload_when_the_odds_are_too_low() {
-    let seed = 9_000_001u32;
+/// `fly` (the expert pair) against skydrop-sitl in lockstep in the 2 m/s gust of scenario
+/// `seed`, with `FlyConfig` as `with` makes it from the test defaults.
+async fn fly_expert_in_gust(
+    seed: u32,
+    with: impl FnOnce(FlyConfig) -> FlyConfig,
+) -> skydrop::companion::FlightReport {
     let sitl = skydrop::demo::start_sitl(Preset::Small, gusty(), seed)
         .await
         .expect("sitl");
@@ -102,18 +102,30 @@ async fn fly_keeps_the_payload_when_the_odds_are_too_low() {
     .await
     .expect("open");
     let pc = Preset::Small.config();
-    let c = FlyConfig {
-        min_hit_probability: 1.0,
-        max_passes: 2,
+    let c = with(FlyConfig {
         link_timeout: Duration::from_secs(5),
         seed: Some(seed as u64),
         status: false,
         ..FlyConfig::new(pc.clone())
-    };
+    });
     let mut g = ExpertPolicy::expert(Task::Guidance, pc.nz_max);
     let mut a = ExpertPolicy::expert(Task::Aiming, pc.nz_max);
     let r = fly(s, &c, Some(true), &mut g, &mut a).await.expect("flown");
     sitl.stop().await;
+    r
+}
+
+/// `fly` in the same gust with an impossible threshold goes round once (`--max-passes 2`)
+/// and keeps the payload: `no_drop`, no release, result.json's `release_odds` saying what the
+/// odds were and `passes` what they were on each pass.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fly_keeps_the_payload_when_the_odds_are_too_low() {
+    let r = fly_expert_in_gust(9_000_001, |c| FlyConfig {
+        min_hit_probability: 1.0,
+        max_passes: 2,
+        ..c
+    })
+    .await;
     assert_eq!(r.result.outcome, Outcome::NoDrop, "{:?}", r.result);
     assert!(r.result.release.is_none());
     let odds = r.result.release_odds.expect("why it kept it");
@@ -190,34 +202,14 @@ fn a_drop_height_floor_releases_from_the_floor_and_tightens_the_impacts() {
 /// `drop_height` says so.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn fly_sinks_to_the_drop_height_before_aiming() {
-    let seed = 9_000_002u32;
-    let sitl = skydrop::demo::start_sitl(Preset::Small, gusty(), seed)
-        .await
-        .expect("sitl");
-    let s = Session::open(
-        &Conn::parse(&sitl.conn).expect("conn"),
-        255,
-        191,
-        None,
-        None,
-    )
-    .await
-    .expect("open");
-    let pc = Preset::Small.config();
-    let c = FlyConfig {
+    let r = fly_expert_in_gust(9_000_002, |c| FlyConfig {
         drop_alt: skydrop::mission::DropAlt {
             min_m: Some(90.0),
             max_m: Some(90.0),
         },
-        link_timeout: Duration::from_secs(5),
-        seed: Some(seed as u64),
-        status: false,
-        ..FlyConfig::new(pc.clone())
-    };
-    let mut g = ExpertPolicy::expert(Task::Guidance, pc.nz_max);
-    let mut a = ExpertPolicy::expert(Task::Aiming, pc.nz_max);
-    let r = fly(s, &c, Some(true), &mut g, &mut a).await.expect("flown");
-    sitl.stop().await;
+        ..c
+    })
+    .await;
     let d = r.result.drop_height.expect("drop_height");
     assert_eq!((d.min_m, d.max_m, d.chosen_m), (90.0, 90.0, Some(90.0)));
     let rel = r.result.release.as_ref().expect("released");

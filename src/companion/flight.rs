@@ -381,6 +381,18 @@ impl Flight<'_> {
         }
     }
 
+    /// The odds of a release from state `k` under geometry `g` (the flight's WIND, the
+    /// preset's payload falling to home's ground).
+    fn odds_of(&self, k: &Kinematics, g: &crate::mdp::MissionGeom) -> crate::odds::DropOdds {
+        crate::odds::of_release(
+            &self.wind_samples,
+            k,
+            g,
+            &self.cfg.preset.payload,
+            self.home.geo.alt_m,
+        )
+    }
+
     /// `--min-hit-probability`: whether the release planned `substeps` physics steps after
     /// the decision state `k` is declined (its odds then kept for result.json), and if so,
     /// whether the mission goes round for another pass (`--max-passes`) or ends `no_drop`.
@@ -394,14 +406,7 @@ impl Flight<'_> {
         if min <= 0.0 {
             return None;
         }
-        let at = m.release_state(k, substeps);
-        let odds = crate::odds::of_release(
-            &self.wind_samples,
-            &at,
-            &m.geom,
-            &self.cfg.preset.payload,
-            self.home.geo.alt_m,
-        );
+        let odds = self.odds_of(&m.release_state(k, substeps), &m.geom);
         if odds.p_hit >= min {
             return None;
         }
@@ -674,13 +679,7 @@ pub(crate) async fn finish(
         End::Released { k, predicted_err } => {
             predicted = Some(predicted_err);
             // The odds reported: of the release state the telemetry showed at the ACK.
-            let odds = crate::odds::of_release(
-                &f.wind_samples,
-                &k,
-                &f.geom,
-                &f.cfg.preset.payload,
-                f.home.geo.alt_m,
-            );
+            let odds = f.odds_of(&k, &f.geom);
             if cfg.status {
                 eprintln!(
                     "released: P(hit) {:.2}, predicted CEP50 {:.1} m, R95 {:.1} m (gust {:.1} m/s, {:.0} s)",
