@@ -88,15 +88,8 @@ pub struct EnvelopeRunArgs {
     /// 3 % low with noise).
     #[arg(long, value_enum, default_value = "truth")]
     pub sensors: skydrop_sitl::sensors::SensorModel,
-    /// As `fly --min-hit-probability`: keep the payload (`no_drop`) when the predicted P(hit)
-    /// at the release is below P; 0 (the default) always releases.
-    #[arg(long, value_name = "P", default_value_t = 0.0, value_parser = crate::cli::parse_probability)]
-    pub min_hit_probability: f64,
-    /// As `fly --max-passes`.
-    #[arg(long, value_name = "N", default_value_t = crate::cli::DEFAULT_MAX_PASSES, value_parser = crate::cli::parse_passes)]
-    pub max_passes: u32,
     #[command(flatten)]
-    pub drop_alt: crate::cli::DropAltArgs,
+    pub drop: crate::cli::DropArgs,
 }
 
 /// `skydrop envelope` (blocking).
@@ -192,9 +185,9 @@ fn run(a: EnvelopeRunArgs) -> Result<i32, CliError> {
         impact_model: a.impact_model,
         gust_fall: a.gust_fall,
         sensors: a.sensors,
-        min_hit_probability: a.min_hit_probability,
-        max_passes: a.max_passes,
-        drop_alt: a.drop_alt.drop_alt()?,
+        min_hit_probability: a.drop.min_hit_probability,
+        max_passes: a.drop.max_passes,
+        drop_alt: a.drop.drop_alt.drop_alt()?,
     };
     let cells = c.grid.cells().len();
     eprintln!(

@@ -81,15 +81,8 @@ pub struct EvalArgs {
     /// (`skydrop-sitl --personality`).
     #[arg(long, value_enum, default_value = "ardupilot")]
     pub personality: crate::cli::AutopilotFamilyArg,
-    /// As `fly --min-hit-probability`: keep the payload (`no_drop`) when the predicted
-    /// P(hit) at the release is below P; 0 (the default) always releases.
-    #[arg(long, value_name = "P", default_value_t = 0.0, value_parser = crate::cli::parse_probability)]
-    pub min_hit_probability: f64,
-    /// As `fly --max-passes` (`--task mission`).
-    #[arg(long, value_name = "N", default_value_t = crate::cli::DEFAULT_MAX_PASSES, value_parser = crate::cli::parse_passes)]
-    pub max_passes: u32,
     #[command(flatten)]
-    pub drop_alt: crate::cli::DropAltArgs,
+    pub drop: crate::cli::DropArgs,
 }
 
 fn eval_source(a: &EvalArgs, preset: Preset) -> Result<PolicySource, CliError> {
@@ -199,9 +192,9 @@ fn eval(a: EvalArgs) -> Result<i32, CliError> {
             crate::cli::AutopilotFamilyArg::Ardupilot => skydrop_sitl::fc::Personality::ArduPlane,
             crate::cli::AutopilotFamilyArg::Px4 => skydrop_sitl::fc::Personality::Px4,
         },
-        min_hit_probability: a.min_hit_probability,
-        max_passes: a.max_passes,
-        drop_alt: a.drop_alt.drop_alt()?,
+        min_hit_probability: a.drop.min_hit_probability,
+        max_passes: a.drop.max_passes,
+        drop_alt: a.drop.drop_alt.drop_alt()?,
     };
     let r = crate::eval::evaluate(&c).map_err(|e| CliError::Coded {
         message: e.to_string(),

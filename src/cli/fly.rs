@@ -267,8 +267,8 @@ fn exit_for(r: &FlightResult) -> i32 {
 
 fn fly_config(p: &PolicyArgs, pol: &Policies, cfg: PresetConfig) -> FlyConfig {
     FlyConfig {
-        min_hit_probability: p.min_hit_probability,
-        max_passes: p.max_passes,
+        min_hit_probability: p.drop.min_hit_probability,
+        max_passes: p.drop.max_passes,
         policy: pol.kind,
         model_desc: pol.desc.clone(),
         ..FlyConfig::new(cfg)
@@ -317,8 +317,8 @@ async fn fly(a: FlyArgs) -> Result<i32, CliError> {
     let mut pol = load_policies(&a.p, &cfg).map_err(CliError::cannot)?;
     let tlog = prepare_out(&a.p.out).map_err(CliError::cannot)?;
     // The flags over the mission file's keys, bound by bound.
-    drop_alt.min_m = a.p.drop_alt.min_m.or(drop_alt.min_m);
-    drop_alt.max_m = a.p.drop_alt.max_m.or(drop_alt.max_m);
+    drop_alt.min_m = a.p.drop.drop_alt.min_m.or(drop_alt.min_m);
+    drop_alt.max_m = a.p.drop.drop_alt.max_m.or(drop_alt.max_m);
     let drop_alt = drop_alt.checked().map_err(CliError::Usage)?;
     let mut fc = fly_config(&a.p, &pol, cfg);
     fc.drop_alt = drop_alt;
@@ -388,7 +388,7 @@ pub async fn run_demo(a: DemoArgs) -> i32 {
 }
 
 async fn demo(a: DemoArgs) -> Result<i32, CliError> {
-    let drop_alt = a.p.drop_alt.drop_alt()?;
+    let drop_alt = a.p.drop.drop_alt.drop_alt()?;
     let preset: Preset = a.p.preset.into();
     let cfg = preset.config();
     let mut pol = load_policies(&a.p, &cfg).map_err(CliError::cannot)?;

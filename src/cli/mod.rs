@@ -183,6 +183,14 @@ pub struct PolicyArgs {
     /// Output directory: result.json, trajectory.png, flight.tlog.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub drop: DropArgs,
+}
+
+/// The drop decisions, alike on fly, demo, eval and envelope: `--min-hit-probability`,
+/// `--max-passes`, `--drop-alt-min-m` / `--drop-alt-max-m`.
+#[derive(Debug, Clone, Copy, clap::Args)]
+pub struct DropArgs {
     /// No blind drops: at the release instant, keep the payload when the predicted P(hit)
     /// (within R_fine) is below P; the flight ends `no_drop` (exit code 4). 0, the default,
     /// always releases (docs/design.md says why).
@@ -190,7 +198,7 @@ pub struct PolicyArgs {
     pub min_hit_probability: f64,
     /// With --min-hit-probability: passes over the drop zone before the flight ends
     /// `no_drop`; a release declined on an earlier pass goes round (guidance flies out of
-    /// R_tgt and back) for another.
+    /// R_tgt and back) for another (eval: `--task mission`).
     #[arg(long, value_name = "N", default_value_t = DEFAULT_MAX_PASSES, value_parser = parse_passes)]
     pub max_passes: u32,
     #[command(flatten)]
